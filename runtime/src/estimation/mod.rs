@@ -1,0 +1,1 @@
+//! Contact-conditional force estimation (pure: no I/O, no clock reads).

@@ -1,0 +1,2 @@
+//! PSM kinematics (pure nalgebra, no I/O).
+pub mod psm;

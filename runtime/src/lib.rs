@@ -1,0 +1,22 @@
+//! `haptics-runtime`: the library behind every process of the haptics runtime.
+//!
+//! Layers, bottom up:
+//! - [`contract`]: the messages every process exchanges (no logic);
+//! - pure math, no I/O and no clock reads (time is passed in): [`kinematics`], [`estimation`],
+//!   [`twin`] mechanics and rendering;
+//! - [`config`] and [`validate`]: the TOML config and its checks;
+//! - [`clock`], [`cycle`], [`latency`]: time, absolute-deadline loops, per-stage histograms;
+//! - [`transport`]: the one module that names iceoryx2;
+//! - [`robot_io`]: parsing of robot datagrams and recordings.
+
+pub mod clock;
+pub mod config;
+pub mod contract;
+pub mod cycle;
+pub mod estimation;
+pub mod kinematics;
+pub mod latency;
+pub mod robot_io;
+pub mod transport;
+pub mod twin;
+pub mod validate;

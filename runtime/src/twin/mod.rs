@@ -1,0 +1,3 @@
+//! The digital twin: a simulated dVRK benchtop (pure: time is passed in).
+pub mod render;
+pub mod scene;
