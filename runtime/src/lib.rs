@@ -16,6 +16,7 @@ pub mod cycle;
 pub mod estimation;
 pub mod kinematics;
 pub mod latency;
+pub mod lifecycle;
 pub mod robot_io;
 pub mod transport;
 pub mod twin;

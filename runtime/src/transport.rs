@@ -1,1 +1,358 @@
-//! (in progress)
+//! Inter-process transport over iceoryx2 shared memory: the one module that names iceoryx2.
+//!
+//! - Frames: a `[u8]` slice service with a [`StereoFrameHeader`] user header, statically sized for
+//!   one 960×540×2 RGB frame; the producer writes pixels straight into a loaned sample and the
+//!   consumer reads them in place (zero-copy). The newest frame wins (buffer 1, safe overflow).
+//! - Fixed-size messages ([`Message`]): small `Copy` structs; subscribers keep a bounded buffer
+//!   with safe overflow, so a slow reader loses the oldest, never blocks the writer.
+//! - Every run lives under an *instance*: the iceoryx2 file prefix `hx_<instance>_`, so parallel
+//!   runs and tests never see each other's services.
+
+use crate::contract::{self, STEREO_FRAME_BYTES, StereoFrameHeader};
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use std::fmt::Debug;
+use std::mem::MaybeUninit;
+
+/// Subscribers a frame service admits (vision plus one observer, e.g. a recorder or a test).
+pub const FRAME_MAX_SUBSCRIBERS: usize = 2;
+
+/// Failure to create a node for an instance.
+#[derive(Debug, thiserror::Error)]
+pub enum NodeCreateError {
+    #[error("instance name `{0}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'")]
+    InvalidInstance(String),
+    #[error("cannot create iceoryx2 node `{node}`: {message}")]
+    Node { node: String, message: String },
+}
+
+/// Failure to open (or create) a service or one of its ports.
+#[derive(Debug, thiserror::Error)]
+pub enum PortCreateError {
+    #[error("cannot open iceoryx2 service `{service}`: {message} (stale shared memory of a crashed run? `haptics run` removes it at start)")]
+    Service { service: String, message: String },
+    #[error("cannot create a {port} on `{service}`: {message}")]
+    Port { service: String, port: &'static str, message: String },
+}
+
+/// Failure to send a sample.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot send on `{service}`: {message}")]
+pub struct SendError {
+    pub service: &'static str,
+    pub message: String,
+}
+
+/// Failure to receive a sample.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot receive on `{service}`: {message}")]
+pub struct ReceiveError {
+    pub service: &'static str,
+    pub message: String,
+}
+
+/// A fixed-size message type and the service it travels on.
+pub trait Message: ZeroCopySend + Copy + Debug + Default + 'static {
+    /// Service name (without the instance, which is in the file prefix).
+    const SERVICE: &'static str;
+    /// How many samples a subscriber buffers before the oldest is overwritten.
+    const SUBSCRIBER_BUFFER: usize;
+}
+
+impl Message for contract::KinematicState {
+    const SERVICE: &'static str = "haptics/kinematics/state";
+    const SUBSCRIBER_BUFFER: usize = 64;
+}
+impl Message for contract::VisionEstimate {
+    const SERVICE: &'static str = "haptics/vision/estimate";
+    const SUBSCRIBER_BUFFER: usize = 8;
+}
+impl Message for contract::ForceCommand {
+    const SERVICE: &'static str = "haptics/force/command";
+    const SUBSCRIBER_BUFFER: usize = 256;
+}
+impl Message for contract::GroundTruth {
+    const SERVICE: &'static str = "haptics/twin/ground_truth";
+    const SUBSCRIBER_BUFFER: usize = 256;
+}
+
+/// The frame service's name.
+pub const FRAME_SERVICE: &str = "haptics/camera/stereo";
+
+/// Shared memory the pipeline's services take at most, for the launcher's `/dev/shm` check:
+/// the frame publisher's segment (each subscriber's buffer + borrowed sample, one loan) dominates;
+/// the fixed-size services and management segments are rounded up generously.
+pub fn shm_budget_bytes() -> u64 {
+    let frame_samples = FRAME_MAX_SUBSCRIBERS * 2 + 1;
+    let frames = frame_samples as u64 * (STEREO_FRAME_BYTES as u64 + 4096);
+    frames + 8 * 1024 * 1024
+}
+
+fn instance_prefix(instance: &str) -> Result<FileName, NodeCreateError> {
+    let valid = !instance.is_empty()
+        && instance.len() <= 32
+        && instance.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+    if !valid {
+        return Err(NodeCreateError::InvalidInstance(instance.to_owned()));
+    }
+    FileName::new(format!("hx_{instance}_").as_bytes()).map_err(|_| NodeCreateError::InvalidInstance(instance.to_owned()))
+}
+
+/// Whether `instance` is a valid instance name.
+pub fn is_valid_instance(instance: &str) -> bool {
+    instance_prefix(instance).is_ok()
+}
+
+fn instance_config(instance: &str) -> Result<Config, NodeCreateError> {
+    let mut config = Config::default();
+    config.global.prefix = instance_prefix(instance)?;
+    Ok(config)
+}
+
+/// One process's membership of a run instance: an iceoryx2 node.
+pub struct Endpoint {
+    node: Node<ipc::Service>,
+}
+
+impl Endpoint {
+    /// Creates the node `node_name` in `instance`. Signal handling stays with the caller (see
+    /// `lifecycle`), so iceoryx2 installs no handlers of its own.
+    pub fn open(instance: &str, node_name: &str) -> Result<Self, NodeCreateError> {
+        set_log_level(LogLevel::Error);
+        let config = instance_config(instance)?;
+        let node_err = |message: String| NodeCreateError::Node { node: node_name.to_owned(), message };
+        let name = NodeName::new(node_name).map_err(|e| node_err(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| node_err(e.to_string()))?;
+        Ok(Self { node })
+    }
+
+    fn service_name(service: &str) -> Result<ServiceName, PortCreateError> {
+        ServiceName::new(service).map_err(|e| PortCreateError::Service { service: service.to_owned(), message: format!("{e:?}") })
+    }
+
+    /// Publisher of fixed-size messages of type `T`.
+    pub fn publisher<T: Message>(&self) -> Result<Publisher<T>, PortCreateError> {
+        let service = self.message_service::<T>()?;
+        let inner = service.publisher_builder().create().map_err(|e| PortCreateError::Port {
+            service: T::SERVICE.to_owned(),
+            port: "publisher",
+            message: e.to_string(),
+        })?;
+        Ok(Publisher { inner })
+    }
+
+    /// Subscriber of fixed-size messages of type `T`.
+    pub fn subscriber<T: Message>(&self) -> Result<Subscriber<T>, PortCreateError> {
+        let service = self.message_service::<T>()?;
+        let inner = service.subscriber_builder().buffer_size(T::SUBSCRIBER_BUFFER).create().map_err(|e| PortCreateError::Port {
+            service: T::SERVICE.to_owned(),
+            port: "subscriber",
+            message: e.to_string(),
+        })?;
+        Ok(Subscriber { inner })
+    }
+
+    fn message_service<T: Message>(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, PortCreateError> {
+        self.node
+            .service_builder(&Self::service_name(T::SERVICE)?)
+            .publish_subscribe::<T>()
+            .history_size(1)
+            .subscriber_max_buffer_size(T::SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(2)
+            .max_subscribers(8)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| PortCreateError::Service { service: T::SERVICE.to_owned(), message: e.to_string() })
+    }
+
+    fn frame_service(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], StereoFrameHeader>, PortCreateError>
+    {
+        self.node
+            .service_builder(&Self::service_name(FRAME_SERVICE)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<StereoFrameHeader>()
+            .max_publishers(1)
+            .max_subscribers(FRAME_MAX_SUBSCRIBERS)
+            .history_size(0)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| PortCreateError::Service { service: FRAME_SERVICE.to_owned(), message: e.to_string() })
+    }
+
+    /// The frame publisher: statically allocated for one stereo frame of `STEREO_FRAME_BYTES`.
+    pub fn frame_publisher(&self) -> Result<FramePublisher, PortCreateError> {
+        let port_err = |message: String| PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "publisher", message };
+        let inner = self
+            .frame_service()?
+            .publisher_builder()
+            .initial_max_slice_len(STEREO_FRAME_BYTES)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| port_err(e.to_string()))?;
+        Ok(FramePublisher { inner })
+    }
+
+    /// The frame subscriber: holds at most the newest frame.
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortCreateError> {
+        let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| PortCreateError::Port {
+            service: FRAME_SERVICE.to_owned(),
+            port: "subscriber",
+            message: e.to_string(),
+        })?;
+        Ok(FrameSubscriber { inner })
+    }
+}
+
+/// Publisher of fixed-size messages.
+pub struct Publisher<T: Message> {
+    inner: IoxPublisher<ipc::Service, T, ()>,
+}
+
+impl<T: Message> Publisher<T> {
+    /// Sends one message (a small copy into a loaned sample).
+    pub fn send(&self, message: T) -> Result<(), SendError> {
+        self.inner.send_copy(message).map(|_| ()).map_err(|e| SendError { service: T::SERVICE, message: e.to_string() })
+    }
+}
+
+/// Subscriber of fixed-size messages.
+pub struct Subscriber<T: Message> {
+    inner: IoxSubscriber<ipc::Service, T, ()>,
+}
+
+impl<T: Message> Subscriber<T> {
+    /// Takes every buffered message, oldest first. Never blocks.
+    pub fn drain(&self, mut each: impl FnMut(&T)) -> Result<usize, ReceiveError> {
+        let mut n = 0;
+        while let Some(sample) = self.inner.receive().map_err(|e| ReceiveError { service: T::SERVICE, message: e.to_string() })? {
+            each(sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// The newest buffered message, if any arrived since the last call. Never blocks.
+    pub fn latest(&self) -> Result<Option<T>, ReceiveError> {
+        let mut last = None;
+        self.drain(|m| last = Some(*m))?;
+        Ok(last)
+    }
+}
+
+/// Publisher of stereo frames.
+pub struct FramePublisher {
+    inner: IoxPublisher<ipc::Service, [u8], StereoFrameHeader>,
+}
+
+/// A loaned frame sample: the producer writes pixels into it in place, then sends it.
+pub struct FrameLoan {
+    inner: SampleMutUninit<ipc::Service, [MaybeUninit<u8>], StereoFrameHeader>,
+}
+
+impl FramePublisher {
+    /// Loans the shared-memory sample the next frame is produced into.
+    pub fn loan(&self) -> Result<FrameLoan, SendError> {
+        let inner = self.inner.loan_slice_uninit(STEREO_FRAME_BYTES).map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
+        Ok(FrameLoan { inner })
+    }
+}
+
+impl FrameLoan {
+    /// The frame header, to fill before sending.
+    pub fn header_mut(&mut self) -> &mut StereoFrameHeader {
+        self.inner.user_header_mut()
+    }
+
+    /// The pixel buffer in shared memory (`STEREO_FRAME_BYTES`), to be written in place.
+    pub fn pixels_mut(&mut self) -> &mut [u8] {
+        let payload = self.inner.payload_mut();
+        // SAFETY: u8 has no invalid bit patterns, and the segment is mmap'd shared memory that
+        // the OS zero-filled (or that holds an earlier frame), so it is never truly
+        // uninitialised; every producer overwrites the views it declares in the header.
+        unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), payload.len()) }
+    }
+
+    /// Sends the frame to every subscriber; `published_ns` is stamped into the header first.
+    pub fn send(mut self, published_ns: u64) -> Result<(), SendError> {
+        self.inner.user_header_mut().published_ns = published_ns;
+        // SAFETY: see `pixels_mut`: the payload bytes are initialised memory.
+        let sample = unsafe { self.inner.assume_init() };
+        sample.send().map(|_| ()).map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })
+    }
+}
+
+/// Subscriber of stereo frames.
+pub struct FrameSubscriber {
+    inner: IoxSubscriber<ipc::Service, [u8], StereoFrameHeader>,
+}
+
+/// A received frame, read in place in shared memory until dropped.
+pub struct FrameSample {
+    inner: Sample<ipc::Service, [u8], StereoFrameHeader>,
+}
+
+impl FrameSubscriber {
+    /// The newest frame, if one arrived since the last call. Never blocks.
+    pub fn receive(&self) -> Result<Option<FrameSample>, ReceiveError> {
+        let mut newest = None;
+        while let Some(s) = self.inner.receive().map_err(|e| ReceiveError { service: FRAME_SERVICE, message: e.to_string() })? {
+            newest = Some(FrameSample { inner: s });
+        }
+        Ok(newest)
+    }
+}
+
+impl FrameSample {
+    pub fn header(&self) -> &StereoFrameHeader {
+        self.inner.user_header()
+    }
+
+    /// The pixels, in shared memory.
+    pub fn pixels(&self) -> &[u8] {
+        self.inner.payload()
+    }
+}
+
+/// What a stale-resource sweep found.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CleanupReport {
+    pub dead_nodes: usize,
+    pub removed: usize,
+    pub failed: usize,
+}
+
+/// Removes the shared-memory resources of nodes of `instance` whose process died (a crash or
+/// `kill -9` of an earlier run), so the next run starts without manual clean-up.
+pub fn remove_stale_resources(instance: &str) -> Result<CleanupReport, NodeCreateError> {
+    let config = instance_config(instance)?;
+    let mut report = CleanupReport::default();
+    let listed = Node::<ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            report.dead_nodes += 1;
+            match view.try_remove_stale_resources() {
+                Ok(_) => report.removed += 1,
+                Err(_) => report.failed += 1,
+            }
+        }
+        CallbackProgression::Continue
+    });
+    listed.map_err(|e| NodeCreateError::Node { node: "(listing)".into(), message: e.to_string() })?;
+    Ok(report)
+}

@@ -1,0 +1,136 @@
+//! Process lifecycle: termination signals as a flag the loops poll, and the start-up handshake
+//! between the launcher and a service.
+//!
+//! Handshake (line-based, over the child's stdio): the service prints [`READY_LINE`] on stdout
+//! once its ports exist; the launcher answers `START <epoch_ns>` on the service's stdin when every
+//! service is ready, so all of them share one epoch (the twin's simulated clock starts there).
+//! End of stdin means the launcher is gone: the service stops.
+
+use std::io::BufRead;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Printed by a service on stdout when its ports exist.
+pub const READY_LINE: &str = "HAPTICS-READY";
+/// Prefix of the launcher's start line.
+pub const START_PREFIX: &str = "START ";
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_termination(_signal: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Installs SIGINT and SIGTERM handlers that set the stop flag (async-signal-safe: one store).
+pub fn install_termination_handlers() {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: a zeroed sigaction with a plain handler is valid; the handler only stores an
+        // atomic, which is async-signal-safe.
+        unsafe {
+            let mut action: libc::sigaction = std::mem::zeroed();
+            action.sa_sigaction = on_termination as *const () as libc::sighandler_t;
+            libc::sigemptyset(&mut action.sa_mask);
+            libc::sigaction(signal, &action, std::ptr::null_mut());
+        }
+    }
+}
+
+/// Whether a stop was requested (a signal, end of the launcher's stdin, or [`request_stop`]).
+#[inline]
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::Relaxed)
+}
+
+/// Requests a stop from inside the process.
+pub fn request_stop() {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Failure of the start-up handshake.
+#[derive(Debug, thiserror::Error)]
+pub enum HandshakeError {
+    #[error("the launcher closed stdin before sending START")]
+    Closed,
+    #[error("cannot read the launcher's start line: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("malformed start line `{0}` (expected `START <epoch_ns>`)")]
+    Malformed(String),
+}
+
+/// Prints the ready line, waits for `START <epoch_ns>` on stdin, then watches stdin in a
+/// background thread: its end (the launcher died) requests a stop. Returns the epoch.
+pub fn handshake_with_launcher() -> Result<u64, HandshakeError> {
+    println!("{READY_LINE}");
+    use std::io::Write;
+    std::io::stdout().flush()?;
+    let mut line = String::new();
+    let mut stdin = std::io::stdin().lock();
+    if stdin.read_line(&mut line)? == 0 {
+        return Err(HandshakeError::Closed);
+    }
+    let epoch_ns = line
+        .trim()
+        .strip_prefix(START_PREFIX)
+        .and_then(|n| n.trim().parse::<u64>().ok())
+        .ok_or_else(|| HandshakeError::Malformed(line.trim().to_owned()))?;
+    drop(stdin);
+    std::thread::Builder::new()
+        .name("launcher-watch".into())
+        .spawn(|| {
+            let mut sink = String::new();
+            let stdin = std::io::stdin();
+            loop {
+                sink.clear();
+                match stdin.lock().read_line(&mut sink) {
+                    Ok(0) | Err(_) => break,
+                    Ok(_) => {}
+                }
+            }
+            request_stop();
+        })
+        .map_err(HandshakeError::Io)?;
+    Ok(epoch_ns)
+}
+
+/// Outcome of trying to give this process real-time treatment.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct RealtimeOutcome {
+    pub pinned_cpu: Option<usize>,
+    pub fifo_priority: Option<i32>,
+    pub memory_locked: bool,
+    /// One line per request that was not granted, for one clear warning.
+    pub refused: Vec<String>,
+}
+
+/// Pins the calling thread to `cpu`, asks for SCHED_FIFO at `priority` and locks memory, as
+/// configured. What the OS refuses is reported, not fatal: a benchtop without privileges still runs.
+pub fn make_realtime(cpu: Option<usize>, priority: Option<i32>, lock_memory: bool) -> RealtimeOutcome {
+    let mut out = RealtimeOutcome::default();
+    if let Some(cpu) = cpu {
+        let ids = core_affinity::get_core_ids().unwrap_or_default();
+        match ids.into_iter().find(|c| c.id == cpu) {
+            Some(id) if core_affinity::set_for_current(id) => out.pinned_cpu = Some(cpu),
+            Some(_) => out.refused.push(format!("pinning to cpu {cpu} refused")),
+            None => out.refused.push(format!("cpu {cpu} does not exist on this machine")),
+        }
+    }
+    if let Some(priority) = priority {
+        let param = libc::sched_param { sched_priority: priority };
+        // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            out.fifo_priority = Some(priority);
+        } else {
+            out.refused.push(format!("SCHED_FIFO priority {priority} refused ({})", std::io::Error::last_os_error()));
+        }
+    }
+    if lock_memory {
+        // SAFETY: mlockall has no memory-safety preconditions.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            out.memory_locked = true;
+        } else {
+            out.refused.push(format!("mlockall refused ({})", std::io::Error::last_os_error()));
+        }
+    }
+    out
+}
