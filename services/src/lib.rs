@@ -1,2 +1,30 @@
 //! The runtime's processes. Each binary is a thin `main` over a `run` function here, so tests
 //! can call the same code.
+
+pub mod camera;
+pub mod cli;
+pub mod common;
+pub mod force;
+pub mod kinematics;
+pub mod launcher;
+pub mod replay_source;
+pub mod twin_source;
+pub mod vision;
+
+/// Runs a service `main`: parses its arguments, runs it, prints an error chain and exits 1 on failure.
+pub fn service_main(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Result<()>) -> ! {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Args {
+        #[command(flatten)]
+        service: common::ServiceArgs,
+    }
+    let args = Args::parse();
+    match run(&args.service) {
+        Ok(()) => std::process::exit(0),
+        Err(e) => {
+            eprintln!("[{service}] error: {e:#}");
+            std::process::exit(1);
+        }
+    }
+}

@@ -1,0 +1,3 @@
+fn main() {
+    haptics_services::service_main(haptics_services::camera::SERVICE, haptics_services::camera::run)
+}

@@ -1,0 +1,3 @@
+fn main() {
+    haptics_services::service_main(haptics_services::kinematics::SERVICE, haptics_services::kinematics::run)
+}

@@ -1,0 +1,67 @@
+//! What every service process shares: its command line, start-up and the end-of-run report.
+
+use anyhow::Context;
+use haptics_runtime::config::Config;
+use haptics_runtime::latency::StageSet;
+use haptics_runtime::{clock, lifecycle, transport::Endpoint};
+use std::path::PathBuf;
+
+/// Command line of every service binary.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceArgs {
+    /// The run's config file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Shared-memory instance (overrides `run.instance`).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Directory for this service's latency report (`<service>.hlog`, `<service>.json`).
+    #[arg(long)]
+    pub report_dir: Option<PathBuf>,
+    /// Record every force tick to this CSV file (force-synthesis only).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Run without a launcher: no ready/start handshake; the epoch is now.
+    #[arg(long)]
+    pub standalone: bool,
+}
+
+/// A started service: its config, its iceoryx2 endpoint.
+pub struct Started {
+    pub config: Config,
+    pub instance: String,
+    pub endpoint: Endpoint,
+}
+
+/// Loads the config, installs signal handlers and opens the service's node.
+pub fn start(args: &ServiceArgs, service: &str) -> anyhow::Result<Started> {
+    lifecycle::install_termination_handlers();
+    let config = Config::load(&args.config)?;
+    let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
+    let endpoint = Endpoint::open(&instance, service)?;
+    Ok(Started { config, instance, endpoint })
+}
+
+/// The ready/start handshake with the launcher (or now, standalone): returns the run's epoch.
+pub fn wait_for_epoch(args: &ServiceArgs) -> anyhow::Result<u64> {
+    if args.standalone {
+        return Ok(clock::now_ns());
+    }
+    lifecycle::handshake_with_launcher().context("start-up handshake with the launcher failed")
+}
+
+/// Writes the service's latency report when a directory was given, and prints a one-line summary
+/// on stderr.
+pub fn finish(args: &ServiceArgs, stages: &StageSet, service: &str, counters: &[(&str, u64)]) -> anyhow::Result<()> {
+    if let Some(dir) = &args.report_dir {
+        stages.write_reports(dir, clock::now_ns(), counters)?;
+    }
+    let summary: Vec<String> = counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    eprintln!("[{service}] stopped: {}", summary.join(" "));
+    Ok(())
+}
+
+/// Prints a warning once on stderr, prefixed with the service name.
+pub fn warn(service: &str, message: impl std::fmt::Display) {
+    eprintln!("[{service}] warning: {message}");
+}

@@ -1,0 +1,2 @@
+//! force-synthesis (pending)
+pub const SERVICE: &str = "force-synthesis"; pub fn run(_a: &crate::common::ServiceArgs) -> anyhow::Result<()> { Ok(()) }

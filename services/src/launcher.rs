@@ -1,0 +1,328 @@
+//! `haptics run`: validates the config, removes stale shared memory, spawns the four services as
+//! separate processes (pinning comes from config), waits until each is ready, starts them on one
+//! epoch, supervises them, stops them in order and collects their latency reports.
+
+use anyhow::{Context, bail};
+use haptics_runtime::config::Config;
+use haptics_runtime::latency::{ServiceReport, StageSummary};
+use haptics_runtime::{clock, lifecycle, transport};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The service binaries in start order; they are stopped in reverse (force synthesis first, so it
+/// fades out to a zero command while its inputs are still alive).
+pub const SERVICES: [&str; 4] = ["kinematics", "camera-ingest", "vision-inference", "force-synthesis"];
+
+/// `haptics run` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Config file.
+    #[arg(long, default_value = "config/default.toml")]
+    pub config: PathBuf,
+    /// Stop after this many seconds (overrides `run.duration_s`).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Directory for the latency reports (HdrHistogram logs, per-service JSON, summary.json).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Shared-memory instance (overrides `run.instance`).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Record every force tick to this CSV file.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Directory holding the service binaries (default: next to this executable).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// summary.json.
+#[derive(Debug, Serialize)]
+pub struct RunSummary {
+    pub instance: String,
+    pub duration_s: f64,
+    pub pids: BTreeMap<String, u32>,
+    pub stages: BTreeMap<String, StageSummary>,
+    pub counters: BTreeMap<String, u64>,
+}
+
+struct Running {
+    name: &'static str,
+    child: Child,
+    stdin: Option<ChildStdin>,
+}
+
+fn free_shm_bytes() -> Option<u64> {
+    let path = std::ffi::CString::new("/dev/shm").ok()?;
+    // SAFETY: statvfs writes into the struct we own; the path is a valid C string.
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    (unsafe { libc::statvfs(path.as_ptr(), &mut s) } == 0).then(|| s.f_bavail as u64 * s.f_frsize as u64)
+}
+
+/// Where the service binaries are: `--bin-dir`, else the directory of this executable.
+fn bin_dir(args: &RunArgs) -> anyhow::Result<PathBuf> {
+    if let Some(d) = &args.bin_dir {
+        return Ok(d.clone());
+    }
+    let exe = std::env::current_exe().context("cannot locate the haptics executable")?;
+    Ok(exe.parent().map(Path::to_owned).unwrap_or_default())
+}
+
+fn stop_child(run: &mut Running, timeout: Duration) -> Option<std::process::ExitStatus> {
+    // SAFETY: kill with a pid we spawned and have not reaped.
+    unsafe { libc::kill(run.child.id() as libc::pid_t, libc::SIGTERM) };
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Ok(Some(status)) = run.child.try_wait() {
+            return Some(status);
+        }
+        if Instant::now() >= deadline {
+            eprintln!("[haptics] {} did not stop within {:?}; killing it", run.name, timeout);
+            let _ = run.child.kill();
+            return run.child.wait().ok();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Runs the pipeline; returns the process exit code.
+pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
+    let config = match Config::load(&args.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("[haptics] {e}");
+            return Ok(2);
+        }
+    };
+    let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
+    if !transport::is_valid_instance(&instance) {
+        eprintln!("[haptics] --instance `{instance}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'");
+        return Ok(2);
+    }
+    let duration_s = args.duration.or(config.run.duration_s);
+    if let Some(d) = duration_s
+        && !(d.is_finite() && d > 0.0)
+    {
+        eprintln!("[haptics] --duration must be a positive number of seconds, got {d}");
+        return Ok(2);
+    }
+    let needed = transport::shm_budget_bytes();
+    match free_shm_bytes() {
+        Some(free) if free < needed => {
+            eprintln!(
+                "[haptics] /dev/shm has {:.1} MB free but the pipeline needs {:.1} MB of shared memory. \
+                 Free space there, or give the container more (docker run --shm-size=128m).",
+                free as f64 / 1e6,
+                needed as f64 / 1e6
+            );
+            return Ok(3);
+        }
+        None => eprintln!("[haptics] warning: cannot read the free space of /dev/shm; continuing"),
+        Some(_) => {}
+    }
+    let cleanup = transport::remove_stale_resources(&instance)?;
+    if cleanup.dead_nodes > 0 {
+        eprintln!("[haptics] removed stale shared memory of {} dead node(s) of an earlier run ({} failed)", cleanup.removed, cleanup.failed);
+    }
+    let report_dir = match &args.report {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("haptics-report-{}", std::process::id())),
+    };
+    std::fs::create_dir_all(&report_dir).with_context(|| format!("cannot create report directory {}", report_dir.display()))?;
+    for service in SERVICES {
+        let _ = std::fs::remove_file(report_dir.join(format!("{service}.json")));
+    }
+    let bins = bin_dir(args)?;
+    for service in SERVICES {
+        let path = bins.join(service);
+        if !path.is_file() {
+            bail!("service binary {} not found; build the workspace first (`cargo build --release --workspace`) or pass --bin-dir", path.display());
+        }
+    }
+    lifecycle::install_termination_handlers();
+
+    let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<(usize, bool)>();
+    let mut running: Vec<Running> = Vec::new();
+    for (i, service) in SERVICES.iter().enumerate() {
+        let mut cmd = Command::new(bins.join(service));
+        cmd.arg("--config").arg(&args.config).arg("--instance").arg(&instance).arg("--report-dir").arg(&report_dir);
+        if *service == "force-synthesis"
+            && let Some(record) = &args.record
+        {
+            cmd.arg("--record").arg(record);
+        }
+        cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
+        let mut child = match cmd.spawn() {
+            Ok(c) => c,
+            Err(e) => {
+                stop_all(&mut running, Duration::from_secs(2));
+                bail!("cannot start {service} ({}): {e}", bins.join(service).display());
+            }
+        };
+        println!("[haptics] started {service:<17} pid {}", child.id());
+        let stdout = child.stdout.take().expect("stdout is piped");
+        let tx = ready_tx.clone();
+        std::thread::spawn(move || {
+            let mut saw_ready = false;
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if !saw_ready && line.trim() == lifecycle::READY_LINE {
+                    saw_ready = true;
+                    let _ = tx.send((i, true));
+                } else {
+                    println!("{line}");
+                }
+            }
+            if !saw_ready {
+                let _ = tx.send((i, false));
+            }
+        });
+        let stdin = child.stdin.take();
+        running.push(Running { name: service, child, stdin });
+    }
+
+    let ready_deadline = Instant::now() + Duration::from_secs_f64(config.run.ready_timeout_s);
+    let mut ready = [false; SERVICES.len()];
+    while !ready.iter().all(|r| *r) {
+        let remaining = ready_deadline.saturating_duration_since(Instant::now());
+        match ready_rx.recv_timeout(remaining.min(Duration::from_millis(100))) {
+            Ok((i, true)) => ready[i] = true,
+            Ok((i, false)) => {
+                let status = running[i].child.wait().ok();
+                stop_all(&mut running, Duration::from_secs(2));
+                eprintln!("[haptics] {} exited before it was ready ({})", SERVICES[i], describe(status));
+                return Ok(1);
+            }
+            Err(_) if Instant::now() >= ready_deadline => {
+                let late: Vec<_> = SERVICES.iter().zip(ready).filter(|(_, r)| !r).map(|(s, _)| *s).collect();
+                stop_all(&mut running, Duration::from_secs(2));
+                eprintln!("[haptics] not ready within {} s: {}", config.run.ready_timeout_s, late.join(", "));
+                return Ok(1);
+            }
+            Err(_) => {}
+        }
+        if lifecycle::stop_requested() {
+            stop_all(&mut running, Duration::from_secs(2));
+            return Ok(130);
+        }
+    }
+    // A short lead so every service is waiting on the same epoch before it passes.
+    let epoch_ns = clock::now_ns() + 20_000_000;
+    for r in &mut running {
+        if let Some(stdin) = r.stdin.as_mut() {
+            writeln!(stdin, "{}{epoch_ns}", lifecycle::START_PREFIX).and_then(|_| stdin.flush()).with_context(|| format!("cannot start {}", r.name))?;
+        }
+    }
+    println!("[haptics] all services ready; running{}", duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into()));
+    let started = Instant::now();
+    let mut failure: Option<String> = None;
+    loop {
+        if lifecycle::stop_requested() {
+            break;
+        }
+        if let Some(d) = duration_s
+            && started.elapsed().as_secs_f64() >= d
+        {
+            break;
+        }
+        if let Some(r) = running.iter_mut().find_map(|r| match r.child.try_wait() {
+            Ok(Some(status)) => Some((r.name, status)),
+            _ => None,
+        }) {
+            failure = Some(format!("service {} (pid {}) died: {}", r.0, pid_of(&running, r.0), describe(Some(r.1))));
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let elapsed_s = started.elapsed().as_secs_f64();
+    if let Some(f) = &failure {
+        eprintln!("[haptics] {f}; stopping the run");
+    }
+    let pids: BTreeMap<String, u32> = running.iter().map(|r| (r.name.to_owned(), r.child.id())).collect();
+    let stop_timeout = Duration::from_secs_f64(config.run.stop_timeout_s);
+    let mut unclean = Vec::new();
+    for r in running.iter_mut().rev() {
+        match stop_child(r, stop_timeout) {
+            Some(s) if s.success() => {}
+            other => {
+                if failure.is_none() {
+                    unclean.push(format!("{} ({})", r.name, describe(other)));
+                }
+            }
+        }
+    }
+    let summary = collect_reports(&report_dir, &instance, elapsed_s, pids)?;
+    print_table(&summary);
+    println!("[haptics] reports in {}", report_dir.display());
+    if failure.is_some() {
+        return Ok(1);
+    }
+    if !unclean.is_empty() {
+        eprintln!("[haptics] services that did not stop cleanly: {}", unclean.join(", "));
+        return Ok(1);
+    }
+    Ok(0)
+}
+
+fn pid_of(running: &[Running], name: &str) -> u32 {
+    running.iter().find(|r| r.name == name).map(|r| r.child.id()).unwrap_or(0)
+}
+
+fn describe(status: Option<std::process::ExitStatus>) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match status {
+        Some(s) => match (s.code(), s.signal()) {
+            (Some(c), _) => format!("exit code {c}"),
+            (None, Some(sig)) => format!("killed by signal {sig}"),
+            _ => "unknown status".into(),
+        },
+        None => "status unknown".into(),
+    }
+}
+
+fn stop_all(running: &mut [Running], timeout: Duration) {
+    for r in running.iter_mut().rev() {
+        if let Ok(None) = r.child.try_wait() {
+            stop_child(r, timeout);
+        }
+    }
+}
+
+/// Merges the services' JSON reports into `summary.json`.
+pub fn collect_reports(dir: &Path, instance: &str, duration_s: f64, pids: BTreeMap<String, u32>) -> anyhow::Result<RunSummary> {
+    let mut summary = RunSummary { instance: instance.to_owned(), duration_s, pids, stages: BTreeMap::new(), counters: BTreeMap::new() };
+    for service in SERVICES {
+        let path = dir.join(format!("{service}.json"));
+        let Ok(bytes) = std::fs::read(&path) else {
+            eprintln!("[haptics] no latency report from {service} ({} missing)", path.display());
+            continue;
+        };
+        let report: ServiceReport = serde_json::from_slice(&bytes).with_context(|| format!("report {} does not parse", path.display()))?;
+        summary.stages.extend(report.stages);
+        summary.counters.extend(report.counters);
+    }
+    let path = dir.join("summary.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(summary)
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1e3)
+}
+
+/// Prints the per-stage table (µs) and the counters.
+pub fn print_table(summary: &RunSummary) {
+    println!("\n{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}", "stage (µs)", "count", "p50", "p90", "p99", "p99.9", "max");
+    for (name, s) in &summary.stages {
+        println!("{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}", name, s.count, us(s.p50_ns), us(s.p90_ns), us(s.p99_ns), us(s.p999_ns), us(s.max_ns));
+    }
+    let counters: Vec<String> = summary.counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    println!("\ncounters: {}", counters.join(" "));
+    if let (Some(ticks), true) = (summary.counters.get("force_ticks"), summary.duration_s > 0.0) {
+        println!("force loop: {:.1} ticks/s over {:.2} s", *ticks as f64 / summary.duration_s, summary.duration_s);
+    }
+}
