@@ -1,0 +1,841 @@
+//! The paper's estimation methods, computed side by side every tick by one [`Estimator`]
+//! (DESIGN.md §4–§5).
+//!
+//! Hot path: [`Estimator::push_kinematics`], [`Estimator::push_vision`],
+//! [`Estimator::push_ground_truth`] and [`Estimator::tick`] run in the 1 kHz loop: they do not
+//! allocate, block, read a clock or panic; everything is preallocated in [`Estimator::new`].
+
+use super::EstimationError;
+use super::contact::{ContactEvent, ContactParams, ContactTracker, ms_to_ns, norm3};
+use super::history::{KinSample, KinematicHistory};
+use super::stiffness::{DIRECTIONS, OnlineStiffness, OnlineStiffnessParams, Rls2, apply_stiffness};
+use crate::contract::{
+    ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags,
+    kinematic_flags, vision_flags,
+};
+use crate::validate::{Problems, key};
+use serde::Deserialize;
+use std::fmt;
+use std::str::FromStr;
+
+/// A force estimation method; the discriminant is its stable id (`ForceCommand::method`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Deserialize)]
+pub enum Method {
+    /// The robot's joint-torque estimate (baseline).
+    #[serde(rename = "F_PSM")]
+    FPsm = 1,
+    /// Contact and stiffness from the force sensor (best case).
+    #[serde(rename = "C_FS-K_FS")]
+    CfsKfs = 2,
+    /// Contact from vision, stiffness from the force sensor.
+    #[serde(rename = "C_V-K_FS")]
+    CvKfs = 3,
+    /// Contact from vision, stiffness from F_PSM: the paper's approach.
+    #[default]
+    #[serde(rename = "C_V-K_PSM")]
+    CvKpsm = 4,
+    /// `F = d·(p_des − p) + e`, fitted against F_PSM.
+    #[serde(rename = "PosDiff")]
+    PosDiff = 5,
+    /// `F = k·(p̂_t − p̂_τ)` from vision's normalised position, no robot state.
+    #[serde(rename = "FullVision")]
+    FullVision = 6,
+}
+
+impl Method {
+    /// How many methods there are.
+    pub const COUNT: usize = 6;
+    /// Every method, in id order (index `i` has id `i + 1`).
+    pub const ALL: [Method; Method::COUNT] = [
+        Method::FPsm,
+        Method::CfsKfs,
+        Method::CvKfs,
+        Method::CvKpsm,
+        Method::PosDiff,
+        Method::FullVision,
+    ];
+
+    /// Stable numeric id.
+    pub fn id(self) -> u32 {
+        self as u32
+    }
+
+    /// Index into per-method arrays.
+    pub fn index(self) -> usize {
+        self as usize - 1
+    }
+
+    /// The paper's name, also the config string.
+    pub fn name(self) -> &'static str {
+        [
+            "F_PSM",
+            "C_FS-K_FS",
+            "C_V-K_FS",
+            "C_V-K_PSM",
+            "PosDiff",
+            "FullVision",
+        ][self.index()]
+    }
+
+    /// The method with this id.
+    pub fn from_id(id: u32) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.id() == id)
+    }
+
+    /// The method with this name (exact, as [`Method::name`]).
+    pub fn from_name(name: &str) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// Fault bits that make this method's output untrustworthy (the shaper fades on these).
+    pub fn fault_mask(self) -> u32 {
+        use fault_flags::*;
+        let kin = KINEMATICS_STALE | NO_KINEMATICS_YET | NON_FINITE_INPUT;
+        let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT;
+        match self {
+            Method::FPsm | Method::PosDiff | Method::CfsKfs => kin,
+            Method::CvKfs | Method::CvKpsm => kin | vision,
+            Method::FullVision => vision,
+        }
+    }
+
+    /// Uses the vision contact signal.
+    pub fn uses_vision_contact(self) -> bool {
+        matches!(self, Method::CvKfs | Method::CvKpsm | Method::FullVision)
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = EstimationError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::from_name(s).ok_or_else(|| EstimationError::UnknownMethod(s.to_owned()))
+    }
+}
+
+/// Settings of the PosDiff baseline's live fit.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PosDiffParams {
+    /// Prior scale d per axis.
+    pub prior_d_n_per_m: f64,
+    /// Prior standard deviation of d (large: learn fast).
+    pub prior_d_std_n_per_m: f64,
+    /// Prior standard deviation of the offset e.
+    pub prior_offset_std_n: f64,
+    /// RLS forgetting factor per update.
+    pub forgetting_factor: f64,
+    /// Clamp of d.
+    pub d_min_n_per_m: f64,
+    /// Clamp of d.
+    pub d_max_n_per_m: f64,
+}
+
+impl Default for PosDiffParams {
+    fn default() -> Self {
+        Self {
+            prior_d_n_per_m: 100.0,
+            prior_d_std_n_per_m: 1000.0,
+            prior_offset_std_n: 1.0,
+            forgetting_factor: 0.9995,
+            d_min_n_per_m: 0.0,
+            d_max_n_per_m: 1e5,
+        }
+    }
+}
+
+impl PosDiffParams {
+    /// Range checks, NaN-proof.
+    pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
+        problems.range(
+            &key(key_prefix, "forgetting_factor"),
+            self.forgetting_factor,
+            0.9,
+            1.0,
+        );
+        problems.positive(
+            &key(key_prefix, "prior_d_std_n_per_m"),
+            self.prior_d_std_n_per_m,
+        );
+        problems.positive(
+            &key(key_prefix, "prior_offset_std_n"),
+            self.prior_offset_std_n,
+        );
+        problems.ordered(
+            &key(key_prefix, "[d_min_n_per_m, d_max_n_per_m]"),
+            self.d_min_n_per_m,
+            self.d_max_n_per_m,
+        );
+        problems.range(
+            &key(key_prefix, "prior_d_n_per_m"),
+            self.prior_d_n_per_m,
+            self.d_min_n_per_m,
+            self.d_max_n_per_m,
+        );
+    }
+}
+
+/// Settings of FullVision in live use.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FullVisionParams {
+    /// Gain `[x, y, z+, z-]` from normalised displacement (unitless) to force.
+    pub gain_n: [f64; DIRECTIONS],
+}
+
+impl Default for FullVisionParams {
+    fn default() -> Self {
+        // ~10 N per unit: a 0.2 normalised indentation (1 cm of a 5 cm demonstration range)
+        // gives 2 N, the order of the paper's forces.
+        Self {
+            gain_n: [10.0; DIRECTIONS],
+        }
+    }
+}
+
+/// Everything the [`Estimator`] needs; a `[force.estimation]`-style config table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorParams {
+    /// The method whose force is commanded (its paper name, e.g. `"C_V-K_PSM"`).
+    pub method: Method,
+    /// Kinematic samples kept for onset lookup (≥ 2 s at 1 kHz).
+    pub history_capacity: usize,
+    /// Vision contact hysteresis, dwell and release ramp.
+    pub vision_contact: ContactParams,
+    /// Force-sensor contact (C_FS methods).
+    pub sensor_contact: ContactParams,
+    /// No frame captured within this long → `VISION_STALE` (covers inference latency).
+    pub vision_stale_ms: f64,
+    /// No kinematic sample within this long → `KINEMATICS_STALE`.
+    pub kinematics_stale_ms: f64,
+    /// Live stiffness estimation (all three K estimators).
+    pub stiffness: OnlineStiffnessParams,
+    /// PosDiff live fit.
+    pub pos_diff: PosDiffParams,
+    /// FullVision live gain.
+    pub full_vision: FullVisionParams,
+    /// Reset contact, history and fits when the kinematics' demonstration id changes.
+    pub reset_on_demo_change: bool,
+}
+
+impl Default for EstimatorParams {
+    fn default() -> Self {
+        Self {
+            method: Method::CvKpsm,
+            history_capacity: 4096,
+            vision_contact: ContactParams::vision_default(),
+            sensor_contact: ContactParams::sensor_default(),
+            vision_stale_ms: 250.0,
+            kinematics_stale_ms: 5.0,
+            stiffness: OnlineStiffnessParams::default(),
+            pos_diff: PosDiffParams::default(),
+            full_vision: FullVisionParams::default(),
+            reset_on_demo_change: true,
+        }
+    }
+}
+
+impl EstimatorParams {
+    /// Range checks of every field, NaN-proof; problems are keyed under `key_prefix`.
+    pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
+        problems.count(
+            &key(key_prefix, "history_capacity"),
+            self.history_capacity as u64,
+            2000,
+            1 << 20,
+        );
+        self.vision_contact
+            .validate(&key(key_prefix, "vision_contact"), problems);
+        if self.vision_contact.on_threshold > 1.0 {
+            problems.push(
+                key(key_prefix, "vision_contact.on_threshold"),
+                "a probability must be <= 1",
+            );
+        }
+        self.sensor_contact
+            .validate(&key(key_prefix, "sensor_contact"), problems);
+        problems.range(
+            &key(key_prefix, "vision_stale_ms"),
+            self.vision_stale_ms,
+            1.0,
+            10_000.0,
+        );
+        problems.range(
+            &key(key_prefix, "kinematics_stale_ms"),
+            self.kinematics_stale_ms,
+            0.5,
+            1000.0,
+        );
+        self.stiffness
+            .validate(&key(key_prefix, "stiffness"), problems);
+        self.pos_diff
+            .validate(&key(key_prefix, "pos_diff"), problems);
+        for (i, g) in self.full_vision.gain_n.iter().enumerate() {
+            problems.range(
+                &key(key_prefix, &format!("full_vision.gain_n[{i}]")),
+                *g,
+                0.0,
+                1e6,
+            );
+        }
+    }
+}
+
+/// Everything one tick computed. All forces are raw (unshaped).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TickOutput {
+    /// The tick's time.
+    pub now_ns: u64,
+    /// The selected method.
+    pub method: Method,
+    /// The selected method's raw force.
+    pub force_n: [f64; 3],
+    /// Every method's raw force, indexed by [`Method::index`].
+    pub method_force_n: [[f64; 3]; Method::COUNT],
+    /// Every method's stiffness `[x, y, z+, z-]` (PosDiff: `[d_x, d_y, d_z, d_z]`, FullVision:
+    /// its gain, F_PSM: zeros).
+    pub method_stiffness: [[f64; DIRECTIONS]; Method::COUNT],
+    /// The selected method's stiffness.
+    pub stiffness_n_per_m: [f64; DIRECTIONS],
+    /// The selected method's contact source (vision for F_PSM / PosDiff, informative only).
+    pub contact: ContactCode,
+    /// Vision contact state.
+    pub vision_contact: ContactCode,
+    /// Force-sensor contact state.
+    pub sensor_contact: ContactCode,
+    /// Onset of the current (or last) vision contact.
+    pub vision_onset_ns: u64,
+    /// Vision-contact displacement `p_t − p_τ` (zero when free).
+    pub displacement_m: [f64; 3],
+    /// Fault bits relevant to the selected method ([`Method::fault_mask`]).
+    pub faults: u32,
+    /// Every fault bit, whichever method it concerns.
+    pub all_faults: u32,
+    /// Capture time of the newest frame used (0: none).
+    pub frame_capture_ns: u64,
+    /// Sequence number of that frame.
+    pub frame_seq: u64,
+    /// Sample time of the kinematics used (0: none).
+    pub kinematics_sample_ns: u64,
+    /// Sequence number of that state.
+    pub kinematics_seq: u64,
+    /// Demonstration id of the kinematics.
+    pub demo_id: u32,
+}
+
+impl TickOutput {
+    /// One method's raw force.
+    pub fn force_of(&self, m: Method) -> [f64; 3] {
+        self.method_force_n[m.index()]
+    }
+
+    /// One method's stiffness in use.
+    pub fn stiffness_of(&self, m: Method) -> [f64; DIRECTIONS] {
+        self.method_stiffness[m.index()]
+    }
+
+    /// Fills a command's estimation fields (raw force, stiffness, contact, method, provenance,
+    /// faults); `force_n`, sequence and timestamps are the caller's (after shaping).
+    pub fn fill_command(&self, cmd: &mut ForceCommand) {
+        cmd.raw_force_n = self.force_n;
+        cmd.stiffness_n_per_m = self.stiffness_n_per_m;
+        cmd.contact = self.contact as u32;
+        cmd.method = self.method.id();
+        cmd.frame_capture_ns = self.frame_capture_ns;
+        cmd.frame_seq = self.frame_seq;
+        cmd.kinematics_sample_ns = self.kinematics_sample_ns;
+        cmd.kinematics_seq = self.kinematics_seq;
+        cmd.faults |= self.faults;
+        cmd.demo_id = self.demo_id;
+    }
+}
+
+/// Counts of rejected or dropped inputs (never silent).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InputCounters {
+    /// Kinematic states rejected (non-finite, not after the previous, not MEASURED_VALID).
+    pub kinematics_rejected: u64,
+    /// Vision estimates with a non-finite probability or position.
+    pub vision_non_finite: u64,
+    /// Vision estimates dropped because more than the pending capacity arrived between ticks.
+    pub vision_dropped: u64,
+    /// Ground-truth samples with non-finite force.
+    pub ground_truth_rejected: u64,
+}
+
+/// A vision estimate reduced to what estimation uses.
+#[derive(Debug, Clone, Copy, Default)]
+struct FrameObs {
+    capture_ns: u64,
+    seq: u64,
+    /// NaN when the estimate carries no valid contact.
+    probability: f64,
+    position: Option<[f64; 3]>,
+}
+
+/// Vision estimates that may arrive between two ticks before the older are dropped.
+const PENDING_FRAMES: usize = 8;
+/// A ground-truth sample is attached to a kinematic sample this close in time.
+const SENSOR_MATCH_NS: u64 = 500_000;
+
+/// Contact tracker plus the onset position it resolved.
+#[derive(Debug, Clone)]
+struct ContactSource {
+    tracker: ContactTracker,
+    /// `p_τ`, resolved from the history once it covers the onset.
+    p_tau_m: Option<[f64; 3]>,
+}
+
+impl ContactSource {
+    fn new(p: &ContactParams) -> Self {
+        Self {
+            tracker: ContactTracker::new(p),
+            p_tau_m: None,
+        }
+    }
+
+    fn reset(&mut self) {
+        self.tracker.reset();
+        self.p_tau_m = None;
+    }
+
+    /// Looks `p_τ` up once the history reaches the onset (kinematics may lag the frame).
+    fn resolve_onset(&mut self, history: &KinematicHistory) {
+        if self.p_tau_m.is_none()
+            && let Some(latest) = history.latest()
+            && latest.sample_ns >= self.tracker.onset_ns()
+        {
+            self.p_tau_m = history
+                .interpolated(self.tracker.onset_ns())
+                .map(|s| s.tip_pos_m);
+        }
+    }
+
+    /// `p − p_τ`, `None` before `p_τ` is known.
+    fn displacement(&self, p: &[f64; 3]) -> Option<[f64; 3]> {
+        self.p_tau_m
+            .map(|t| [p[0] - t[0], p[1] - t[1], p[2] - t[2]])
+    }
+}
+
+/// Computes every method side by side from the latest inputs; see the module docs.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    method: Method,
+    vision_stale_ns: u64,
+    kinematics_stale_ns: u64,
+    reset_on_demo_change: bool,
+    full_vision_gain: [f64; DIRECTIONS],
+    history: KinematicHistory,
+    latest_seq: u64,
+    new_kinematics: bool,
+    demo_id: Option<u32>,
+    pending: [FrameObs; PENDING_FRAMES],
+    pending_len: usize,
+    latest_frame: Option<FrameObs>,
+    /// Capture time of the newest frame with a valid contact probability.
+    last_contact_frame_ns: Option<u64>,
+    /// Newest frame with a valid position: (capture_ns, p̂).
+    last_position: Option<(u64, [f64; 3])>,
+    vision: ContactSource,
+    /// p̂ at the vision onset.
+    phat_tau: Option<[f64; 3]>,
+    sensor: ContactSource,
+    latest_ground_truth: Option<(u64, [f64; 3])>,
+    new_ground_truth: bool,
+    k_psm: OnlineStiffness,
+    k_fs_vision: OnlineStiffness,
+    k_fs_sensor: OnlineStiffness,
+    pos_diff: [Rls2; 3],
+    pos_diff_prior: [Rls2; 3],
+    non_finite_kinematics: bool,
+    non_finite_vision: bool,
+    non_finite_ground_truth: bool,
+    counters: InputCounters,
+    out: TickOutput,
+}
+
+impl Estimator {
+    /// Validates `params` and preallocates everything the hot path uses.
+    pub fn new(params: &EstimatorParams) -> Result<Self, EstimationError> {
+        let mut problems = Problems::new();
+        params.validate("", &mut problems);
+        problems
+            .into_result()
+            .map_err(EstimationError::InvalidParams)?;
+        let pd = &params.pos_diff;
+        let pos_diff_rls = Rls2::new(
+            [pd.prior_d_n_per_m, 0.0],
+            [pd.prior_d_std_n_per_m, pd.prior_offset_std_n],
+            pd.forgetting_factor,
+            (pd.d_min_n_per_m, pd.d_max_n_per_m),
+        );
+        let out = TickOutput {
+            method: params.method,
+            ..TickOutput::default()
+        };
+        Ok(Self {
+            method: params.method,
+            vision_stale_ns: ms_to_ns(params.vision_stale_ms),
+            kinematics_stale_ns: ms_to_ns(params.kinematics_stale_ms),
+            reset_on_demo_change: params.reset_on_demo_change,
+            full_vision_gain: params.full_vision.gain_n,
+            history: KinematicHistory::with_capacity(params.history_capacity),
+            latest_seq: 0,
+            new_kinematics: false,
+            demo_id: None,
+            pending: [FrameObs::default(); PENDING_FRAMES],
+            pending_len: 0,
+            latest_frame: None,
+            last_contact_frame_ns: None,
+            last_position: None,
+            vision: ContactSource::new(&params.vision_contact),
+            phat_tau: None,
+            sensor: ContactSource::new(&params.sensor_contact),
+            latest_ground_truth: None,
+            new_ground_truth: false,
+            k_psm: OnlineStiffness::new(&params.stiffness),
+            k_fs_vision: OnlineStiffness::new(&params.stiffness),
+            k_fs_sensor: OnlineStiffness::new(&params.stiffness),
+            pos_diff: [pos_diff_rls; 3],
+            pos_diff_prior: [pos_diff_rls; 3],
+            non_finite_kinematics: false,
+            non_finite_vision: false,
+            non_finite_ground_truth: false,
+            counters: InputCounters::default(),
+            out,
+        })
+    }
+
+    /// The selected method.
+    pub fn method(&self) -> Method {
+        self.method
+    }
+
+    /// Selects another method (takes effect at the next tick).
+    pub fn set_method(&mut self, m: Method) {
+        self.method = m;
+    }
+
+    /// Rejected / dropped input counts.
+    pub fn counters(&self) -> InputCounters {
+        self.counters
+    }
+
+    /// The kinematic history (for inspection and tests).
+    pub fn history(&self) -> &KinematicHistory {
+        &self.history
+    }
+
+    /// The last tick's output.
+    pub fn output(&self) -> &TickOutput {
+        &self.out
+    }
+
+    /// Forgets contact, history and fitted parameters (back to priors).
+    pub fn reset(&mut self) {
+        self.history.clear();
+        self.new_kinematics = false;
+        self.pending_len = 0;
+        self.latest_frame = None;
+        self.last_contact_frame_ns = None;
+        self.last_position = None;
+        self.vision.reset();
+        self.phat_tau = None;
+        self.sensor.reset();
+        self.latest_ground_truth = None;
+        self.new_ground_truth = false;
+        self.k_psm.reset();
+        self.k_fs_vision.reset();
+        self.k_fs_sensor.reset();
+        self.pos_diff = self.pos_diff_prior;
+    }
+
+    /// Takes a robot state. Hot path: no allocation.
+    pub fn push_kinematics(&mut self, s: &KinematicState) {
+        if !s.has(kinematic_flags::MEASURED_VALID) {
+            self.counters.kinematics_rejected += 1;
+            return;
+        }
+        if self.reset_on_demo_change && self.demo_id.is_some_and(|d| d != s.demo_id) {
+            self.reset();
+        }
+        let sensor_force_n = self
+            .latest_ground_truth
+            .and_then(|(t, f)| (t.abs_diff(s.sample_ns) <= SENSOR_MATCH_NS).then_some(f));
+        let sample = KinSample {
+            sample_ns: s.sample_ns,
+            tip_pos_m: s.tip_pos_m,
+            desired_pos_m: if s.has(kinematic_flags::SETPOINT_VALID) {
+                s.desired_pos_m
+            } else {
+                s.tip_pos_m
+            },
+            f_psm_n: if s.has(kinematic_flags::EFFORT_VALID) {
+                s.f_psm_n
+            } else {
+                [0.0; 3]
+            },
+            sensor_force_n,
+            flags: s.flags,
+        };
+        match self.history.push(sample) {
+            Ok(()) => {
+                self.non_finite_kinematics = false;
+                self.new_kinematics = true;
+                self.latest_seq = s.seq;
+                self.demo_id = Some(s.demo_id);
+            }
+            Err(e) => {
+                self.non_finite_kinematics =
+                    matches!(e, super::history::HistoryError::NonFinite { .. });
+                self.counters.kinematics_rejected += 1;
+            }
+        }
+    }
+
+    /// Takes a vision estimate (processed at the next tick, in arrival order). An estimate
+    /// flagged `CONTACT_FROM_GROUND_TRUTH` is used like any other (benchmark mode). Hot path.
+    pub fn push_vision(&mut self, v: &VisionEstimate) {
+        let mut probability = if v.has(vision_flags::CONTACT_VALID) {
+            v.contact_probability as f64
+        } else {
+            f64::NAN
+        };
+        let mut position = v
+            .has(vision_flags::POSITION_VALID)
+            .then(|| v.normalised_position.map(f64::from));
+        let bad_p = v.has(vision_flags::CONTACT_VALID) && !probability.is_finite();
+        let bad_pos = position.is_some_and(|p| !p.iter().all(|x| x.is_finite()));
+        if bad_p || bad_pos {
+            self.counters.vision_non_finite += 1;
+            probability = if bad_p { f64::NAN } else { probability };
+            position = if bad_pos { None } else { position };
+        }
+        self.non_finite_vision = bad_p || bad_pos;
+        if self.pending_len == PENDING_FRAMES {
+            self.pending.copy_within(1.., 0);
+            self.pending_len -= 1;
+            self.counters.vision_dropped += 1;
+        }
+        self.pending[self.pending_len] = FrameObs {
+            capture_ns: v.frame_capture_ns,
+            seq: v.frame_seq,
+            probability,
+            position,
+        };
+        self.pending_len += 1;
+    }
+
+    /// Takes a ground-truth sample: the sensor force for the C_FS / K_FS methods. Hot path.
+    pub fn push_ground_truth(&mut self, g: &GroundTruth) {
+        if !g.sensor_force_n.iter().all(|f| f.is_finite()) {
+            self.non_finite_ground_truth = true;
+            self.counters.ground_truth_rejected += 1;
+            return;
+        }
+        self.non_finite_ground_truth = false;
+        self.latest_ground_truth = Some((g.sample_ns, g.sensor_force_n));
+        self.new_ground_truth = true;
+        if let Some(k) = self.history.latest_mut()
+            && k.sample_ns.abs_diff(g.sample_ns) <= SENSOR_MATCH_NS
+        {
+            k.sensor_force_n = Some(g.sensor_force_n);
+        }
+    }
+
+    fn process_frame(&mut self, f: FrameObs, now_ns: u64) {
+        let prev_position = self.last_position;
+        if let Some(p) = f.position {
+            self.last_position = Some((f.capture_ns, p));
+        }
+        if f.probability.is_finite() {
+            self.last_contact_frame_ns = Some(f.capture_ns);
+            if let ContactEvent::Onset { onset_ns } =
+                self.vision
+                    .tracker
+                    .observe(f.capture_ns, f.probability, now_ns)
+            {
+                self.vision.p_tau_m = None;
+                self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
+            }
+        }
+        self.latest_frame = Some(f);
+    }
+
+    /// One 1 kHz step at `now_ns`: processes the inputs pushed since the last tick, updates the
+    /// live fits, and computes every method's raw force. Hot path: no allocation, no clock.
+    pub fn tick(&mut self, now_ns: u64) -> &TickOutput {
+        for i in 0..self.pending_len {
+            let f = self.pending[i];
+            self.process_frame(f, now_ns);
+        }
+        self.pending_len = 0;
+
+        let mut faults = 0;
+        match self.last_contact_frame_ns {
+            None => faults |= fault_flags::NO_VISION_YET,
+            Some(t) if now_ns.saturating_sub(t) > self.vision_stale_ns => {
+                faults |= fault_flags::VISION_STALE;
+                self.vision.tracker.force_release(now_ns);
+            }
+            Some(_) => {}
+        }
+        let latest = self.history.latest().copied();
+        let kinematics_fresh = match latest {
+            None => {
+                faults |= fault_flags::NO_KINEMATICS_YET;
+                false
+            }
+            Some(k)
+                if now_ns.saturating_sub(k.sample_ns) > self.kinematics_stale_ns
+                    || k.flags & kinematic_flags::STALE != 0 =>
+            {
+                faults |= fault_flags::KINEMATICS_STALE;
+                false
+            }
+            Some(_) => true,
+        };
+        if self.non_finite_kinematics || self.non_finite_vision || self.non_finite_ground_truth {
+            faults |= fault_flags::NON_FINITE_INPUT;
+        }
+
+        if self.new_ground_truth {
+            self.new_ground_truth = false;
+            if let Some((t, f)) = self.latest_ground_truth
+                && let ContactEvent::Onset { .. } =
+                    self.sensor.tracker.observe(t, norm3(&f), now_ns)
+            {
+                self.sensor.p_tau_m = None;
+            }
+        }
+        self.vision.resolve_onset(&self.history);
+        self.sensor.resolve_onset(&self.history);
+        let gain_vision = self.vision.tracker.gain(now_ns);
+        let gain_sensor = self.sensor.tracker.gain(now_ns);
+
+        let k = latest.unwrap_or_default();
+        let s_vision = self
+            .vision
+            .displacement(&k.tip_pos_m)
+            .filter(|_| gain_vision > 0.0);
+        let s_sensor = self
+            .sensor
+            .displacement(&k.tip_pos_m)
+            .filter(|_| gain_sensor > 0.0);
+
+        // Live fits learn only from a fresh, new sample, once per sample.
+        if kinematics_fresh && std::mem::take(&mut self.new_kinematics) {
+            let effort = k.flags & kinematic_flags::EFFORT_VALID != 0;
+            if let Some(s) = s_vision.filter(|_| self.vision.tracker.in_contact()) {
+                if effort {
+                    self.k_psm.update(&s, &k.f_psm_n);
+                }
+                if let Some(f) = k.sensor_force_n {
+                    self.k_fs_vision.update(&s, &f);
+                }
+            }
+            if let (Some(s), Some(f)) = (
+                s_sensor.filter(|_| self.sensor.tracker.in_contact()),
+                k.sensor_force_n,
+            ) {
+                self.k_fs_sensor.update(&s, &f);
+            }
+            if effort && k.flags & kinematic_flags::SETPOINT_VALID != 0 {
+                for axis in 0..3 {
+                    self.pos_diff[axis]
+                        .update(k.desired_pos_m[axis] - k.tip_pos_m[axis], k.f_psm_n[axis]);
+                }
+            }
+        }
+
+        let contact_force = |gain: f64, stiffness: &[f64; DIRECTIONS], s: Option<[f64; 3]>| {
+            s.map_or([0.0; 3], |s| {
+                apply_stiffness(stiffness, &s).map(|f| gain * f)
+            })
+        };
+        let out = &mut self.out;
+        let k_psm = self.k_psm.k_n_per_m();
+        let k_fs_v = self.k_fs_vision.k_n_per_m();
+        let k_fs_s = self.k_fs_sensor.k_n_per_m();
+        let d = self.pos_diff.map(|r| r.slope());
+        let phat_s = match (self.phat_tau, self.last_position) {
+            (Some(tau), Some((_, p))) if gain_vision > 0.0 => {
+                Some([p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]])
+            }
+            _ => None,
+        };
+        let forces = [
+            if latest.is_some() {
+                k.f_psm_n
+            } else {
+                [0.0; 3]
+            },
+            contact_force(gain_sensor, &k_fs_s, s_sensor),
+            contact_force(gain_vision, &k_fs_v, s_vision),
+            contact_force(gain_vision, &k_psm, s_vision),
+            if latest.is_some() {
+                std::array::from_fn(|a| {
+                    d[a] * (k.desired_pos_m[a] - k.tip_pos_m[a]) + self.pos_diff[a].offset()
+                })
+            } else {
+                [0.0; 3]
+            },
+            contact_force(gain_vision, &self.full_vision_gain, phat_s),
+        ];
+        out.now_ns = now_ns;
+        out.method = self.method;
+        out.method_force_n = forces;
+        out.method_stiffness = [
+            [0.0; DIRECTIONS],
+            k_fs_s,
+            k_fs_v,
+            k_psm,
+            [d[0], d[1], d[2], d[2]],
+            self.full_vision_gain,
+        ];
+        out.force_n = forces[self.method.index()];
+        out.stiffness_n_per_m = out.method_stiffness[self.method.index()];
+        out.vision_contact = self.vision.tracker.code();
+        out.sensor_contact = self.sensor.tracker.code();
+        out.contact = if self.method == Method::CfsKfs {
+            out.sensor_contact
+        } else {
+            out.vision_contact
+        };
+        out.vision_onset_ns = self.vision.tracker.onset_ns();
+        out.displacement_m = s_vision.unwrap_or_default();
+        out.all_faults = faults;
+        out.faults = faults & self.method.fault_mask();
+        out.frame_capture_ns = self.latest_frame.map_or(0, |f| f.capture_ns);
+        out.frame_seq = self.latest_frame.map_or(0, |f| f.seq);
+        out.kinematics_sample_ns = latest.map_or(0, |k| k.sample_ns);
+        out.kinematics_seq = self.latest_seq;
+        out.demo_id = self.demo_id.unwrap_or(u32::MAX);
+        &self.out
+    }
+}
+
+/// p̂ at `t_ns`, interpolated between the previous and the newest position frame when `t_ns`
+/// falls between them, else the newest.
+fn position_at(
+    prev: Option<(u64, [f64; 3])>,
+    cur: Option<(u64, [f64; 3])>,
+    t_ns: u64,
+) -> Option<[f64; 3]> {
+    let (t1, p1) = cur?;
+    match prev {
+        Some((t0, p0)) if t0 < t1 && t0 <= t_ns && t_ns <= t1 => {
+            let w = (t_ns - t0) as f64 / (t1 - t0) as f64;
+            Some(std::array::from_fn(|a| p0[a] + w * (p1[a] - p0[a])))
+        }
+        _ => Some(p1),
+    }
+}

@@ -1,0 +1,446 @@
+//! Estimator-level tests on a simulated palpation (analytic ground truth).
+
+use super::methods::{Estimator, EstimatorParams, Method};
+use super::offline::{DemoRecording, FrameRecord};
+use super::stiffness::{OnlineStiffnessParams, apply_stiffness};
+use crate::contract::{
+    ContactCode, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags,
+    vision_flags,
+};
+use crate::validate::Problems;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+pub(super) const MS: u64 = 1_000_000;
+pub(super) const FRAME_NS: u64 = 33_333_333;
+pub(super) const K_TRUE: [f64; 4] = [168.0, 182.0, 108.0, 332.0];
+pub(super) const ONSET_NS: u64 = 500 * MS;
+pub(super) const RELEASE_NS: u64 = 2500 * MS;
+
+/// A simulated demonstration: approach, indent to −10 mm, pull up into tension, release.
+pub(super) struct SimDemo {
+    pub sample_ns: Vec<u64>,
+    pub tip_pos_m: Vec<[f64; 3]>,
+    pub desired_pos_m: Vec<[f64; 3]>,
+    pub f_psm_n: Vec<[f64; 3]>,
+    pub sensor_force_n: Vec<[f64; 3]>,
+    pub frames: Vec<FrameRecord>,
+}
+
+impl SimDemo {
+    pub fn recording(&self) -> DemoRecording<'_> {
+        DemoRecording {
+            sample_ns: &self.sample_ns,
+            tip_pos_m: &self.tip_pos_m,
+            desired_pos_m: &self.desired_pos_m,
+            f_psm_n: &self.f_psm_n,
+            sensor_force_n: &self.sensor_force_n,
+            frames: &self.frames,
+        }
+    }
+}
+
+pub(super) fn pos_at(t_ns: u64) -> [f64; 3] {
+    let t = t_ns as f64 * 1e-9;
+    let z = if t < 1.5 {
+        0.005 - 0.01 * t
+    } else {
+        -0.01 + 0.015 * (t - 1.5)
+    };
+    [
+        0.004 * (std::f64::consts::TAU * 0.5 * t).sin(),
+        0.003 * (std::f64::consts::TAU * 0.7 * t).sin(),
+        z,
+    ]
+}
+
+/// Vision probability: linear in time, crossing 0.6 exactly at the true onset and 0.5 exactly
+/// at the true release.
+pub(super) fn probability_at(t_ns: u64) -> f64 {
+    let t = t_ns as f64 * 1e-9;
+    (0.6 + 3.0 * (t - 0.5))
+        .min(0.5 + 3.0 * (2.5 - t))
+        .clamp(0.0, 1.0)
+}
+
+pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> SimDemo {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, psm_noise_n.max(1e-12)).unwrap();
+    let p_on = pos_at(ONSET_NS);
+    let mut d = SimDemo {
+        sample_ns: vec![],
+        tip_pos_m: vec![],
+        desired_pos_m: vec![],
+        f_psm_n: vec![],
+        sensor_force_n: vec![],
+        frames: vec![],
+    };
+    for i in 0..3000u64 {
+        let t = (i + 1) * MS;
+        let p = pos_at(t);
+        let f = if (ONSET_NS..RELEASE_NS).contains(&t) {
+            apply_stiffness(&K_TRUE, &[p[0] - p_on[0], p[1] - p_on[1], p[2] - p_on[2]])
+        } else {
+            [0.0; 3]
+        };
+        let f_psm = f.map(|f| 0.9 * f + 0.1 + noise.sample(&mut rng));
+        d.sample_ns.push(t);
+        d.tip_pos_m.push(p);
+        d.desired_pos_m
+            .push(std::array::from_fn(|a| p[a] + f_psm[a] / 400.0));
+        d.f_psm_n.push(f_psm);
+        d.sensor_force_n.push(f);
+    }
+    let mut j = 0;
+    while j * FRAME_NS <= 3000 * MS {
+        let t = j * FRAME_NS;
+        let p = pos_at(t);
+        d.frames.push(FrameRecord {
+            capture_ns: t,
+            contact_probability: probability_at(t),
+            normalised_position: Some([p[0] / 0.008, p[1] / 0.006, p[2] / 0.015]),
+        });
+        j += 1;
+    }
+    d
+}
+
+pub(super) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> KinematicState {
+    KinematicState {
+        seq: t_ns / MS,
+        sample_ns: t_ns,
+        tip_pos_m: p,
+        desired_pos_m: p_des,
+        f_psm_n: f_psm,
+        flags: kinematic_flags::MEASURED_VALID
+            | kinematic_flags::SETPOINT_VALID
+            | kinematic_flags::EFFORT_VALID,
+        ..Default::default()
+    }
+}
+
+pub(super) fn vision(
+    seq: u64,
+    capture_ns: u64,
+    probability: f64,
+    position: Option<[f64; 3]>,
+) -> VisionEstimate {
+    let mut v = VisionEstimate {
+        frame_seq: seq,
+        frame_capture_ns: capture_ns,
+        contact_probability: probability as f32,
+        flags: vision_flags::CONTACT_VALID,
+        ..Default::default()
+    };
+    if let Some(p) = position {
+        v.normalised_position = p.map(|x| x as f32);
+        v.flags |= vision_flags::POSITION_VALID;
+    }
+    v
+}
+
+/// Runs the demo through the estimator with a vision latency; `frame_override` may alter a
+/// frame's probability; stops delivering vision after `vision_until_ns`.
+fn run(
+    params: &EstimatorParams,
+    demo: &SimDemo,
+    latency_ns: u64,
+    frame_override: impl Fn(usize, f64) -> f64,
+    vision_until_ns: u64,
+    mut each_tick: impl FnMut(&super::TickOutput),
+) -> Estimator {
+    let mut est = Estimator::new(params).unwrap();
+    let mut next_frame = 0;
+    for i in 0..demo.sample_ns.len() {
+        let t = demo.sample_ns[i];
+        est.push_kinematics(&kin(
+            t,
+            demo.tip_pos_m[i],
+            demo.desired_pos_m[i],
+            demo.f_psm_n[i],
+        ));
+        est.push_ground_truth(&GroundTruth {
+            sample_ns: t,
+            sensor_force_n: demo.sensor_force_n[i],
+            ..Default::default()
+        });
+        while next_frame < demo.frames.len() && demo.frames[next_frame].capture_ns + latency_ns <= t
+        {
+            let f = &demo.frames[next_frame];
+            if f.capture_ns + latency_ns <= vision_until_ns {
+                let p = frame_override(next_frame, f.contact_probability);
+                est.push_vision(&vision(
+                    next_frame as u64,
+                    f.capture_ns,
+                    p,
+                    f.normalised_position,
+                ));
+            }
+            next_frame += 1;
+        }
+        each_tick(est.tick(t));
+    }
+    est
+}
+
+fn fixed_k() -> EstimatorParams {
+    EstimatorParams {
+        stiffness: OnlineStiffnessParams {
+            adapt: false,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
+
+#[test]
+fn onset_dated_at_crossing_under_vision_delay() {
+    let demo = sim_demo(1, 0.0);
+    let mut onsets = vec![];
+    let mut worst = 0.0f64;
+    let est = run(
+        &fixed_k(),
+        &demo,
+        70 * MS,
+        |_, p| p,
+        u64::MAX,
+        |o| {
+            if o.vision_contact == ContactCode::InContact {
+                if !onsets.contains(&o.vision_onset_ns) {
+                    onsets.push(o.vision_onset_ns);
+                }
+                // p_τ read at the onset: the displacement matches the true one.
+                let truth = pos_at(o.now_ns)[2] - pos_at(ONSET_NS)[2];
+                worst = worst.max((o.displacement_m[2] - truth).abs());
+            }
+        },
+    );
+    // One contact, dated at the true onset to the kinematic sample despite 70 ms latency.
+    assert_eq!(onsets.len(), 1, "{onsets:?}");
+    assert!(onsets[0].abs_diff(ONSET_NS) <= MS, "onset {} ns", onsets[0]);
+    assert!(worst < 2e-5, "displacement error {worst} m");
+    assert!(est.counters().kinematics_rejected == 0);
+}
+
+#[test]
+fn onset_without_interpolation_is_the_capture_time_not_arrival() {
+    let mut params = fixed_k();
+    params.vision_contact.interpolate_onset = false;
+    let demo = sim_demo(1, 0.0);
+    let first_frame_in = demo
+        .frames
+        .iter()
+        .find(|f| f.contact_probability > 0.6)
+        .unwrap()
+        .capture_ns;
+    let mut onset = None;
+    run(
+        &params,
+        &demo,
+        70 * MS,
+        |_, p| p,
+        u64::MAX,
+        |o| {
+            if o.vision_contact == ContactCode::InContact && onset.is_none() {
+                onset = Some((o.vision_onset_ns, o.now_ns));
+            }
+        },
+    );
+    let (onset_ns, seen_ns) = onset.unwrap();
+    assert_eq!(onset_ns, first_frame_in);
+    assert!(seen_ns >= first_frame_in + 70 * MS);
+}
+
+#[test]
+fn one_frame_dropout_causes_no_force_jump() {
+    let demo = sim_demo(2, 0.0);
+    let drop = demo
+        .frames
+        .iter()
+        .position(|f| f.capture_ns > 1000 * MS)
+        .unwrap();
+    let mut prev: Option<[f64; 3]> = None;
+    let mut worst_step = 0.0f64;
+    let mut dropped_contact = false;
+    run(
+        &fixed_k(),
+        &demo,
+        50 * MS,
+        |i, p| if i == drop { 0.05 } else { p },
+        u64::MAX,
+        |o| {
+            if (700 * MS..2300 * MS).contains(&o.now_ns) {
+                dropped_contact |= o.vision_contact != ContactCode::InContact;
+                let f = o.force_of(Method::CvKpsm);
+                if let Some(p) = prev {
+                    worst_step = worst_step.max((f[2] - p[2]).abs());
+                }
+                prev = Some(f);
+            }
+        },
+    );
+    assert!(!dropped_contact);
+    // Smooth motion: per-tick change bounded by k_z- · |v_z| · 1 ms (332 · 0.015 · 1e-3 ≈ 5 mN).
+    assert!(worst_step < 6e-3, "largest per-tick step {worst_step} N");
+}
+
+#[test]
+fn stale_vision_flags_fault_and_fades_contact_force() {
+    let demo = sim_demo(3, 0.0);
+    let stop_ns = 1200 * MS;
+    let mut at_stop = 0.0;
+    let mut forces = vec![];
+    run(
+        &fixed_k(),
+        &demo,
+        40 * MS,
+        |_, p| p,
+        stop_ns,
+        |o| {
+            if o.now_ns == stop_ns {
+                at_stop = o.force_of(Method::CvKpsm)[2];
+            }
+            if o.now_ns > stop_ns {
+                forces.push((
+                    o.now_ns,
+                    o.force_of(Method::CvKpsm)[2],
+                    o.faults,
+                    o.vision_contact,
+                ));
+            }
+        },
+    );
+    assert!(at_stop.abs() > 0.5);
+    // Last frame captured at ≤ 1160 ms; stale after 250 ms; then a 100 ms ramp.
+    let first_stale = forces
+        .iter()
+        .find(|f| f.2 & fault_flags::VISION_STALE != 0)
+        .unwrap();
+    assert!(
+        first_stale.0 > stop_ns + 150 * MS && first_stale.0 < stop_ns + 260 * MS,
+        "{}",
+        first_stale.0
+    );
+    let ramp: Vec<_> = forces.iter().filter(|f| f.0 >= first_stale.0).collect();
+    assert_eq!(ramp[0].3, ContactCode::Releasing);
+    assert!(
+        ramp.windows(2)
+            .take(100)
+            .all(|w| w[1].1.abs() <= w[0].1.abs() + 1e-9),
+        "fades monotonically"
+    );
+    assert!(
+        ramp.iter()
+            .find(|f| f.0 == first_stale.0 + 100 * MS)
+            .unwrap()
+            .1
+            == 0.0
+    );
+    assert!(
+        ramp.iter()
+            .skip(101)
+            .all(|f| f.1 == 0.0 && f.3 == ContactCode::Free)
+    );
+    // F_PSM does not depend on vision: its relevant faults stay clear.
+    assert_eq!(Method::FPsm.fault_mask() & fault_flags::VISION_STALE, 0);
+}
+
+#[test]
+fn stale_kinematics_and_no_input_faults() {
+    let mut est = Estimator::new(&EstimatorParams::default()).unwrap();
+    let o = est.tick(0);
+    assert_eq!(
+        o.faults & fault_flags::NO_VISION_YET,
+        fault_flags::NO_VISION_YET
+    );
+    assert_eq!(
+        o.faults & fault_flags::NO_KINEMATICS_YET,
+        fault_flags::NO_KINEMATICS_YET
+    );
+    est.push_kinematics(&kin(MS, [0.0; 3], [0.0; 3], [1.0, 0.0, 0.0]));
+    assert_eq!(est.tick(5 * MS).faults & fault_flags::KINEMATICS_STALE, 0);
+    assert_eq!(
+        est.tick(7 * MS).faults & fault_flags::KINEMATICS_STALE,
+        fault_flags::KINEMATICS_STALE
+    );
+    est.push_kinematics(&kin(8 * MS, [f64::NAN; 3], [0.0; 3], [0.0; 3]));
+    let o = est.tick(8 * MS);
+    assert_eq!(
+        o.faults & fault_flags::NON_FINITE_INPUT,
+        fault_flags::NON_FINITE_INPUT
+    );
+    assert_eq!(est.counters().kinematics_rejected, 1);
+}
+
+#[test]
+fn live_k_psm_converges_and_separates_z_directions() {
+    let demo = sim_demo(4, 0.05);
+    let est = run(
+        &EstimatorParams::default(),
+        &demo,
+        60 * MS,
+        |_, p| p,
+        u64::MAX,
+        |_| {},
+    );
+    let o = est.output();
+    let k_fs = o.stiffness_of(Method::CfsKfs);
+    // Z- learned from the indentation, Z+ from the pull-up; each near its own true value.
+    assert!(
+        (k_fs[3] - K_TRUE[3]).abs() < 0.05 * K_TRUE[3],
+        "z- {}",
+        k_fs[3]
+    );
+    assert!(
+        (k_fs[2] - K_TRUE[2]).abs() < 0.10 * K_TRUE[2],
+        "z+ {}",
+        k_fs[2]
+    );
+    // K_PSM sees F_PSM = 0.9·F + bias + noise: slope ≈ 0.9 k.
+    let k_psm = o.stiffness_of(Method::CvKpsm);
+    assert!(
+        (k_psm[3] - 0.9 * K_TRUE[3]).abs() < 0.08 * K_TRUE[3],
+        "z- {}",
+        k_psm[3]
+    );
+}
+
+#[test]
+fn method_names_ids_and_params() {
+    for m in Method::ALL {
+        assert_eq!(Method::from_id(m.id()), Some(m));
+        assert_eq!(m.name().parse::<Method>().unwrap(), m);
+    }
+    assert!("C_V-KPSM".parse::<Method>().is_err());
+    let p: EstimatorParams = toml::from_str(
+        "method = \"PosDiff\"\n[vision_contact]\non_threshold = 0.7\n[stiffness]\nprior = \"realistic\"\n",
+    )
+    .unwrap();
+    assert_eq!(p.method, Method::PosDiff);
+    assert_eq!(p.vision_contact.on_threshold, 0.7);
+    assert_eq!(p.stiffness.prior_k(), [126.0, 131.0, 96.0, 245.0]);
+    assert!(toml::from_str::<EstimatorParams>("methd = \"PosDiff\"").is_err());
+
+    let mut problems = Problems::new();
+    EstimatorParams::default().validate("force", &mut problems);
+    assert!(problems.is_empty(), "{:?}", problems.0);
+    let mut bad = EstimatorParams::default();
+    bad.vision_contact.off_threshold = 0.9;
+    bad.vision_stale_ms = f64::NAN;
+    bad.stiffness.forgetting_factor = 1.5;
+    bad.history_capacity = 10;
+    let mut problems = Problems::new();
+    bad.validate("force", &mut problems);
+    let keys: Vec<_> = problems.0.iter().map(|p| p.key.as_str()).collect();
+    assert_eq!(
+        keys,
+        [
+            "force.history_capacity",
+            "force.vision_contact.off_threshold",
+            "force.vision_stale_ms",
+            "force.stiffness.forgetting_factor"
+        ]
+    );
+    assert!(Estimator::new(&bad).is_err());
+}
