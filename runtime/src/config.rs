@@ -2,7 +2,8 @@
 //! `config/README.md`). Unknown keys are errors; every value is range-checked NaN-proof, and all
 //! problems are reported at once with their key paths before anything starts.
 
-use crate::validate::{Problem, Problems, key};
+use crate::estimation::{EstimatorParams, ShapingParams};
+use crate::validate::{Problem, Problems};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -230,6 +231,9 @@ pub struct ForceConfig {
     pub spin_us: u64,
     /// A tick that wakes later than this after its deadline counts as late.
     pub late_tolerance_us: u64,
+    /// The loop's deadlines sit this far after the kinematics publisher's, so a fresh state is
+    /// waiting when a tick starts instead of arriving just after it.
+    pub phase_offset_us: u64,
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority for the loop thread (absent: normal scheduling).
     pub realtime_priority: Option<i32>,
@@ -237,11 +241,24 @@ pub struct ForceConfig {
     pub lock_memory: bool,
     /// How long the output fades to zero when the run stops.
     pub shutdown_fade_ms: f64,
+    /// `[force.estimator]`: contact, stiffness and the commanded method.
+    pub estimator: EstimatorParams,
+    /// `[force.output]`: clamp, rate limit and smoothing of the command for displays.
+    #[serde(skip)] // until estimation::shaping lands
+    pub output: ShapingParams,
 }
 
 impl Default for ForceConfig {
     fn default() -> Self {
-        Self { period_us: 1000, spin_us: 150, late_tolerance_us: 250, cpu: None, realtime_priority: None, lock_memory: false, shutdown_fade_ms: 20.0 }
+        Self { period_us: 1000, spin_us: 150, late_tolerance_us: 250,
+            phase_offset_us: 300,
+            cpu: None,
+            realtime_priority: None,
+            lock_memory: false,
+            shutdown_fade_ms: 20.0,
+            estimator: EstimatorParams::default(),
+            output: ShapingParams::default(),
+        }
     }
 }
 
@@ -295,11 +312,9 @@ impl Config {
                 Some(_) => {}
             }
         }
-        let uses_twin = self.camera.source == CameraSource::Twin || self.kinematics.source == KinematicsSource::Twin;
         if self.vision.contact_source == ContactSource::GroundTruthBenchmark && self.kinematics.source == KinematicsSource::Udp {
             p.push("vision.contact_source", "ground-truth-benchmark needs ground truth: use kinematics.source = \"twin\" or \"replay\"");
         }
-        let _ = uses_twin;
         p.count("kinematics.period_us", self.kinematics.period_us, 100, 100_000);
         if self.kinematics.source == KinematicsSource::Replay {
             match &self.kinematics.replay.file {
@@ -315,6 +330,7 @@ impl Config {
         p.range("kinematics.udp.stale_after_ms", self.kinematics.udp.stale_after_ms, 1.0, 10_000.0);
         p.count("force.period_us", self.force.period_us, 100, 100_000);
         p.count("force.spin_us", self.force.spin_us, 0, self.force.period_us);
+        p.count("force.phase_offset_us", self.force.phase_offset_us, 0, self.force.period_us.saturating_sub(1));
         p.count("force.late_tolerance_us", self.force.late_tolerance_us, 1, 1_000_000);
         if let Some(prio) = self.force.realtime_priority {
             p.count("force.realtime_priority", prio.max(0) as u64, 1, 99);
@@ -326,7 +342,13 @@ impl Config {
                 p.count(name, cpu as u64, 0, 1023);
             }
         }
-        let _ = key;
+        self.force.estimator.validate("force.estimator", &mut p);
+        if let Err(e) = self.kinematics.arm.parse::<crate::kinematics::psm::Arm>() {
+            p.push("kinematics.arm", e.to_string());
+        }
+        if let Err(e) = self.kinematics.tool.parse::<crate::kinematics::psm::Tool>() {
+            p.push("kinematics.tool", e.to_string());
+        }
         p.into_result()
     }
 }
