@@ -12,6 +12,7 @@ use std::str::FromStr;
 
 /// The dVRK writes π/2 as 1.5708 in its kinematic JSON files; we use the same value so that our
 /// FK matches the robot's own `measured_cp` rather than an idealised arm.
+#[allow(clippy::approx_constant)]
 const HALF_PI_DVRK: f64 = 1.5708;
 
 /// The tool-tip offset appended after joint 6: a rotation only (dvrk.md §1).
@@ -384,6 +385,17 @@ impl Psm {
 
     /// Geometric Jacobian at the tip, rows `[v; ω]`, in base coordinates.
     pub fn jacobian_spatial(&self, q: &[f64; 6]) -> Matrix6<f64> {
+        self.tip_and_spatial_jacobian(q).1
+    }
+
+    /// Body Jacobian at the tip: `diag(Rᵀ, Rᵀ) · J0`, rows `[v; ω]` in the tip frame.
+    pub fn jacobian_body(&self, q: &[f64; 6]) -> Matrix6<f64> {
+        let (tip, spatial) = self.tip_and_spatial_jacobian(q);
+        to_body(&tip, &spatial)
+    }
+
+    /// The tip pose and `J0` from one pass over the chain.
+    fn tip_and_spatial_jacobian(&self, q: &[f64; 6]) -> (Isometry3<f64>, Matrix6<f64>) {
         let (frames, tip) = self.frames(q);
         let p = tip.translation.vector;
         let mut j = Matrix6::zeros();
@@ -396,13 +408,7 @@ impl Psm {
             j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
             j.fixed_view_mut::<3, 1>(3, i).copy_from(&w);
         }
-        j
-    }
-
-    /// Body Jacobian at the tip: `diag(Rᵀ, Rᵀ) · J0`, rows `[v; ω]` in the tip frame.
-    pub fn jacobian_body(&self, q: &[f64; 6]) -> Matrix6<f64> {
-        let tip = self.forward(q);
-        to_body(&tip, &self.jacobian_spatial(q))
+        (tip, j)
     }
 
     /// The tip wrench that explains the joint efforts: `pinv(J_bᵀ) · τ`, as the dVRK computes
@@ -425,8 +431,8 @@ impl Psm {
         if !all_finite(q) || !all_finite(effort) {
             return unusable;
         }
-        let tip = self.forward(q);
-        let jb = to_body(&tip, &self.jacobian_spatial(q));
+        let (tip, spatial) = self.tip_and_spatial_jacobian(q);
+        let jb = to_body(&tip, &spatial);
         let (w, damped) =
             match damped_pinv_solve(&jb.transpose(), &Vector6::from_column_slice(effort)) {
                 Some(solution) => solution,

@@ -770,7 +770,8 @@ mod tests {
             s.apply(js("measured_js", &q, &[0.0; 6], 1.0).as_bytes(), 1),
             Ok(Applied::Updated(Topic::MeasuredJs))
         );
-        let cases: Vec<(String, fn(&DatagramError) -> bool)> = vec![
+        type Case = (String, fn(&DatagramError) -> bool);
+        let cases: Vec<Case> = vec![
             ("{\"measured_js\":{\"Position\":[1,2".into(), |e| {
                 *e == DatagramError::Truncated
             }),

@@ -611,8 +611,8 @@ mod tests {
             joint_effort: [0.01, -0.02, 1.5, 0.0, 1e-9, -3.25e-3, 0.07],
             measured_pos_m: [0.01, 0.02, -0.1 - 1e-5 * x],
             setpoint_pos_m: [0.01, 0.02, -0.101],
-            sensor_force_n: (i % 2 == 0).then_some([0.1, -0.3, 0.25 * x]),
-            contact: (i % 3 != 0).then_some(i % 2 == 1),
+            sensor_force_n: i.is_multiple_of(2).then_some([0.1, -0.3, 0.25 * x]),
+            contact: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(2)),
             demo_id: Some(7),
         }
     }
