@@ -883,6 +883,24 @@ mod tests {
     }
 
     #[test]
+    fn inverse_does_not_leave_the_joint_limits_to_reach_a_target() {
+        // Insertion 0.26 m is past the classic PSM's 0.24 m limit but within the Si's 0.29 m.
+        let q = [0.1, 0.2, 0.26, 0.3, 0.1, -0.1];
+        let target = lnd().forward(&q);
+        let seed = [0.1, 0.2, 0.2, 0.3, 0.1, -0.1];
+        assert!(matches!(
+            lnd().inverse(&target, &seed),
+            Err(IkError::NotConverged { .. })
+        ));
+        let si = Psm::new(Arm::PsmSi, Tool::LargeNeedleDriver);
+        let si_target = si.forward(&q);
+        let solved = si
+            .inverse(&si_target, &seed)
+            .expect("reachable on the Si arm");
+        assert!((solved[2] - 0.26).abs() < 1e-6, "{solved:?}");
+    }
+
+    #[test]
     fn names_parse_and_unknown_names_list_the_valid_ones() {
         for tool in Tool::ALL {
             assert_eq!(tool.name().parse::<Tool>(), Ok(tool));
