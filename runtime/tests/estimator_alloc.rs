@@ -61,8 +61,8 @@ fn step(est: &mut Estimator, shaper: &mut Shaper, i: u64) -> f64 {
         sensor_force_n: f,
         ..Default::default()
     });
-    if i % 33 == 0 && t > 50 * MS {
-        let flicker = i % 1000 == 0;
+    if i.is_multiple_of(33) && t > 50 * MS {
+        let flicker = i.is_multiple_of(1000);
         est.push_vision(&VisionEstimate {
             frame_seq: i / 33,
             frame_capture_ns: t - 50 * MS,

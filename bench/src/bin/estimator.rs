@@ -43,7 +43,7 @@ fn inputs(i: u64) -> (KinematicState, GroundTruth, Option<VisionEstimate>) {
         sensor_force_n: f,
         ..Default::default()
     };
-    let vision = (i % 33 == 0 && t > 50 * MS).then(|| VisionEstimate {
+    let vision = (i.is_multiple_of(33) && t > 50 * MS).then(|| VisionEstimate {
         frame_seq: i / 33,
         frame_capture_ns: t - 50 * MS,
         contact_probability: if contact { 0.95 } else { 0.05 },

@@ -107,7 +107,9 @@ pub fn fit_line(xs: &[f64], ys: &[f64]) -> Option<LineFit> {
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
             (lo.min(x), hi.max(x))
         });
-    if !(hi - lo > 1e-12 * hi.abs().max(lo.abs()).max(1e-300)) {
+    // No spread in x (relative to its magnitude): the slope is undetermined.
+    let spread = hi - lo;
+    if spread.is_nan() || spread <= 1e-12 * hi.abs().max(lo.abs()).max(1e-300) {
         return None;
     }
     let a = DMatrix::from_fn(n, 2, |r, c| if c == 0 { xs[r] } else { 1.0 });
