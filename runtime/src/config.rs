@@ -239,12 +239,9 @@ pub struct ForceConfig {
     pub realtime_priority: Option<i32>,
     /// mlockall the process so page faults never stall the loop.
     pub lock_memory: bool,
-    /// How long the output fades to zero when the run stops.
-    pub shutdown_fade_ms: f64,
     /// `[force.estimator]`: contact, stiffness and the commanded method.
     pub estimator: EstimatorParams,
     /// `[force.output]`: clamp, rate limit and smoothing of the command for displays.
-    #[serde(skip)] // until estimation::shaping lands
     pub output: ShapingParams,
 }
 
@@ -255,7 +252,6 @@ impl Default for ForceConfig {
             cpu: None,
             realtime_priority: None,
             lock_memory: false,
-            shutdown_fade_ms: 20.0,
             estimator: EstimatorParams::default(),
             output: ShapingParams::default(),
         }
@@ -335,7 +331,7 @@ impl Config {
         if let Some(prio) = self.force.realtime_priority {
             p.count("force.realtime_priority", prio.max(0) as u64, 1, 99);
         }
-        p.range("force.shutdown_fade_ms", self.force.shutdown_fade_ms, 0.0, 10_000.0);
+        self.force.output.validate("force.output", &mut p);
         let cpus = [("camera.cpu", self.camera.cpu), ("vision.cpu", self.vision.cpu), ("kinematics.cpu", self.kinematics.cpu), ("force.cpu", self.force.cpu)];
         for (name, cpu) in cpus {
             if let Some(cpu) = cpu {

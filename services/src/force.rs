@@ -11,7 +11,7 @@
 
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
-use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags};
+use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate};
 use haptics_runtime::cycle::Cycle;
 use haptics_runtime::estimation::{Estimator, Method, Shaper, TickOutput};
 use haptics_runtime::latency::StageSet;
@@ -110,7 +110,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let truth = started.endpoint.subscriber::<GroundTruth>()?;
     let commands = started.endpoint.publisher::<ForceCommand>()?;
     let mut estimator = Estimator::new(&config.force.estimator).context("force.estimator")?;
-    let mut shaper = Shaper;
+    let mut shaper = Shaper::new(&config.force.output).context("force.output")?;
     let recorder = args.record.as_deref().map(start_recorder).transpose()?;
 
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
@@ -129,7 +129,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let period_ns = config.force.period_us * 1000;
     let mut cycle = Cycle::new(epoch_ns + config.force.phase_offset_us * 1000, period_ns, config.force.spin_us * 1000, config.force.late_tolerance_us * 1000);
-    let fade_ticks = ((config.force.shutdown_fade_ms * 1e6) as u64).div_ceil(period_ns);
+    // The shutdown fade ends when the shaper reaches zero; this bounds it whatever the rate limit.
+    let max_fade_ticks = (((config.force.output.shutdown_fade_ms + 2000.0) * 1e6) as u64).div_ceil(period_ns);
     let mut last_kin = KinematicState::default();
     let mut last_vision = VisionEstimate::default();
     let mut last_truth = GroundTruth::default();
@@ -141,8 +142,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         stages.record(tick_lateness, tick.lateness_ns());
         if stop_tick.is_none() && lifecycle::stop_requested() {
             stop_tick = Some(tick.seq);
+            shaper.begin_shutdown();
         }
-        let stopping = stop_tick.is_some();
         let t0 = clock::now_ns();
         kinematics.drain(|k| {
             stages.record_between(transport_kinematics, k.published_ns, t0);
@@ -159,15 +160,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             last_truth = *g;
         })?;
         let output = *estimator.tick(tick.deadline_ns);
-        let mut faults = output.faults;
-        if stopping {
-            faults |= fault_flags::SHUTTING_DOWN;
-        }
-        let _ = &mut shaper; // output shaping lands with estimation::shaping
-        let shaped_force_n = if faults != 0 { [0.0; 3] } else { output.force_n };
-        command = ForceCommand { tick_seq: tick.seq, deadline_ns: tick.deadline_ns, force_n: shaped_force_n, faults, ..ForceCommand::default() };
+        let shaped = shaper.shape(tick.deadline_ns, &output.force_n, output.faults);
+        command = ForceCommand { tick_seq: tick.seq, deadline_ns: tick.deadline_ns, force_n: shaped.force_n, faults: shaped.flags, ..ForceCommand::default() };
         output.fill_command(&mut command);
-        let last_tick = stop_tick.is_some_and(|s| tick.seq >= s + fade_ticks);
+        let last_tick = shaper.is_shut_down() || stop_tick.is_some_and(|s| tick.seq >= s + max_fade_ticks);
         if last_tick {
             // The last command of a clean shutdown is exactly zero, whatever the fade reached.
             command.force_n = [0.0; 3];
