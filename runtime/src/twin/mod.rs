@@ -1,3 +1,11 @@
 //! The digital twin: a simulated dVRK benchtop (pure: time is passed in).
+//!
+//! - [`scenario`]: the TOML scenario format and the demonstrations it draws;
+//! - [`mechanics`]: the 1 kHz simulation of PSM, tissue and force sensor;
+//! - [`labels`]: ground-truth and simulated crowd contact labels;
+//! - [`export`]: writing a labelled dataset to disk;
+//! - [`scene`], [`render`], [`framing`]: what the cameras see.
+pub mod framing;
 pub mod render;
+pub mod scenario;
 pub mod scene;
