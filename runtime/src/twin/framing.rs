@@ -19,10 +19,14 @@ pub fn check_in_frame(view: &Viewpoint, tip_points_m: &[[f64; 3]]) -> Result<(),
                 let at = format!("({:.3}, {:.3}, {:.3}) m", point[0], point[1], point[2]);
                 let (u, v) = project_pinhole(view, right, point)
                     .ok_or_else(|| format!("point {at} is behind the {name} camera"))?;
-                let inside = (FRAME_MARGIN_PX..=f64::from(FRAME_WIDTH_PX) - FRAME_MARGIN_PX).contains(&u)
-                    && (FRAME_MARGIN_PX..=f64::from(FRAME_HEIGHT_PX) - FRAME_MARGIN_PX).contains(&v);
+                let inside = (FRAME_MARGIN_PX..=f64::from(FRAME_WIDTH_PX) - FRAME_MARGIN_PX)
+                    .contains(&u)
+                    && (FRAME_MARGIN_PX..=f64::from(FRAME_HEIGHT_PX) - FRAME_MARGIN_PX)
+                        .contains(&v);
                 if !inside {
-                    return Err(format!("point {at} projects to ({u:.0}, {v:.0}) px, outside the {name} view"));
+                    return Err(format!(
+                        "point {at} projects to ({u:.0}, {v:.0}) px, outside the {name} view"
+                    ));
                 }
             }
         }
@@ -37,7 +41,11 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn unit(a: [f64; 3]) -> Option<[f64; 3]> {
     let n = dot(a, a).sqrt();
@@ -47,12 +55,20 @@ fn unit(a: [f64; 3]) -> Option<[f64; 3]> {
 /// Pixel (u right, v down) of a point in one view; `None` behind the camera or for a degenerate pose.
 /// Camera axes: forward towards `look_at_m`, right = forward × up, down = forward × right; the
 /// left and right centres sit at ∓ baseline/2 along `right`.
-pub fn project_pinhole(view: &Viewpoint, right_view: bool, point_m: [f64; 3]) -> Option<(f64, f64)> {
+pub fn project_pinhole(
+    view: &Viewpoint,
+    right_view: bool,
+    point_m: [f64; 3],
+) -> Option<(f64, f64)> {
     let forward = unit(sub(view.look_at_m, view.eye_m))?;
     let right = unit(cross(forward, view.up))?;
     let down = cross(forward, right);
     let half = if right_view { 0.5 } else { -0.5 } * view.baseline_m;
-    let centre = [view.eye_m[0] + right[0] * half, view.eye_m[1] + right[1] * half, view.eye_m[2] + right[2] * half];
+    let centre = [
+        view.eye_m[0] + right[0] * half,
+        view.eye_m[1] + right[1] * half,
+        view.eye_m[2] + right[2] * half,
+    ];
     let d = sub(point_m, centre);
     let z = dot(d, forward);
     if z <= 1e-4 {

@@ -5,7 +5,10 @@
 //! - [`labels`]: ground-truth and simulated crowd contact labels;
 //! - [`export`]: writing a labelled dataset to disk;
 //! - [`scene`], [`render`], [`framing`]: what the cameras see.
+#[cfg(test)]
+mod calibration;
 pub mod framing;
+pub mod mechanics;
 pub mod render;
 pub mod scenario;
 pub mod scene;

@@ -84,8 +84,14 @@ pub const CHAIN_JOINTS: usize = 6;
 
 /// The shipped suites, embedded so they load from any working directory.
 const SUITES: [(&str, &str); 2] = [
-    ("silicone", include_str!("../../../config/suites/silicone.toml")),
-    ("realistic", include_str!("../../../config/suites/realistic.toml")),
+    (
+        "silicone",
+        include_str!("../../../config/suites/silicone.toml"),
+    ),
+    (
+        "realistic",
+        include_str!("../../../config/suites/realistic.toml"),
+    ),
 ];
 
 /// Errors loading a scenario.
@@ -93,20 +99,30 @@ const SUITES: [(&str, &str); 2] = [
 pub enum ScenarioError {
     /// The file could not be read.
     #[error("cannot read scenario {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     /// The text is not valid TOML for the scenario format (unknown key, wrong type, ...).
     #[error("{origin}: {message}")]
     Parse { origin: String, message: String },
     /// The file parsed but its values are inconsistent; every problem names its key.
     #[error("{origin}: invalid scenario: {}", join_problems(.problems))]
-    Invalid { origin: String, problems: Vec<Problem> },
+    Invalid {
+        origin: String,
+        problems: Vec<Problem>,
+    },
     /// `Scenario::suite` got a name it does not ship.
     #[error("unknown suite {0:?} (shipped: silicone, realistic)")]
     UnknownSuite(String),
 }
 
 fn join_problems(problems: &[Problem]) -> String {
-    problems.iter().map(|p| p.to_string()).collect::<Vec<_>>().join("; ")
+    problems
+        .iter()
+        .map(|p| p.to_string())
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 /// A normal distribution clamped to `[min, max]`.
@@ -126,7 +142,9 @@ pub struct NormalRange {
 impl NormalRange {
     fn draw(&self, rng: &mut ChaCha8Rng) -> f64 {
         // Validated: std >= 0 and finite, so Normal::new cannot fail; fall back to the mean anyway.
-        let v = Normal::new(self.mean, self.std).map(|n| n.sample(rng)).unwrap_or(self.mean);
+        let v = Normal::new(self.mean, self.std)
+            .map(|n| n.sample(rng))
+            .unwrap_or(self.mean);
         v.clamp(self.min, self.max)
     }
 
@@ -135,10 +153,16 @@ impl NormalRange {
         p.non_negative(&key(at, "std"), self.std);
         p.ordered(&key(at, "min..max"), self.min, self.max);
         if self.min.is_finite() && self.min <= 0.0 {
-            p.push(key(at, "min"), format!("must be > 0 (a stiffness), got {}", self.min));
+            p.push(
+                key(at, "min"),
+                format!("must be > 0 (a stiffness), got {}", self.min),
+            );
         }
         if !(self.min <= self.mean && self.mean <= self.max) {
-            p.push(key(at, "mean"), format!("must lie in [min, max] = [{}, {}]", self.min, self.max));
+            p.push(
+                key(at, "mean"),
+                format!("must lie in [min, max] = [{}, {}]", self.min, self.max),
+            );
         }
     }
 }
@@ -147,12 +171,22 @@ impl NormalRange {
 pub type Range = [f64; 2];
 
 fn draw_range(r: Range, rng: &mut ChaCha8Rng) -> f64 {
-    if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] }
+    if r[1] > r[0] {
+        rng.random_range(r[0]..=r[1])
+    } else {
+        r[0]
+    }
 }
 
 fn check_range(p: &mut Problems, at: &str, r: Range, positive: bool) {
     if !(r[0].is_finite() && r[1].is_finite() && r[0] <= r[1]) {
-        p.push(at, format!("must be a non-decreasing pair of finite numbers, got [{}, {}]", r[0], r[1]));
+        p.push(
+            at,
+            format!(
+                "must be a non-decreasing pair of finite numbers, got [{}, {}]",
+                r[0], r[1]
+            ),
+        );
     } else if positive && r[0] <= 0.0 {
         p.push(at, format!("must be > 0, got [{}, {}]", r[0], r[1]));
     }
@@ -399,15 +433,19 @@ pub(crate) fn mix_seed(seed: u64, salt: u64) -> u64 {
 impl Scenario {
     /// Reads, parses and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
     /// Parses and validates scenario text; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
-        let spec: ScenarioSpec = toml::from_str(text)
-            .map_err(|e| ScenarioError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
+        let spec: ScenarioSpec = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            origin: origin.to_owned(),
+            message: e.to_string(),
+        })?;
         Self::from_spec(spec, origin)
     }
 
@@ -417,8 +455,14 @@ impl Scenario {
         validate(&spec, &mut problems);
         problems
             .into_result()
-            .map_err(|problems| ScenarioError::Invalid { origin: origin.to_owned(), problems })?;
-        Ok(Self { spec, origin: origin.to_owned() })
+            .map_err(|problems| ScenarioError::Invalid {
+                origin: origin.to_owned(),
+                problems,
+            })?;
+        Ok(Self {
+            spec,
+            origin: origin.to_owned(),
+        })
     }
 
     /// A shipped suite: `"silicone"` or `"realistic"` (`config/suites/NAME.toml`, embedded).
@@ -481,7 +525,13 @@ impl Scenario {
                             .copied()
                             .filter(|v| !s.split.seen_viewpoints.contains(v))
                             .collect();
-                        order.extend(arm_spec.viewpoints.iter().copied().filter(|v| s.split.seen_viewpoints.contains(v)));
+                        order.extend(
+                            arm_spec
+                                .viewpoints
+                                .iter()
+                                .copied()
+                                .filter(|v| s.split.seen_viewpoints.contains(v)),
+                        );
                         let v = order[(test_cursor / s.arms.len()) % order.len()];
                         test_cursor += 1;
                         v
@@ -492,7 +542,8 @@ impl Scenario {
                 } else {
                     DemoKind::Retraction
                 };
-                let duration_ms = (draw_range(s.demonstrations.duration_s, &mut rng) * 1000.0).round() as u64;
+                let duration_ms =
+                    (draw_range(s.demonstrations.duration_s, &mut rng) * 1000.0).round() as u64;
                 let t = &s.tissue;
                 let stiffness = Stiffness {
                     x_n_per_m: t.k_x_n_per_m.draw(&mut rng),
@@ -527,9 +578,17 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.count("demonstrations.count", u64::from(d.count), 1, 10_000);
     check_range(p, "demonstrations.duration_s", d.duration_s, true);
     if d.duration_s[1].is_finite() && d.duration_s[1] > 600.0 {
-        p.push("demonstrations.duration_s", "must be at most 600 s per demonstration");
+        p.push(
+            "demonstrations.duration_s",
+            "must be at most 600 s per demonstration",
+        );
     }
-    p.range("demonstrations.palpation_fraction", d.palpation_fraction, 0.0, 1.0);
+    p.range(
+        "demonstrations.palpation_fraction",
+        d.palpation_fraction,
+        0.0,
+        1.0,
+    );
 
     let sp = &s.split;
     let total = u64::from(sp.train) + u64::from(sp.validation) + u64::from(sp.test);
@@ -544,7 +603,13 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     }
     for (i, v) in sp.seen_viewpoints.iter().enumerate() {
         if *v >= s.viewpoints.len() {
-            p.push(format!("split.seen_viewpoints[{i}]"), format!("viewpoint {v} does not exist ({} defined)", s.viewpoints.len()));
+            p.push(
+                format!("split.seen_viewpoints[{i}]"),
+                format!(
+                    "viewpoint {v} does not exist ({} defined)",
+                    s.viewpoints.len()
+                ),
+            );
         }
     }
 
@@ -561,10 +626,19 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         }
         for (i, v) in arm.viewpoints.iter().enumerate() {
             if *v >= s.viewpoints.len() {
-                p.push(format!("{at}.viewpoints[{i}]"), format!("viewpoint {v} does not exist ({} defined)", s.viewpoints.len()));
+                p.push(
+                    format!("{at}.viewpoints[{i}]"),
+                    format!(
+                        "viewpoint {v} does not exist ({} defined)",
+                        s.viewpoints.len()
+                    ),
+                );
             }
         }
-        let has_seen = arm.viewpoints.iter().any(|v| sp.seen_viewpoints.contains(v));
+        let has_seen = arm
+            .viewpoints
+            .iter()
+            .any(|v| sp.seen_viewpoints.contains(v));
         if !has_seen && sp.train + sp.validation > 0 {
             p.push(key(&at, "viewpoints"), "none is in split.seen_viewpoints, so train/validation demonstrations have no camera");
         }
@@ -574,9 +648,15 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     t.k_x_n_per_m.check(p, "tissue.k_x_n_per_m");
     t.k_y_n_per_m.check(p, "tissue.k_y_n_per_m");
     t.k_z_tension_n_per_m.check(p, "tissue.k_z_tension_n_per_m");
-    t.k_z_compression_n_per_m.check(p, "tissue.k_z_compression_n_per_m");
+    t.k_z_compression_n_per_m
+        .check(p, "tissue.k_z_compression_n_per_m");
     p.range("tissue.plastic_fraction", t.plastic_fraction, 0.0, 1.0);
-    check_range(p, "tissue.plastic_time_constant_s", t.plastic_time_constant_s, true);
+    check_range(
+        p,
+        "tissue.plastic_time_constant_s",
+        t.plastic_time_constant_s,
+        true,
+    );
 
     let m = &s.motion;
     p.range("motion.workspace_radius_m", m.workspace_radius_m, 0.0, 0.05);
@@ -589,7 +669,10 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         p.push("motion", "heights must stay within the benchtop: hover <= 0.05 m, press <= 0.02 m, pull <= 0.03 m");
     }
     if m.lateral_m[1] > m.workspace_radius_m && m.workspace_radius_m.is_finite() {
-        p.push("motion.lateral_m", "lateral travel must not exceed motion.workspace_radius_m");
+        p.push(
+            "motion.lateral_m",
+            "lateral travel must not exceed motion.workspace_radius_m",
+        );
     }
 
     let c = &s.controller;
@@ -617,7 +700,10 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.range("sensor.bias_n", s.sensor.bias_n, 0.0, 1.0);
 
     if s.viewpoints.is_empty() {
-        p.push("viewpoints", "at least one [[viewpoints]] entry is required");
+        p.push(
+            "viewpoints",
+            "at least one [[viewpoints]] entry is required",
+        );
     }
     for (i, v) in s.viewpoints.iter().enumerate() {
         let at = format!("viewpoints[{i}]");
@@ -633,8 +719,13 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
             // Only a well-formed camera can be checked against the workspace.
             for (a, arm) in s.arms.iter().enumerate() {
                 if arm.viewpoints.contains(&i) {
-                    if let Err(msg) = crate::twin::framing::check_in_frame(v, &workspace_corners(s, arm)) {
-                        p.push(at.clone(), format!("puts the tool out of frame for arms[{a}]: {msg}"));
+                    if let Err(msg) =
+                        crate::twin::framing::check_in_frame(v, &workspace_corners(s, arm))
+                    {
+                        p.push(
+                            at.clone(),
+                            format!("puts the tool out of frame for arms[{a}]: {msg}"),
+                        );
                     }
                 }
             }
@@ -644,9 +735,16 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
 
 /// Corners of the box the tool tip can reach in one arm's demonstrations.
 pub(crate) fn workspace_corners(s: &ScenarioSpec, arm: &ArmSpec) -> Vec<[f64; 3]> {
-    let r = if s.motion.workspace_radius_m.is_finite() { s.motion.workspace_radius_m } else { 0.0 };
+    let r = if s.motion.workspace_radius_m.is_finite() {
+        s.motion.workspace_radius_m
+    } else {
+        0.0
+    };
     let low = s.surface_z_m - s.motion.press_depth_m[1].max(0.0);
-    let high = s.surface_z_m + s.motion.hover_height_m[1].max(s.motion.pull_height_m[1]).max(0.0);
+    let high = s.surface_z_m
+        + s.motion.hover_height_m[1]
+            .max(s.motion.pull_height_m[1])
+            .max(0.0);
     let [cx, cy] = arm.tissue_center_m;
     let mut corners = Vec::with_capacity(8);
     for x in [cx - r, cx + r] {
@@ -665,12 +763,18 @@ mod tests {
 
     #[test]
     fn shipped_suites_parse_and_split_like_the_paper() {
-        for (name, count, train, val, test) in [("silicone", 46, 16, 8, 22), ("realistic", 40, 12, 0, 28)] {
+        for (name, count, train, val, test) in
+            [("silicone", 46, 16, 8, 22), ("realistic", 40, 12, 0, 28)]
+        {
             let s = Scenario::suite(name).unwrap_or_else(|e| panic!("{e}"));
             let demos = s.demonstrations();
             assert_eq!(demos.len(), count);
             let n = |sp: Split| demos.iter().filter(|d| d.split == sp).count();
-            assert_eq!((n(Split::Train), n(Split::Validation), n(Split::Test)), (train, val, test), "{name}");
+            assert_eq!(
+                (n(Split::Train), n(Split::Validation), n(Split::Test)),
+                (train, val, test),
+                "{name}"
+            );
         }
     }
 }

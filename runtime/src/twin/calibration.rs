@@ -1,0 +1,124 @@
+//! Calibration of the twin's unmodelled dynamics against the paper's baselines (test only).
+//!
+//! On each suite's test set the baselines must land within ±25 % of the paper's NRMSE of the
+//! force norm (Table 4): F_PSM 0.079 (silicone) / 0.198 (realistic), PosDiff 0.088 / 0.132.
+//! NRMSE = RMSE / (F_max − F_min) of the sensor's force norm, per demonstration, mean over the
+//! test demonstrations. F_PSM comes from the simulated efforts exactly as the kinematics service
+//! computes it (`Psm::wrench_from_efforts`, base axes); PosDiff is `F = d·(p_des − p) + e` per
+//! axis, `d, e` fitted per demonstration by least squares against F_PSM.
+
+use crate::kinematics::WrenchFrame;
+use crate::twin::mechanics::{STEP_NS, Simulation};
+use crate::twin::scenario::{DemoSpec, Scenario, Split};
+
+/// NRMSE of the force norm of one demonstration for F_PSM and PosDiff.
+pub(crate) fn baseline_nrmse(scenario: &Scenario, demo: &DemoSpec) -> (f64, f64) {
+    let mut sim = Simulation::new(scenario, &[demo.id]).expect("suite demonstrations simulate");
+    let n = (demo.duration_ns / STEP_NS) as usize;
+    let mut truth = Vec::with_capacity(n);
+    let mut f_psm = Vec::with_capacity(n);
+    let mut dp = Vec::with_capacity(n);
+    for _ in 0..n {
+        let s = *sim.step();
+        let q: [f64; 6] = std::array::from_fn(|j| s.q[j]);
+        let e: [f64; 6] = std::array::from_fn(|j| s.effort[j]);
+        let w = sim.psm().wrench_from_efforts(&q, &e, WrenchFrame::Base);
+        truth.push(norm(s.sensor_force_n));
+        f_psm.push([w.force_n.x, w.force_n.y, w.force_n.z]);
+        dp.push(std::array::from_fn::<f64, 3, _>(|i| {
+            s.desired_pos_m[i] - s.tip_pos_m[i]
+        }));
+    }
+    let psm_norm: Vec<f64> = f_psm.iter().map(|f| norm(*f)).collect();
+    let mut posdiff = vec![[0.0; 3]; n];
+    for axis in 0..3 {
+        let x: Vec<f64> = dp.iter().map(|d| d[axis]).collect();
+        let y: Vec<f64> = f_psm.iter().map(|f| f[axis]).collect();
+        let (d, e) = fit_line(&x, &y);
+        for (out, xi) in posdiff.iter_mut().zip(&x) {
+            out[axis] = d * xi + e;
+        }
+    }
+    let pd_norm: Vec<f64> = posdiff.iter().map(|f| norm(*f)).collect();
+    (nrmse(&psm_norm, &truth), nrmse(&pd_norm, &truth))
+}
+
+fn norm(v: [f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn nrmse(estimate: &[f64], truth: &[f64]) -> f64 {
+    let mse = estimate
+        .iter()
+        .zip(truth)
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum::<f64>()
+        / truth.len() as f64;
+    let (lo, hi) = truth
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+            (l.min(*v), h.max(*v))
+        });
+    mse.sqrt() / (hi - lo)
+}
+
+/// Least squares `y ≈ d·x + e`.
+fn fit_line(x: &[f64], y: &[f64]) -> (f64, f64) {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: f64 = x.iter().map(|a| (a - mx) * (a - mx)).sum();
+    let d = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+    (d, my - d * mx)
+}
+
+/// Mean baseline NRMSE over a suite's test set (every `stride`-th test demonstration).
+pub(crate) fn suite_baselines(name: &str, stride: usize) -> (f64, f64, usize) {
+    let scenario = Scenario::suite(name).expect("shipped suite");
+    let tests: Vec<DemoSpec> = scenario
+        .demonstrations()
+        .into_iter()
+        .filter(|d| d.split == Split::Test)
+        .step_by(stride)
+        .collect();
+    let (mut a, mut b) = (0.0, 0.0);
+    for d in &tests {
+        let (x, y) = baseline_nrmse(&scenario, d);
+        if std::env::var_os("TWIN_CALIBRATION_VERBOSE").is_some() {
+            println!(
+                "{name} demo {:2} {:?} plastic {:5}: F_PSM {x:.3} PosDiff {y:.3}",
+                d.id,
+                d.kind,
+                d.plastic_time_constant_s.is_some()
+            );
+        }
+        a += x;
+        b += y;
+    }
+    let n = tests.len() as f64;
+    (a / n, b / n, tests.len())
+}
+
+#[test]
+fn baselines_land_within_25_percent_of_the_paper() {
+    // Debug builds simulate every third test demonstration to stay quick; release runs all.
+    let stride = if cfg!(debug_assertions) { 3 } else { 1 };
+    let figures: Vec<_> = [("silicone", 0.079, 0.088), ("realistic", 0.198, 0.132)]
+        .into_iter()
+        .map(|(suite, paper_psm, paper_posdiff)| {
+            let (psm, posdiff, n) = suite_baselines(suite, stride);
+            println!("{suite} ({n} test demos): F_PSM {psm:.3} (paper {paper_psm}), PosDiff {posdiff:.3} (paper {paper_posdiff})");
+            (suite, psm, paper_psm, posdiff, paper_posdiff)
+        })
+        .collect();
+    for (suite, psm, paper_psm, posdiff, paper_posdiff) in figures {
+        assert!(
+            (psm / paper_psm - 1.0).abs() <= 0.25,
+            "{suite}: F_PSM NRMSE {psm:.3} vs paper {paper_psm}"
+        );
+        assert!(
+            (posdiff / paper_posdiff - 1.0).abs() <= 0.25,
+            "{suite}: PosDiff NRMSE {posdiff:.3} vs paper {paper_posdiff}"
+        );
+    }
+}
