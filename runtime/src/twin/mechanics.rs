@@ -718,3 +718,237 @@ fn zero_sample() -> TwinSample {
         grasped: false,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::twin::scenario::{Split, Stiffness};
+
+    fn suite(name: &str) -> Scenario {
+        Scenario::suite(name).expect("shipped suite")
+    }
+
+    fn run_for(name: &str, demo: u32) -> DemoRun {
+        let s = suite(name);
+        let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
+        DemoRun::new(s.spec(), &psm, &s.demonstrations()[demo as usize]).expect("reachable")
+    }
+
+    const K: Stiffness = Stiffness {
+        x_n_per_m: 150.0,
+        y_n_per_m: 170.0,
+        z_tension_n_per_m: 100.0,
+        z_compression_n_per_m: 300.0,
+    };
+
+    #[test]
+    fn two_simulations_from_the_same_seed_are_equal_at_the_same_step() {
+        let s = suite("silicone");
+        let mut a = Simulation::new(&s, &[3, 4]).unwrap();
+        let mut b = Simulation::new(&s, &[3, 4]).unwrap();
+        for _ in 0..5_000 {
+            a.step();
+        }
+        // The second copy gets there differently (advance_to) and must still agree exactly.
+        b.advance_to(5_000 * STEP_NS);
+        assert_eq!(a.sample(), b.sample());
+        assert_eq!(a.scene(), b.scene());
+        let mut c = Simulation::new(&s, &[5]).unwrap();
+        c.advance_to(5_000 * STEP_NS);
+        assert_ne!(
+            a.sample().q,
+            c.sample().q,
+            "a different demonstration differs"
+        );
+    }
+
+    #[test]
+    fn a_schedule_loops_through_its_demonstrations() {
+        let s = suite("realistic");
+        let demos = s.demonstrations();
+        let mut sim = Simulation::new(&s, &[1, 2]).unwrap();
+        sim.advance_to(demos[1].duration_ns + 10 * STEP_NS);
+        assert_eq!(sim.sample().demo_id, 2);
+        assert_eq!(sim.demo().side, demos[2].side);
+        sim.advance_to(demos[1].duration_ns + demos[2].duration_ns + 10 * STEP_NS);
+        assert_eq!(sim.sample().demo_id, 1);
+        assert!(matches!(
+            Simulation::new(&s, &[99]),
+            Err(SimulationError::UnknownDemo { id: 99, .. })
+        ));
+        assert!(matches!(
+            Simulation::new(&s, &[]),
+            Err(SimulationError::EmptySchedule)
+        ));
+    }
+
+    #[test]
+    fn stiffness_draws_centre_on_the_preset() {
+        for (name, preset) in [
+            ("silicone", [168.0, 182.0, 108.0, 332.0]),
+            ("realistic", [126.0, 131.0, 96.0, 245.0]),
+        ] {
+            let demos = suite(name).demonstrations();
+            let n = demos.len() as f64;
+            let mean = |f: &dyn Fn(&Stiffness) -> f64| {
+                demos.iter().map(|d| f(&d.stiffness)).sum::<f64>() / n
+            };
+            let got = [
+                mean(&|k| k.x_n_per_m),
+                mean(&|k| k.y_n_per_m),
+                mean(&|k| k.z_tension_n_per_m),
+                mean(&|k| k.z_compression_n_per_m),
+            ];
+            for (g, p) in got.iter().zip(preset) {
+                // 40 draws with the paper's spreads: the mean lands well within 20 % of the preset.
+                assert!(
+                    (g / p - 1.0).abs() < 0.2,
+                    "{name}: mean stiffness {got:?} vs preset {preset:?}"
+                );
+            }
+            let distinct = demos
+                .windows(2)
+                .filter(|w| w[0].stiffness != w[1].stiffness)
+                .count();
+            assert_eq!(distinct, demos.len() - 1, "{name}: drawn per demonstration");
+        }
+    }
+
+    #[test]
+    fn contact_begins_at_the_surface_and_compression_pushes_down() {
+        let mut run = run_for("silicone", 0);
+        run.spec.plastic_time_constant_s = None;
+        let z0 = -0.125;
+        assert_eq!(
+            run.contact_force(&K, z0, [0.0, 0.0, z0 + 1e-6], false),
+            [0.0; 3]
+        );
+        assert!(run.contact.is_none(), "above the surface is no contact");
+        // Onset exactly where the tip crosses: the anchor sits on the surface.
+        let f = run.contact_force(&K, z0, [0.001, 0.0, z0 - 1e-6], false);
+        assert!(run.contact.is_some());
+        assert!((f[2] + 300.0 * 1e-6).abs() < 1e-9, "{f:?}");
+        let f = run.contact_force(&K, z0, [0.003, 0.0, z0 - 0.004], false);
+        assert!(
+            (f[2] + 300.0 * 0.004).abs() < 1e-9,
+            "compression uses k_z−: {f:?}"
+        );
+        assert!(
+            (f[0] - 150.0 * 0.002).abs() < 1e-9,
+            "lateral drag from the onset point: {f:?}"
+        );
+        // Without a grasp, lifting off ends the contact: no tension.
+        assert_eq!(
+            run.contact_force(&K, z0, [0.003, 0.0, z0 + 0.001], false),
+            [0.0; 3]
+        );
+        assert!(run.contact.is_none());
+    }
+
+    #[test]
+    fn a_grasp_pulls_the_tissue_up_with_tension_stiffness() {
+        let mut run = run_for("silicone", 0);
+        run.spec.plastic_time_constant_s = None;
+        let z0 = -0.125;
+        run.jaw_rad = JAW_CLOSED_RAD;
+        run.contact_force(&K, z0, [0.0, 0.0, z0 - 0.001], true);
+        assert!(run.contact.is_some_and(|c| c.grasped));
+        let f = run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], true);
+        assert!(
+            (f[2] - 100.0 * 0.010).abs() < 1e-9,
+            "tension uses k_z+ and points up: {f:?}"
+        );
+        // Opening the jaw releases the tissue.
+        run.jaw_rad = JAW_OPEN_RAD;
+        assert_eq!(
+            run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], false),
+            [0.0; 3]
+        );
+    }
+
+    #[test]
+    fn plastic_tissue_relaxes_to_nearly_no_force_while_grasped() {
+        let z0 = -0.125;
+        let hold = |plastic: Option<f64>| {
+            let mut run = run_for("realistic", 0);
+            run.spec.plastic_time_constant_s = plastic;
+            run.jaw_rad = JAW_CLOSED_RAD;
+            run.contact_force(&K, z0, [0.0, 0.0, z0 - 0.001], true);
+            let mut f = [0.0; 3];
+            for _ in 0..3_000 {
+                f = run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], true);
+            }
+            (f[2], run.contact.is_some_and(|c| c.grasped))
+        };
+        let (elastic, _) = hold(None);
+        let (plastic, still_grasped) = hold(Some(1.0));
+        assert!(elastic > 0.9, "elastic tissue keeps pulling: {elastic}");
+        assert!(
+            plastic < 0.1 * elastic && still_grasped,
+            "plastic: {plastic} N while grasped"
+        );
+    }
+
+    #[test]
+    fn realistic_plastic_demonstrations_hold_contact_with_little_sensor_force() {
+        // Over the realistic suite, plastic demonstrations spend a larger share of their contact
+        // time below the 0.2 N sensor threshold (grasped, nearly no force) than elastic ones.
+        let s = suite("realistic");
+        let share_low = |d: &DemoSpec| {
+            let mut sim = Simulation::new(&s, &[d.id]).unwrap();
+            let (mut contact, mut low) = (0usize, 0usize);
+            for _ in 0..d.duration_ns / STEP_NS {
+                let x = sim.step();
+                if x.in_contact {
+                    contact += 1;
+                    let f = x.true_force_n;
+                    low += usize::from((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() < 0.2);
+                }
+            }
+            low as f64 / contact.max(1) as f64
+        };
+        let demos = s.demonstrations();
+        let pick = |plastic: bool| {
+            demos
+                .iter()
+                .filter(|d| {
+                    d.split == Split::Test && d.plastic_time_constant_s.is_some() == plastic
+                })
+                .take(3)
+                .map(share_low)
+                .sum::<f64>()
+                / 3.0
+        };
+        let (plastic, elastic) = (pick(true), pick(false));
+        assert!(
+            plastic > elastic + 0.05,
+            "low-force share of contact: plastic {plastic:.2}, elastic {elastic:.2}"
+        );
+    }
+
+    #[test]
+    fn the_tip_follows_the_setpoint_and_points_into_the_tissue() {
+        let s = suite("silicone");
+        let demo = &s.demonstrations()[0];
+        let mut sim = Simulation::new(&s, &[demo.id]).unwrap();
+        let mut max_err: f64 = 0.0;
+        let mut any_contact = false;
+        for _ in 0..demo.duration_ns / STEP_NS {
+            let x = *sim.step();
+            let e = (0..3)
+                .map(|i| (x.desired_pos_m[i] - x.tip_pos_m[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            max_err = max_err.max(e);
+            any_contact |= x.in_contact;
+            // Tip z axis (third column) points down-ish: the shaft enters the tissue from above.
+            assert!(
+                x.tip_rotation[8] < -0.6,
+                "tip z axis {:?}",
+                [x.tip_rotation[2], x.tip_rotation[5], x.tip_rotation[8]]
+            );
+        }
+        assert!(any_contact);
+        assert!(max_err < 0.003, "tracking error {max_err} m");
+    }
+}

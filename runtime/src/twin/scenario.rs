@@ -777,4 +777,119 @@ mod tests {
             );
         }
     }
+
+    fn silicone_text() -> &'static str {
+        SUITES[0].1
+    }
+
+    /// The keys of an invalid scenario's problems (panics if it is valid or fails to parse).
+    fn problem_keys(text: &str) -> Vec<String> {
+        match Scenario::from_toml_str(text, "test.toml") {
+            Err(ScenarioError::Invalid { problems, .. }) => {
+                problems.into_iter().map(|p| p.key).collect()
+            }
+            other => panic!("expected Invalid, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_unknown_key_is_named() {
+        let text = silicone_text().replace("[sensor]\n", "[sensor]\nnoise_level = 3\n");
+        let err = Scenario::from_toml_str(&text, "test.toml").unwrap_err();
+        assert!(matches!(err, ScenarioError::Parse { .. }), "{err}");
+        assert!(
+            err.to_string().contains("noise_level") && err.to_string().contains("test.toml"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn nan_and_inverted_ranges_name_their_keys() {
+        let text = silicone_text()
+            .replace("noise_n = 0.02", "noise_n = nan")
+            .replace("duration_s = [20.0, 30.0]", "duration_s = [30.0, 20.0]")
+            .replace(
+                "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 60.0, max = 320.0 }",
+                "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 320.0, max = 60.0 }",
+            );
+        let keys = problem_keys(&text);
+        for k in [
+            "sensor.noise_n",
+            "demonstrations.duration_s",
+            "tissue.k_x_n_per_m.min..max",
+        ] {
+            assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
+        }
+    }
+
+    #[test]
+    fn split_counts_must_sum_to_the_total() {
+        let keys = problem_keys(&silicone_text().replace("test = 22", "test = 21"));
+        assert_eq!(keys, ["split"]);
+        let err = Scenario::from_toml_str(&silicone_text().replace("test = 22", "test = 21"), "t")
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("must equal demonstrations.count = 46"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_viewpoint_that_loses_the_tool_is_rejected() {
+        // Viewpoint 0 turned to look 10 cm to the side of the workspace.
+        let text = silicone_text().replacen(
+            "look_at_m = [0.0000, 0.0000, -0.1250]",
+            "look_at_m = [0.1000, 0.0000, -0.1250]",
+            1,
+        );
+        let keys = problem_keys(&text);
+        assert_eq!(keys, ["viewpoints[0]"]);
+        // And one that points away from it entirely.
+        let text = silicone_text().replacen(
+            "look_at_m = [0.0000, 0.0000, -0.1250]",
+            "look_at_m = [0.0000, -0.3000, -0.0200]",
+            1,
+        );
+        assert_eq!(problem_keys(&text), ["viewpoints[0]"]);
+    }
+
+    #[test]
+    fn demonstrations_are_deterministic_and_test_covers_unseen_viewpoints() {
+        let s = Scenario::suite("silicone").unwrap();
+        assert_eq!(
+            s.demonstrations(),
+            Scenario::suite("silicone").unwrap().demonstrations()
+        );
+        let demos = s.demonstrations();
+        let seen = &s.spec().split.seen_viewpoints;
+        assert!(
+            demos
+                .iter()
+                .filter(|d| d.split != Split::Test)
+                .all(|d| seen.contains(&d.viewpoint))
+        );
+        let mut test_views: Vec<usize> = demos
+            .iter()
+            .filter(|d| d.split == Split::Test)
+            .map(|d| d.viewpoint)
+            .collect();
+        test_views.sort_unstable();
+        test_views.dedup();
+        assert_eq!(
+            test_views,
+            (0..9).collect::<Vec<_>>(),
+            "test uses all nine viewpoints"
+        );
+        let r = Scenario::suite("realistic").unwrap().demonstrations();
+        assert!(
+            r.iter().any(|d| d.side == ArmSide::Left) && r.iter().any(|d| d.side == ArmSide::Right)
+        );
+        let kinds = |k: DemoKind| demos.iter().filter(|d| d.kind == k).count();
+        assert!(kinds(DemoKind::Palpation) > 10 && kinds(DemoKind::Retraction) > 10);
+        assert!(matches!(
+            Scenario::suite("nope"),
+            Err(ScenarioError::UnknownSuite(_))
+        ));
+    }
 }
