@@ -7,6 +7,8 @@
 //! computes it (`Psm::wrench_from_efforts`, base axes); PosDiff is `F = d·(p_des − p) + e` per
 //! axis, `d, e` fitted per demonstration by least squares against F_PSM.
 
+use crate::estimation::metrics::force_nrmse;
+use crate::estimation::stiffness::fit_line;
 use crate::kinematics::WrenchFrame;
 use crate::twin::mechanics::{STEP_NS, Simulation};
 use crate::twin::scenario::{DemoSpec, Scenario, Split};
@@ -23,53 +25,28 @@ pub(crate) fn baseline_nrmse(scenario: &Scenario, demo: &DemoSpec) -> (f64, f64)
         let q: [f64; 6] = std::array::from_fn(|j| s.q[j]);
         let e: [f64; 6] = std::array::from_fn(|j| s.effort[j]);
         let w = sim.psm().wrench_from_efforts(&q, &e, WrenchFrame::Base);
-        truth.push(norm(s.sensor_force_n));
+        truth.push(s.sensor_force_n);
         f_psm.push([w.force_n.x, w.force_n.y, w.force_n.z]);
         dp.push(std::array::from_fn::<f64, 3, _>(|i| {
             s.desired_pos_m[i] - s.tip_pos_m[i]
         }));
     }
-    let psm_norm: Vec<f64> = f_psm.iter().map(|f| norm(*f)).collect();
     let mut posdiff = vec![[0.0; 3]; n];
     for axis in 0..3 {
         let x: Vec<f64> = dp.iter().map(|d| d[axis]).collect();
         let y: Vec<f64> = f_psm.iter().map(|f| f[axis]).collect();
-        let (d, e) = fit_line(&x, &y);
+        let fit = fit_line(&x, &y).expect("the tip moves, so p_des − p has spread");
         for (out, xi) in posdiff.iter_mut().zip(&x) {
-            out[axis] = d * xi + e;
+            out[axis] = fit.k * xi + fit.c;
         }
     }
-    let pd_norm: Vec<f64> = posdiff.iter().map(|f| norm(*f)).collect();
-    (nrmse(&psm_norm, &truth), nrmse(&pd_norm, &truth))
-}
-
-fn norm(v: [f64; 3]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}
-
-fn nrmse(estimate: &[f64], truth: &[f64]) -> f64 {
-    let mse = estimate
-        .iter()
-        .zip(truth)
-        .map(|(a, b)| (a - b) * (a - b))
-        .sum::<f64>()
-        / truth.len() as f64;
-    let (lo, hi) = truth
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
-            (l.min(*v), h.max(*v))
-        });
-    mse.sqrt() / (hi - lo)
-}
-
-/// Least squares `y ≈ d·x + e`.
-fn fit_line(x: &[f64], y: &[f64]) -> (f64, f64) {
-    let n = x.len() as f64;
-    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
-    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
-    let sxx: f64 = x.iter().map(|a| (a - mx) * (a - mx)).sum();
-    let d = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-    (d, my - d * mx)
+    let psm = force_nrmse(&f_psm, &truth)
+        .expect("finite forces with range")
+        .norm;
+    let pd = force_nrmse(&posdiff, &truth)
+        .expect("finite forces with range")
+        .norm;
+    (psm, pd)
 }
 
 /// Mean baseline NRMSE over a suite's test set (every `stride`-th test demonstration).

@@ -24,7 +24,9 @@
 
 use crate::contract::PSM_JOINTS;
 use crate::kinematics::{Arm, Psm, Tool};
-use crate::twin::scenario::{CHAIN_JOINTS, DemoKind, DemoSpec, Scenario, ScenarioSpec};
+use crate::twin::scenario::{
+    CHAIN_JOINTS, DemoKind, DemoSpec, Scenario, ScenarioSpec, workspace_corners,
+};
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -40,6 +42,8 @@ const JAW_OPEN_RAD: f64 = 0.7;
 const JAW_CLOSED_RAD: f64 = 0.05;
 /// The measured jaw must be below this for a grasp to hold tissue.
 const JAW_GRASP_RAD: f64 = 0.2;
+/// Per-demonstration wrist pose range (roll, wrist pitch, wrist yaw), ± this.
+const WRIST_RANGE_RAD: [f64; 3] = [0.3, 0.3, 0.2];
 /// Correlation time of the effort bias drift.
 const DRIFT_TIME_S: f64 = 2.0;
 /// Velocity scale of the smoothed Coulomb friction (avoids a discontinuity at rest).
@@ -293,6 +297,42 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
         grasp: false,
     });
     Path { waypoints: wps }
+}
+
+/// Scenes at the corners of the box an arm's tool tip can reach, in the jaw and wrist poses it
+/// takes there: what a viewpoint must keep in frame (the scenario validator projects them).
+pub(crate) fn workspace_scenes(
+    s: &ScenarioSpec,
+    arm: &crate::twin::scenario::ArmSpec,
+) -> Vec<SceneState> {
+    let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
+    let mut scenes = Vec::new();
+    for p in workspace_corners(s, arm) {
+        for wrist in [
+            [WRIST_RANGE_RAD[0], WRIST_RANGE_RAD[1], WRIST_RANGE_RAD[2]],
+            [
+                -WRIST_RANGE_RAD[0],
+                -WRIST_RANGE_RAD[1],
+                -WRIST_RANGE_RAD[2],
+            ],
+        ] {
+            let r = psm
+                .forward(&reference_joints(p, wrist))
+                .rotation
+                .to_rotation_matrix();
+            let tip_rotation = std::array::from_fn(|i| r[(i / 3, i % 3)]);
+            scenes.push(SceneState {
+                tip_pos_m: p,
+                tip_rotation,
+                jaw_rad: JAW_OPEN_RAD,
+                surface_z_m: s.surface_z_m,
+                dent_center_m: [p[0], p[1], s.surface_z_m],
+                dent_depth_m: 0.0,
+                in_contact: false,
+            });
+        }
+    }
+    scenes
 }
 
 /// State of a contact with the tissue.

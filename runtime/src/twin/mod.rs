@@ -4,10 +4,9 @@
 //! - [`mechanics`]: the 1 kHz simulation of PSM, tissue and force sensor;
 //! - [`labels`]: ground-truth and simulated crowd contact labels;
 //! - [`export`]: writing a labelled dataset to disk;
-//! - [`scene`], [`render`], [`framing`]: what the cameras see.
+//! - [`scene`], [`render`]: what the cameras see.
 #[cfg(test)]
 mod calibration;
-pub mod framing;
 pub mod mechanics;
 pub mod render;
 pub mod scenario;

@@ -719,9 +719,10 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
             // Only a well-formed camera can be checked against the workspace.
             for (a, arm) in s.arms.iter().enumerate() {
                 if arm.viewpoints.contains(&i) {
-                    if let Err(msg) =
-                        crate::twin::framing::check_in_frame(v, &workspace_corners(s, arm))
-                    {
+                    if let Err(msg) = crate::twin::render::frames_tool(
+                        v,
+                        crate::twin::mechanics::workspace_scenes(s, arm),
+                    ) {
                         p.push(
                             at.clone(),
                             format!("puts the tool out of frame for arms[{a}]: {msg}"),
@@ -839,7 +840,7 @@ mod tests {
     fn a_viewpoint_that_loses_the_tool_is_rejected() {
         // Viewpoint 0 turned to look 10 cm to the side of the workspace.
         let text = silicone_text().replacen(
-            "look_at_m = [0.0000, 0.0000, -0.1250]",
+            "look_at_m = [0.0000, 0.0000, -0.1040]",
             "look_at_m = [0.1000, 0.0000, -0.1250]",
             1,
         );
@@ -847,7 +848,7 @@ mod tests {
         assert_eq!(keys, ["viewpoints[0]"]);
         // And one that points away from it entirely.
         let text = silicone_text().replacen(
-            "look_at_m = [0.0000, 0.0000, -0.1250]",
+            "look_at_m = [0.0000, 0.0000, -0.1040]",
             "look_at_m = [0.0000, -0.3000, -0.0200]",
             1,
         );
