@@ -7,6 +7,7 @@
 //! - [`scene`], [`render`]: what the cameras see.
 #[cfg(test)]
 mod calibration;
+pub mod export;
 pub mod labels;
 pub mod mechanics;
 pub mod render;
