@@ -29,9 +29,9 @@ pub enum ProduceError {
 pub trait FrameProducer {
     /// What the header's `source` says.
     fn kind(&self) -> FrameSource;
-    /// Writes frame `index` (captured at `capture_ns`) into `pixels` (left view, then right view,
-    /// tight RGB rows). Returns the demonstration id shown, or `u32::MAX`.
-    fn produce(&mut self, index: u64, capture_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError>;
+    /// Writes frame `index` (captured `since_epoch_ns` after the run's epoch) into `pixels` (left
+    /// view, then right view, tight RGB rows). Returns the demonstration id shown, or `u32::MAX`.
+    fn produce(&mut self, index: u64, since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError>;
 }
 
 /// Fills the geometry part of a frame header (tight rows, left view then right view).
@@ -54,7 +54,7 @@ impl FrameProducer for TestPattern {
         FrameSource::TestPattern
     }
 
-    fn produce(&mut self, index: u64, _capture_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
+    fn produce(&mut self, index: u64, _since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
         let w = FRAME_WIDTH_PX as usize;
         let bar = (index as usize * 8) % w;
         for (view, disparity) in [(0usize, 0usize), (1, 24)] {
@@ -177,7 +177,7 @@ impl FrameProducer for ImageSequence {
         FrameSource::ImageSequence
     }
 
-    fn produce(&mut self, index: u64, _capture_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
+    fn produce(&mut self, index: u64, _since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
         let n = self.pairs.len() as u64;
         if !self.repeat && index >= n {
             return Err(ProduceError::Source("image sequence finished".into()));
@@ -230,7 +230,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         }
         let t0 = clock::now_ns();
         let mut loan = publisher.loan()?;
-        match source.produce(index, capture_ns, loan.pixels_mut()) {
+        match source.produce(index, capture_ns - epoch_ns, loan.pixels_mut()) {
             Ok(demo_id) => {
                 let header = loan.header_mut();
                 fill_layout(header);

@@ -1,37 +1,116 @@
-//! The digital twin as a frame source and as a kinematics source (filled in when the twin lands).
+//! The digital twin as a frame source (camera-ingest) and as a kinematics source (kinematics).
+//!
+//! One simulated clock: each process runs its own copy of the same deterministic
+//! [`Simulation`], and both map simulated time 0 to the run's epoch. So the frame captured at
+//! `epoch + t` shows exactly the state the kinematics process publishes for `epoch + t`.
 
 use crate::camera::{FrameProducer, ProduceError};
 use crate::kinematics::{Produced, StateSource};
+use anyhow::Context;
 use haptics_runtime::config::Config;
 use haptics_runtime::contract::{FrameSource, GroundTruth, KinematicState};
 use haptics_runtime::cycle::Tick;
 use haptics_runtime::kinematics::psm::Psm;
+use haptics_runtime::twin::mechanics::Simulation;
+use haptics_runtime::twin::render::StereoRenderer;
+use haptics_runtime::twin::scenario::Scenario;
+use std::collections::HashMap;
+use std::path::Path;
 
-pub struct TwinFrames;
-impl TwinFrames {
-    pub fn open(_config: &Config) -> anyhow::Result<Self> {
-        anyhow::bail!("the digital twin source is not built yet")
+/// A suite name (`silicone`, `realistic`) or the path of a scenario file.
+pub fn load_scenario(name_or_path: &str) -> anyhow::Result<Scenario> {
+    let as_path = Path::new(name_or_path);
+    if name_or_path.ends_with(".toml") || as_path.components().count() > 1 {
+        Ok(Scenario::from_file(as_path)?)
+    } else {
+        Ok(Scenario::suite(name_or_path)?)
     }
 }
+
+/// Ids of the scenario's demonstrations in `split` (`train`, `validation`, `test`, `all`).
+pub fn demos_in_split(scenario: &Scenario, split: &str) -> Vec<u32> {
+    scenario.demonstrations().into_iter().filter(|d| split == "all" || d.split.as_str() == split).map(|d| d.id).collect()
+}
+
+fn live_simulation(config: &Config) -> anyhow::Result<Simulation> {
+    let scenario = load_scenario(&config.twin.scenario).context("twin.scenario")?;
+    let schedule = demos_in_split(&scenario, &config.twin.split);
+    anyhow::ensure!(!schedule.is_empty(), "twin.split: scenario {} has no `{}` demonstrations", scenario.origin(), config.twin.split);
+    Ok(Simulation::new(&scenario, &schedule)?)
+}
+
+/// Rendered stereo frames of the live twin.
+pub struct TwinFrames {
+    sim: Simulation,
+    renderers: HashMap<usize, StereoRenderer>,
+}
+
+impl TwinFrames {
+    /// Builds the simulation and a renderer for every viewpoint the schedule visits (textures are
+    /// generated up front, not at a demonstration change).
+    pub fn open(config: &Config) -> anyhow::Result<Self> {
+        let sim = live_simulation(config)?;
+        let scenario = load_scenario(&config.twin.scenario)?;
+        let mut renderers = HashMap::new();
+        for demo in scenario.demonstrations().iter().filter(|d| config.twin.split == "all" || d.split.as_str() == config.twin.split) {
+            if let std::collections::hash_map::Entry::Vacant(slot) = renderers.entry(demo.viewpoint) {
+                let vp = &scenario.spec().viewpoints[demo.viewpoint];
+                slot.insert(StereoRenderer::new(vp, scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64)?);
+            }
+        }
+        Ok(Self { sim, renderers })
+    }
+}
+
 impl FrameProducer for TwinFrames {
     fn kind(&self) -> FrameSource {
         FrameSource::Twin
     }
-    fn produce(&mut self, _index: u64, _capture_ns: u64, _pixels: &mut [u8]) -> Result<u32, ProduceError> {
-        Err(ProduceError::Source("not built".into()))
+
+    fn produce(&mut self, _index: u64, since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
+        self.sim.advance_to(since_epoch_ns);
+        let scene = self.sim.scene();
+        let viewpoint = self.sim.demo().viewpoint;
+        let renderer = self.renderers.get_mut(&viewpoint).ok_or_else(|| ProduceError::Source(format!("no renderer for viewpoint {viewpoint}")))?;
+        renderer.render_into(&scene, pixels).map_err(|e| ProduceError::Source(e.to_string()))?;
+        Ok(self.sim.sample().demo_id)
     }
 }
-pub struct TwinKinematics;
+
+/// Joint states and ground truth of the live twin.
+pub struct TwinKinematics {
+    sim: Simulation,
+    published: u64,
+}
+
 impl TwinKinematics {
-    pub fn open(_config: &Config) -> anyhow::Result<Self> {
-        anyhow::bail!("the digital twin source is not built yet")
+    pub fn open(config: &Config) -> anyhow::Result<Self> {
+        Ok(Self { sim: live_simulation(config)?, published: 0 })
     }
 }
+
 impl StateSource for TwinKinematics {
-    fn sample(&mut self, _: &Tick, _: u64, _: &Psm, _: &mut KinematicState, _: &mut GroundTruth) -> Produced {
-        Produced { state: false, truth: false }
+    fn sample(&mut self, tick: &Tick, epoch_ns: u64, _config_psm: &Psm, state: &mut KinematicState, truth: &mut GroundTruth) -> Produced {
+        // The twin drives its own PSM model; FK and F_PSM use it, as a real dVRK's own would.
+        let s = *self.sim.advance_to(tick.deadline_ns.saturating_sub(epoch_ns));
+        self.sim.psm().fill_state(&s.q, &s.q_des, &s.effort, state);
+        let sample_ns = epoch_ns + s.t_ns;
+        state.sample_ns = sample_ns;
+        state.demo_id = s.demo_id;
+        let norm = s.sensor_force_n.iter().map(|f| f * f).sum::<f64>().sqrt();
+        *truth = GroundTruth {
+            sample_ns,
+            sensor_force_n: s.sensor_force_n,
+            true_tip_pos_m: s.tip_pos_m,
+            in_contact: u32::from(norm > haptics_runtime::robot_io::replay::CONTACT_FORCE_THRESHOLD_N),
+            demo_id: s.demo_id,
+            ..GroundTruth::default()
+        };
+        self.published += 1;
+        Produced { state: true, truth: true }
     }
+
     fn counters(&self) -> Vec<(&'static str, u64)> {
-        vec![]
+        vec![("twin_samples", self.published)]
     }
 }
