@@ -5,7 +5,16 @@
 //! NRMSE = RMSE / (F_max − F_min) of the sensor's force norm, per demonstration, mean over the
 //! test demonstrations. F_PSM comes from the simulated efforts exactly as the kinematics service
 //! computes it (`Psm::wrench_from_efforts`, base axes); PosDiff is `F = d·(p_des − p) + e` per
-//! axis, `d, e` fitted per demonstration by least squares against F_PSM.
+//! axis, `d, e` fitted per demonstration by least squares against F_PSM (all samples).
+//!
+//! Knobs: `[dynamics]` (friction, gravity and inertia residuals, drifting bias, white noise) set the
+//! F_PSM error; `[controller]` (servo bandwidth: tracking lag; joint stiffness: contact deflection)
+//! sets PosDiff's. Figures reached (release, all test demonstrations):
+//!
+//! | suite | F_PSM (paper) | PosDiff (paper) |
+//! |---|---|---|
+//! | silicone, 22 test demos | 0.077 (0.079) | 0.089 (0.088) |
+//! | realistic, 28 test demos | 0.205 (0.198) | 0.138 (0.132) |
 
 use crate::estimation::metrics::force_nrmse;
 use crate::estimation::stiffness::fit_line;

@@ -20,7 +20,8 @@
 //!    gravity residual, an inertia residual, a drifting bias, white noise). F_PSM is not computed
 //!    here: consumers get it from the efforts with `Psm::wrench_from_efforts`.
 //!
-//! Calibration: see the `calibration` test in this module for the figures reached on each suite.
+//! Calibration: `twin::calibration` (test) checks the baselines against the paper and lists the
+//! figures reached; `config/suites/README.md` repeats them.
 
 use crate::contract::PSM_JOINTS;
 use crate::kinematics::{Arm, Psm, Tool};

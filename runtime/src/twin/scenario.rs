@@ -42,12 +42,12 @@
 //! workspace_radius_m = 0.015       # tool stays within this x-y radius of the tissue centre
 //! hover_height_m = [0.010, 0.020]  # above the surface between contacts
 //! press_depth_m = [0.003, 0.008]   # palpation indentation
-//! pull_height_m = [0.004, 0.010]   # retraction lift above the surface
+//! pull_height_m = [0.008, 0.016]   # retraction lift above the surface
 //! lateral_m = [0.002, 0.006]       # lateral motion while in contact
 //! speed_m_per_s = [0.006, 0.015]
 //!
 //! [controller]                     # joint servo: second-order tracking, deflected by contact
-//! bandwidth_hz = 12.0
+//! bandwidth_hz = 30.0
 //! damping_ratio = 0.9
 //! joint_stiffness = [40.0, 40.0, 2500.0, 2.0, 2.0, 2.0]   # N·m/rad (revolute), N/m (insertion)
 //!
@@ -64,11 +64,11 @@
 //! bias_n = 0.02                    # per-demonstration constant bias std per axis
 //!
 //! [[viewpoints]]                   # stereo cameras, PSM base frame; see `scene::Viewpoint`
-//! eye_m = [0.0, -0.12, -0.05]
-//! look_at_m = [0.0, 0.0, -0.125]
+//! eye_m = [0.0, -0.0996, -0.0204]
+//! look_at_m = [0.0, 0.0, -0.104]
 //! up = [0.0, 0.0, 1.0]
 //! baseline_m = 0.005
-//! focal_px = 1000.0
+//! focal_px = 720.0
 //! ```
 
 use crate::twin::scene::{TissueLook, Viewpoint};
@@ -717,17 +717,18 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         p.range(&key(&at, "focal_px"), v.focal_px, 100.0, 10_000.0);
         if p.0.len() == before {
             // Only a well-formed camera can be checked against the workspace.
-            for (a, arm) in s.arms.iter().enumerate() {
-                if arm.viewpoints.contains(&i) {
-                    if let Err(msg) = crate::twin::render::frames_tool(
-                        v,
-                        crate::twin::mechanics::workspace_scenes(s, arm),
-                    ) {
-                        p.push(
-                            at.clone(),
-                            format!("puts the tool out of frame for arms[{a}]: {msg}"),
-                        );
-                    }
+            for (a, arm) in s
+                .arms
+                .iter()
+                .enumerate()
+                .filter(|(_, arm)| arm.viewpoints.contains(&i))
+            {
+                let scenes = crate::twin::mechanics::workspace_scenes(s, arm);
+                if let Err(msg) = crate::twin::render::frames_tool(v, scenes) {
+                    p.push(
+                        at.clone(),
+                        format!("puts the tool out of frame for arms[{a}]: {msg}"),
+                    );
                 }
             }
         }
