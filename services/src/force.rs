@@ -110,7 +110,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let truth = started.endpoint.subscriber::<GroundTruth>()?;
     let commands = started.endpoint.publisher::<ForceCommand>()?;
     let mut estimator = Estimator::new(&config.force.estimator).context("force.estimator")?;
-    let mut shaper = Shaper;
+    let mut shaper = Shaper::new(&config.force.output).context("force.output")?;
     let recorder = args.record.as_deref().map(start_recorder).transpose()?;
 
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
