@@ -62,8 +62,23 @@ impl StateSource for UdpSource {
     }
 
     fn counters(&self) -> Vec<(&'static str, u64)> {
+        // Per reason as well as in total: a report that only says "rejected" cannot tell a
+        // misconfigured streamer (wrong joint count) from a lossy link (truncated datagrams).
         let c = self.inner.state().counters();
-        vec![("datagrams_received", c.total()), ("datagrams_rejected", c.rejected())]
+        vec![
+            ("datagrams_received", c.total()),
+            ("datagrams_rejected", c.rejected()),
+            ("datagrams_applied", c.applied),
+            ("datagrams_ignored", c.ignored),
+            ("datagrams_malformed", c.malformed),
+            ("datagrams_truncated", c.truncated),
+            ("datagrams_missing_field", c.missing_field),
+            ("datagrams_wrong_joint_count", c.wrong_joint_count),
+            ("datagrams_non_finite", c.non_finite),
+            ("datagrams_out_of_order", c.out_of_order),
+            ("datagrams_invalid", c.invalid),
+            ("datagrams_unknown_topic", c.unknown_topic),
+        ]
     }
 }
 
