@@ -155,6 +155,8 @@ pub enum ReplayFormat {
     /// Our own 1 kHz kinematics CSV (also what `haptics dataset export` writes).
     KinematicsCsv,
     /// The public datasets' `labels_30hz.txt` (30 Hz rows, resampled to 1 kHz).
+    // kebab-case alone would spell it `labels30hz`, which nobody types for a `labels_30hz` file.
+    #[serde(rename = "labels-30hz")]
     Labels30hz,
 }
 
