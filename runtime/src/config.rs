@@ -310,8 +310,19 @@ impl Config {
                 Some(_) => {}
             }
         }
-        if self.vision.contact_source == ContactSource::GroundTruthBenchmark && self.kinematics.source == KinematicsSource::Udp {
-            p.push("vision.contact_source", "ground-truth-benchmark needs ground truth: use kinematics.source = \"twin\" or \"replay\"");
+        // A live robot has no ground truth: without a vision model only the methods that need no
+        // vision contact (F_PSM, PosDiff) can be commanded.
+        if self.vision.contact_source == ContactSource::GroundTruthBenchmark
+            && self.kinematics.source == KinematicsSource::Udp
+            && !matches!(self.force.estimator.method, crate::estimation::Method::FPsm | crate::estimation::Method::PosDiff)
+        {
+            p.push(
+                "force.estimator.method",
+                format!(
+                    "{} needs vision or sensor contact, but vision.contact_source = \"ground-truth-benchmark\" has no ground truth with kinematics.source = \"udp\": command F_PSM or PosDiff",
+                    self.force.estimator.method.name()
+                ),
+            );
         }
         p.count("kinematics.period_us", self.kinematics.period_us, 100, 100_000);
         if self.kinematics.source == KinematicsSource::Replay {
