@@ -5,6 +5,8 @@ use crate::launcher::{self, RunArgs};
 use clap::{Parser, Subcommand};
 use haptics_runtime::kinematics::psm::{Arm, Tool, WrenchFrame};
 use haptics_runtime::kinematics::psm_cli::{fk_json, parse_joint_list, wrench_json};
+use haptics_runtime::twin::export::{ExportOptions, export_dataset};
+use haptics_runtime::twin::scenario::Scenario;
 
 /// The haptics runtime: vision-based tool–tissue force estimation at 1 kHz.
 #[derive(Debug, Parser)]
@@ -24,6 +26,62 @@ pub enum Command {
         #[command(subcommand)]
         command: PsmCommand,
     },
+    /// Digital-twin datasets.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+}
+
+/// `haptics dataset` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum DatasetCommand {
+    /// Write a suite's demonstrations as PNG stereo pairs (labelled frames only), 1 kHz kinematics
+    /// tables and per-frame tables, readable without this project's code.
+    Export {
+        /// A shipped suite: silicone or realistic.
+        #[arg(long, conflicts_with = "scenario", required_unless_present = "scenario")]
+        suite: Option<String>,
+        /// A scenario TOML file.
+        #[arg(long)]
+        scenario: Option<std::path::PathBuf>,
+        /// Output directory (created; must not exist unless --overwrite).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Render every Nth frame instead of the paper's labelled frames (N >= 2).
+        #[arg(long)]
+        every_nth_frame: Option<usize>,
+        /// Only these demonstration ids, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        demos: Option<Vec<u32>>,
+        /// Replace an existing output directory.
+        #[arg(long)]
+        overwrite: bool,
+    },
+}
+
+fn dataset(command: &DatasetCommand) -> anyhow::Result<()> {
+    let DatasetCommand::Export { suite, scenario, out, every_nth_frame, demos, overwrite } = command;
+    let scenario = match (suite, scenario) {
+        (Some(name), _) => Scenario::suite(name)?,
+        (None, Some(path)) => Scenario::from_file(path)?,
+        (None, None) => anyhow::bail!("give --suite NAME or --scenario FILE"),
+    };
+    let options = ExportOptions { image_every_nth_frame: *every_nth_frame, demos: demos.clone(), overwrite: *overwrite };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} demonstrations ({eta} left)")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("exporting {}", scenario.origin()));
+    let summary = export_dataset(&scenario, out, &options, &mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }
 
 /// `haptics psm` subcommands.
@@ -89,5 +147,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Psm { command } => psm(&command).map(|_| 0),
+        Command::Dataset { command } => dataset(&command).map(|_| 0),
     }
 }
