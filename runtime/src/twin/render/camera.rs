@@ -193,13 +193,17 @@ impl StereoCamera {
     }
 }
 
-/// Whether keypoint `ki` is hidden in `view`: behind the shaft/wrist cylinder, or under the
-/// tissue surface (allowing for the dent, where the tip sits in a visible dimple).
+/// Whether keypoint `ki` is hidden in `view`: behind the shaft (except the shaft keypoint, which
+/// lies on its axis), or under the tissue surface (allowing for the dent, where the tip sits in a
+/// visible dimple).
 fn hidden(view: &View, k3: &Keypoints3, ki: usize, scene: &SceneState) -> bool {
     let p = k3.points[ki];
     let dent = instrument::dent_profile_depth_m(scene, p.x, p.y);
     if p.z < scene.surface_z_m - dent.max(0.0) - instrument::BURIED_TOLERANCE_M {
         return true;
+    }
+    if ki == 0 {
+        return false;
     }
     let ray = p - view.centre_m;
     let len = ray.norm();

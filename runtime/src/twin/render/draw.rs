@@ -3,14 +3,13 @@
 
 use nalgebra::{Point3, Vector2, Vector3};
 use tiny_skia::{
-    BlendMode, FillRule, GradientStop, LinearGradient, Mask, Paint, Path, PathBuilder, Pixmap,
-    Point, Rect, Shader, SpreadMode, Stroke, Transform,
+    BlendMode, FillRule, GradientStop, LinearGradient, Paint, Path, PathBuilder, Pixmap, Point,
+    Shader, SpreadMode, Stroke, Transform,
 };
 
 use super::camera::View;
 use super::instrument::{self as geo, ToolFrame};
 use super::tissue::{Lighting, fill_radial, rgba};
-use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX};
 use crate::twin::scene::SceneState;
 
 /// Points per ring of a drawn cylinder.
@@ -156,13 +155,28 @@ fn parts(t: &ToolFrame, view: &View) -> ([Part; 4], usize) {
     (all, n)
 }
 
-/// A closed convex hull of projected points as a path (points are reordered).
-fn hull_path(pts: &mut [[f32; 2]]) -> Option<Path> {
+/// Offsets around each projected point when a hull is grown (an octagon approximates the disc).
+const GROW_DIRS: [[f32; 2]; 8] = [
+    [1.0, 0.0],
+    [0.707, 0.707],
+    [0.0, 1.0],
+    [-0.707, 0.707],
+    [-1.0, 0.0],
+    [-0.707, -0.707],
+    [0.0, -1.0],
+    [0.707, -0.707],
+];
+/// Most points a (grown) hull is built from.
+const HULL_CAP: usize = MAX_PTS * GROW_DIRS.len();
+
+/// Appends the convex hull of `pts` (reordered) to `pb` as one closed, counter-clockwise subpath,
+/// so several hulls in one path fill as their union under [`FillRule::Winding`].
+fn push_hull(pb: &mut PathBuilder, pts: &mut [[f32; 2]]) -> bool {
     pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     let cross = |o: [f32; 2], a: [f32; 2], b: [f32; 2]| {
         (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
     };
-    let mut h = [[0.0f32; 2]; 2 * MAX_PTS + 1];
+    let mut h = [[0.0f32; 2]; 2 * HULL_CAP + 1];
     let mut k = 0;
     for &p in pts.iter() {
         while k >= 2 && cross(h[k - 2], h[k - 1], p) <= 0.0 {
@@ -180,27 +194,50 @@ fn hull_path(pts: &mut [[f32; 2]]) -> Option<Path> {
         k += 1;
     }
     if k < 4 {
-        return None;
+        return false;
     }
-    let mut pb = PathBuilder::new();
     pb.move_to(h[0][0], h[0][1]);
     for p in &h[1..k - 1] {
         pb.line_to(p[0], p[1]);
     }
     pb.close();
-    pb.finish()
+    true
 }
 
-/// Projects points into `view` (all must be in front of it) and returns their hull.
-fn projected_hull(view: &View, points: impl Iterator<Item = Point3<f64>>) -> Option<Path> {
-    let mut buf = [[0.0f32; 2]; MAX_PTS];
+/// Projects points into `view` (all must be in front of it), grows them by `grow_px` and
+/// appends their hull to `pb`.
+fn push_projected_hull(
+    pb: &mut PathBuilder,
+    view: &View,
+    points: impl Iterator<Item = Point3<f64>>,
+    grow_px: f32,
+) -> bool {
+    let mut buf = [[0.0f32; 2]; HULL_CAP];
     let mut n = 0;
     for p in points.take(MAX_PTS) {
-        let (u, v, _) = view.project(&p)?;
-        buf[n] = [u as f32, v as f32];
-        n += 1;
+        let Some((u, v, _)) = view.project(&p) else {
+            return false;
+        };
+        let (u, v) = (u as f32, v as f32);
+        if grow_px > 0.0 {
+            for d in GROW_DIRS {
+                buf[n] = [u + d[0] * grow_px, v + d[1] * grow_px];
+                n += 1;
+            }
+        } else {
+            buf[n] = [u, v];
+            n += 1;
+        }
     }
-    hull_path(&mut buf[..n])
+    push_hull(pb, &mut buf[..n])
+}
+
+/// The hull of a part's projected points as a path.
+fn projected_hull(view: &View, points: impl Iterator<Item = Point3<f64>>) -> Option<Path> {
+    let mut pb = PathBuilder::new();
+    push_projected_hull(&mut pb, view, points, 0.0)
+        .then(|| pb.finish())
+        .flatten()
 }
 
 /// A cylinder-shading gradient across a part: Phong-lit normals sweeping from one silhouette
@@ -235,35 +272,13 @@ fn part_shader(part: &Part, view: &View, light: &Lighting) -> Option<Shader<'sta
     )
 }
 
-/// Reusable per-frame buffers (shadow masks) so a frame allocates nothing large.
-pub(crate) struct Scratch {
-    core: Mask,
-    soft: Mask,
-}
-
-impl Scratch {
-    /// Masks of the frame size.
-    pub(crate) fn new() -> Option<Self> {
-        Some(Self {
-            core: Mask::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX)?,
-            soft: Mask::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX)?,
-        })
-    }
-}
-
 /// Draws everything that changes per frame into `dst` (which holds the view's background).
-pub(crate) fn draw_frame(
-    dst: &mut Pixmap,
-    scratch: &mut Scratch,
-    view: &View,
-    scene: &SceneState,
-    light: &Lighting,
-) {
+pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting) {
     let tool = ToolFrame::of(scene);
     let (mut parts, n) = parts(&tool, view);
     let parts = &mut parts[..n];
     draw_dent(dst, view, scene, light);
-    draw_shadow(dst, scratch, view, scene, &tool, parts, light);
+    draw_shadow(dst, view, scene, &tool, parts, light);
     // Painter's order: farthest part first.
     parts.sort_by(|a, b| {
         view.to_camera(&b.depth_ref)
@@ -359,13 +374,13 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         let rim = vec![
             GradientStop::new(0.0, white(0.0)),
             GradientStop::new(0.5, white(0.0)),
-            GradientStop::new(0.7, white(0.32 * k)),
-            GradientStop::new(1.0, white(0.0)),
+            GradientStop::new(0.68, white(0.22 * k)),
+            GradientStop::new(0.9, white(0.0)),
         ];
         fill_radial(dst, t, at(-0.45), 2.0, rim, BlendMode::Screen);
         let dimple = vec![
-            GradientStop::new(0.0, black(0.5 * k)),
-            GradientStop::new(0.5, black(0.25 * k)),
+            GradientStop::new(0.0, black(0.55 * k)),
+            GradientStop::new(0.45, black(0.3 * k)),
             GradientStop::new(1.0, black(0.0)),
         ];
         fill_radial(dst, t, at(0.35), 1.8, dimple, BlendMode::SourceOver);
@@ -412,7 +427,6 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
 /// the penumbra too), plus contact darkening under the tip that deepens as it nears the surface.
 fn draw_shadow(
     dst: &mut Pixmap,
-    scratch: &mut Scratch,
     view: &View,
     scene: &SceneState,
     tool: &ToolFrame,
@@ -420,62 +434,37 @@ fn draw_shadow(
     light: &Lighting,
 ) {
     let s = scene.surface_z_m;
-    scratch.core.clear();
-    scratch.soft.clear();
-    let mut bounds: Option<Rect> = None;
-    for part in parts {
-        let shadow = part.points().iter().map(|p| light.shadow_on_plane(p, s));
-        let Some(path) = projected_hull(view, shadow) else {
-            continue;
-        };
+    let penumbra_px = |part: &Part| {
         let height = (part.depth_ref.z - s).max(0.0);
         let depth = view
             .to_camera(&light.shadow_on_plane(&part.depth_ref, s))
             .z
             .max(MIN_DRAW_DEPTH_M);
-        let pen_px = (1.5 + height * PENUMBRA_PER_M * view.focal_px / depth).min(60.0) as f32;
-        scratch
-            .core
-            .fill_path(&path, FillRule::Winding, true, Transform::identity());
-        scratch
-            .soft
-            .fill_path(&path, FillRule::Winding, true, Transform::identity());
-        let stroke = Stroke {
-            width: pen_px,
-            line_join: tiny_skia::LineJoin::Round,
-            ..Stroke::default()
-        };
-        if let Some(halo) = path.stroke(&stroke, 1.0) {
-            scratch
-                .soft
-                .fill_path(&halo, FillRule::Winding, true, Transform::identity());
+        (1.5 + height * PENUMBRA_PER_M * view.focal_px / depth).min(60.0) as f32
+    };
+    // A soft edge from nested passes: each pass fills the union of the parts' shadow hulls, grown
+    // by a fraction of their penumbra, a little darker (one path per pass: no double darkening).
+    for (grow, alpha) in [(0.5, 0.07), (0.25, 0.09), (0.0, 0.28)] {
+        let mut pb = PathBuilder::new();
+        for part in parts {
+            let pen = penumbra_px(part);
+            let shadow = part.points().iter().map(|p| light.shadow_on_plane(p, s));
+            push_projected_hull(&mut pb, view, shadow, grow * pen);
         }
-        let b = path.bounds();
-        let grown = Rect::from_ltrb(
-            b.left() - pen_px,
-            b.top() - pen_px,
-            b.right() + pen_px,
-            b.bottom() + pen_px,
-        );
-        bounds = match (bounds, grown) {
-            (Some(a), Some(g)) => Rect::from_ltrb(
-                a.left().min(g.left()),
-                a.top().min(g.top()),
-                a.right().max(g.right()),
-                a.bottom().max(g.bottom()),
-            ),
-            (a, g) => a.or(g),
-        };
-    }
-    let screen = Rect::from_xywh(0.0, 0.0, FRAME_WIDTH_PX as f32, FRAME_HEIGHT_PX as f32);
-    if let (Some(b), Some(screen)) = (bounds, screen)
-        && let Some(area) = b.intersect(&screen)
-    {
-        let mut paint = Paint::default();
-        paint.set_color(rgba(0.08, 0.02, 0.02, 0.30));
-        dst.fill_rect(area, &paint, Transform::identity(), Some(&scratch.core));
-        paint.set_color(rgba(0.08, 0.02, 0.02, 0.16));
-        dst.fill_rect(area, &paint, Transform::identity(), Some(&scratch.soft));
+        if let Some(path) = pb.finish() {
+            let mut paint = Paint {
+                anti_alias: true,
+                ..Paint::default()
+            };
+            paint.set_color(rgba(0.08, 0.02, 0.02, alpha));
+            dst.fill_path(
+                &path,
+                &paint,
+                FillRule::Winding,
+                Transform::identity(),
+                None,
+            );
+        }
     }
     // Contact shading right under the tip.
     let h = (tool.tip.z - s).max(0.0);

@@ -30,7 +30,7 @@ pub const JAW_LENGTH_M: f64 = 0.0095;
 pub const JAW_THICKNESS_M: f64 = 0.0016;
 /// Jaw width across the opening direction at the pivot and at the tip.
 pub const JAW_WIDTH_M: [f64; 2] = [0.0032, 0.0014];
-/// The shaft keypoint (0) lies on the shaft axis this far above the shaft/wrist joint.
+/// The shaft keypoint (0) lies on the shaft axis this far above the wrist (jaw pivot).
 pub const SHAFT_KEYPOINT_ABOVE_WRIST_M: f64 = 0.025;
 /// Index of the jaw-middle keypoint (jaw 1) that the contact crop centres on.
 pub const CROP_KEYPOINT: usize = 4;
@@ -47,8 +47,8 @@ pub const KEYPOINT_NAMES: [&str; KEYPOINTS_PER_VIEW] = [
 ];
 
 /// Dent width (Gaussian σ) at zero depth, and its growth per metre of depth.
-pub(crate) const DENT_SIGMA_M: f64 = 0.006;
-pub(crate) const DENT_SIGMA_PER_DEPTH: f64 = 1.2;
+pub(crate) const DENT_SIGMA_M: f64 = 0.0045;
+pub(crate) const DENT_SIGMA_PER_DEPTH: f64 = 0.9;
 /// A keypoint this far below the (dented) tissue surface counts as hidden.
 pub(crate) const BURIED_TOLERANCE_M: f64 = 0.001;
 
@@ -120,7 +120,7 @@ pub(crate) fn keypoints(scene: &SceneState) -> Keypoints3 {
     let r = SHAFT_DIAMETER_M / 2.0;
     Keypoints3 {
         points: [
-            end - t.z * SHAFT_KEYPOINT_ABOVE_WRIST_M,
+            t.pivot() - t.z * SHAFT_KEYPOINT_ABOVE_WRIST_M,
             end + t.x * r,
             end - t.x * r,
             t.pivot(),

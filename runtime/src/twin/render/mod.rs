@@ -71,7 +71,6 @@ pub struct StereoRenderer {
     /// Built on the first frame, rebuilt only when the tissue height changes.
     backgrounds: Option<Backgrounds>,
     work: Pixmap,
-    scratch: draw::Scratch,
 }
 
 impl StereoRenderer {
@@ -87,7 +86,6 @@ impl StereoRenderer {
             texture_origin_m: [viewpoint.look_at_m[0] - half, viewpoint.look_at_m[1] - half],
             backgrounds: None,
             work: Pixmap::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX).ok_or(RenderError::Allocation)?,
-            scratch: draw::Scratch::new().ok_or(RenderError::Allocation)?,
         })
     }
 
@@ -113,13 +111,7 @@ impl StereoRenderer {
         };
         for (vi, view_out) in out.chunks_exact_mut(VIEW_BYTES).enumerate() {
             self.work.data_mut().copy_from_slice(bg.views[vi].data());
-            draw::draw_frame(
-                &mut self.work,
-                &mut self.scratch,
-                &self.camera.views[vi],
-                scene,
-                &self.light,
-            );
+            draw::draw_frame(&mut self.work, &self.camera.views[vi], scene, &self.light);
             pack_rgb(self.work.data(), view_out);
         }
         Ok(self.camera.keypoints(scene))
@@ -170,8 +162,16 @@ impl StereoRenderer {
 
 /// Packs premultiplied RGBA (opaque here, so equal to straight RGB) into tight RGB.
 fn pack_rgb(rgba: &[u8], rgb: &mut [u8]) {
-    for (dst, src) in rgb.chunks_exact_mut(3).zip(rgba.chunks_exact(4)) {
-        dst.copy_from_slice(&src[..3]);
+    // Four pixels at a time: 16 bytes in, 12 out, so the compiler can keep it in registers.
+    let mut dst = rgb.chunks_exact_mut(12);
+    let mut src = rgba.chunks_exact(16);
+    for (d, s) in (&mut dst).zip(&mut src) {
+        for px in 0..4 {
+            d[px * 3..px * 3 + 3].copy_from_slice(&s[px * 4..px * 4 + 3]);
+        }
+    }
+    for (d, s) in dst.into_remainder().chunks_exact_mut(3).zip(src.remainder().chunks_exact(4)) {
+        d.copy_from_slice(&s[..3]);
     }
 }
 

@@ -1,11 +1,12 @@
 use super::*;
-use nalgebra::Vector3;
+use nalgebra::{Point3, Vector3};
 
-const SURFACE_Z_M: f64 = -0.13;
+const SURFACE_Z_M: f64 = -0.125;
 
+/// Viewpoint 0 of the shipped silicone suite.
 fn viewpoint() -> Viewpoint {
     Viewpoint {
-        eye_m: [0.01, -0.075, -0.06],
+        eye_m: [0.0, -0.0996, -0.0414],
         look_at_m: [0.0, 0.0, SURFACE_Z_M],
         up: [0.0, 0.0, 1.0],
         baseline_m: 0.005,
@@ -26,7 +27,7 @@ fn rotation(z: [f64; 3], x_hint: [f64; 3]) -> [f64; 9] {
 fn scene(height_m: f64, dent_depth_m: f64, jaw_rad: f64) -> SceneState {
     SceneState {
         tip_pos_m: [0.0, 0.0, SURFACE_Z_M + height_m - dent_depth_m.max(0.0)],
-        tip_rotation: rotation([0.35, 0.25, -1.0], [1.0, -0.3, 0.0]),
+        tip_rotation: rotation([0.55, 0.35, -1.0], [1.0, -0.2, 0.0]),
         jaw_rad,
         surface_z_m: SURFACE_Z_M,
         dent_center_m: [0.0, 0.0, SURFACE_Z_M],
@@ -35,10 +36,31 @@ fn scene(height_m: f64, dent_depth_m: f64, jaw_rad: f64) -> SceneState {
     }
 }
 
-fn render(r: &mut StereoRenderer, s: &SceneState) -> (Vec<u8>, [Keypoint; STEREO_KEYPOINTS]) {
+/// The same scene with the tool moved far out of view (background, nothing else).
+fn without_tool(s: &SceneState) -> SceneState {
+    SceneState {
+        tip_pos_m: [5.0, 5.0, SURFACE_Z_M + 0.05],
+        dent_depth_m: 0.0,
+        in_contact: false,
+        ..*s
+    }
+}
+
+fn render(r: &mut StereoRenderer, s: &SceneState) -> Vec<u8> {
     let mut out = vec![0u8; STEREO_FRAME_BYTES];
     let kps = r.render_into(s, &mut out).expect("renders");
-    (out, kps)
+    assert_eq!(kps, r.project(s), "render_into and project agree");
+    out
+}
+
+/// RGB of a pixel of view `vi`.
+fn pixel(frame: &[u8], vi: usize, u: usize, v: usize) -> [u8; 3] {
+    let i = vi * VIEW_BYTES + (v * FRAME_WIDTH_PX as usize + u) * 3;
+    [frame[i], frame[i + 1], frame[i + 2]]
+}
+
+fn diff(a: [u8; 3], b: [u8; 3]) -> u32 {
+    a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y) as u32).sum()
 }
 
 /// Writes the left view over the right view as one PNG.
@@ -57,6 +79,8 @@ fn save_png(path: &std::path::Path, frame: &[u8]) {
         .expect("png data");
 }
 
+/// Writes `render_check_{look}_{free,press,pull}.png` (left view above right view) to the temp
+/// directory, for a person to look at.
 #[test]
 fn writes_pngs_to_look_at() {
     let dir = std::env::temp_dir();
@@ -70,8 +94,295 @@ fn writes_pngs_to_look_at() {
             (scene(0.0, 0.004, 0.0), "press"),
             (scene(0.0, -0.003, 0.2), "pull"),
         ] {
-            let (frame, _) = render(&mut r, &s);
-            save_png(&dir.join(format!("render_check_{name}_{what}.png")), &frame);
+            save_png(
+                &dir.join(format!("render_check_{name}_{what}.png")),
+                &render(&mut r, &s),
+            );
         }
     }
+}
+
+#[test]
+fn keypoints_land_on_the_instrument() {
+    for look in [TissueLook::Silicone, TissueLook::ChickenSkin] {
+        let mut r = StereoRenderer::new(&viewpoint(), look, 3).expect("renderer");
+        for s in [
+            scene(0.012, 0.0, 0.6),
+            scene(0.0, 0.003, 0.0),
+            scene(0.004, 0.0, 1.0),
+        ] {
+            assert!(
+                r.in_frame(&s),
+                "test scene is in frame: {:?}",
+                r.camera().out_of_frame(&s)
+            );
+            let frame = render(&mut r, &s);
+            let background = render(&mut r, &without_tool(&s));
+            let kps = r.project(&s);
+            let visible = kps.iter().filter(|k| k.score == 1.0).count();
+            assert!(visible >= 12, "most keypoints visible, got {visible}");
+            for (i, k) in kps.iter().enumerate().filter(|(_, k)| k.score == 1.0) {
+                let (u, v) = (k.u_px as usize, k.v_px as usize);
+                let d = diff(pixel(&frame, i / 8, u, v), pixel(&background, i / 8, u, v));
+                assert!(
+                    d > 30,
+                    "{look:?} keypoint {i} at ({u}, {v}) is not on the tool (diff {d})"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn stereo_disparity_matches_baseline_over_depth() {
+    let r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 1).expect("renderer");
+    let vp = viewpoint();
+    for s in [scene(0.02, 0.0, 0.3), scene(0.0, 0.002, 0.0)] {
+        let kps = r.project(&s);
+        for (i, p) in instrument_keypoints_m(&s).iter().enumerate() {
+            let (l, rt) = (kps[i], kps[i + 8]);
+            let depth = r.camera().views[0].to_camera(&Point3::from(*p)).z;
+            let expected = vp.focal_px * vp.baseline_m / depth;
+            let disparity = f64::from(l.u_px - rt.u_px);
+            assert!(
+                disparity > 0.0,
+                "keypoint {i}: disparity {disparity} must be positive"
+            );
+            assert!(
+                (disparity - expected).abs() < 0.01,
+                "keypoint {i}: disparity {disparity} vs f·b/z {expected}"
+            );
+            assert!(
+                (l.v_px - rt.v_px).abs() < 1e-3,
+                "keypoint {i}: rectified views share rows"
+            );
+        }
+    }
+}
+
+#[test]
+fn projection_of_the_look_at_point_is_the_image_centre() {
+    let r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 1).expect("renderer");
+    let c = Point3::from(viewpoint().look_at_m);
+    let (ul, vl, z) = r.camera().views[0].project(&c).expect("in front");
+    let (ur, vr, _) = r.camera().views[1].project(&c).expect("in front");
+    let half = 1000.0 * 0.0025 / z;
+    assert!(
+        (ul - (480.0 + half)).abs() < 1e-6 && (ur - (480.0 - half)).abs() < 1e-6,
+        "{ul} {ur}"
+    );
+    assert!((vl - 270.0).abs() < 1e-6 && (vr - 270.0).abs() < 1e-6);
+}
+
+#[test]
+fn contact_dent_changes_the_tissue_around_the_tip() {
+    for (look, depth) in [
+        (TissueLook::Silicone, 0.004),
+        (TissueLook::ChickenSkin, 0.004),
+        (TissueLook::Silicone, -0.003),
+    ] {
+        let mut r = StereoRenderer::new(&viewpoint(), look, 5).expect("renderer");
+        let touching = scene(0.0, depth, 0.0);
+        let flat = SceneState {
+            dent_depth_m: 0.0,
+            in_contact: false,
+            ..touching
+        };
+        let (a, b) = (render(&mut r, &touching), render(&mut r, &flat));
+        let c = Point3::new(0.0, 0.0, SURFACE_Z_M);
+        let (u0, v0, _) = r.camera().views[0].project(&c).expect("visible");
+        let (mut sum, mut n) = (0u64, 0u64);
+        for v in (v0 as usize - 50)..(v0 as usize + 50) {
+            for u in (u0 as usize - 50)..(u0 as usize + 50) {
+                sum += u64::from(diff(pixel(&a, 0, u, v), pixel(&b, 0, u, v)));
+                n += 1;
+            }
+        }
+        let mean = sum as f64 / n as f64;
+        assert!(
+            mean > 6.0,
+            "{look:?} depth {depth}: mean change near the dent {mean:.2}"
+        );
+        // Far from the dent nothing changes.
+        assert_eq!(pixel(&a, 0, 20, 520), pixel(&b, 0, 20, 520));
+    }
+}
+
+#[test]
+fn shadow_offset_is_proportional_to_height_and_vanishes_at_the_surface() {
+    let light = tissue::Lighting::of(&viewpoint(), 9);
+    let foot = |h: f64| {
+        let p = Point3::new(0.01, -0.02, SURFACE_Z_M + h);
+        (light.shadow_on_plane(&p, SURFACE_Z_M) - Point3::new(p.x, p.y, SURFACE_Z_M)).norm()
+    };
+    assert!(foot(0.0) < 1e-12 && foot(-0.002) < 1e-12);
+    assert!((foot(0.02) - 2.0 * foot(0.01)).abs() < 1e-12 && foot(0.01) > 0.002);
+}
+
+#[test]
+fn wrong_buffer_size_is_an_error() {
+    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 1).expect("renderer");
+    for len in [0, VIEW_BYTES, STEREO_FRAME_BYTES + 1] {
+        let mut out = vec![0u8; len];
+        assert_eq!(
+            r.render_into(&scene(0.01, 0.0, 0.0), &mut out),
+            Err(RenderError::BufferSize {
+                expected_bytes: STEREO_FRAME_BYTES,
+                actual_bytes: len
+            })
+        );
+    }
+}
+
+#[test]
+fn bad_viewpoints_and_scenes_are_errors_not_panics() {
+    let vp = viewpoint();
+    for bad in [
+        Viewpoint {
+            baseline_m: 0.0,
+            ..vp.clone()
+        },
+        Viewpoint {
+            focal_px: f64::NAN,
+            ..vp.clone()
+        },
+        Viewpoint {
+            look_at_m: vp.eye_m,
+            ..vp.clone()
+        },
+        Viewpoint {
+            up: [0.0, -0.0996 - 0.0, -0.0414 - SURFACE_Z_M],
+            ..vp.clone()
+        },
+    ] {
+        assert!(matches!(
+            StereoRenderer::new(&bad, TissueLook::Silicone, 1),
+            Err(RenderError::InvalidViewpoint(_))
+        ));
+        assert!(frames_tool(&bad, [scene(0.01, 0.0, 0.0)]).is_err());
+    }
+    let mut r = StereoRenderer::new(&vp, TissueLook::Silicone, 1).expect("renderer");
+    let mut out = vec![0u8; STEREO_FRAME_BYTES];
+    let mut nan = scene(0.01, 0.0, 0.0);
+    nan.tip_pos_m[1] = f64::NAN;
+    assert!(matches!(
+        r.render_into(&nan, &mut out),
+        Err(RenderError::InvalidScene(_))
+    ));
+    let zero = SceneState {
+        tip_rotation: [0.0; 9],
+        ..scene(0.01, 0.0, 0.0)
+    };
+    assert!(matches!(
+        r.render_into(&zero, &mut out),
+        Err(RenderError::InvalidScene(_))
+    ));
+    // Projection alone never panics either; non-finite keypoints score 0.
+    assert!(
+        r.project(&nan)
+            .iter()
+            .all(|k| k.score == 0.0 || k.u_px.is_finite())
+    );
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_texture() {
+    let s = scene(0.006, 0.0, 0.4);
+    let frame = |seed| {
+        render(
+            &mut StereoRenderer::new(&viewpoint(), TissueLook::ChickenSkin, seed).expect("r"),
+            &s,
+        )
+    };
+    let a = frame(11);
+    assert_eq!(a, frame(11));
+    assert_ne!(a, frame(12));
+}
+
+#[test]
+fn hidden_and_out_of_image_keypoints_score_zero() {
+    let r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 1).expect("renderer");
+    // Tip 6 mm under an undeformed surface: the jaw tips and middles are buried.
+    let buried = SceneState {
+        tip_pos_m: [0.0, 0.0, SURFACE_Z_M - 0.006],
+        ..scene(0.0, 0.0, 0.0)
+    };
+    let kps = r.project(&buried);
+    for i in [6, 7, 14, 15] {
+        assert_eq!(kps[i].score, 0.0, "keypoint {i} is under the tissue");
+    }
+    assert_eq!(kps[0].score, 1.0, "the shaft is above the tissue");
+    // Looking down the shaft from just beside it: the shaft hides the jaws.
+    let tip = Vector3::new(0.0, 0.0, SURFACE_Z_M + 0.01);
+    let eye = Vector3::new(0.01, 0.0, -0.02);
+    let down = Viewpoint {
+        eye_m: eye.into(),
+        look_at_m: tip.into(),
+        up: [0.0, 1.0, 0.0],
+        ..viewpoint()
+    };
+    let top = StereoRenderer::new(&down, TissueLook::Silicone, 1).expect("renderer");
+    let shaft_up = eye + Vector3::new(0.0, 0.007, 0.0) - tip;
+    let along = SceneState {
+        tip_pos_m: tip.into(),
+        tip_rotation: rotation((-shaft_up).into(), [1.0, 0.0, 0.0]),
+        ..scene(0.01, 0.0, 0.0)
+    };
+    let kps = top.project(&along);
+    assert!(
+        kps[0].score == 1.0 && kps[4].score == 0.0 && kps[6].score == 0.0,
+        "{kps:?}"
+    );
+    // Moved far sideways: out of the image.
+    let away = SceneState {
+        tip_pos_m: [0.2, 0.0, SURFACE_Z_M + 0.01],
+        ..scene(0.0, 0.0, 0.0)
+    };
+    assert!(r.project(&away).iter().all(|k| k.score == 0.0));
+    assert!(!r.in_frame(&away));
+    let err =
+        frames_tool(&viewpoint(), [scene(0.01, 0.0, 0.0), away]).expect_err("leaves the image");
+    assert!(err.starts_with("scene 1:"), "{err}");
+    assert_eq!(
+        frames_tool(
+            &viewpoint(),
+            [scene(0.01, 0.0, 0.0), scene(0.0, 0.003, 0.5)]
+        ),
+        Ok(())
+    );
+}
+
+#[test]
+fn keypoint_geometry_matches_the_documented_dimensions() {
+    let closed = instrument_keypoints_m(&scene(0.01, 0.0, 0.0)).map(Point3::from);
+    let tip = Point3::from(scene(0.01, 0.0, 0.0).tip_pos_m);
+    let mid_tips = Point3::from((closed[6].coords + closed[7].coords) / 2.0);
+    assert!(
+        (mid_tips - tip).norm() < 1e-9,
+        "closed jaw tips straddle tip_pos_m"
+    );
+    assert!(((closed[3] - tip).norm() - instrument::JAW_LENGTH_M).abs() < 1e-9);
+    assert!(
+        ((closed[0] - closed[3]).norm() - instrument::SHAFT_KEYPOINT_ABOVE_WRIST_M).abs() < 1e-9
+    );
+    let joint = Point3::from((closed[1].coords + closed[2].coords) / 2.0);
+    assert!(((joint - closed[3]).norm() - instrument::WRIST_LENGTH_M).abs() < 1e-9);
+    assert!(((closed[1] - closed[2]).norm() - instrument::SHAFT_DIAMETER_M).abs() < 1e-9);
+    let open = instrument_keypoints_m(&scene(0.01, 0.0, 1.0)).map(Point3::from);
+    assert!(
+        (open[6] - open[7]).norm() > (closed[6] - closed[7]).norm() + 0.005,
+        "jaws open"
+    );
+    assert!(
+        ((open[4] - open[3]).norm() - (closed[4] - closed[3]).norm()).abs() < 1e-9,
+        "rigid jaws"
+    );
+}
+#[test]
+fn zz_dump_texture() {
+    let t = tissue::make_texture(TissueLook::ChickenSkin, 7).unwrap();
+    let sub = t
+        .clone_rect(tiny_skia::IntRect::from_xywh(0, 0, 256, 256).unwrap())
+        .unwrap();
+    sub.save_png("/tmp/render_tex_chicken.png").unwrap();
 }

@@ -157,7 +157,7 @@ impl Fbm {
 }
 
 /// Jittered-grid bumps (chicken-skin feather follicles): a raised dome around each follicle with a
-/// small pit at its centre. Returns a height in about [−0.5, 0.6].
+/// small pore at its centre.
 struct Follicles {
     cells: usize,
     jitter: Vec<[f32; 2]>,
@@ -166,12 +166,13 @@ struct Follicles {
 impl Follicles {
     fn new(cells: usize, rng: &mut ChaCha8Rng) -> Self {
         let jitter = (0..cells * cells)
-            .map(|_| [rng.random_range(0.2..0.8), rng.random_range(0.2..0.8)])
+            .map(|_| [rng.random_range(0.05..0.95), rng.random_range(0.05..0.95)])
             .collect();
         Self { cells, jitter }
     }
 
-    fn height(&self, u: f32, v: f32) -> f32 {
+    /// Height (about −0.2 … 0.5) and pore darkness (0 … 1) at `(u, v)`.
+    fn at(&self, u: f32, v: f32) -> (f32, f32) {
         let n = self.cells as i64;
         let (x, y) = (u * n as f32, v * n as f32);
         let (cx, cy) = (x.floor() as i64, y.floor() as i64);
@@ -185,7 +186,8 @@ impl Follicles {
                 d2_min = d2_min.min(dx * dx + dy * dy);
             }
         }
-        0.6 * (-d2_min / 0.12).exp() - 0.9 * (-d2_min / 0.006).exp()
+        let pore = (-d2_min / 0.02).exp();
+        (0.5 * (-d2_min / 0.12).exp(), pore)
     }
 }
 
@@ -197,17 +199,23 @@ pub(crate) fn make_texture(look: TissueLook, seed: u64) -> Result<Pixmap, Render
     let mat = Material::of(look);
     let mottle = Fbm::new(6, 4, &mut rng);
     let grain = Fbm::new(96, 2, &mut rng);
-    let bumps = Fbm::new(48, 3, &mut rng);
-    let follicles = Follicles::new(64, &mut rng);
+    let bumps = Fbm::new(20, 3, &mut rng);
+    let follicles = Follicles::new(52, &mut rng);
     // Height field first, then emboss shading from its slope (lit from the texture's top left).
     let mut height = vec![0.0f32; n * n];
+    let mut pores = vec![0.0f32; n * n];
     for j in 0..n {
         for i in 0..n {
             let (u, v) = (i as f32 / n as f32, j as f32 / n as f32);
-            height[j * n + i] = match look {
-                TissueLook::Silicone => 0.15 * bumps.at(u, v),
-                TissueLook::ChickenSkin => follicles.height(u, v) + 0.8 * bumps.at(u, v),
+            let (h, pore) = match look {
+                TissueLook::Silicone => (0.15 * bumps.at(u, v), 0.0),
+                TissueLook::ChickenSkin => {
+                    let (h, pore) = follicles.at(u, v);
+                    (h + 0.9 * bumps.at(u, v), pore)
+                }
             };
+            height[j * n + i] = h;
+            pores[j * n + i] = pore;
         }
     }
     let emboss = match look {
@@ -222,7 +230,7 @@ pub(crate) fn make_texture(look: TissueLook, seed: u64) -> Result<Pixmap, Render
         let slope = (h(n - 1, 0) - h(1, 0)) + (h(0, n - 1) - h(0, 1));
         let m = ((mottle.at(u, v) - 0.5) * 2.2 + 0.5).clamp(0.0, 1.0);
         let g = grain.at(u, v) - 0.5;
-        let shade = 1.0 + emboss * slope + 0.10 * (m - 0.5) + 0.06 * g;
+        let shade = (1.0 + emboss * slope + 0.10 * (m - 0.5) + 0.06 * g) * (1.0 - 0.3 * pores[k]);
         for c in 0..3 {
             let albedo = mat.base[c] + (mat.mottle[c] - mat.base[c]) * m;
             px[c] = ((albedo * shade).clamp(0.0, 1.0) * 255.0).round() as u8;
