@@ -79,9 +79,14 @@ fn main() -> anyhow::Result<()> {
     let mut r = StereoRenderer::new(&viewpoint, TissueLook::Silicone, 1)?;
     let mut away = palpation(0);
     away.tip_pos_m = [5.0, 5.0, SURFACE_Z_M + 0.05];
-    rows.push(time_each("background copy + RGB pack (tool away)", 20, FRAMES, || {
-        black_box(r.render_into(&away, &mut out).expect("renders"));
-    }));
+    rows.push(time_each(
+        "background copy + RGB pack (tool away)",
+        20,
+        FRAMES,
+        || {
+            black_box(r.render_into(&away, &mut out).expect("renders"));
+        },
+    ));
     let mut i = 0;
     rows.push(time_each("project keypoints only", 20, FRAMES, || {
         black_box(r.project(&palpation(i)));

@@ -386,13 +386,13 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         fill_radial(dst, t, at(0.35), 1.8, dimple, BlendMode::SourceOver);
     } else {
         let lit = vec![
-            GradientStop::new(0.0, white(0.35 * k)),
+            GradientStop::new(0.0, white(0.45 * k)),
             GradientStop::new(1.0, white(0.0)),
         ];
         fill_radial(dst, t, at(0.45), 1.6, lit, BlendMode::Screen);
         let dark = vec![
             GradientStop::new(0.0, black(0.0)),
-            GradientStop::new(0.45, black(0.3 * k)),
+            GradientStop::new(0.45, black(0.38 * k)),
             GradientStop::new(1.0, black(0.0)),
         ];
         fill_radial(dst, t, at(-0.5), 2.0, dark, BlendMode::SourceOver);
@@ -400,20 +400,20 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         let mut pb = PathBuilder::new();
         for i in 0..14 {
             let (s, c) = (i as f32 * std::f32::consts::TAU / 14.0 + 0.2).sin_cos();
-            pb.move_to(0.3 * c, 0.3 * s);
-            pb.line_to(2.2 * c, 2.2 * s);
+            pb.move_to(0.4 * c, 0.4 * s);
+            pb.line_to(1.6 * c, 1.6 * s);
         }
         if let Some(path) = pb.finish() {
             let mut paint = Paint {
                 anti_alias: true,
                 ..Paint::default()
             };
-            paint.set_color(black(0.16 * k));
+            paint.set_color(black(0.05 * k));
             dst.stroke_path(
                 &path,
                 &paint,
                 &Stroke {
-                    width: 0.05,
+                    width: 0.12,
                     ..Stroke::default()
                 },
                 t,

@@ -170,7 +170,11 @@ fn pack_rgb(rgba: &[u8], rgb: &mut [u8]) {
             d[px * 3..px * 3 + 3].copy_from_slice(&s[px * 4..px * 4 + 3]);
         }
     }
-    for (d, s) in dst.into_remainder().chunks_exact_mut(3).zip(src.remainder().chunks_exact(4)) {
+    for (d, s) in dst
+        .into_remainder()
+        .chunks_exact_mut(3)
+        .zip(src.remainder().chunks_exact(4))
+    {
         d.copy_from_slice(&s[..3]);
     }
 }

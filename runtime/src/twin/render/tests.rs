@@ -378,11 +378,3 @@ fn keypoint_geometry_matches_the_documented_dimensions() {
         "rigid jaws"
     );
 }
-#[test]
-fn zz_dump_texture() {
-    let t = tissue::make_texture(TissueLook::ChickenSkin, 7).unwrap();
-    let sub = t
-        .clone_rect(tiny_skia::IntRect::from_xywh(0, 0, 256, 256).unwrap())
-        .unwrap();
-    sub.save_png("/tmp/render_tex_chicken.png").unwrap();
-}

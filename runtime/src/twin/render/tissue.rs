@@ -231,9 +231,9 @@ pub(crate) fn make_texture(look: TissueLook, seed: u64) -> Result<Pixmap, Render
         let m = ((mottle.at(u, v) - 0.5) * 2.2 + 0.5).clamp(0.0, 1.0);
         let g = grain.at(u, v) - 0.5;
         let shade = (1.0 + emboss * slope + 0.10 * (m - 0.5) + 0.06 * g) * (1.0 - 0.3 * pores[k]);
-        for c in 0..3 {
-            let albedo = mat.base[c] + (mat.mottle[c] - mat.base[c]) * m;
-            px[c] = ((albedo * shade).clamp(0.0, 1.0) * 255.0).round() as u8;
+        for ((out, base), mottle) in px.iter_mut().zip(mat.base).zip(mat.mottle) {
+            let albedo = base + (mottle - base) * m;
+            *out = ((albedo * shade).clamp(0.0, 1.0) * 255.0).round() as u8;
         }
         px[3] = 255;
     }
