@@ -73,6 +73,9 @@ fn bin_dir(args: &RunArgs) -> anyhow::Result<PathBuf> {
 }
 
 fn stop_child(run: &mut Running, timeout: Duration) -> Option<std::process::ExitStatus> {
+    // Closing stdin also ends a service still waiting for START (a blocking read that signals
+    // do not interrupt) and is the service's cue that the launcher is going away.
+    drop(run.stdin.take());
     // SAFETY: kill with a pid we spawned and have not reaped.
     unsafe { libc::kill(run.child.id() as libc::pid_t, libc::SIGTERM) };
     let deadline = Instant::now() + timeout;
