@@ -137,8 +137,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut last_frame_used = 0u64;
     let (mut records_dropped, mut stop_tick) = (0u64, None::<u64>);
     let mut command;
+    let mut first_deadline_ns = None;
     loop {
         let tick = cycle.wait_next();
+        first_deadline_ns.get_or_insert(tick.deadline_ns);
         stages.record(tick_lateness, tick.lateness_ns());
         if stop_tick.is_none() && lifecycle::stop_requested() {
             stop_tick = Some(tick.seq);
@@ -204,6 +206,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         SERVICE,
         &[
             ("force_ticks", counts.ticks),
+            // Deadlines spanned, first to last tick (includes the shutdown fade), for ticks/s.
+            ("force_span_us", (command.deadline_ns - first_deadline_ns.unwrap_or(command.deadline_ns)) / 1000 + period_ns / 1000),
             ("force_ticks_on_time", on_time),
             ("late_ticks", counts.late),
             ("overruns", counts.overruns),

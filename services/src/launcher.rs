@@ -325,7 +325,15 @@ pub fn print_table(summary: &RunSummary) {
     }
     let counters: Vec<String> = summary.counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
     println!("\ncounters: {}", counters.join(" "));
-    if let (Some(ticks), true) = (summary.counters.get("force_ticks"), summary.duration_s > 0.0) {
-        println!("force loop: {:.1} ticks/s over {:.2} s", *ticks as f64 / summary.duration_s, summary.duration_s);
+    if let (Some(ticks), Some(span_us)) = (summary.counters.get("force_ticks"), summary.counters.get("force_span_us"))
+        && *span_us > 0
+    {
+        let late = summary.counters.get("late_ticks").copied().unwrap_or(0);
+        println!(
+            "force loop: {ticks} ticks over {:.3} s of deadlines (incl. shutdown fade) = {:.1} ticks/s; {} on time, {late} late",
+            *span_us as f64 / 1e6,
+            *ticks as f64 / (*span_us as f64 / 1e6),
+            ticks - late
+        );
     }
 }
