@@ -91,7 +91,7 @@ fn start_recorder(path: &Path) -> anyhow::Result<(crossbeam_channel::Sender<Reco
         for row in rx {
             write_row(&mut out, &row)?;
             rows += 1;
-            if rows % RECORD_FLUSH_ROWS == 0 {
+            if rows.is_multiple_of(RECORD_FLUSH_ROWS) {
                 out.flush()?;
             }
         }

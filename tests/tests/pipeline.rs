@@ -63,7 +63,16 @@ fn frames_estimates_kinematics_and_commands_flow_across_processes_and_sigterm_en
     let commands = endpoint.subscriber::<ForceCommand>().unwrap();
     let estimates = endpoint.subscriber::<VisionEstimate>().unwrap();
     let states = endpoint.subscriber::<KinematicState>().unwrap();
-    let args = ["run".to_owned(), "--config".into(), config.to_str().unwrap().into(), "--report".into(), report.to_str().unwrap().into()];
+    let record = dir.join("ticks.csv");
+    let args = [
+        "run".to_owned(),
+        "--config".into(),
+        config.to_str().unwrap().into(),
+        "--report".into(),
+        report.to_str().unwrap().into(),
+        "--record".into(),
+        record.to_str().unwrap().into(),
+    ];
     let driver = std::thread::spawn(move || {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let mut run = Launched::start(&args);
@@ -152,6 +161,23 @@ fn frames_estimates_kinematics_and_commands_flow_across_processes_and_sigterm_en
         let bytes = std::fs::read(report.join(format!("{service}.hlog"))).unwrap();
         let hists = haptics_runtime::latency::read_hlog(&bytes).unwrap();
         assert!(!hists.is_empty(), "{service}.hlog has no histograms");
+    }
+    // The recording: one row per tick, none dropped, the header names every method's columns,
+    // and the last row is the zero command.
+    let text = std::fs::read_to_string(&record).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    for col in ["tick_seq", "force_z_n", "C_V-K_PSM_z_n", "F_PSM_z_n", "sensor_z_n", "contact_probability"] {
+        assert!(header.contains(&col), "recording lacks {col}");
+    }
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len() as u64, ticks, "one row per tick");
+    assert_eq!(counters["records_dropped"], 0);
+    assert!(rows.iter().all(|r| r.len() == header.len()));
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let last_row = rows.last().unwrap();
+    for axis in ["force_x_n", "force_y_n", "force_z_n"] {
+        assert_eq!(last_row[col(axis)].parse::<f64>().unwrap(), 0.0);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
