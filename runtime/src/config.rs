@@ -241,12 +241,9 @@ pub struct ForceConfig {
     pub realtime_priority: Option<i32>,
     /// mlockall the process so page faults never stall the loop.
     pub lock_memory: bool,
-    /// How long the output fades to zero when the run stops.
-    pub shutdown_fade_ms: f64,
     /// `[force.estimator]`: contact, stiffness and the commanded method.
     pub estimator: EstimatorParams,
     /// `[force.output]`: clamp, rate limit and smoothing of the command for displays.
-    #[serde(skip)] // until estimation::shaping lands
     pub output: ShapingParams,
 }
 
@@ -257,7 +254,6 @@ impl Default for ForceConfig {
             cpu: None,
             realtime_priority: None,
             lock_memory: false,
-            shutdown_fade_ms: 20.0,
             estimator: EstimatorParams::default(),
             output: ShapingParams::default(),
         }
@@ -314,8 +310,19 @@ impl Config {
                 Some(_) => {}
             }
         }
-        if self.vision.contact_source == ContactSource::GroundTruthBenchmark && self.kinematics.source == KinematicsSource::Udp {
-            p.push("vision.contact_source", "ground-truth-benchmark needs ground truth: use kinematics.source = \"twin\" or \"replay\"");
+        // A live robot has no ground truth: without a vision model only the methods that need no
+        // vision contact (F_PSM, PosDiff) can be commanded.
+        if self.vision.contact_source == ContactSource::GroundTruthBenchmark
+            && self.kinematics.source == KinematicsSource::Udp
+            && !matches!(self.force.estimator.method, crate::estimation::Method::FPsm | crate::estimation::Method::PosDiff)
+        {
+            p.push(
+                "force.estimator.method",
+                format!(
+                    "{} needs vision or sensor contact, but vision.contact_source = \"ground-truth-benchmark\" has no ground truth with kinematics.source = \"udp\": command F_PSM or PosDiff",
+                    self.force.estimator.method.name()
+                ),
+            );
         }
         p.count("kinematics.period_us", self.kinematics.period_us, 100, 100_000);
         if self.kinematics.source == KinematicsSource::Replay {
@@ -337,7 +344,7 @@ impl Config {
         if let Some(prio) = self.force.realtime_priority {
             p.count("force.realtime_priority", prio.max(0) as u64, 1, 99);
         }
-        p.range("force.shutdown_fade_ms", self.force.shutdown_fade_ms, 0.0, 10_000.0);
+        self.force.output.validate("force.output", &mut p);
         let cpus = [("camera.cpu", self.camera.cpu), ("vision.cpu", self.vision.cpu), ("kinematics.cpu", self.kinematics.cpu), ("force.cpu", self.force.cpu)];
         for (name, cpu) in cpus {
             if let Some(cpu) = cpu {
