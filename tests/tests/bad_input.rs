@@ -1,9 +1,7 @@
 //! Bad input end to end: each case gets a clear error naming what and where, a non-zero exit (or,
 //! for bad frames, a skipped and counted frame), and no panic.
 
-use haptics_runtime::robot_io::replay::{
-    KINEMATICS_CSV_COLUMNS, KinematicsCsvWriter, RecordedSample,
-};
+use haptics_runtime::robot_io::replay::{KINEMATICS_CSV_COLUMNS, KinematicsCsvWriter, RecordedSample};
 use haptics_tests::{Launched, bin_dir, scratch_dir, unique_instance, write_config};
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -16,55 +14,30 @@ fn haptics(args: &[&str]) -> (i32, String) {
 
 fn assert_clean_failure(code: i32, output: &str, expected_code: i32) {
     assert_eq!(code, expected_code, "exit code; output:\n{output}");
-    assert!(
-        !output.contains("panicked"),
-        "a panic instead of an error:\n{output}"
-    );
+    assert!(!output.contains("panicked"), "a panic instead of an error:\n{output}");
 }
 
 /// A config file in a fresh scratch dir; returns (dir, config path).
 fn config_with(tag: &str, text: &str) -> (std::path::PathBuf, std::path::PathBuf) {
     let dir = scratch_dir(tag);
     let instance = unique_instance(tag);
-    let config = write_config(
-        &dir,
-        "run.toml",
-        &format!("[run]\ninstance = \"{instance}\"\n{text}"),
-    );
+    let config = write_config(&dir, "run.toml", &format!("[run]\ninstance = \"{instance}\"\n{text}"));
     (dir, config)
 }
 
 #[test]
 fn unknown_and_mistyped_config_keys_are_named_with_the_file() {
     for (tag, text, needles) in [
-        (
-            "unknown",
-            "[force]\nperiod_uss = 1000\n",
-            &["period_uss", "unknown field"][..],
-        ),
-        (
-            "section",
-            "[kinematic]\nsource = \"twin\"\n",
-            &["kinematic", "unknown field"][..],
-        ),
-        (
-            "mistyped",
-            "[camera]\nfps = \"thirty\"\n",
-            &["fps", "line 4"][..],
-        ),
+        ("unknown", "[force]\nperiod_uss = 1000\n", &["period_uss", "unknown field"][..]),
+        ("section", "[kinematic]\nsource = \"twin\"\n", &["kinematic", "unknown field"][..]),
+        ("mistyped", "[camera]\nfps = \"thirty\"\n", &["fps", "line 4"][..]),
     ] {
         let (dir, config) = config_with(tag, text);
         let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
         assert_clean_failure(code, &output, 2);
-        assert!(
-            output.contains(config.to_str().unwrap()),
-            "{tag}: the file is not named:\n{output}"
-        );
+        assert!(output.contains(config.to_str().unwrap()), "{tag}: the file is not named:\n{output}");
         for needle in needles {
-            assert!(
-                output.contains(needle),
-                "{tag}: `{needle}` missing from:\n{output}"
-            );
+            assert!(output.contains(needle), "{tag}: `{needle}` missing from:\n{output}");
         }
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -86,10 +59,7 @@ fn out_of_range_and_nan_values_are_all_listed_with_their_key_paths() {
         "kinematics.replay.speed",
         "kinematics.udp.stale_after_ms",
     ] {
-        assert!(
-            output.lines().any(|l| l.contains(&format!("- {key}: "))),
-            "`{key}` not listed:\n{output}"
-        );
+        assert!(output.lines().any(|l| l.contains(&format!("- {key}: "))), "`{key}` not listed:\n{output}");
     }
     assert!(
         output.contains("got NaN") && output.contains("got 1000") && output.contains("got 5000"),
@@ -106,10 +76,7 @@ fn a_missing_image_directory_is_named() {
     );
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
-    assert!(
-        output.contains("camera.image_sequence.dir") && output.contains("/nonexistent/frames-xyz"),
-        "{output}"
-    );
+    assert!(output.contains("camera.image_sequence.dir") && output.contains("/nonexistent/frames-xyz"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -120,9 +87,7 @@ fn png_bytes(width: u32, height: u32, fill: u8) -> Vec<u8> {
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
         let mut writer = encoder.write_header().expect("png header");
-        let pixels: Vec<u8> = (0..width as usize * height as usize * 3)
-            .map(|i| (i as u8).wrapping_add(fill))
-            .collect();
+        let pixels: Vec<u8> = (0..width as usize * height as usize * 3).map(|i| (i as u8).wrapping_add(fill)).collect();
         writer.write_image_data(&pixels).expect("png data");
     }
     out
@@ -191,30 +156,17 @@ fn a_corrupt_and_a_wrongly_sized_png_are_skipped_counted_and_named() {
     assert!(!output.contains("panicked"), "{output}");
     let corrupt = frames.join("left_001.png");
     let small = frames.join("right_002.png");
-    let line_of = |needle: &str| {
-        output
-            .lines()
-            .find(|l| l.contains(needle))
-            .map(str::to_owned)
-    };
-    let corrupt_line = line_of(corrupt.to_str().unwrap())
-        .unwrap_or_else(|| panic!("corrupt PNG not named:\n{output}"));
+    let line_of = |needle: &str| output.lines().find(|l| l.contains(needle)).map(str::to_owned);
+    let corrupt_line = line_of(corrupt.to_str().unwrap()).unwrap_or_else(|| panic!("corrupt PNG not named:\n{output}"));
+    assert!(corrupt_line.contains("frame 1 skipped") && corrupt_line.contains("corrupt PNG"), "{corrupt_line}");
+    let small_line =
+        line_of(small.to_str().unwrap()).unwrap_or_else(|| panic!("wrongly sized PNG not named:\n{output}"));
     assert!(
-        corrupt_line.contains("frame 1 skipped") && corrupt_line.contains("corrupt PNG"),
-        "{corrupt_line}"
-    );
-    let small_line = line_of(small.to_str().unwrap())
-        .unwrap_or_else(|| panic!("wrongly sized PNG not named:\n{output}"));
-    assert!(
-        small_line.contains("frame 2 skipped")
-            && small_line.contains("64×48")
-            && small_line.contains("960×540"),
+        small_line.contains("frame 2 skipped") && small_line.contains("64×48") && small_line.contains("960×540"),
         "{small_line}"
     );
-    let camera: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(report.join("camera-ingest.json")).expect("camera report"),
-    )
-    .unwrap();
+    let camera: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("camera-ingest.json")).expect("camera report")).unwrap();
     assert_eq!(camera["counters"]["frames_bad"], 2, "{camera}");
     assert_eq!(camera["counters"]["frames_published"], 1, "{camera}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -225,11 +177,7 @@ fn a_kinematics_replay_file_with_a_missing_column_names_the_file_and_the_column(
     let dir = scratch_dir("nocol");
     let instance = unique_instance("nocol");
     let missing = "measured_js.effort.3";
-    let columns: Vec<&str> = KINEMATICS_CSV_COLUMNS
-        .iter()
-        .copied()
-        .filter(|c| *c != missing)
-        .collect();
+    let columns: Vec<&str> = KINEMATICS_CSV_COLUMNS.iter().copied().filter(|c| *c != missing).collect();
     let row = vec!["0.0"; columns.len()].join(",");
     let file = dir.join("demo.csv");
     std::fs::write(&file, format!("{}\n{row}\n", columns.join(","))).unwrap();
@@ -246,33 +194,17 @@ fn a_kinematics_replay_file_with_a_missing_column_names_the_file_and_the_column(
         .lines()
         .find(|l| l.contains("[kinematics] error"))
         .unwrap_or_else(|| panic!("no kinematics error:\n{output}"));
-    assert!(
-        line.contains(file.to_str().unwrap())
-            && line.contains(&format!("missing column `{missing}`")),
-        "{line}"
-    );
-    assert!(
-        output.contains("kinematics exited before it was ready"),
-        "{output}"
-    );
+    assert!(line.contains(file.to_str().unwrap()) && line.contains(&format!("missing column `{missing}`")), "{line}");
+    assert!(output.contains("kinematics exited before it was ready"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_service_binary_that_cannot_be_found_is_named() {
     let (dir, config) = config_with("nobin", "");
-    let (code, output) = haptics(&[
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--bin-dir",
-        "/nonexistent",
-    ]);
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap(), "--bin-dir", "/nonexistent"]);
     assert_clean_failure(code, &output, 1);
-    assert!(
-        output.contains("service binary /nonexistent/kinematics not found"),
-        "{output}"
-    );
+    assert!(output.contains("service binary /nonexistent/kinematics not found"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -297,57 +229,26 @@ fn run_bounded(binary: &str, args: &[&str]) -> (i32, String) {
     let out = child.wait_with_output().expect("output");
     (
         out.status.code().unwrap_or(-1),
-        format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ),
+        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)),
     )
 }
 
 #[test]
 fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     let (dir, config) = config_with("badinst", "");
-    let (code, output) = haptics(&[
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--instance",
-        "Bad Name!",
-    ]);
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap(), "--instance", "Bad Name!"]);
     assert_clean_failure(code, &output, 2);
-    assert!(
-        output.contains("--instance `Bad Name!` is invalid"),
-        "{output}"
-    );
+    assert!(output.contains("--instance `Bad Name!` is invalid"), "{output}");
 
-    let (code, output) = run_bounded(
-        "kinematics",
-        &[
-            "--standalone",
-            "--config",
-            config.to_str().unwrap(),
-            "--instance",
-            "UPPER/case",
-        ],
-    );
+    let (code, output) =
+        run_bounded("kinematics", &["--standalone", "--config", config.to_str().unwrap(), "--instance", "UPPER/case"]);
     assert_clean_failure(code, &output, 1);
-    assert!(
-        output.contains("instance name `UPPER/case` is invalid"),
-        "{output}"
-    );
+    assert!(output.contains("instance name `UPPER/case` is invalid"), "{output}");
 
     // In the config file too, with its key path.
-    let bad = write_config(
-        &dir,
-        "bad.toml",
-        "[run]\ninstance = \"a very long instance name that is too long\"\n",
-    );
+    let bad = write_config(&dir, "bad.toml", "[run]\ninstance = \"a very long instance name that is too long\"\n");
     let (code, output) = haptics(&["run", "--config", bad.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
-    assert!(
-        output.contains("run.instance") && output.contains("bad.toml"),
-        "{output}"
-    );
+    assert!(output.contains("run.instance") && output.contains("bad.toml"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }

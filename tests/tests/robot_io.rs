@@ -1,10 +1,8 @@
 //! End to end: robot state in through the real processes, KinematicState (and GroundTruth) out
 //! over iceoryx2, observed from this test.
 //!
-//! - Live dVRK over UDP (sawSocketStreamer JSON): the `kinematics` service runs standalone,
-//!   because no contact source exists that config validation accepts with `kinematics.source =
-//!   "udp"` (`ground-truth-benchmark` is the only one and needs ground truth), so `haptics run`
-//!   cannot run the whole pipeline on a live robot yet.
+//! - Live dVRK over UDP (sawSocketStreamer JSON) through `haptics run`: without a vision model
+//!   and without ground truth only F_PSM or PosDiff can be commanded, so the run uses F_PSM.
 //! - Replay of a `labels_30hz.txt`-layout file and of our own kinematics CSV through `haptics run`.
 //!
 //! Every wait is for a condition, with a deadline that fails the test; UDP traffic goes only to
@@ -37,10 +35,7 @@ fn chain(q: &[f64; 7]) -> [f64; 6] {
 }
 
 fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
-    a.len() == b.len()
-        && a.iter()
-            .zip(b)
-            .all(|(x, y)| (x - y).abs() <= tol * (1.0 + y.abs()))
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol * (1.0 + y.abs()))
 }
 
 fn fk_pos(q: &[f64; 6]) -> [f64; 3] {
@@ -66,10 +61,8 @@ impl Service {
             .spawn()
             .unwrap_or_else(|e| panic!("spawn {binary}: {e}"));
         let (tx, lines) = channel();
-        let streams: [Box<dyn std::io::Read + Send>; 2] = [
-            Box::new(child.stdout.take().unwrap()),
-            Box::new(child.stderr.take().unwrap()),
-        ];
+        let streams: [Box<dyn std::io::Read + Send>; 2] =
+            [Box::new(child.stdout.take().unwrap()), Box::new(child.stderr.take().unwrap())];
         for stream in streams {
             let tx = tx.clone();
             std::thread::spawn(move || {
@@ -78,11 +71,7 @@ impl Service {
                 }
             });
         }
-        Self {
-            child,
-            lines,
-            seen: Vec::new(),
-        }
+        Self { child, lines, seen: Vec::new() }
     }
 
     fn collect_output(&mut self) {
@@ -109,10 +98,7 @@ impl Service {
                 let _ = self.child.kill();
                 let _ = self.child.wait();
                 self.collect_output();
-                panic!(
-                    "service did not stop within {timeout:?}; output:\n{}",
-                    self.seen.join("\n")
-                );
+                panic!("service did not stop within {timeout:?}; output:\n{}", self.seen.join("\n"));
             }
             std::thread::sleep(Duration::from_millis(5));
         };
@@ -137,7 +123,8 @@ impl Drop for Service {
 // ---------------------------------------------------------------------------------------------
 // sawSocketStreamer datagrams (reference/dvrk.md §4).
 
-const JOINT_NAMES: &str = r#"["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"]"#;
+const JOINT_NAMES: &str =
+    r#"["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"]"#;
 
 fn js(topic: &str, position: &[f64], effort: &[f64], timestamp_s: f64) -> String {
     let velocity = vec![0.0; position.len()];
@@ -154,17 +141,11 @@ struct StateLog {
 
 impl StateLog {
     /// Drains until a state satisfies `pred` (returns it) or `timeout` passes (None).
-    fn wait_for(
-        &mut self,
-        timeout: Duration,
-        pred: impl Fn(&KinematicState) -> bool,
-    ) -> Option<KinematicState> {
+    fn wait_for(&mut self, timeout: Duration, pred: impl Fn(&KinematicState) -> bool) -> Option<KinematicState> {
         let deadline = Instant::now() + timeout;
         loop {
             let start = self.all.len();
-            self.sub
-                .drain(|s| self.all.push(*s))
-                .expect("receive KinematicState");
+            self.sub.drain(|s| self.all.push(*s)).expect("receive KinematicState");
             if let Some(s) = self.all[start..].iter().find(|s| pred(s)) {
                 return Some(*s);
             }
@@ -178,33 +159,23 @@ impl StateLog {
 
 fn free_udp_port() -> u16 {
     // The port may be taken again before the service binds it; the caller retries on a bind error.
-    UdpSocket::bind("127.0.0.1:0")
-        .and_then(|s| s.local_addr())
-        .expect("ephemeral UDP port")
-        .port()
+    UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).expect("ephemeral UDP port").port()
 }
 
-/// Documents the gap above. When a contact source that works without ground truth exists (or the
-/// check moves to the launcher), this fails: delete it and un-ignore the UDP test.
+/// A live robot has no ground truth: a method that needs contact is refused, naming the key.
 #[test]
-fn udp_source_is_rejected_by_config_validation_today() {
+fn udp_with_a_contact_method_is_rejected_naming_the_method() {
     let dir = scratch_dir("udpgap");
     let config = write_config(
         &dir,
         "udp.toml",
-        "[kinematics]\nsource = \"udp\"\nudp.bind = \"127.0.0.1:9\"\n",
+        "[kinematics]\nsource = \"udp\"\nudp.bind = \"127.0.0.1:9\"\n[force.estimator]\nmethod = \"C_V-K_PSM\"\n",
     );
-    let run = Launched::start(&[
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--instance",
-        &unique_instance("udpgap"),
-    ]);
+    let run = Launched::start(&["run", "--config", config.to_str().unwrap(), "--instance", &unique_instance("udpgap")]);
     let (code, output) = run.finish(Duration::from_secs(30));
     assert_eq!(code, 2, "{output}");
     assert!(
-        output.contains("vision.contact_source") && output.contains("udp.toml"),
+        output.contains("force.estimator.method") && output.contains("F_PSM") && output.contains("udp.toml"),
         "{output}"
     );
     assert!(!output.contains("panicked"), "{output}");
@@ -213,32 +184,16 @@ fn udp_source_is_rejected_by_config_validation_today() {
 
 /// The marker joint configuration `k`: joint 0 identifies it, the rest is a plausible pose.
 fn marker_q(k: usize) -> [f64; 6] {
-    [
-        0.01 * k as f64 - 0.2,
-        -0.15,
-        0.11 + 0.001 * k as f64,
-        0.2,
-        -0.1,
-        0.15,
-    ]
+    [0.01 * k as f64 - 0.2, -0.15, 0.11 + 0.001 * k as f64, 0.2, -0.1, 0.15]
 }
 
-/// Blocked by a config gap, not by the code under test: `Config::validate` rejects
-/// `kinematics.source = "udp"` whenever `vision.contact_source = "ground-truth-benchmark"`, the only
-/// contact source there is, and every service (the standalone kinematics too) validates the
-/// whole file. Verified to pass with that check disabled; un-ignore when the gap is closed
-/// (`udp_source_is_rejected_by_config_validation_today` below then fails as a reminder).
 #[test]
-#[ignore = "blocked: no config with kinematics.source = \"udp\" passes validation (no contact source without ground truth)"]
 fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_stale() {
     let dir = scratch_dir("udp");
     let instance = unique_instance("udp");
     let report = dir.join("report");
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
-    let mut log = StateLog {
-        sub: endpoint.subscriber::<KinematicState>().unwrap(),
-        all: Vec::new(),
-    };
+    let mut log = StateLog { sub: endpoint.subscriber::<KinematicState>().unwrap(), all: Vec::new() };
     let sender = UdpSocket::bind("127.0.0.1:0").expect("bind sender");
     // Robot clock (s); every datagram gets the next stamp unless it tests ordering.
     let t = std::cell::Cell::new(100.0_f64);
@@ -249,7 +204,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     let psm = psm();
     let q_prime = marker_q(0);
 
-    // Start the service on a free port; if someone took the port meanwhile, try another.
+    // Start the pipeline on a free port; if someone took the port meanwhile, try another.
     let mut started = None;
     for _attempt in 0..5 {
         let port = free_udp_port();
@@ -258,37 +213,20 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
             &dir,
             "udp.toml",
             &format!(
-                "[run]\ninstance = \"{instance}\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\nudp.stale_after_ms = 100\n"
+                "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\nudp.stale_after_ms = 100\n[force.estimator]\nmethod = \"F_PSM\"\n"
             ),
         );
+        // The launcher holds no iceoryx2 port of ours, so it is driven from this thread.
         let mut service = Service::start(
-            "kinematics",
-            &[
-                "--standalone",
-                "--config",
-                config.to_str().unwrap(),
-                "--instance",
-                &instance,
-                "--report-dir",
-                report.to_str().unwrap(),
-            ],
+            "haptics",
+            &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap()],
         );
         // Until the socket is bound datagrams are dropped; send one now and then until a state
         // built from it is published.
-        let deadline = Instant::now() + Duration::from_secs(30);
+        let deadline = Instant::now() + Duration::from_secs(60);
         let up = loop {
-            sender
-                .send_to(
-                    js("measured_js", &q_prime, &[0.0; 6], next_t()).as_bytes(),
-                    target,
-                )
-                .expect("send");
-            if log
-                .wait_for(Duration::from_millis(50), |s| {
-                    close(&s.joint_pos[..6], &q_prime, TOL)
-                })
-                .is_some()
-            {
+            sender.send_to(js("measured_js", &q_prime, &[0.0; 6], next_t()).as_bytes(), target).expect("send");
+            if log.wait_for(Duration::from_millis(50), |s| close(&s.joint_pos[..6], &q_prime, TOL)).is_some() {
                 break true;
             }
             if service.exited() || Instant::now() >= deadline {
@@ -299,11 +237,8 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
             started = Some((service, target));
             break;
         }
-        let (_, output) = service.stop(Duration::from_secs(10));
-        assert!(
-            output.contains("cannot bind"),
-            "kinematics did not start:\n{output}"
-        );
+        let (_, output) = service.stop(Duration::from_secs(30));
+        assert!(output.contains("cannot bind"), "kinematics did not start:\n{output}");
     }
     let (service, target) = started.expect("no free UDP port after 5 attempts");
     let send = |d: &str| {
@@ -327,52 +262,19 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
                 && s.joint_pos[6] == 0.4
                 && s.has(kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID)
         })
-        .unwrap_or_else(|| {
-            panic!(
-                "no state with the sent joints, setpoint and jaw; last: {:?}",
-                log.all.last()
-            )
-        });
-    assert!(
-        s.has(kinematic_flags::MEASURED_VALID) && !s.has(kinematic_flags::STALE),
-        "flags {:#b}",
-        s.flags
-    );
-    assert!(
-        close(&s.tip_pos_m, &expected_tip, 1e-9),
-        "tip {:?} vs FK {:?}",
-        s.tip_pos_m,
-        expected_tip
-    );
-    assert!(
-        close(&s.desired_pos_m, &expected_des, 1e-9),
-        "p_des {:?} vs FK {:?}",
-        s.desired_pos_m,
-        expected_des
-    );
+        .unwrap_or_else(|| panic!("no state with the sent joints, setpoint and jaw; last: {:?}", log.all.last()));
+    assert!(s.has(kinematic_flags::MEASURED_VALID) && !s.has(kinematic_flags::STALE), "flags {:#b}", s.flags);
+    assert!(close(&s.tip_pos_m, &expected_tip, 1e-9), "tip {:?} vs FK {:?}", s.tip_pos_m, expected_tip);
+    assert!(close(&s.desired_pos_m, &expected_des, 1e-9), "p_des {:?} vs FK {:?}", s.desired_pos_m, expected_des);
     let wrench = psm.wrench_from_efforts(&q, &effort, WrenchFrame::Base);
     let expected_f: [f64; 3] = wrench.force_n.into();
-    assert!(
-        close(&s.f_psm_n, &expected_f, 1e-9),
-        "F_PSM {:?} vs {:?}",
-        s.f_psm_n,
-        expected_f
-    );
-    assert!(close(
-        &s.torque_psm_nm,
-        &<[f64; 3]>::from(wrench.torque_nm),
-        1e-9
-    ));
+    assert!(close(&s.f_psm_n, &expected_f, 1e-9), "F_PSM {:?} vs {:?}", s.f_psm_n, expected_f);
+    assert!(close(&s.torque_psm_nm, &<[f64; 3]>::from(wrench.torque_nm), 1e-9));
     // And the wrench is the one the efforts were made from (rotated to base axes): the test's
     // expectation is not just the service's own formula repeated.
     let tip_rot = psm.forward(&q).rotation;
     let f_base: [f64; 3] = (tip_rot * body_force_n).into();
-    assert!(
-        close(&s.f_psm_n, &f_base, 1e-6),
-        "F_PSM {:?} vs R·f_body {:?}",
-        s.f_psm_n,
-        f_base
-    );
+    assert!(close(&s.f_psm_n, &f_base, 1e-6), "F_PSM {:?} vs R·f_body {:?}", s.f_psm_n, f_base);
     assert_eq!(s.joint_effort[6], 0.02);
 
     // 2. Bad datagrams, each followed by a good one with a new marker pose: once the marker is
@@ -385,50 +287,20 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     // Each bad datagram is made from (next stamp, stamp of the last accepted measured_js).
     type Make = Box<dyn Fn(f64, f64) -> String>;
     let bad: Vec<(&str, Make)> = vec![
-        (
-            "truncated",
-            Box::new(|_, _| r#"{"measured_js":{"Position":[0.777,0,0.12"#.to_owned()),
-        ),
-        (
-            "wrong_joint_count",
-            Box::new(|t, _| js("measured_js", &BAD_Q[..5], &[0.0; 5], t)),
-        ),
-        (
-            "wrong_joint_count",
-            Box::new(|t, _| js("measured_js", &BAD_Q, &[0.0; 7], t)),
-        ),
-        (
-            "non_finite",
-            Box::new(|t, _| good(t).replace("[0.777,", r#"["NaN","#)),
-        ),
-        (
-            "non_finite",
-            Box::new(|t, _| good(t).replace(r#""Effort":[0.0,"#, r#""Effort":[null,"#)),
-        ),
+        ("truncated", Box::new(|_, _| r#"{"measured_js":{"Position":[0.777,0,0.12"#.to_owned())),
+        ("wrong_joint_count", Box::new(|t, _| js("measured_js", &BAD_Q[..5], &[0.0; 5], t))),
+        ("wrong_joint_count", Box::new(|t, _| js("measured_js", &BAD_Q, &[0.0; 7], t))),
+        ("non_finite", Box::new(|t, _| good(t).replace("[0.777,", r#"["NaN","#))),
+        ("non_finite", Box::new(|t, _| good(t).replace(r#""Effort":[0.0,"#, r#""Effort":[null,"#))),
         // serde_json refuses a number that overflows f64 ("number out of range"): malformed.
-        (
-            "malformed",
-            Box::new(|t, _| good(t).replace("[0.777,", "[1e999,")),
-        ),
+        ("malformed", Box::new(|t, _| good(t).replace("[0.777,", "[1e999,"))),
         ("malformed", Box::new(|_, _| "hello streamer".to_owned())),
         ("out_of_order", Box::new(|_, last| good(last - 0.5))),
         ("out_of_order", Box::new(|_, last| good(last))),
-        (
-            "invalid",
-            Box::new(|t, _| good(t).replace(r#""Valid":true"#, r#""Valid":false"#)),
-        ),
-        (
-            "missing_field",
-            Box::new(|t, _| good(t).replace(r#""Position":"#, r#""Positions":"#)),
-        ),
-        (
-            "unknown_topic",
-            Box::new(|t, _| js("measured_jp", &BAD_Q, &[0.0; 6], t)),
-        ),
-        (
-            "ignored",
-            Box::new(|_, _| r#"{"operating_state":{"State":"ENABLED","IsHomed":true}}"#.to_owned()),
-        ),
+        ("invalid", Box::new(|t, _| good(t).replace(r#""Valid":true"#, r#""Valid":false"#))),
+        ("missing_field", Box::new(|t, _| good(t).replace(r#""Position":"#, r#""Positions":"#))),
+        ("unknown_topic", Box::new(|t, _| js("measured_jp", &BAD_Q, &[0.0; 6], t))),
+        ("ignored", Box::new(|_, _| r#"{"operating_state":{"State":"ENABLED","IsHomed":true}}"#.to_owned())),
     ];
     let mut last_marker = q;
     let mut last_good_t = stamp;
@@ -437,32 +309,20 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         let marker = marker_q(k + 1);
         last_good_t = next_t();
         send(&js("measured_js", &marker, &effort, last_good_t));
-        log.wait_for(Duration::from_secs(10), |s| {
-            close(&s.joint_pos[..6], &marker, TOL)
-        })
-        .unwrap_or_else(|| panic!("marker {k} after the {reason} datagram never published"));
+        log.wait_for(Duration::from_secs(10), |s| close(&s.joint_pos[..6], &marker, TOL))
+            .unwrap_or_else(|| panic!("marker {k} after the {reason} datagram never published"));
         last_marker = marker;
     }
+    assert!(log.all.iter().all(|s| s.joint_pos[0] != 0.777), "a rejected datagram's joints were published");
     assert!(
-        log.all.iter().all(|s| s.joint_pos[0] != 0.777),
-        "a rejected datagram's joints were published"
-    );
-    assert!(
-        log.all
-            .iter()
-            .all(|s| s.tip_pos_m.iter().chain(&s.f_psm_n).all(|v| v.is_finite())),
+        log.all.iter().all(|s| s.tip_pos_m.iter().chain(&s.f_psm_n).all(|v| v.is_finite())),
         "a non-finite value was published"
     );
 
     // 3. The stream stops: STALE, with the last good values kept.
     let stale = log
         .wait_for(Duration::from_secs(10), |s| s.has(kinematic_flags::STALE))
-        .unwrap_or_else(|| {
-            panic!(
-                "no STALE state after the stream stopped; last: {:?}",
-                log.all.last()
-            )
-        });
+        .unwrap_or_else(|| panic!("no STALE state after the stream stopped; last: {:?}", log.all.last()));
     assert!(
         close(&stale.joint_pos[..6], &last_marker, TOL),
         "stale state lost the last good joints: {:?}",
@@ -476,22 +336,15 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     }
 
     // 4. The report written at exit counts each rejection by reason.
-    let (code, output) = service.stop(Duration::from_secs(10));
+    let (code, output) = service.stop(Duration::from_secs(30));
     assert_eq!(code, 0, "{output}");
     assert!(!output.contains("panicked"), "{output}");
-    assert!(
-        output.contains("datagram rejected"),
-        "the first rejection is logged:\n{output}"
-    );
-    let report: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(report.join("kinematics.json")).expect("kinematics.json"),
-    )
-    .unwrap();
+    assert!(output.contains("datagram rejected"), "the first rejection is logged:\n{output}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).expect("kinematics.json")).unwrap();
     let counters = &report["counters"];
     let counter = |name: &str| {
-        counters[format!("datagrams_{name}")]
-            .as_u64()
-            .unwrap_or_else(|| panic!("no datagrams_{name} in {counters}"))
+        counters[format!("datagrams_{name}")].as_u64().unwrap_or_else(|| panic!("no datagrams_{name} in {counters}"))
     };
     for reason in [
         "truncated",
@@ -505,11 +358,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         "ignored",
     ] {
         let expected = bad.iter().filter(|(r, _)| *r == reason).count() as u64;
-        assert_eq!(
-            counter(reason),
-            expected,
-            "datagrams_{reason} in {counters}"
-        );
+        assert_eq!(counter(reason), expected, "datagrams_{reason} in {counters}");
     }
     let rejected = bad.iter().filter(|(r, _)| *r != "ignored").count() as u64;
     assert_eq!(counter("rejected"), rejected, "{counters}");
@@ -517,11 +366,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     // datagrams the bound socket received (at least the one that was published).
     let applied = counter("applied");
     assert!(applied > 3 + bad.len() as u64, "{counters}");
-    assert_eq!(
-        counter("received"),
-        applied + counter("ignored") + rejected,
-        "{counters}"
-    );
+    assert_eq!(counter("received"), applied + counter("ignored") + rejected, "{counters}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -543,15 +388,7 @@ fn demo_joints(t_rel_s: f64) -> ([f64; 7], [f64; 7], [f64; 7], [f64; 3]) {
     ];
     let mut q_des = q;
     q_des[2] += 0.001;
-    let effort = [
-        0.01 * t_rel_s.sin(),
-        -0.02,
-        0.8 * press,
-        0.001,
-        0.002,
-        -0.001,
-        0.05,
-    ];
+    let effort = [0.01 * t_rel_s.sin(), -0.02, 0.8 * press, 0.001, 0.002, -0.001, 0.05];
     let force = [0.1 * t_rel_s.cos(), -0.05, 2.0 * press];
     (q, q_des, effort, force)
 }
@@ -667,37 +504,20 @@ fn check_follows_recording(
     let indexes: Vec<usize> = states.iter().map(|s| sample_index(recording, s)).collect();
     for (s, &i) in states.iter().zip(&indexes) {
         let r = recording.sample(i);
-        assert!(
-            close(&s.joint_pos, &r.joint_pos, TOL),
-            "sample {i}: q {:?} vs {:?}",
-            s.joint_pos,
-            r.joint_pos
-        );
+        assert!(close(&s.joint_pos, &r.joint_pos, TOL), "sample {i}: q {:?} vs {:?}", s.joint_pos, r.joint_pos);
         assert!(close(&s.joint_pos_desired, &r.joint_pos_desired, TOL));
         assert!(close(&s.joint_effort, &r.joint_effort, TOL));
         assert!(
             close(&s.tip_pos_m, &fk_pos(&chain(&r.joint_pos)), 1e-12),
             "sample {i}: tip is not FK of the recorded joints"
         );
-        assert!(close(
-            &s.desired_pos_m,
-            &fk_pos(&chain(&r.joint_pos_desired)),
-            1e-12
-        ));
-        let f: [f64; 3] = psm
-            .wrench_from_efforts(
-                &chain(&r.joint_pos),
-                &chain(&r.joint_effort),
-                WrenchFrame::Base,
-            )
-            .force_n
-            .into();
+        assert!(close(&s.desired_pos_m, &fk_pos(&chain(&r.joint_pos_desired)), 1e-12));
+        let f: [f64; 3] =
+            psm.wrench_from_efforts(&chain(&r.joint_pos), &chain(&r.joint_effort), WrenchFrame::Base).force_n.into();
         assert!(close(&s.f_psm_n, &f, 1e-12), "sample {i}: F_PSM");
-        assert!(s.has(
-            kinematic_flags::MEASURED_VALID
-                | kinematic_flags::SETPOINT_VALID
-                | kinematic_flags::EFFORT_VALID
-        ));
+        assert!(
+            s.has(kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID)
+        );
         assert_eq!(s.demo_id, demo_id);
     }
     // The right sample at the right time, at 1 kHz: sample i is published at epoch + i ms, and
@@ -705,31 +525,14 @@ fn check_follows_recording(
     let (s0, i0) = (&states[0], indexes[0]);
     for (s, &i) in states.iter().zip(&indexes) {
         let dt_ns = s.sample_ns - s0.sample_ns;
-        assert_eq!(
-            dt_ns,
-            (i - i0) as u64 * 1_000_000,
-            "sample {i} at {dt_ns} ns after sample {i0}"
-        );
-        assert_eq!(
-            dt_ns,
-            (s.seq - s0.seq) * 1_000_000,
-            "seq {} vs {}",
-            s.seq,
-            s0.seq
-        );
+        assert_eq!(dt_ns, (i - i0) as u64 * 1_000_000, "sample {i} at {dt_ns} ns after sample {i0}");
+        assert_eq!(dt_ns, (s.seq - s0.seq) * 1_000_000, "seq {} vs {}", s.seq, s0.seq);
         assert!(s.published_ns >= s.sample_ns);
     }
     // Ground truth: one per tick with the recorded sensor force at the same sample.
-    assert!(
-        truths.len() > 1000,
-        "only {} ground-truth samples",
-        truths.len()
-    );
-    let by_time: std::collections::HashMap<u64, (usize, &KinematicState)> = states
-        .iter()
-        .zip(&indexes)
-        .map(|(s, &i)| (s.sample_ns, (i, s)))
-        .collect();
+    assert!(truths.len() > 1000, "only {} ground-truth samples", truths.len());
+    let by_time: std::collections::HashMap<u64, (usize, &KinematicState)> =
+        states.iter().zip(&indexes).map(|(s, &i)| (s.sample_ns, (i, s))).collect();
     let mut matched = 0;
     for g in truths {
         let Some(&(i, s)) = by_time.get(&g.sample_ns) else {
@@ -749,10 +552,7 @@ fn check_follows_recording(
         assert_eq!(g.in_contact, u32::from(r.contact.unwrap_or(norm > 0.2)));
         assert_eq!(g.demo_id, demo_id);
     }
-    assert!(
-        matched > 1000,
-        "only {matched} ground-truth samples matched a state"
-    );
+    assert!(matched > 1000, "only {matched} ground-truth samples matched a state");
     assert!(
         truths.iter().any(|g| g.in_contact == 1) && truths.iter().any(|g| g.in_contact == 0),
         "the run should cover contact and free motion"
@@ -789,15 +589,10 @@ fn replay_run(
 fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_truth() {
     let t0_s = 1234.5;
     let rows = 30 * 8; // 8 s, longer than the run: the replay never reaches its end
-    let (dir, states, truths) = replay_run("labels", "labels_30hz.txt", "labels-30hz", |p| {
-        write_labels_30hz(p, t0_s, rows)
-    });
+    let (dir, states, truths) =
+        replay_run("labels", "labels_30hz.txt", "labels-30hz", |p| write_labels_30hz(p, t0_s, rows));
     let recording = replay::read_labels_30hz(&dir.join("labels_30hz.txt")).unwrap();
-    assert_eq!(
-        recording.len(),
-        (rows - 1) * 100 / 3 + 1,
-        "1 kHz grid over the rows' span"
-    );
+    assert_eq!(recording.len(), (rows - 1) * 100 / 3 + 1, "1 kHz grid over the rows' span");
     let indexes = check_follows_recording(&recording, &states, &truths, u32::MAX);
     // Independently of the parser: samples that fall on a row (every 100 ms = 3 rows) carry that
     // row's values exactly; those between rows lie between their neighbours.
@@ -815,10 +610,7 @@ fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_trut
             on_rows += 1;
         }
     }
-    assert!(
-        on_rows >= 5,
-        "only {on_rows} observed samples fell on a row"
-    );
+    assert!(on_rows >= 5, "only {on_rows} observed samples fell on a row");
     for g in &truths {
         // Linear interpolation of the force never leaves the range of the recorded rows.
         assert!(g.sensor_force_n[2] >= -1e-12 && g.sensor_force_n[2] <= 2.0 + 1e-12);
@@ -829,9 +621,8 @@ fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_trut
 #[test]
 fn kinematics_csv_replay_publishes_each_recorded_sample_with_ground_truth() {
     let samples = 8000;
-    let (dir, states, truths) = replay_run("kcsv", "demo.csv", "kinematics-csv", |p| {
-        write_kinematics_csv(p, 50.0, samples)
-    });
+    let (dir, states, truths) =
+        replay_run("kcsv", "demo.csv", "kinematics-csv", |p| write_kinematics_csv(p, 50.0, samples));
     let recording = replay::read_kinematics_csv(&dir.join("demo.csv")).unwrap();
     assert_eq!(recording.len(), samples);
     let indexes = check_follows_recording(&recording, &states, &truths, 11);

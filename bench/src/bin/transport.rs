@@ -24,7 +24,7 @@
 //!   between messages is run at once when it wakes.
 //! - Producing (filling the bytes) is timed separately from the hand-off.
 //!
-//! Run: `cargo run --release -p haptics-bench --bin transport` (about 10 s).
+//! Run: `cargo run --release -p haptics-bench --bin bench-transport` (about 10 s).
 
 use anyhow::{Context, bail};
 use clap::Parser;
@@ -139,11 +139,7 @@ fn fill(bytes: &mut [u8], seq: u64) {
 fn check_bytes(bytes: &[u8], seq: u64) -> anyhow::Result<()> {
     for i in [0, bytes.len() / 2, bytes.len() - 1] {
         if bytes[i] != pattern(i, seq) {
-            bail!(
-                "message {seq}: byte {i} is {} instead of {}",
-                bytes[i],
-                pattern(i, seq)
-            );
+            bail!("message {seq}: byte {i} is {} instead of {}", bytes[i], pattern(i, seq));
         }
     }
     Ok(())
@@ -160,16 +156,12 @@ fn small_payload(seq: u64) -> [u64; 6] {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     if !(args.budget_s.is_finite() && args.budget_s > 0.0) {
-        bail!(
-            "--budget-s must be a positive number of seconds, got {}",
-            args.budget_s
-        );
+        bail!("--budget-s must be a positive number of seconds, got {}", args.budget_s);
     }
     // No pinning: on a shared machine a pinned process cannot escape to a core that another
     // task just left, which measured worse than letting the scheduler place both.
     if args.realtime_priority.is_some() {
-        let outcome =
-            haptics_runtime::lifecycle::make_realtime(None, args.realtime_priority, false);
+        let outcome = haptics_runtime::lifecycle::make_realtime(None, args.realtime_priority, false);
         for refused in &outcome.refused {
             eprintln!("[transport {}] warning: {refused}", args.role);
         }
@@ -189,11 +181,7 @@ fn wait_ack(acks: &Subscriber<Ack>, seq: u64, kind: Kind) -> anyhow::Result<()> 
             if a.seq == seq && a.kind == kind as u64 {
                 return Ok(());
             }
-            bail!(
-                "expected ack {seq} of {kind:?}, got {} of kind {}",
-                a.seq,
-                a.kind
-            );
+            bail!("expected ack {seq} of {kind:?}, got {} of kind {}", a.seq, a.kind);
         }
         if Instant::now() >= deadline {
             bail!("no ack {seq} of {kind:?} within {STEP_TIMEOUT:?}: is the subscriber alive?");
@@ -216,23 +204,16 @@ fn producer(args: &Args) -> anyhow::Result<()> {
     let frames = endpoint.frame_publisher()?;
     let pings = endpoint.publisher::<Ping64>()?;
     let acks = endpoint.subscriber::<Ack>()?;
-    let socket_path = std::env::temp_dir().join(format!(
-        "haptics-bench-transport-{}.sock",
-        std::process::id()
-    ));
+    let socket_path = std::env::temp_dir().join(format!("haptics-bench-transport-{}.sock", std::process::id()));
     let _ = std::fs::remove_file(&socket_path);
-    let listener = UnixListener::bind(&socket_path)
-        .with_context(|| format!("bind {}", socket_path.display()))?;
+    let listener = UnixListener::bind(&socket_path).with_context(|| format!("bind {}", socket_path.display()))?;
     let result = (|| {
         let exe = std::env::current_exe()?;
         let mut child = Command::new(exe)
             .args(["--role", "subscriber", "--instance", &instance])
             .arg("--socket")
             .arg(&socket_path)
-            .args(
-                args.realtime_priority
-                    .map(|p| format!("--realtime-priority={p}")),
-            )
+            .args(args.realtime_priority.map(|p| format!("--realtime-priority={p}")))
             .args([
                 "--small",
                 &args.small.to_string(),
@@ -250,9 +231,7 @@ fn producer(args: &Args) -> anyhow::Result<()> {
         if measured.is_err() {
             let _ = child.kill();
         }
-        let output = child
-            .wait_with_output()
-            .context("wait for the subscriber")?;
+        let output = child.wait_with_output().context("wait for the subscriber")?;
         let produced = measured?;
         if !output.status.success() {
             bail!("subscriber failed ({})", output.status);
@@ -320,11 +299,7 @@ fn measure(
         // iceoryx2: build the message, stamp, send.
         token(TOKEN_WAKE, seq)?;
         let t0 = now_ns();
-        let mut ping = Ping64 {
-            published_ns: 0,
-            seq,
-            payload: small_payload(seq),
-        };
+        let mut ping = Ping64 { published_ns: 0, seq, payload: small_payload(seq) };
         let t1 = now_ns();
         ping.published_ns = now_ns();
         pings.send(ping)?;
@@ -412,31 +387,19 @@ fn subscriber(args: &Args) -> anyhow::Result<()> {
     let frames = endpoint.frame_subscriber()?;
     let pings = endpoint.subscriber::<Ping64>()?;
     let acks = endpoint.publisher::<Ack>()?;
-    let mut stream =
-        UnixStream::connect(socket).with_context(|| format!("connect {}", socket.display()))?;
+    let mut stream = UnixStream::connect(socket).with_context(|| format!("connect {}", socket.display()))?;
     stream.set_nonblocking(true)?;
-    let mut control =
-        UnixStream::connect(socket).with_context(|| format!("connect {}", socket.display()))?;
+    let mut control = UnixStream::connect(socket).with_context(|| format!("connect {}", socket.display()))?;
     control.set_read_timeout(Some(STEP_TIMEOUT))?;
-    acks.send(Ack {
-        seq: 0,
-        kind: Kind::Ready as u64,
-    })?;
+    acks.send(Ack { seq: 0, kind: Kind::Ready as u64 })?;
     // Blocks until the producer is about to produce the next message (see the module docs).
     let mut await_token = || -> anyhow::Result<u8> {
         let mut token = [0u8; 1];
-        control
-            .read_exact(&mut token)
-            .context("no wake-up from the producer")?;
+        control.read_exact(&mut token).context("no wake-up from the producer")?;
         Ok(token[0])
     };
 
-    let ack = |seq: u64, kind: Kind| {
-        acks.send(Ack {
-            seq,
-            kind: kind as u64,
-        })
-    };
+    let ack = |seq: u64, kind: Kind| acks.send(Ack { seq, kind: kind as u64 });
     let small_total = args.warmup + args.small;
     let frame_total = args.warmup / 4 + args.frames;
     let mut lat: [Vec<u64>; 4] = [
@@ -465,10 +428,7 @@ fn subscriber(args: &Args) -> anyhow::Result<()> {
             std::hint::spin_loop();
         };
         if ping.seq != seq || ping.payload != small_payload(seq) {
-            bail!(
-                "64 B message {seq}: got seq {} or a wrong payload",
-                ping.seq
-            );
+            bail!("64 B message {seq}: got seq {} or a wrong payload", ping.seq);
         }
         ack(seq, Kind::IoxSmall)?;
 
@@ -545,14 +505,10 @@ fn report(args: &Args, produced: &Produced, subscriber_stdout: &[u8]) -> anyhow:
     let mut seen = [0usize; 4];
     for line in BufReader::new(subscriber_stdout).lines() {
         let line = line?;
-        let (k, ns) = line
-            .split_once(' ')
-            .with_context(|| format!("bad subscriber line `{line}`"))?;
+        let (k, ns) = line.split_once(' ').with_context(|| format!("bad subscriber line `{line}`"))?;
         let k: usize = k.parse()?;
         let ns: u64 = ns.parse()?;
-        let slot = handoff
-            .get_mut(k)
-            .with_context(|| format!("bad series {k}"))?;
+        let slot = handoff.get_mut(k).with_context(|| format!("bad series {k}"))?;
         if seen[k] >= warmups[k] {
             slot.record_ns(ns);
         }
@@ -573,24 +529,14 @@ fn report(args: &Args, produced: &Produced, subscriber_stdout: &[u8]) -> anyhow:
     let [iox_small, socket_small, iox_frame, socket_frame] = &handoff;
     print_table(
         "One-way hand-off between two processes, 64 B (busy-polling subscriber; receive − publish on CLOCK_MONOTONIC)",
-        &[
-            iox_small,
-            socket_small,
-            &produced.iox_small,
-            &produced.socket_small,
-        ],
+        &[iox_small, socket_small, &produced.iox_small, &produced.socket_small],
         Some(&socket_small.name),
     );
     print_table(
         &format!(
             "One-way hand-off between two processes, stereo frame {STEREO_FRAME_BYTES} B (produce = fill every byte, timed apart)"
         ),
-        &[
-            iox_frame,
-            socket_frame,
-            &produced.iox_frame,
-            &produced.socket_frame,
-        ],
+        &[iox_frame, socket_frame, &produced.iox_frame, &produced.socket_frame],
         Some(&socket_frame.name),
     );
     Ok(())
