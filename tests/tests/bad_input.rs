@@ -52,16 +52,28 @@ fn out_of_range_and_nan_values_are_all_listed_with_their_key_paths() {
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
     assert!(output.contains("5 problem(s)"), "{output}");
-    for key in ["run.stop_timeout_s", "camera.fps", "force.spin_us", "kinematics.replay.speed", "kinematics.udp.stale_after_ms"] {
+    for key in [
+        "run.stop_timeout_s",
+        "camera.fps",
+        "force.spin_us",
+        "kinematics.replay.speed",
+        "kinematics.udp.stale_after_ms",
+    ] {
         assert!(output.lines().any(|l| l.contains(&format!("- {key}: "))), "`{key}` not listed:\n{output}");
     }
-    assert!(output.contains("got NaN") && output.contains("got 1000") && output.contains("got 5000"), "the bad values are shown:\n{output}");
+    assert!(
+        output.contains("got NaN") && output.contains("got 1000") && output.contains("got 5000"),
+        "the bad values are shown:\n{output}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_missing_image_directory_is_named() {
-    let (dir, config) = config_with("nodir", "[camera]\nsource = \"image-sequence\"\nimage_sequence.dir = \"/nonexistent/frames-xyz\"\n");
+    let (dir, config) = config_with(
+        "nodir",
+        "[camera]\nsource = \"image-sequence\"\nimage_sequence.dir = \"/nonexistent/frames-xyz\"\n",
+    );
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
     assert!(output.contains("camera.image_sequence.dir") && output.contains("/nonexistent/frames-xyz"), "{output}");
@@ -130,7 +142,15 @@ fn a_corrupt_and_a_wrongly_sized_png_are_skipped_counted_and_named() {
         ),
     );
     let report = dir.join("report");
-    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap(), "--duration", "2"]);
+    let (code, output) = haptics(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--duration",
+        "2",
+    ]);
     // Bad frames are not fatal: the run ends normally.
     assert_eq!(code, 0, "{output}");
     assert!(!output.contains("panicked"), "{output}");
@@ -139,9 +159,14 @@ fn a_corrupt_and_a_wrongly_sized_png_are_skipped_counted_and_named() {
     let line_of = |needle: &str| output.lines().find(|l| l.contains(needle)).map(str::to_owned);
     let corrupt_line = line_of(corrupt.to_str().unwrap()).unwrap_or_else(|| panic!("corrupt PNG not named:\n{output}"));
     assert!(corrupt_line.contains("frame 1 skipped") && corrupt_line.contains("corrupt PNG"), "{corrupt_line}");
-    let small_line = line_of(small.to_str().unwrap()).unwrap_or_else(|| panic!("wrongly sized PNG not named:\n{output}"));
-    assert!(small_line.contains("frame 2 skipped") && small_line.contains("64×48") && small_line.contains("960×540"), "{small_line}");
-    let camera: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("camera-ingest.json")).expect("camera report")).unwrap();
+    let small_line =
+        line_of(small.to_str().unwrap()).unwrap_or_else(|| panic!("wrongly sized PNG not named:\n{output}"));
+    assert!(
+        small_line.contains("frame 2 skipped") && small_line.contains("64×48") && small_line.contains("960×540"),
+        "{small_line}"
+    );
+    let camera: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("camera-ingest.json")).expect("camera report")).unwrap();
     assert_eq!(camera["counters"]["frames_bad"], 2, "{camera}");
     assert_eq!(camera["counters"]["frames_published"], 1, "{camera}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -156,10 +181,19 @@ fn a_kinematics_replay_file_with_a_missing_column_names_the_file_and_the_column(
     let row = vec!["0.0"; columns.len()].join(",");
     let file = dir.join("demo.csv");
     std::fs::write(&file, format!("{}\n{row}\n", columns.join(","))).unwrap();
-    let config = write_config(&dir, "run.toml", &format!("[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"replay\"\nreplay.file = \"demo.csv\"\n"));
+    let config = write_config(
+        &dir,
+        "run.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"replay\"\nreplay.file = \"demo.csv\"\n"
+        ),
+    );
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 1);
-    let line = output.lines().find(|l| l.contains("[kinematics] error")).unwrap_or_else(|| panic!("no kinematics error:\n{output}"));
+    let line = output
+        .lines()
+        .find(|l| l.contains("[kinematics] error"))
+        .unwrap_or_else(|| panic!("no kinematics error:\n{output}"));
     assert!(line.contains(file.to_str().unwrap()) && line.contains(&format!("missing column `{missing}`")), "{line}");
     assert!(output.contains("kinematics exited before it was ready"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -176,7 +210,13 @@ fn a_service_binary_that_cannot_be_found_is_named() {
 
 /// Runs a binary to completion with a deadline; returns its exit code and output.
 fn run_bounded(binary: &str, args: &[&str]) -> (i32, String) {
-    let mut child = Command::new(bin_dir().join(binary)).args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("spawn");
+    let mut child = Command::new(bin_dir().join(binary))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
     let deadline = Instant::now() + Duration::from_secs(30);
     while child.try_wait().expect("try_wait").is_none() {
         if Instant::now() >= deadline {
@@ -187,7 +227,10 @@ fn run_bounded(binary: &str, args: &[&str]) -> (i32, String) {
         std::thread::sleep(Duration::from_millis(5));
     }
     let out = child.wait_with_output().expect("output");
-    (out.status.code().unwrap_or(-1), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+    (
+        out.status.code().unwrap_or(-1),
+        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)),
+    )
 }
 
 #[test]
@@ -197,7 +240,8 @@ fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     assert_clean_failure(code, &output, 2);
     assert!(output.contains("--instance `Bad Name!` is invalid"), "{output}");
 
-    let (code, output) = run_bounded("kinematics", &["--standalone", "--config", config.to_str().unwrap(), "--instance", "UPPER/case"]);
+    let (code, output) =
+        run_bounded("kinematics", &["--standalone", "--config", config.to_str().unwrap(), "--instance", "UPPER/case"]);
     assert_clean_failure(code, &output, 1);
     assert!(output.contains("instance name `UPPER/case` is invalid"), "{output}");
 
