@@ -9,6 +9,7 @@
 //! with `try_send` (a full queue drops and counts the row; the loop never waits on I/O). Nothing
 //! on it allocates: the estimator, histograms and channel are preallocated.
 
+use crate::alloc_count::{self, Scope};
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
 use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate};
@@ -24,6 +25,8 @@ pub const SERVICE: &str = "force-synthesis";
 
 /// Rows the recorder queue holds (4 s at 1 kHz) before the loop starts dropping them.
 const RECORD_QUEUE: usize = 4096;
+/// Ticks before allocations on the hot path are counted (connections and buffers settle).
+const HOT_PATH_WARM_UP_TICKS: u64 = 500;
 /// The recorder flushes at least this often (rows), so a crash loses at most ~1 s.
 const RECORD_FLUSH_ROWS: u64 = 1000;
 
@@ -146,6 +149,12 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             stop_tick = Some(tick.seq);
             shaper.begin_shutdown();
         }
+        // After a warm-up (first connections, first samples), every allocation on this thread
+        // during a tick is counted: the report's `hot_path_allocations` must stay 0.
+        let counted = tick.seq >= HOT_PATH_WARM_UP_TICKS && stop_tick.is_none();
+        if counted {
+            alloc_count::enter(Scope::HotPath);
+        }
         let t0 = clock::now_ns();
         kinematics.drain(|k| {
             stages.record_between(transport_kinematics, k.published_ns, t0);
@@ -171,7 +180,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             command.force_n = [0.0; 3];
         }
         command.published_ns = clock::now_ns();
+        let scope = alloc_count::enter(if counted { Scope::TransportSend } else { Scope::Outside });
         commands.send(command)?;
+        alloc_count::enter(scope);
         let done = clock::now_ns();
         stages.record(tick_compute, done - t0);
         stages.record_between(e2e_sample, output.kinematics_sample_ns, command.published_ns);
@@ -185,6 +196,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                 records_dropped += 1;
             }
         }
+        alloc_count::enter(Scope::Outside);
         cycle.finish(&tick, done);
         if last_tick {
             break;
@@ -213,6 +225,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             ("overruns", counts.overruns),
             ("records_written", recorded),
             ("records_dropped", records_dropped),
+            ("hot_path_allocations", alloc_count::hot_path_allocations()),
+            ("transport_send_allocations", alloc_count::transport_send_allocations()),
             ("last_command_zero", u64::from(command.force_n == [0.0; 3])),
             ("inputs_rejected", inputs.kinematics_rejected + inputs.vision_non_finite + inputs.ground_truth_rejected),
             ("vision_dropped", inputs.vision_dropped),

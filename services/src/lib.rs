@@ -1,6 +1,7 @@
 //! The runtime's processes. Each binary is a thin `main` over a `run` function here, so tests
 //! can call the same code.
 
+pub mod alloc_count;
 pub mod camera;
 pub mod cli;
 pub mod common;
