@@ -32,10 +32,18 @@ pub enum NodeCreateError {
 /// Failure to open (or create) a service or one of its ports.
 #[derive(Debug, thiserror::Error)]
 pub enum PortCreateError {
-    #[error("cannot open iceoryx2 service `{service}`: {message} (stale shared memory of a crashed run? `haptics run` removes it at start)")]
+    #[error("cannot open iceoryx2 service `{service}`: {message}{}", stale_hint(message))]
     Service { service: String, message: String },
     #[error("cannot create a {port} on `{service}`: {message}")]
     Port { service: String, port: &'static str, message: String },
+}
+
+fn stale_hint(message: &str) -> &'static str {
+    if message.contains("Corrupt") {
+        " (stale shared memory of a crashed run: `haptics run` removes it at start)"
+    } else {
+        ""
+    }
 }
 
 /// Failure to send a sample.
