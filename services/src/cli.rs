@@ -1,6 +1,7 @@
 //! The `haptics` command line: `run` (the launcher), `psm` (kinematics for people debugging a
 //! robot), `dataset export` and `eval`.
 
+use crate::eval::{self, EvalArgs};
 use crate::launcher::{self, RunArgs};
 use clap::{Parser, Subcommand};
 use haptics_runtime::kinematics::psm::{Arm, Tool, WrenchFrame};
@@ -24,6 +25,8 @@ pub enum Command {
         #[command(subcommand)]
         command: PsmCommand,
     },
+    /// The paper's evaluation (Tables 3 and 4) on the twin's test demonstrations.
+    Eval(EvalArgs),
 }
 
 /// `haptics psm` subcommands.
@@ -89,5 +92,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Psm { command } => psm(&command).map(|_| 0),
+        Command::Eval(args) => eval::run(&args),
     }
 }

@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod cli;
 pub mod common;
+pub mod eval;
 pub mod force;
 pub mod kinematics;
 pub mod launcher;

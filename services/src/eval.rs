@@ -1,0 +1,809 @@
+//! `haptics eval`: the paper's evaluation (Tables 3 and 4) on the digital twin's test
+//! demonstrations.
+//!
+//! Per test demonstration: the twin's [`Simulation`] runs faster than real time; every 1 kHz
+//! sample is turned into what the kinematics service publishes (`Psm::fill_state`: p, p_des,
+//! F_PSM) plus the sensor's ground truth; frames at 30 Hz ([`frame_time_ns`]) carry a contact
+//! probability and a normalised position. The recording then goes through
+//! - the paper's protocol ([`evaluate_offline`], per-demonstration least-squares fits), and
+//! - the live causal path ([`replay_online`], the same `Estimator` the 1 kHz loop runs, frames
+//!   delivered `--vision-latency-ms` after capture).
+//!
+//! Contact modes:
+//! - `ground-truth` (default, the benchmark mode): a frame's contact probability is 1/0 from the
+//!   sensor (‖F‖ > 0.2 N) at capture time, and its normalised position is the true tip position
+//!   min–max normalised per demonstration (paper Eq. 4): an oracle, not a learned estimate. So
+//!   C_V contact equals C_FS contact sampled at 30 Hz.
+//! - `vision`: the ONNX contact and position models; not configured yet (an error, never faked).
+//!
+//! Output: the tables on stdout, a progress bar on stderr, and with `--report DIR`: `eval.json`
+//! and SVG figures (force over time per method, stiffness fits).
+
+mod svg;
+
+use crate::twin_source::{demos_in_split, load_scenario};
+use anyhow::Context;
+use haptics_runtime::contract::KinematicState;
+use haptics_runtime::estimation::contact::sensor_in_contact;
+use haptics_runtime::estimation::metrics::{
+    ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse,
+    summarise_stiffness,
+};
+use haptics_runtime::estimation::offline::{
+    DemoRecording, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
+};
+use haptics_runtime::estimation::stiffness::{DIRECTIONS, DirectionalFit, TissuePreset};
+use haptics_runtime::estimation::{EstimatorParams, Method};
+use haptics_runtime::twin::labels::frame_time_ns;
+use haptics_runtime::twin::mechanics::{STEP_NS, Simulation};
+use haptics_runtime::twin::scenario::{DemoKind, DemoSpec, Scenario};
+use haptics_runtime::twin::scene::TissueLook;
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+use svg::{PALETTE, Panel, Series, Style};
+
+/// Default simulated vision latency (capture → estimate delivered to the force loop). Not a
+/// measurement yet (the vision models do not exist): an assumed budget of one 30 Hz frame period
+/// (33 ms) plus transport, to be replaced by the capture → estimate p50 of `haptics run --report`
+/// once vision inference runs. Override with `--vision-latency-ms`.
+pub const DEFAULT_VISION_LATENCY_MS: f64 = 35.0;
+/// The classifier threshold of the paper's protocol.
+pub const CONTACT_THRESHOLD: f64 = 0.5;
+/// Samples kept per plotted point (1 kHz → 100 Hz in the figures).
+const PLOT_STRIDE: usize = 10;
+
+/// Where the frame contact probability and position come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ContactMode {
+    /// Sensor ground truth (‖F‖ > 0.2 N) at capture time and the oracle position (benchmark mode).
+    GroundTruth,
+    /// The ONNX vision models (not configured yet).
+    Vision,
+}
+
+impl ContactMode {
+    fn name(self) -> &'static str {
+        match self {
+            ContactMode::GroundTruth => "ground-truth",
+            ContactMode::Vision => "vision",
+        }
+    }
+}
+
+/// `haptics eval` options.
+#[derive(Debug, Clone, clap::Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["suite", "scenario"])))]
+pub struct EvalArgs {
+    /// A shipped suite: silicone or realistic.
+    #[arg(long)]
+    pub suite: Option<String>,
+    /// A scenario TOML file (config/suites/README.md).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Contact source of the frames.
+    #[arg(long, value_enum, default_value = "ground-truth")]
+    pub contact: ContactMode,
+    /// Write eval.json and SVG figures into this directory.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Simulated capture → estimate latency of the vision stream in the causal replay.
+    #[arg(long, default_value_t = DEFAULT_VISION_LATENCY_MS)]
+    pub vision_latency_ms: f64,
+    /// Evaluate only the first N test demonstrations.
+    #[arg(long)]
+    pub demos: Option<usize>,
+    /// Worker threads (default: available cores, at most the number of demonstrations).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+}
+
+/// One simulated demonstration, as the runtime would have recorded it.
+struct Recorded {
+    sample_ns: Vec<u64>,
+    tip_pos_m: Vec<[f64; 3]>,
+    desired_pos_m: Vec<[f64; 3]>,
+    f_psm_n: Vec<[f64; 3]>,
+    sensor_force_n: Vec<[f64; 3]>,
+    frames: Vec<FrameRecord>,
+}
+
+impl Recorded {
+    fn recording(&self) -> DemoRecording<'_> {
+        DemoRecording {
+            sample_ns: &self.sample_ns,
+            tip_pos_m: &self.tip_pos_m,
+            desired_pos_m: &self.desired_pos_m,
+            f_psm_n: &self.f_psm_n,
+            sensor_force_n: &self.sensor_force_n,
+            frames: &self.frames,
+        }
+    }
+}
+
+/// Runs one demonstration through the twin. Samples are the simulation's steps 1..=duration (as
+/// the kinematics service sees them); F_PSM, p and p_des come from `Psm::fill_state` exactly as
+/// the kinematics service computes them. A frame captured at `t` shows the first sample at or
+/// after `t` (the twin camera's convention, `Simulation::advance_to`).
+fn record(scenario: &Scenario, demo: &DemoSpec, mode: ContactMode) -> anyhow::Result<Recorded> {
+    anyhow::ensure!(mode == ContactMode::GroundTruth, "only ground-truth frames can be simulated");
+    let mut sim = Simulation::new(scenario, &[demo.id])?;
+    let n = (demo.duration_ns / STEP_NS) as usize;
+    let mut r = Recorded {
+        sample_ns: Vec::with_capacity(n),
+        tip_pos_m: Vec::with_capacity(n),
+        desired_pos_m: Vec::with_capacity(n),
+        f_psm_n: Vec::with_capacity(n),
+        sensor_force_n: Vec::with_capacity(n),
+        frames: Vec::new(),
+    };
+    let mut state = KinematicState::default();
+    for _ in 0..n {
+        let s = *sim.step();
+        sim.psm().fill_state(&s.q, &s.q_des, &s.effort, &mut state);
+        r.sample_ns.push(s.demo_t_ns);
+        r.tip_pos_m.push(state.tip_pos_m);
+        r.desired_pos_m.push(state.desired_pos_m);
+        r.f_psm_n.push(state.f_psm_n);
+        r.sensor_force_n.push(s.sensor_force_n);
+    }
+    anyhow::ensure!(n > 0, "demonstration {} has no samples", demo.id);
+    // Oracle normalised position (paper Eq. 4, per demonstration).
+    let p_hat = normalise_min_max(&r.tip_pos_m);
+    let last = *r.sample_ns.last().unwrap_or(&0);
+    let first = r.sample_ns[0];
+    for f in 0.. {
+        let capture_ns = frame_time_ns(f);
+        if capture_ns > last {
+            break;
+        }
+        let i = r.sample_ns.partition_point(|&t| t < capture_ns.max(first));
+        r.frames.push(FrameRecord {
+            capture_ns,
+            contact_probability: if sensor_in_contact(&r.sensor_force_n[i]) { 1.0 } else { 0.0 },
+            normalised_position: Some(p_hat[i]),
+        });
+    }
+    Ok(r)
+}
+
+/// Downsampled series of one demonstration for the figures.
+struct PlotData {
+    t_s: Vec<f64>,
+    truth: Vec<[f64; 3]>,
+    offline: [Vec<[f64; 3]>; Method::COUNT],
+    online: [Vec<[f64; 3]>; Method::COUNT],
+    /// Per direction `[x, y, z+, z-]`: (s, F_sensor) over sensor contact, (s, F_PSM) over vision
+    /// contact.
+    scatter_fs: [Vec<(f64, f64)>; DIRECTIONS],
+    scatter_psm: [Vec<(f64, f64)>; DIRECTIONS],
+    fit_fs: DirectionalFit,
+    fit_psm: DirectionalFit,
+}
+
+/// Everything kept of one evaluated demonstration.
+struct DemoEval {
+    spec: DemoSpec,
+    samples: usize,
+    frames: usize,
+    nrmse_offline: [Option<ForceNrmse>; Method::COUNT],
+    nrmse_online: [Option<ForceNrmse>; Method::COUNT],
+    /// Offline fits: C_FS-K_FS, C_V-K_FS, C_V-K_PSM.
+    k_offline: [[Option<f64>; DIRECTIONS]; 3],
+    /// Live RLS stiffness at the end of the demonstration: C_FS-K_FS, C_V-K_FS, C_V-K_PSM.
+    k_online: [[f64; DIRECTIONS]; 3],
+    plot: Option<PlotData>,
+}
+
+const K_METHODS: [Method; 3] = [Method::CfsKfs, Method::CvKfs, Method::CvKpsm];
+
+fn direction_of(axis: usize, s: f64) -> Option<usize> {
+    match axis {
+        0 | 1 => Some(axis),
+        _ if s > 0.0 => Some(2),
+        _ if s < 0.0 => Some(3),
+        _ => None,
+    }
+}
+
+fn scatter(s: &[[f64; 3]], f: &[[f64; 3]], contact: &[bool]) -> [Vec<(f64, f64)>; DIRECTIONS] {
+    let mut out: [Vec<(f64, f64)>; DIRECTIONS] = Default::default();
+    for i in (0..s.len()).step_by(PLOT_STRIDE / 2) {
+        if !contact[i] {
+            continue;
+        }
+        for axis in 0..3 {
+            if let Some(d) = direction_of(axis, s[i][axis]) {
+                out[d].push((s[i][axis] * 1e3, f[i][axis]));
+            }
+        }
+    }
+    out
+}
+
+fn evaluate_demo(
+    scenario: &Scenario,
+    demo: &DemoSpec,
+    args: &EvalArgs,
+    params: &EstimatorParams,
+    keep_plot: bool,
+) -> anyhow::Result<DemoEval> {
+    let rec = record(scenario, demo, args.contact)?;
+    let r = rec.recording();
+    let latency_ns = (args.vision_latency_ms * 1e6).round() as u64;
+    let off = evaluate_offline(&r, CONTACT_THRESHOLD)
+        .with_context(|| format!("demonstration {}: paper protocol", demo.id))?;
+    let on = replay_online(&r, params, latency_ns)
+        .with_context(|| format!("demonstration {}: causal replay", demo.id))?;
+    let score = |series: &[[f64; 3]]| force_nrmse(series, &rec.sensor_force_n).ok();
+    let nrmse_offline = Method::ALL.map(|m| score(off.forces.get(m)));
+    let nrmse_online = Method::ALL.map(|m| score(on.forces.get(m)));
+    let fits = &off.fits;
+    let k_offline = [
+        fits.k_fs_sensor_contact.k(),
+        fits.k_fs_vision_contact.k(),
+        fits.k_psm.k(),
+    ];
+    let k_online = K_METHODS.map(|m| on.final_stiffness(m).unwrap_or([f64::NAN; DIRECTIONS]));
+    let plot = keep_plot.then(|| {
+        let pick = |v: &[[f64; 3]]| v.iter().step_by(PLOT_STRIDE).copied().collect::<Vec<_>>();
+        let s_fs = displacement_since_onset(&rec.tip_pos_m, &off.sensor_contact);
+        let s_v = displacement_since_onset(&rec.tip_pos_m, &off.vision_contact);
+        PlotData {
+            t_s: rec.sample_ns.iter().step_by(PLOT_STRIDE).map(|&t| t as f64 * 1e-9).collect(),
+            truth: pick(&rec.sensor_force_n),
+            offline: Method::ALL.map(|m| pick(off.forces.get(m))),
+            online: Method::ALL.map(|m| pick(on.forces.get(m))),
+            scatter_fs: scatter(&s_fs, &rec.sensor_force_n, &off.sensor_contact),
+            scatter_psm: scatter(&s_v, &rec.f_psm_n, &off.vision_contact),
+            fit_fs: fits.k_fs_sensor_contact,
+            fit_psm: fits.k_psm,
+        }
+    });
+    Ok(DemoEval {
+        spec: demo.clone(),
+        samples: rec.sample_ns.len(),
+        frames: rec.frames.len(),
+        nrmse_offline,
+        nrmse_online,
+        k_offline,
+        k_online,
+        plot,
+    })
+}
+
+/// The paper's Table 4 (mean, std of Norm, X, Y, Z) per method: (silicone, realistic).
+/// FullVision: the GNN row.
+fn paper_table4(method: Method) -> ([(f64, f64); 4], [(f64, f64); 4]) {
+    match method {
+        Method::FPsm => (
+            [(0.079, 0.017), (0.192, 0.032), (0.141, 0.043), (0.129, 0.034)],
+            [(0.198, 0.088), (0.330, 0.119), (0.247, 0.082), (0.265, 0.137)],
+        ),
+        Method::CfsKfs => (
+            [(0.052, 0.007), (0.107, 0.017), (0.092, 0.016), (0.052, 0.009)],
+            [(0.060, 0.011), (0.072, 0.014), (0.097, 0.018), (0.080, 0.025)],
+        ),
+        Method::CvKfs => (
+            [(0.053, 0.008), (0.107, 0.017), (0.092, 0.016), (0.055, 0.010)],
+            [(0.060, 0.011), (0.072, 0.014), (0.097, 0.018), (0.081, 0.025)],
+        ),
+        Method::CvKpsm => (
+            [(0.068, 0.015), (0.106, 0.012), (0.090, 0.021), (0.090, 0.022)],
+            [(0.097, 0.042), (0.107, 0.030), (0.136, 0.039), (0.149, 0.107)],
+        ),
+        Method::PosDiff => (
+            [(0.088, 0.007), (0.127, 0.016), (0.118, 0.023), (0.129, 0.016)],
+            [(0.132, 0.052), (0.153, 0.059), (0.170, 0.060), (0.189, 0.084)],
+        ),
+        Method::FullVision => (
+            [(0.077, 0.013), (0.115, 0.014), (0.126, 0.015), (0.093, 0.022)],
+            [(0.081, 0.012), (0.085, 0.014), (0.130, 0.025), (0.108, 0.030)],
+        ),
+    }
+}
+
+/// The paper's Table 3 (mean, std of X, Y, Z+, Z−, N/m) per method: (silicone, realistic).
+fn paper_table3(method: Method) -> Option<([(f64, f64); 4], [(f64, f64); 4])> {
+    Some(match method {
+        Method::CfsKfs => (
+            [(168.0, 47.0), (182.0, 44.0), (108.0, 25.0), (332.0, 52.0)],
+            [(126.0, 36.0), (131.0, 55.0), (96.0, 29.0), (245.0, 148.0)],
+        ),
+        Method::CvKfs => (
+            [(170.0, 46.0), (185.0, 44.0), (107.0, 25.0), (335.0, 51.0)],
+            [(126.0, 36.0), (131.0, 55.0), (98.0, 33.0), (246.0, 148.0)],
+        ),
+        Method::CvKpsm => (
+            [(124.0, 41.0), (219.0, 60.0), (109.0, 58.0), (322.0, 104.0)],
+            [(94.0, 78.0), (119.0, 105.0), (135.0, 88.0), (239.0, 124.0)],
+        ),
+        _ => return None,
+    })
+}
+
+/// Which of the paper's datasets the scenario resembles (for the anchors and the live prior).
+fn paper_dataset(scenario: &Scenario) -> &'static str {
+    match scenario.spec().look {
+        TissueLook::Silicone => "silicone",
+        TissueLook::ChickenSkin => "realistic",
+    }
+}
+
+fn pick_paper<T>(pair: (T, T), dataset: &str) -> T {
+    if dataset == "realistic" { pair.1 } else { pair.0 }
+}
+
+const COLUMNS: [&str; 4] = ["norm", "x", "y", "z"];
+const DIR_KEYS: [&str; DIRECTIONS] = ["x", "y", "z+", "z-"];
+
+fn pm(m: Option<MeanStd>, digits: usize) -> String {
+    match m {
+        Some(m) => format!("{:.*} ± {:.*}", digits, m.mean, digits, m.std),
+        None => "—".to_owned(),
+    }
+}
+
+fn json_ms(m: Option<MeanStd>) -> Value {
+    match m {
+        Some(m) => json!({"mean": m.mean, "std": m.std}),
+        None => json!({"mean": null, "std": null}),
+    }
+}
+
+/// Mean ± std over demonstrations of `[norm, x, y, z]` for one method and protocol.
+fn table4_row(demos: &[DemoEval], m: Method, online: bool) -> [Option<MeanStd>; 4] {
+    let per: Vec<ForceNrmse> = demos
+        .iter()
+        .filter_map(|d| if online { d.nrmse_online } else { d.nrmse_offline }[m.index()])
+        .collect();
+    match summarise_nrmse(&per) {
+        Some(r) => r.map(Some),
+        None => [None; 4],
+    }
+}
+
+struct Summary {
+    offline: [[Option<MeanStd>; 4]; Method::COUNT],
+    online: [[Option<MeanStd>; 4]; Method::COUNT],
+    k_true: [Option<MeanStd>; DIRECTIONS],
+    k_offline: [[Option<MeanStd>; DIRECTIONS]; 3],
+    k_online: [[Option<MeanStd>; DIRECTIONS]; 3],
+}
+
+fn summarise(demos: &[DemoEval]) -> Summary {
+    let k_true: Vec<[Option<f64>; DIRECTIONS]> = demos
+        .iter()
+        .map(|d| {
+            let k = d.spec.stiffness;
+            [k.x_n_per_m, k.y_n_per_m, k.z_tension_n_per_m, k.z_compression_n_per_m].map(Some)
+        })
+        .collect();
+    Summary {
+        offline: Method::ALL.map(|m| table4_row(demos, m, false)),
+        online: Method::ALL.map(|m| table4_row(demos, m, true)),
+        k_true: summarise_stiffness(&k_true),
+        k_offline: std::array::from_fn(|i| {
+            summarise_stiffness(&demos.iter().map(|d| d.k_offline[i]).collect::<Vec<_>>())
+        }),
+        k_online: std::array::from_fn(|i| {
+            summarise_stiffness(
+                &demos.iter().map(|d| d.k_online[i].map(|k| k.is_finite().then_some(k))).collect::<Vec<_>>(),
+            )
+        }),
+    }
+}
+
+fn print_table4(title: &str, rows: &[[Option<MeanStd>; 4]; Method::COUNT], dataset: &str, footnotes: &[String]) {
+    println!("\n{title}");
+    println!(
+        "{:<12} {:>15} {:>15} {:>15} {:>15}   {:<}",
+        "method", "Norm", "X", "Y", "Z", "paper (Norm X Y Z)"
+    );
+    for m in Method::ALL {
+        let r = &rows[m.index()];
+        let paper = pick_paper(paper_table4(m), dataset);
+        println!(
+            "{:<12} {:>15} {:>15} {:>15} {:>15}   {:.3} {:.3} {:.3} {:.3}",
+            m.name(),
+            pm(r[0], 3),
+            pm(r[1], 3),
+            pm(r[2], 3),
+            pm(r[3], 3),
+            paper[0].0,
+            paper[1].0,
+            paper[2].0,
+            paper[3].0
+        );
+    }
+    for f in footnotes {
+        println!("  {f}");
+    }
+}
+
+fn print_table3(s: &Summary, dataset: &str) {
+    println!("\nTable 3 — stiffness (N/m), mean ± std over test demonstrations");
+    println!(
+        "{:<34} {:>11} {:>11} {:>11} {:>11}   {}",
+        "source", "X", "Y", "Z+", "Z-", "paper (X Y Z+ Z-)"
+    );
+    let row = |label: &str, k: &[Option<MeanStd>; DIRECTIONS], paper: Option<[(f64, f64); 4]>| {
+        let p = paper.map_or_else(String::new, |p| format!("{:.0} {:.0} {:.0} {:.0}", p[0].0, p[1].0, p[2].0, p[3].0));
+        println!(
+            "{:<34} {:>11} {:>11} {:>11} {:>11}   {p}",
+            label,
+            pm(k[0], 0),
+            pm(k[1], 0),
+            pm(k[2], 0),
+            pm(k[3], 0)
+        );
+    };
+    row("twin truth (drawn per demo)", &s.k_true, None);
+    for (i, m) in K_METHODS.iter().enumerate() {
+        row(&format!("{} offline fit", m.name()), &s.k_offline[i], paper_table3(*m).map(|p| pick_paper(p, dataset)));
+    }
+    for (i, m) in K_METHODS.iter().enumerate() {
+        row(&format!("{} online (RLS, end of demo)", m.name()), &s.k_online[i], None);
+    }
+    println!("  Offline: the paper's per-demonstration least squares F = k·s + c over in-contact samples.");
+    println!("  Online: the live estimator's causal RLS (prior from the tissue preset, clamped) at the end of each demo;");
+    println!("  directions never loaded past the displacement floor stay at the prior.");
+}
+
+/// The paper's orderings and the online/offline criterion on the Norm column.
+struct Checks {
+    ordering: Vec<(String, bool)>,
+    online_ratio: Option<f64>,
+}
+
+fn checks(s: &Summary) -> Checks {
+    let norm = |m: Method| s.offline[m.index()][0].map(|v| v.mean);
+    let mut ordering = Vec::new();
+    let mut le = |a: Method, b: Method, strict: bool| {
+        if let (Some(x), Some(y)) = (norm(a), norm(b)) {
+            let ok = if strict { x < y } else { x <= y + 1e-12 };
+            let op = if strict { "<" } else { "≤" };
+            ordering.push((format!("{} {op} {} ({x:.4} {op} {y:.4})", a.name(), b.name()), ok));
+        }
+    };
+    le(Method::CfsKfs, Method::CvKfs, false);
+    le(Method::CvKfs, Method::CvKpsm, true);
+    le(Method::CvKpsm, Method::FPsm, true);
+    le(Method::CvKpsm, Method::PosDiff, true);
+    let online_ratio = match (s.online[Method::CvKpsm.index()][0], s.offline[Method::CvKpsm.index()][0]) {
+        (Some(on), Some(off)) if off.mean > 0.0 => Some(on.mean / off.mean),
+        _ => None,
+    };
+    Checks { ordering, online_ratio }
+}
+
+fn demo_json(d: &DemoEval) -> Value {
+    let nrmse = |v: &[Option<ForceNrmse>; Method::COUNT]| {
+        let mut map = serde_json::Map::new();
+        for m in Method::ALL {
+            map.insert(
+                m.name().to_owned(),
+                v[m.index()].map_or(Value::Null, |n| json!({"norm": n.norm, "x": n.axis[0], "y": n.axis[1], "z": n.axis[2]})),
+            );
+        }
+        Value::Object(map)
+    };
+    let dirs = |k: [Option<f64>; DIRECTIONS]| {
+        let mut map = serde_json::Map::new();
+        for (key, v) in DIR_KEYS.iter().zip(k) {
+            map.insert((*key).to_owned(), v.filter(|v| v.is_finite()).map_or(Value::Null, Value::from));
+        }
+        Value::Object(map)
+    };
+    let k = d.spec.stiffness;
+    let mut stiff = serde_json::Map::new();
+    stiff.insert(
+        "truth".into(),
+        dirs([k.x_n_per_m, k.y_n_per_m, k.z_tension_n_per_m, k.z_compression_n_per_m].map(Some)),
+    );
+    for (i, m) in K_METHODS.iter().enumerate() {
+        stiff.insert(format!("{}.offline", m.name()), dirs(d.k_offline[i]));
+        stiff.insert(format!("{}.online", m.name()), dirs(d.k_online[i].map(Some)));
+    }
+    json!({
+        "id": d.spec.id,
+        "kind": match d.spec.kind { DemoKind::Palpation => "palpation", DemoKind::Retraction => "retraction" },
+        "viewpoint": d.spec.viewpoint,
+        "side": d.spec.side,
+        "plastic": d.spec.plastic_time_constant_s.is_some(),
+        "duration_s": d.spec.duration_ns as f64 * 1e-9,
+        "samples": d.samples,
+        "frames": d.frames,
+        "nrmse": {"offline": nrmse(&d.nrmse_offline), "online": nrmse(&d.nrmse_online)},
+        "stiffness": Value::Object(stiff),
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn report_json(
+    args: &EvalArgs,
+    scenario: &Scenario,
+    dataset: &str,
+    params: &EstimatorParams,
+    demos: &[DemoEval],
+    s: &Summary,
+    c: &Checks,
+    wall_s: f64,
+) -> Value {
+    let mut methods = serde_json::Map::new();
+    for m in Method::ALL {
+        let proto = |rows: &[[Option<MeanStd>; 4]; Method::COUNT]| {
+            let mut nrmse = serde_json::Map::new();
+            for (col, v) in COLUMNS.iter().zip(rows[m.index()]) {
+                nrmse.insert((*col).to_owned(), json_ms(v));
+            }
+            json!({"nrmse": Value::Object(nrmse)})
+        };
+        methods.insert(m.name().to_owned(), json!({"offline": proto(&s.offline), "online": proto(&s.online)}));
+    }
+    let dirs = |k: &[Option<MeanStd>; DIRECTIONS]| {
+        let mut map = serde_json::Map::new();
+        for (key, v) in DIR_KEYS.iter().zip(k) {
+            map.insert((*key).to_owned(), json_ms(*v));
+        }
+        Value::Object(map)
+    };
+    let mut fits = serde_json::Map::new();
+    fits.insert("truth".into(), dirs(&s.k_true));
+    for (i, m) in K_METHODS.iter().enumerate() {
+        fits.insert(m.name().to_owned(), json!({"offline": dirs(&s.k_offline[i]), "online": dirs(&s.k_online[i])}));
+    }
+    let mut paper = serde_json::Map::new();
+    for m in Method::ALL {
+        let p = pick_paper(paper_table4(m), dataset);
+        paper.insert(m.name().to_owned(), json!({"norm": p[0].0, "x": p[1].0, "y": p[2].0, "z": p[3].0}));
+    }
+    json!({
+        "methods": Value::Object(methods),
+        // The paper's Table 3 reference: C_FS-K_FS, offline per-demonstration fits.
+        "stiffness": dirs(&s.k_offline[0]),
+        "stiffness_fits": Value::Object(fits),
+        "suite": scenario.spec().name,
+        "scenario": scenario.origin(),
+        "paper_dataset": dataset,
+        "contact_mode": args.contact.name(),
+        "full_vision_position": "oracle: true tip position, min-max normalised per demonstration (benchmark mode)",
+        "vision_latency_ms": args.vision_latency_ms,
+        "contact_threshold": CONTACT_THRESHOLD,
+        "online_stiffness_prior_n_per_m": params.stiffness.prior_k(),
+        "n_demos": demos.len(),
+        "demo_ids": demos.iter().map(|d| d.spec.id).collect::<Vec<_>>(),
+        "simulated_s": demos.iter().map(|d| d.spec.duration_ns as f64 * 1e-9).sum::<f64>(),
+        "wall_time_s": wall_s,
+        "checks": {
+            "ordering": c.ordering.iter().map(|(what, ok)| json!({"check": what, "holds": ok})).collect::<Vec<_>>(),
+            "online_over_offline_C_V-K_PSM_norm": c.online_ratio,
+            "online_within_20_percent": c.online_ratio.map(|r| (r - 1.0).abs() <= 0.2),
+        },
+        "paper_table4_norm_xyz": Value::Object(paper),
+        "demos": demos.iter().map(demo_json).collect::<Vec<_>>(),
+    })
+}
+
+fn norm3(v: &[f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    for d in demos {
+        let Some(p) = &d.plot else { continue };
+        let kind = match d.spec.kind {
+            DemoKind::Palpation => "palpation",
+            DemoKind::Retraction => "retraction",
+        };
+        for (proto, series) in [("offline", &p.offline), ("online", &p.online)] {
+            let component = |label: &str, f: fn(&[f64; 3]) -> f64| Panel {
+                title: format!("{label}, {proto}"),
+                x_label: "time (s)".into(),
+                y_label: format!("{label} (N)"),
+                series: std::iter::once(Series {
+                    label: "force sensor".into(),
+                    color: PALETTE[0],
+                    style: Style::Line,
+                    points: p.t_s.iter().zip(&p.truth).map(|(t, v)| (*t, f(v))).collect(),
+                })
+                .chain(Method::ALL.iter().map(|m| Series {
+                    label: m.name().into(),
+                    color: PALETTE[1 + m.index()],
+                    style: if *m == Method::CvKpsm { Style::Line } else { Style::Dashed },
+                    points: p.t_s.iter().zip(&series[m.index()]).map(|(t, v)| (*t, f(v))).collect(),
+                }))
+                .collect(),
+            };
+            let svg = svg::figure(
+                &format!("Demonstration {} ({kind}): estimated vs measured force, {proto}", d.spec.id),
+                &[component("‖F‖", norm3), component("F_z", |v| v[2])],
+                1,
+            );
+            let path = dir.join(format!("force_demo{}_{proto}.svg", d.spec.id));
+            std::fs::write(&path, svg).with_context(|| format!("write {}", path.display()))?;
+            written.push(path);
+        }
+        let panels: Vec<Panel> = (0..DIRECTIONS)
+            .map(|dir_i| {
+                let line = |fit: &DirectionalFit, pts: &[(f64, f64)]| -> Vec<(f64, f64)> {
+                    let Some(f) = fit.fits[dir_i] else { return Vec::new() };
+                    let (lo, hi) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+                    if !lo.is_finite() {
+                        return Vec::new();
+                    }
+                    [lo, hi].iter().map(|s| (*s, f.k * s * 1e-3 + f.c)).collect()
+                };
+                let label = |name: &str, fit: &DirectionalFit| match fit.fits[dir_i] {
+                    Some(f) => format!("{name} k={:.0} N/m", f.k),
+                    None => format!("{name} (no fit)"),
+                };
+                Panel {
+                    title: format!("{}", ["X", "Y", "Z+ (tension)", "Z− (compression)"][dir_i]),
+                    x_label: "displacement since onset s (mm)".into(),
+                    y_label: "force (N)".into(),
+                    series: vec![
+                        Series { label: "F sensor (C_FS)".into(), color: PALETTE[2], style: Style::Dots, points: p.scatter_fs[dir_i].clone() },
+                        Series { label: "F_PSM (C_V)".into(), color: PALETTE[4], style: Style::Dots, points: p.scatter_psm[dir_i].clone() },
+                        Series { label: label("C_FS-K_FS", &p.fit_fs), color: PALETTE[0], style: Style::Line, points: line(&p.fit_fs, &p.scatter_fs[dir_i]) },
+                        Series { label: label("C_V-K_PSM", &p.fit_psm), color: PALETTE[1], style: Style::Dashed, points: line(&p.fit_psm, &p.scatter_psm[dir_i]) },
+                    ],
+                }
+            })
+            .collect();
+        let svg = svg::figure(&format!("Demonstration {} ({kind}): stiffness fits F = k·s + c", d.spec.id), &panels, 2);
+        let path = dir.join(format!("stiffness_demo{}.svg", d.spec.id));
+        std::fs::write(&path, svg).with_context(|| format!("write {}", path.display()))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+/// The live estimator's parameters for the scenario: defaults, with the stiffness prior from
+/// the tissue preset matching the scenario's tissue.
+pub fn estimator_params(scenario: &Scenario) -> EstimatorParams {
+    let mut p = EstimatorParams::default();
+    p.stiffness.prior = match scenario.spec().look {
+        TissueLook::Silicone => TissuePreset::Silicone,
+        TissueLook::ChickenSkin => TissuePreset::Realistic,
+    };
+    p
+}
+
+/// Runs `haptics eval`; returns the exit code.
+pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
+    if args.contact == ContactMode::Vision {
+        anyhow::bail!(
+            "--contact vision: the vision models (ONNX contact classifier and position estimator) are not configured yet; \
+             use --contact ground-truth (the benchmark mode: sensor contact at capture time and the oracle tip position)"
+        );
+    }
+    anyhow::ensure!(
+        args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms),
+        "--vision-latency-ms must be within 0..=10000, got {}",
+        args.vision_latency_ms
+    );
+    let started = Instant::now();
+    let source = args.suite.as_deref().map(str::to_owned).or_else(|| args.scenario.as_ref().map(|p| p.display().to_string()));
+    let source = source.context("give --suite NAME or --scenario FILE")?;
+    let scenario = match (&args.suite, &args.scenario) {
+        (_, Some(path)) => Scenario::from_file(path)?,
+        _ => load_scenario(&source)?,
+    };
+    let dataset = paper_dataset(&scenario);
+    let params = estimator_params(&scenario);
+    let all = scenario.demonstrations();
+    let mut ids = demos_in_split(&scenario, "test");
+    if let Some(n) = args.demos {
+        ids.truncate(n);
+    }
+    anyhow::ensure!(!ids.is_empty(), "scenario {} has no test demonstrations to evaluate", scenario.origin());
+    let specs: Vec<DemoSpec> = ids.iter().map(|&id| all[id as usize].clone()).collect();
+    // Figures: the first palpation and the first retraction.
+    let mut plot_ids = Vec::new();
+    for kind in [DemoKind::Palpation, DemoKind::Retraction] {
+        if let Some(d) = specs.iter().find(|d| d.kind == kind) {
+            plot_ids.push(d.id);
+        }
+    }
+    let keep_plots = args.report.is_some();
+
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .clamp(1, specs.len());
+    let progress = indicatif::ProgressBar::new(specs.len() as u64);
+    progress.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} eval [{bar:30}] {pos}/{len} demos {elapsed_precise} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<DemoEval>>>> = Mutex::new((0..specs.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(spec) = specs.get(i) else { break };
+                    let r = evaluate_demo(&scenario, spec, args, &params, keep_plots && plot_ids.contains(&spec.id));
+                    progress.inc(1);
+                    if let Ok(mut slots) = results.lock() {
+                        slots[i] = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    progress.finish_and_clear();
+    let demos: Vec<DemoEval> = results
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a worker panicked"))?
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("a demonstration was not evaluated"))))
+        .collect::<anyhow::Result<_>>()?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let simulated_s: f64 = demos.iter().map(|d| d.spec.duration_ns as f64 * 1e-9).sum();
+
+    let s = summarise(&demos);
+    let c = checks(&s);
+    let mode = match args.contact {
+        ContactMode::GroundTruth => "contact: ground truth (benchmark mode)",
+        ContactMode::Vision => "contact: vision",
+    };
+    println!(
+        "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
+        scenario.spec().name,
+        scenario.origin(),
+        demos.len()
+    );
+    let mut notes = vec![
+        "Values: NRMSE = RMSE / (F_max − F_min) of the sensor force, per demonstration; mean ± std over test demonstrations.".to_owned(),
+    ];
+    if args.contact == ContactMode::GroundTruth {
+        notes.push(
+            "Ground-truth contact: the 30 Hz frame contact is the sensor's (‖F‖ > 0.2 N at capture), so C_V-K_FS differs from C_FS-K_FS only by 30 Hz sampling (a near tie is expected)."
+                .to_owned(),
+        );
+        notes.push(
+            "FullVision uses the ORACLE normalised position (true tip, min–max per demonstration, paper Eq. 4), not a learned one (benchmark mode)."
+                .to_owned(),
+        );
+    }
+    let mut offline_notes = notes.clone();
+    offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());
+    let mut online_notes = notes;
+    online_notes.push(format!(
+        "Causal online: the live Estimator at 1 kHz, frames delivered {} ms after capture; RLS stiffness from the {} preset prior; FullVision with its configured gain (not fitted: not comparable to the paper's rescaled row).",
+        args.vision_latency_ms,
+        dataset
+    ));
+    print_table4(&format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name), &s.offline, dataset, &offline_notes);
+    print_table4(&format!("Table 4 — force NRMSE, causal online, {} test set", scenario.spec().name), &s.online, dataset, &online_notes);
+    print_table3(&s, dataset);
+    println!("\nChecks (Norm, paper protocol):");
+    for (what, ok) in &c.ordering {
+        println!("  [{}] {what}", if *ok { "ok" } else { "FAIL" });
+    }
+    if let Some(r) = c.online_ratio {
+        println!(
+            "  [{}] causal online C_V-K_PSM within 20 % of offline: ratio {r:.3}",
+            if (r - 1.0).abs() <= 0.2 { "ok" } else { "FAIL" }
+        );
+    }
+
+    if let Some(dir) = &args.report {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+        let value = report_json(args, &scenario, dataset, &params, &demos, &s, &c, wall_s);
+        let path = dir.join("eval.json");
+        let tmp = dir.join("eval.json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&value)?).with_context(|| format!("write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))?;
+        let figures = write_figures(dir, &demos)?;
+        println!("\nwrote {} and {} figures in {}", path.display(), figures.len(), dir.display());
+    }
+    Ok(0)
+}
