@@ -95,6 +95,10 @@ pub struct EvalArgs {
     /// Evaluate only the first N test demonstrations.
     #[arg(long)]
     pub demos: Option<usize>,
+    /// Take the live estimator's parameters from this runtime config's `[force.estimator]`
+    /// (default: the built-in defaults with the stiffness prior of the scenario's tissue).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Worker threads (default: available cores, at most the number of demonstrations).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -573,6 +577,7 @@ fn report_json(
         "vision_latency_ms": args.vision_latency_ms,
         "contact_threshold": CONTACT_THRESHOLD,
         "online_stiffness_prior_n_per_m": params.stiffness.prior_k(),
+        "estimator_config": args.config.as_ref().map(|p| p.display().to_string()),
         "n_demos": demos.len(),
         "demo_ids": demos.iter().map(|d| d.spec.id).collect::<Vec<_>>(),
         "simulated_s": demos.iter().map(|d| d.spec.duration_ns as f64 * 1e-9).sum::<f64>(),
@@ -694,7 +699,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         _ => load_scenario(&source)?,
     };
     let dataset = paper_dataset(&scenario);
-    let params = estimator_params(&scenario);
+    let params = match &args.config {
+        Some(path) => haptics_runtime::config::Config::load(path)?.force.estimator,
+        None => estimator_params(&scenario),
+    };
     let all = scenario.demonstrations();
     let mut ids = demos_in_split(&scenario, "test");
     if let Some(n) = args.demos {

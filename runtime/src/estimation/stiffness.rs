@@ -241,7 +241,11 @@ pub struct OnlineStiffnessParams {
     pub prior_k_n_per_m: [f64; DIRECTIONS],
     /// Update k from data (false: use the prior as a fixed stiffness).
     pub adapt: bool,
-    /// RLS forgetting factor per update (1 kHz): 0.9995 remembers about 2 s.
+    /// RLS forgetting factor per update (1 kHz, in contact only): 0.9999 remembers about 10 s of
+    /// contact. Shorter memories (0.9995, 2 s ≈ one press) turn offset drift within a press (F_PSM
+    /// bias drift, plastic creep) into slope: on the twin's realistic suite 0.9995 drove k_y to the
+    /// 5000 N/m clamp on a plastic retraction and put the causal C_V-K_PSM 30 % above the paper
+    /// protocol; 0.9999 brings it within 14 % (`haptics eval --suite realistic`).
     pub forgetting_factor: f64,
     /// Updates only when |s| on that axis exceeds this (encoder / F_PSM noise dominates below).
     pub displacement_floor_m: f64,
@@ -261,7 +265,7 @@ impl Default for OnlineStiffnessParams {
             prior: TissuePreset::Silicone,
             prior_k_n_per_m: [150.0, 150.0, 100.0, 300.0],
             adapt: true,
-            forgetting_factor: 0.9995,
+            forgetting_factor: 0.9999,
             displacement_floor_m: 0.5e-3,
             k_min_n_per_m: 10.0,
             k_max_n_per_m: 5000.0,
