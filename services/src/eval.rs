@@ -278,9 +278,12 @@ fn evaluate_demo(
     })
 }
 
+/// Mean ± std of four columns, for silicone and realistic.
+type PaperRow = ([(f64, f64); 4], [(f64, f64); 4]);
+
 /// The paper's Table 4 (mean, std of Norm, X, Y, Z) per method: (silicone, realistic).
 /// FullVision: the GNN row.
-fn paper_table4(method: Method) -> ([(f64, f64); 4], [(f64, f64); 4]) {
+fn paper_table4(method: Method) -> PaperRow {
     match method {
         Method::FPsm => (
             [(0.079, 0.017), (0.192, 0.032), (0.141, 0.043), (0.129, 0.034)],
@@ -310,7 +313,7 @@ fn paper_table4(method: Method) -> ([(f64, f64); 4], [(f64, f64); 4]) {
 }
 
 /// The paper's Table 3 (mean, std of X, Y, Z+, Z−, N/m) per method: (silicone, realistic).
-fn paper_table3(method: Method) -> Option<([(f64, f64); 4], [(f64, f64); 4])> {
+fn paper_table3(method: Method) -> Option<PaperRow> {
     Some(match method {
         Method::CfsKfs => (
             [(168.0, 47.0), (182.0, 44.0), (108.0, 25.0), (332.0, 52.0)],
@@ -430,8 +433,8 @@ fn print_table4(title: &str, rows: &[[Option<MeanStd>; 4]; Method::COUNT], datas
 fn print_table3(s: &Summary, dataset: &str) {
     println!("\nTable 3 — stiffness (N/m), mean ± std over test demonstrations");
     println!(
-        "{:<34} {:>11} {:>11} {:>11} {:>11}   {}",
-        "source", "X", "Y", "Z+", "Z-", "paper (X Y Z+ Z-)"
+        "{:<34} {:>11} {:>11} {:>11} {:>11}   paper (X Y Z+ Z-)",
+        "source", "X", "Y", "Z+", "Z-"
     );
     let row = |label: &str, k: &[Option<MeanStd>; DIRECTIONS], paper: Option<[(f64, f64); 4]>| {
         let p = paper.map_or_else(String::new, |p| format!("{:.0} {:.0} {:.0} {:.0}", p[0].0, p[1].0, p[2].0, p[3].0));
@@ -647,7 +650,7 @@ fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>>
                     None => format!("{name} (no fit)"),
                 };
                 Panel {
-                    title: format!("{}", ["X", "Y", "Z+ (tension)", "Z− (compression)"][dir_i]),
+                    title: ["X", "Y", "Z+ (tension)", "Z− (compression)"][dir_i].to_owned(),
                     x_label: "displacement since onset s (mm)".into(),
                     y_label: "force (N)".into(),
                     series: vec![
