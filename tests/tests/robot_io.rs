@@ -1,10 +1,8 @@
 //! End to end: robot state in through the real processes, KinematicState (and GroundTruth) out
 //! over iceoryx2, observed from this test.
 //!
-//! - Live dVRK over UDP (sawSocketStreamer JSON): the `kinematics` service runs standalone,
-//!   because no contact source exists that config validation accepts with `kinematics.source =
-//!   "udp"` (`ground-truth-benchmark` is the only one and needs ground truth), so `haptics run`
-//!   cannot run the whole pipeline on a live robot yet.
+//! - Live dVRK over UDP (sawSocketStreamer JSON) through `haptics run`: without a vision model
+//!   and without ground truth only F_PSM or PosDiff can be commanded, so the run uses F_PSM.
 //! - Replay of a `labels_30hz.txt`-layout file and of our own kinematics CSV through `haptics run`.
 //!
 //! Every wait is for a condition, with a deadline that fails the test; UDP traffic goes only to
@@ -63,7 +61,8 @@ impl Service {
             .spawn()
             .unwrap_or_else(|e| panic!("spawn {binary}: {e}"));
         let (tx, lines) = channel();
-        let streams: [Box<dyn std::io::Read + Send>; 2] = [Box::new(child.stdout.take().unwrap()), Box::new(child.stderr.take().unwrap())];
+        let streams: [Box<dyn std::io::Read + Send>; 2] =
+            [Box::new(child.stdout.take().unwrap()), Box::new(child.stderr.take().unwrap())];
         for stream in streams {
             let tx = tx.clone();
             std::thread::spawn(move || {
@@ -124,7 +123,8 @@ impl Drop for Service {
 // ---------------------------------------------------------------------------------------------
 // sawSocketStreamer datagrams (reference/dvrk.md §4).
 
-const JOINT_NAMES: &str = r#"["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"]"#;
+const JOINT_NAMES: &str =
+    r#"["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"]"#;
 
 fn js(topic: &str, position: &[f64], effort: &[f64], timestamp_s: f64) -> String {
     let velocity = vec![0.0; position.len()];
@@ -162,16 +162,22 @@ fn free_udp_port() -> u16 {
     UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).expect("ephemeral UDP port").port()
 }
 
-/// Documents the gap above. When a contact source that works without ground truth exists (or the
-/// check moves to the launcher), this fails: delete it and un-ignore the UDP test.
+/// A live robot has no ground truth: a method that needs contact is refused, naming the key.
 #[test]
-fn udp_source_is_rejected_by_config_validation_today() {
+fn udp_with_a_contact_method_is_rejected_naming_the_method() {
     let dir = scratch_dir("udpgap");
-    let config = write_config(&dir, "udp.toml", "[kinematics]\nsource = \"udp\"\nudp.bind = \"127.0.0.1:9\"\n");
+    let config = write_config(
+        &dir,
+        "udp.toml",
+        "[kinematics]\nsource = \"udp\"\nudp.bind = \"127.0.0.1:9\"\n[force.estimator]\nmethod = \"C_V-K_PSM\"\n",
+    );
     let run = Launched::start(&["run", "--config", config.to_str().unwrap(), "--instance", &unique_instance("udpgap")]);
     let (code, output) = run.finish(Duration::from_secs(30));
     assert_eq!(code, 2, "{output}");
-    assert!(output.contains("vision.contact_source") && output.contains("udp.toml"), "{output}");
+    assert!(
+        output.contains("force.estimator.method") && output.contains("F_PSM") && output.contains("udp.toml"),
+        "{output}"
+    );
     assert!(!output.contains("panicked"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -181,13 +187,7 @@ fn marker_q(k: usize) -> [f64; 6] {
     [0.01 * k as f64 - 0.2, -0.15, 0.11 + 0.001 * k as f64, 0.2, -0.1, 0.15]
 }
 
-/// Blocked by a config gap, not by the code under test: `Config::validate` rejects
-/// `kinematics.source = "udp"` whenever `vision.contact_source = "ground-truth-benchmark"`, the only
-/// contact source there is, and every service (the standalone kinematics too) validates the
-/// whole file. Verified to pass with that check disabled; un-ignore when the gap is closed
-/// (`udp_source_is_rejected_by_config_validation_today` below then fails as a reminder).
 #[test]
-#[ignore = "blocked: no config with kinematics.source = \"udp\" passes validation (no contact source without ground truth)"]
 fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_stale() {
     let dir = scratch_dir("udp");
     let instance = unique_instance("udp");
@@ -204,7 +204,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     let psm = psm();
     let q_prime = marker_q(0);
 
-    // Start the service on a free port; if someone took the port meanwhile, try another.
+    // Start the pipeline on a free port; if someone took the port meanwhile, try another.
     let mut started = None;
     for _attempt in 0..5 {
         let port = free_udp_port();
@@ -212,15 +212,18 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         let config = write_config(
             &dir,
             "udp.toml",
-            &format!("[run]\ninstance = \"{instance}\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\nudp.stale_after_ms = 100\n"),
+            &format!(
+                "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\nudp.stale_after_ms = 100\n[force.estimator]\nmethod = \"F_PSM\"\n"
+            ),
         );
+        // The launcher holds no iceoryx2 port of ours, so it is driven from this thread.
         let mut service = Service::start(
-            "kinematics",
-            &["--standalone", "--config", config.to_str().unwrap(), "--instance", &instance, "--report-dir", report.to_str().unwrap()],
+            "haptics",
+            &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap()],
         );
         // Until the socket is bound datagrams are dropped; send one now and then until a state
         // built from it is published.
-        let deadline = Instant::now() + Duration::from_secs(30);
+        let deadline = Instant::now() + Duration::from_secs(60);
         let up = loop {
             sender.send_to(js("measured_js", &q_prime, &[0.0; 6], next_t()).as_bytes(), target).expect("send");
             if log.wait_for(Duration::from_millis(50), |s| close(&s.joint_pos[..6], &q_prime, TOL)).is_some() {
@@ -234,7 +237,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
             started = Some((service, target));
             break;
         }
-        let (_, output) = service.stop(Duration::from_secs(10));
+        let (_, output) = service.stop(Duration::from_secs(30));
         assert!(output.contains("cannot bind"), "kinematics did not start:\n{output}");
     }
     let (service, target) = started.expect("no free UDP port after 5 attempts");
@@ -255,7 +258,9 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     let expected_des = fk_pos(&q_des);
     let s = log
         .wait_for(Duration::from_secs(10), |s| {
-            close(&s.joint_pos[..6], &q, TOL) && s.joint_pos[6] == 0.4 && s.has(kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID)
+            close(&s.joint_pos[..6], &q, TOL)
+                && s.joint_pos[6] == 0.4
+                && s.has(kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID)
         })
         .unwrap_or_else(|| panic!("no state with the sent joints, setpoint and jaw; last: {:?}", log.all.last()));
     assert!(s.has(kinematic_flags::MEASURED_VALID) && !s.has(kinematic_flags::STALE), "flags {:#b}", s.flags);
@@ -309,13 +314,20 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         last_marker = marker;
     }
     assert!(log.all.iter().all(|s| s.joint_pos[0] != 0.777), "a rejected datagram's joints were published");
-    assert!(log.all.iter().all(|s| s.tip_pos_m.iter().chain(&s.f_psm_n).all(|v| v.is_finite())), "a non-finite value was published");
+    assert!(
+        log.all.iter().all(|s| s.tip_pos_m.iter().chain(&s.f_psm_n).all(|v| v.is_finite())),
+        "a non-finite value was published"
+    );
 
     // 3. The stream stops: STALE, with the last good values kept.
     let stale = log
         .wait_for(Duration::from_secs(10), |s| s.has(kinematic_flags::STALE))
         .unwrap_or_else(|| panic!("no STALE state after the stream stopped; last: {:?}", log.all.last()));
-    assert!(close(&stale.joint_pos[..6], &last_marker, TOL), "stale state lost the last good joints: {:?}", stale.joint_pos);
+    assert!(
+        close(&stale.joint_pos[..6], &last_marker, TOL),
+        "stale state lost the last good joints: {:?}",
+        stale.joint_pos
+    );
     assert!(stale.has(kinematic_flags::MEASURED_VALID));
     assert!(close(&stale.tip_pos_m, &fk_pos(&last_marker), 1e-9));
     // Sample times are receive times of measured_js: they never go back.
@@ -324,14 +336,27 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     }
 
     // 4. The report written at exit counts each rejection by reason.
-    let (code, output) = service.stop(Duration::from_secs(10));
+    let (code, output) = service.stop(Duration::from_secs(30));
     assert_eq!(code, 0, "{output}");
     assert!(!output.contains("panicked"), "{output}");
     assert!(output.contains("datagram rejected"), "the first rejection is logged:\n{output}");
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).expect("kinematics.json")).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).expect("kinematics.json")).unwrap();
     let counters = &report["counters"];
-    let counter = |name: &str| counters[format!("datagrams_{name}")].as_u64().unwrap_or_else(|| panic!("no datagrams_{name} in {counters}"));
-    for reason in ["truncated", "wrong_joint_count", "non_finite", "malformed", "out_of_order", "invalid", "missing_field", "unknown_topic", "ignored"] {
+    let counter = |name: &str| {
+        counters[format!("datagrams_{name}")].as_u64().unwrap_or_else(|| panic!("no datagrams_{name} in {counters}"))
+    };
+    for reason in [
+        "truncated",
+        "wrong_joint_count",
+        "non_finite",
+        "malformed",
+        "out_of_order",
+        "invalid",
+        "missing_field",
+        "unknown_topic",
+        "ignored",
+    ] {
         let expected = bad.iter().filter(|(r, _)| *r == reason).count() as u64;
         assert_eq!(counter(reason), expected, "datagrams_{reason} in {counters}");
     }
@@ -352,7 +377,15 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
 /// published state came from can be found from it.
 fn demo_joints(t_rel_s: f64) -> ([f64; 7], [f64; 7], [f64; 7], [f64; 3]) {
     let press = (t_rel_s * 2.0).sin().max(0.0);
-    let q = [-0.1 + 0.02 * t_rel_s, 0.1 * (2.0 * t_rel_s).sin(), 0.12 + 0.005 * press, 0.05, -0.05 * t_rel_s.cos(), 0.1, 0.3];
+    let q = [
+        -0.1 + 0.02 * t_rel_s,
+        0.1 * (2.0 * t_rel_s).sin(),
+        0.12 + 0.005 * press,
+        0.05,
+        -0.05 * t_rel_s.cos(),
+        0.1,
+        0.3,
+    ];
     let mut q_des = q;
     q_des[2] += 0.001;
     let effort = [0.01 * t_rel_s.sin(), -0.02, 0.8 * press, 0.001, 0.002, -0.001, 0.05];
@@ -413,11 +446,21 @@ fn write_kinematics_csv(path: &Path, t0_s: f64, samples: usize) {
 }
 
 /// Runs `haptics run` for `duration_s` from a thread while this thread observes the instance.
-fn run_and_observe(config: &Path, instance: &str, duration_s: f64) -> (Vec<KinematicState>, Vec<GroundTruth>, i32, String) {
+fn run_and_observe(
+    config: &Path,
+    instance: &str,
+    duration_s: f64,
+) -> (Vec<KinematicState>, Vec<GroundTruth>, i32, String) {
     let endpoint = Endpoint::open(instance, "observer").unwrap();
     let states = endpoint.subscriber::<KinematicState>().unwrap();
     let truths = endpoint.subscriber::<GroundTruth>().unwrap();
-    let args = ["run".to_owned(), "--config".into(), config.to_str().unwrap().into(), "--duration".into(), duration_s.to_string()];
+    let args = [
+        "run".to_owned(),
+        "--config".into(),
+        config.to_str().unwrap().into(),
+        "--duration".into(),
+        duration_s.to_string(),
+    ];
     let driver = std::thread::spawn(move || {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let run = Launched::start(&args);
@@ -441,12 +484,21 @@ fn run_and_observe(config: &Path, instance: &str, duration_s: f64) -> (Vec<Kinem
 fn sample_index(recording: &Recording, s: &KinematicState) -> usize {
     let samples = recording.samples();
     let i = samples.partition_point(|r| r.joint_pos[0] < s.joint_pos[0] - 1e-9);
-    assert!(i < samples.len() && (samples[i].joint_pos[0] - s.joint_pos[0]).abs() < 1e-9, "state joint 0 {} is not in the recording", s.joint_pos[0]);
+    assert!(
+        i < samples.len() && (samples[i].joint_pos[0] - s.joint_pos[0]).abs() < 1e-9,
+        "state joint 0 {} is not in the recording",
+        s.joint_pos[0]
+    );
     i
 }
 
 /// Checks that the published states and ground truth follow `recording`, sample by sample.
-fn check_follows_recording(recording: &Recording, states: &[KinematicState], truths: &[GroundTruth], demo_id: u32) -> Vec<usize> {
+fn check_follows_recording(
+    recording: &Recording,
+    states: &[KinematicState],
+    truths: &[GroundTruth],
+    demo_id: u32,
+) -> Vec<usize> {
     let psm = psm();
     assert!(states.len() > 1000, "only {} states observed", states.len());
     let indexes: Vec<usize> = states.iter().map(|s| sample_index(recording, s)).collect();
@@ -455,11 +507,17 @@ fn check_follows_recording(recording: &Recording, states: &[KinematicState], tru
         assert!(close(&s.joint_pos, &r.joint_pos, TOL), "sample {i}: q {:?} vs {:?}", s.joint_pos, r.joint_pos);
         assert!(close(&s.joint_pos_desired, &r.joint_pos_desired, TOL));
         assert!(close(&s.joint_effort, &r.joint_effort, TOL));
-        assert!(close(&s.tip_pos_m, &fk_pos(&chain(&r.joint_pos)), 1e-12), "sample {i}: tip is not FK of the recorded joints");
+        assert!(
+            close(&s.tip_pos_m, &fk_pos(&chain(&r.joint_pos)), 1e-12),
+            "sample {i}: tip is not FK of the recorded joints"
+        );
         assert!(close(&s.desired_pos_m, &fk_pos(&chain(&r.joint_pos_desired)), 1e-12));
-        let f: [f64; 3] = psm.wrench_from_efforts(&chain(&r.joint_pos), &chain(&r.joint_effort), WrenchFrame::Base).force_n.into();
+        let f: [f64; 3] =
+            psm.wrench_from_efforts(&chain(&r.joint_pos), &chain(&r.joint_effort), WrenchFrame::Base).force_n.into();
         assert!(close(&s.f_psm_n, &f, 1e-12), "sample {i}: F_PSM");
-        assert!(s.has(kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID));
+        assert!(
+            s.has(kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID)
+        );
         assert_eq!(s.demo_id, demo_id);
     }
     // The right sample at the right time, at 1 kHz: sample i is published at epoch + i ms, and
@@ -473,25 +531,41 @@ fn check_follows_recording(recording: &Recording, states: &[KinematicState], tru
     }
     // Ground truth: one per tick with the recorded sensor force at the same sample.
     assert!(truths.len() > 1000, "only {} ground-truth samples", truths.len());
-    let by_time: std::collections::HashMap<u64, (usize, &KinematicState)> = states.iter().zip(&indexes).map(|(s, &i)| (s.sample_ns, (i, s))).collect();
+    let by_time: std::collections::HashMap<u64, (usize, &KinematicState)> =
+        states.iter().zip(&indexes).map(|(s, &i)| (s.sample_ns, (i, s))).collect();
     let mut matched = 0;
     for g in truths {
-        let Some(&(i, s)) = by_time.get(&g.sample_ns) else { continue };
+        let Some(&(i, s)) = by_time.get(&g.sample_ns) else {
+            continue;
+        };
         matched += 1;
         let r = recording.sample(i);
         let force = r.sensor_force_n.expect("recording has sensor force");
-        assert!(close(&g.sensor_force_n, &force, TOL), "sample {i}: sensor force {:?} vs {:?}", g.sensor_force_n, force);
+        assert!(
+            close(&g.sensor_force_n, &force, TOL),
+            "sample {i}: sensor force {:?} vs {:?}",
+            g.sensor_force_n,
+            force
+        );
         assert_eq!(g.true_tip_pos_m, s.tip_pos_m);
         let norm = force.iter().map(|f| f * f).sum::<f64>().sqrt();
         assert_eq!(g.in_contact, u32::from(r.contact.unwrap_or(norm > 0.2)));
         assert_eq!(g.demo_id, demo_id);
     }
     assert!(matched > 1000, "only {matched} ground-truth samples matched a state");
-    assert!(truths.iter().any(|g| g.in_contact == 1) && truths.iter().any(|g| g.in_contact == 0), "the run should cover contact and free motion");
+    assert!(
+        truths.iter().any(|g| g.in_contact == 1) && truths.iter().any(|g| g.in_contact == 0),
+        "the run should cover contact and free motion"
+    );
     indexes
 }
 
-fn replay_run(tag: &str, file_name: &str, format: &str, write: impl FnOnce(&Path)) -> (PathBuf, Vec<KinematicState>, Vec<GroundTruth>) {
+fn replay_run(
+    tag: &str,
+    file_name: &str,
+    format: &str,
+    write: impl FnOnce(&Path),
+) -> (PathBuf, Vec<KinematicState>, Vec<GroundTruth>) {
     let dir = scratch_dir(tag);
     let instance = unique_instance(tag);
     let file = dir.join(file_name);
@@ -515,7 +589,8 @@ fn replay_run(tag: &str, file_name: &str, format: &str, write: impl FnOnce(&Path
 fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_truth() {
     let t0_s = 1234.5;
     let rows = 30 * 8; // 8 s, longer than the run: the replay never reaches its end
-    let (dir, states, truths) = replay_run("labels", "labels_30hz.txt", "labels-30hz", |p| write_labels_30hz(p, t0_s, rows));
+    let (dir, states, truths) =
+        replay_run("labels", "labels_30hz.txt", "labels-30hz", |p| write_labels_30hz(p, t0_s, rows));
     let recording = replay::read_labels_30hz(&dir.join("labels_30hz.txt")).unwrap();
     assert_eq!(recording.len(), (rows - 1) * 100 / 3 + 1, "1 kHz grid over the rows' span");
     let indexes = check_follows_recording(&recording, &states, &truths, u32::MAX);
@@ -525,7 +600,13 @@ fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_trut
     for (s, &i) in states.iter().zip(&indexes) {
         if i % 100 == 0 {
             let (q, q_des, effort, _) = demo_joints((i / 100 * 3) as f64 / 30.0);
-            assert!(close(&s.joint_pos, &q, 1e-9) && close(&s.joint_pos_desired, &q_des, 1e-9) && close(&s.joint_effort, &effort, 1e-9), "sample {i} is not row {}", i / 100 * 3);
+            assert!(
+                close(&s.joint_pos, &q, 1e-9)
+                    && close(&s.joint_pos_desired, &q_des, 1e-9)
+                    && close(&s.joint_effort, &effort, 1e-9),
+                "sample {i} is not row {}",
+                i / 100 * 3
+            );
             on_rows += 1;
         }
     }
@@ -540,7 +621,8 @@ fn labels_30hz_replay_publishes_the_recording_resampled_to_1khz_with_ground_trut
 #[test]
 fn kinematics_csv_replay_publishes_each_recorded_sample_with_ground_truth() {
     let samples = 8000;
-    let (dir, states, truths) = replay_run("kcsv", "demo.csv", "kinematics-csv", |p| write_kinematics_csv(p, 50.0, samples));
+    let (dir, states, truths) =
+        replay_run("kcsv", "demo.csv", "kinematics-csv", |p| write_kinematics_csv(p, 50.0, samples));
     let recording = replay::read_kinematics_csv(&dir.join("demo.csv")).unwrap();
     assert_eq!(recording.len(), samples);
     let indexes = check_follows_recording(&recording, &states, &truths, 11);
