@@ -1,6 +1,7 @@
 //! The `haptics` command line: `run` (the launcher), `psm` (kinematics for people debugging a
 //! robot), `dataset export` and `eval`.
 
+use crate::eval::{self, EvalArgs};
 use crate::launcher::{self, RunArgs};
 use clap::{Parser, Subcommand};
 use haptics_runtime::kinematics::psm::{Arm, Tool, WrenchFrame};
@@ -26,6 +27,8 @@ pub enum Command {
         #[command(subcommand)]
         command: PsmCommand,
     },
+    /// The paper's evaluation (Tables 3 and 4) on the twin's test demonstrations.
+    Eval(EvalArgs),
     /// Digital-twin datasets.
     Dataset {
         #[command(subcommand)]
@@ -147,6 +150,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Psm { command } => psm(&command).map(|_| 0),
+        Command::Eval(args) => eval::run(&args),
         Command::Dataset { command } => dataset(&command).map(|_| 0),
     }
 }
