@@ -103,12 +103,16 @@ impl Default for CameraConfig {
     }
 }
 
-/// `[camera.image_sequence]`: a directory of `left_*.png|jpg` / `right_*.png|jpg` pairs (sorted by
-/// name, paired by their common suffix), played at `camera.fps`.
+/// `[camera.image_sequence]`: either a directory of `left_*.png|jpg` / `right_*.png|jpg` pairs
+/// (sorted by name, paired by their common suffix) played at `camera.fps`, or a frame table with
+/// capture times (`frames`: a CSV with `time_s`, `left_image`, `right_image` columns, as
+/// `haptics dataset export` writes) played at its recorded times.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImageSequenceConfig {
     pub dir: Option<PathBuf>,
+    /// A frame table with capture times; image paths in it are relative to the table's directory.
+    pub frames: Option<PathBuf>,
     /// Start again at the first pair after the last.
     pub repeat: bool,
 }
@@ -285,6 +289,7 @@ impl Config {
             }
         };
         fix(&mut self.camera.image_sequence.dir);
+        fix(&mut self.camera.image_sequence.frames);
         fix(&mut self.kinematics.replay.file);
     }
 
@@ -304,10 +309,13 @@ impl Config {
         }
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
-            match &self.camera.image_sequence.dir {
-                None => p.push("camera.image_sequence.dir", "required when camera.source = \"image-sequence\""),
-                Some(dir) if !dir.is_dir() => p.push("camera.image_sequence.dir", format!("{} is not a directory", dir.display())),
-                Some(_) => {}
+            let seq = &self.camera.image_sequence;
+            match (&seq.dir, &seq.frames) {
+                (None, None) => p.push("camera.image_sequence.dir", "required when camera.source = \"image-sequence\" (or give image_sequence.frames)"),
+                (Some(_), Some(_)) => p.push("camera.image_sequence.frames", "give either image_sequence.dir or image_sequence.frames, not both"),
+                (Some(dir), None) if !dir.is_dir() => p.push("camera.image_sequence.dir", format!("{} is not a directory", dir.display())),
+                (None, Some(f)) if !f.is_file() => p.push("camera.image_sequence.frames", format!("{} is not a file", f.display())),
+                _ => {}
             }
         }
         // A live robot has no ground truth: without a vision model only the methods that need no

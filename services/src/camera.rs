@@ -29,6 +29,11 @@ pub enum ProduceError {
 pub trait FrameProducer {
     /// What the header's `source` says.
     fn kind(&self) -> FrameSource;
+    /// When frame `index` is captured, after the run's epoch; `None` for a periodic source
+    /// (captured at `index / camera.fps`).
+    fn capture_offset_ns(&self, _index: u64) -> Option<u64> {
+        None
+    }
     /// Writes frame `index` (captured `since_epoch_ns` after the run's epoch) into `pixels` (left
     /// view, then right view, tight RGB rows). Returns the demonstration id shown, or `u32::MAX`.
     fn produce(&mut self, index: u64, since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError>;
@@ -76,6 +81,8 @@ impl FrameProducer for TestPattern {
 /// `.jpeg` extension, sorted by suffix. Every image must be 960×540 RGB (or RGBA, packed).
 pub struct ImageSequence {
     pairs: Vec<(PathBuf, PathBuf)>,
+    /// Capture offsets from the run's epoch, per pair (a timed frame table); empty: periodic.
+    offsets_ns: Vec<u64>,
     repeat: bool,
     scratch: Vec<u8>,
 }
@@ -112,7 +119,43 @@ impl ImageSequence {
         if pairs.is_empty() {
             bail!("image directory {} holds no left*/right* PNG or JPEG pairs", dir.display());
         }
-        Ok(Self { pairs, repeat, scratch: Vec::new() })
+        Ok(Self { pairs, offsets_ns: Vec::new(), repeat, scratch: Vec::new() })
+    }
+
+    /// Reads a frame table (`time_s`, `left_image`, `right_image` columns; other columns and rows
+    /// without images are skipped). Frame times are mapped to the run's clock as
+    /// `(time_s − origin_s) / speed`, so a replayed recording and its video stay aligned.
+    pub fn open_timed(table: &Path, origin_s: f64, speed: f64) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(table).with_context(|| format!("cannot read frame table {}", table.display()))?;
+        let base = table.parent().unwrap_or(Path::new("."));
+        let mut lines = text.lines().enumerate();
+        let (_, header) = lines.next().with_context(|| format!("frame table {} is empty", table.display()))?;
+        let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+        let find = |name: &str| {
+            cols.iter().position(|c| *c == name).with_context(|| format!("frame table {}: missing column `{name}`", table.display()))
+        };
+        let (t_col, l_col, r_col) = (find("time_s")?, find("left_image")?, find("right_image")?);
+        let mut pairs = Vec::new();
+        let mut offsets_ns = Vec::new();
+        let mut last_t = f64::NEG_INFINITY;
+        for (i, line) in lines {
+            let cells: Vec<&str> = line.split(',').collect();
+            let cell = |c: usize| cells.get(c).map(|s| s.trim()).unwrap_or("");
+            let (left, right) = (cell(l_col), cell(r_col));
+            if left.is_empty() && right.is_empty() {
+                continue;
+            }
+            let at = |col: &str| format!("frame table {}, line {}, column `{col}`", table.display(), i + 1);
+            anyhow::ensure!(!left.is_empty() && !right.is_empty(), "{}: a frame needs both views", at("left_image"));
+            let t: f64 = cell(t_col).parse().ok().filter(|t: &f64| t.is_finite()).with_context(|| format!("{}: `{}` is not a finite time", at("time_s"), cell(t_col)))?;
+            anyhow::ensure!(t > last_t, "{}: time {t} does not increase", at("time_s"));
+            anyhow::ensure!(t >= origin_s, "{}: time {t} is before the recording's start {origin_s}", at("time_s"));
+            last_t = t;
+            pairs.push((base.join(left), base.join(right)));
+            offsets_ns.push(((t - origin_s) / speed * 1e9).round() as u64);
+        }
+        anyhow::ensure!(!pairs.is_empty(), "frame table {} lists no images", table.display());
+        Ok(Self { pairs, offsets_ns, repeat: false, scratch: Vec::new() })
     }
 
     /// Number of stereo pairs.
@@ -177,6 +220,12 @@ impl FrameProducer for ImageSequence {
         FrameSource::ImageSequence
     }
 
+    fn capture_offset_ns(&self, index: u64) -> Option<u64> {
+        // Past the table's end: right after the last frame, so `produce` promptly reports the end.
+        let last = *self.offsets_ns.last()?;
+        Some(self.offsets_ns.get(index as usize).copied().unwrap_or(last + 1))
+    }
+
     fn produce(&mut self, index: u64, _since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError> {
         let n = self.pairs.len() as u64;
         if !self.repeat && index >= n {
@@ -194,12 +243,34 @@ impl FrameProducer for ImageSequence {
 pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn FrameProducer>> {
     Ok(match config.camera.source {
         CameraSource::TestPattern => Box::new(TestPattern),
-        CameraSource::ImageSequence => {
-            let dir = config.camera.image_sequence.dir.as_deref().context("camera.image_sequence.dir is required")?;
-            Box::new(ImageSequence::open(dir, config.camera.image_sequence.repeat)?)
-        }
+        CameraSource::ImageSequence => match (&config.camera.image_sequence.frames, &config.camera.image_sequence.dir) {
+            (Some(table), _) => {
+                let (origin_s, speed) = replay_clock(config)?;
+                Box::new(ImageSequence::open_timed(table, origin_s, speed)?)
+            }
+            (None, Some(dir)) => Box::new(ImageSequence::open(dir, config.camera.image_sequence.repeat)?),
+            (None, None) => anyhow::bail!("camera.image_sequence.dir or .frames is required"),
+        },
         CameraSource::Twin => Box::new(crate::twin_source::TwinFrames::open(config)?),
     })
+}
+
+/// The clock a timed frame table plays on: the replayed recording's first sample time and its
+/// speed, so frame `t` is captured when the kinematics replay publishes the sample at `t`
+/// (without a replay: time 0, real time).
+fn replay_clock(config: &Config) -> anyhow::Result<(f64, f64)> {
+    use haptics_runtime::config::{KinematicsSource, ReplayFormat};
+    use haptics_runtime::robot_io::replay;
+    if config.kinematics.source != KinematicsSource::Replay {
+        return Ok((0.0, 1.0));
+    }
+    let r = &config.kinematics.replay;
+    let file = r.file.as_deref().context("kinematics.replay.file is required for a replay")?;
+    let recording = match r.format {
+        ReplayFormat::KinematicsCsv => replay::read_kinematics_csv(file)?,
+        ReplayFormat::Labels30hz => replay::read_labels_30hz(file)?,
+    };
+    Ok((recording.sample(0).time_s, r.speed))
 }
 
 /// The camera-ingest process.
@@ -223,7 +294,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut index = 0u64;
     let mut finished = false;
     while !lifecycle::stop_requested() {
-        let capture_ns = epoch_ns + index * period_ns;
+        let capture_ns = epoch_ns + source.capture_offset_ns(index).unwrap_or(index * period_ns);
         clock::sleep_until_ns(capture_ns);
         if lifecycle::stop_requested() {
             break;
@@ -258,10 +329,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         // A frame that took longer than a period pushes the next capture into the past: skip
         // ahead to the current period instead of bursting, and count what was skipped.
         let now = clock::now_ns();
-        let due = (now.saturating_sub(epoch_ns)) / period_ns;
-        if due > index {
-            late_frames += due - index;
-            index = due;
+        while source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns) {
+            late_frames += 1;
+            index += 1;
         }
     }
     if finished {

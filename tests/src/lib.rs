@@ -130,3 +130,21 @@ pub fn write_config(dir: &Path, name: &str, text: &str) -> PathBuf {
     std::fs::write(&path, text).expect("write config");
     path
 }
+
+/// The shipped silicone suite cut down to 5 demonstrations of 8–10 s (1 train, 1 validation,
+/// 3 test), written as a user scenario file into `dir`.
+pub fn small_scenario(dir: &Path) -> PathBuf {
+    let suite = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/silicone.toml");
+    let mut spec: toml::Table = std::fs::read_to_string(&suite).unwrap().parse().unwrap();
+    let demos = spec["demonstrations"].as_table_mut().unwrap();
+    demos.insert("count".into(), 5.into());
+    demos.insert("duration_s".into(), toml::Value::Array(vec![8.0.into(), 10.0.into()]));
+    let split = spec["split"].as_table_mut().unwrap();
+    split.insert("train".into(), 1.into());
+    split.insert("validation".into(), 1.into());
+    split.insert("test".into(), 3.into());
+    spec.insert("name".into(), "small-silicone".into());
+    let path = dir.join("small.toml");
+    std::fs::write(&path, toml::to_string(&spec).unwrap()).unwrap();
+    path
+}

@@ -1,29 +1,11 @@
 //! End to end: `haptics eval` on a small user scenario (the silicone suite cut down to a few
 //! short demonstrations) writes a complete eval.json, figures, and keeps the paper's ordering.
 
-use haptics_tests::{bin_dir, scratch_dir};
+use haptics_tests::{bin_dir, scratch_dir, small_scenario};
 use serde_json::Value;
-use std::path::Path;
 use std::process::Command;
 
 const METHODS: [&str; 6] = ["F_PSM", "C_FS-K_FS", "C_V-K_FS", "C_V-K_PSM", "PosDiff", "FullVision"];
-
-/// The shipped silicone suite with 5 demonstrations of 8–10 s, 3 of them in the test split.
-fn small_scenario(dir: &Path) -> std::path::PathBuf {
-    let suite = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/silicone.toml");
-    let mut spec: toml::Table = std::fs::read_to_string(&suite).unwrap().parse().unwrap();
-    let demos = spec["demonstrations"].as_table_mut().unwrap();
-    demos.insert("count".into(), 5.into());
-    demos.insert("duration_s".into(), toml::Value::Array(vec![8.0.into(), 10.0.into()]));
-    let split = spec["split"].as_table_mut().unwrap();
-    split.insert("train".into(), 1.into());
-    split.insert("validation".into(), 1.into());
-    split.insert("test".into(), 3.into());
-    spec.insert("name".into(), "small-silicone".into());
-    let path = dir.join("small.toml");
-    std::fs::write(&path, toml::to_string(&spec).unwrap()).unwrap();
-    path
-}
 
 fn haptics(args: &[&str]) -> std::process::Output {
     Command::new(bin_dir().join("haptics")).args(args).output().expect("run haptics")
