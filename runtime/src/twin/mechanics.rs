@@ -17,8 +17,15 @@
 //!    grasps hold the tissue in tension until released; plastic tissue lets the anchor creep
 //!    towards the tip (grasped, nearly no force);
 //! 4. efforts `τ = J_bᵀ·[Rᵀ F; 0]` plus unmodelled dynamics (Coulomb and viscous friction, a
-//!    gravity residual, an inertia residual, a drifting bias, white noise). F_PSM is not computed
-//!    here: consumers get it from the efforts with `Psm::wrench_from_efforts`.
+//!    gravity residual, an inertia residual, a drifting bias, white noise), plus errors that scale
+//!    with the load: transmission friction proportional to the contact torque (opposing the joint
+//!    motion) and a per-joint gain error of the current→torque constants (a systematic part, the
+//!    robot's calibration, and a per-demonstration part). The measured effort per chain joint is
+//!    `g_j·(τ_c + μ_j·|τ_c|·sgn(q̇) + unmodelled) + noise`. The gains give F_PSM a direction and
+//!    magnitude error that a per-demonstration offset cannot absorb, so stiffness fitted from
+//!    F_PSM (K_PSM) differs from stiffness fitted from the sensor (K_FS), as on a real dVRK.
+//!    F_PSM is not computed here: consumers get it from the efforts with
+//!    `Psm::wrench_from_efforts`, whose nominal model has unit gains.
 //!
 //! Calibration: `twin::calibration` (test) checks the baselines against the paper and lists the
 //! figures reached; `config/suites/README.md` repeats them.
@@ -26,7 +33,7 @@
 use crate::contract::PSM_JOINTS;
 use crate::kinematics::{Arm, Psm, Tool};
 use crate::twin::scenario::{
-    CHAIN_JOINTS, DemoKind, DemoSpec, Scenario, ScenarioSpec, workspace_corners,
+    CHAIN_JOINTS, DemoKind, DemoSpec, DynamicsSpec, Scenario, ScenarioSpec, workspace_corners,
 };
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -49,6 +56,11 @@ const WRIST_RANGE_RAD: [f64; 3] = [0.3, 0.3, 0.2];
 const DRIFT_TIME_S: f64 = 2.0;
 /// Velocity scale of the smoothed Coulomb friction (avoids a discontinuity at rest).
 const FRICTION_VELOCITY: [f64; CHAIN_JOINTS] = [0.01, 0.01, 0.001, 0.01, 0.01, 0.01];
+/// Mixed into a demonstration's seed for the draws of its effort gains: a stream of their own, so
+/// the path, noise and drift draws do not depend on whether a scenario sets these terms.
+const GAIN_SEED_MIX: u64 = 0x6A09_E667_F3BC_C908;
+/// Per-demonstration gain draws are clamped to ± this many standard deviations.
+const GAIN_CLAMP_STD: f64 = 2.5;
 
 /// Errors building a simulation.
 #[derive(Debug, thiserror::Error)]
@@ -358,6 +370,8 @@ struct DemoRun {
     dynamics_scale: f64,
     /// Phase of the gravity residual per joint.
     gravity_phase: [f64; CHAIN_JOINTS],
+    /// Measured over true effort per chain joint (torque-constant errors).
+    effort_gain: [f64; CHAIN_JOINTS],
     q: [f64; CHAIN_JOINTS],
     qd: [f64; CHAIN_JOINTS],
     q_des: [f64; CHAIN_JOINTS],
@@ -413,6 +427,18 @@ fn desired(
     )
 }
 
+/// Per-joint effort gains of one demonstration: `1 + bias + spread·N(0, 1)`, the normal draw
+/// clamped to ±[`GAIN_CLAMP_STD`], from the demonstration's seed alone (deterministic in every
+/// process that simulates it).
+fn draw_effort_gains(dy: &DynamicsSpec, demo_seed: u64) -> [f64; CHAIN_JOINTS] {
+    let mut rng = ChaCha8Rng::seed_from_u64(demo_seed ^ GAIN_SEED_MIX);
+    std::array::from_fn(|j| {
+        let z: f64 = rng.sample(StandardNormal);
+        1.0 + dy.torque_gain_bias[j]
+            + dy.torque_gain_spread[j] * z.clamp(-GAIN_CLAMP_STD, GAIN_CLAMP_STD)
+    })
+}
+
 impl DemoRun {
     fn new(spec: &ScenarioSpec, psm: &Psm, demo: &DemoSpec) -> Result<Self, SimulationError> {
         let mut rng = ChaCha8Rng::seed_from_u64(demo.seed);
@@ -435,6 +461,7 @@ impl DemoRun {
         for (j, d) in drift.iter_mut().enumerate() {
             *d = spec.dynamics.effort_drift[j] * rng.sample::<f64, _>(StandardNormal);
         }
+        let effort_gain = draw_effort_gains(&spec.dynamics, demo.seed);
         let (target, jaw0, _, q_ref) = desired(psm, &path, wrist_rad, 0.0);
         let q0 = psm
             .inverse(&target, &q_ref)
@@ -449,6 +476,7 @@ impl DemoRun {
             wrist_rad,
             dynamics_scale,
             gravity_phase,
+            effort_gain,
             q: q0,
             qd: [0.0; CHAIN_JOINTS],
             q_des: q0,
@@ -694,8 +722,10 @@ impl Simulation {
         let mut effort = [0.0; PSM_JOINTS];
         for j in 0..CHAIN_JOINTS {
             let v = self.run.qd[j];
-            let friction = dy.coulomb_friction[j] * (v / FRICTION_VELOCITY[j]).tanh()
-                + dy.viscous_friction[j] * v;
+            let direction = (v / FRICTION_VELOCITY[j]).tanh();
+            let friction = dy.coulomb_friction[j] * direction + dy.viscous_friction[j] * v;
+            // Transmission friction that grows with the load the joint carries.
+            let load_friction = dy.load_friction[j] * tau_c[j].abs() * direction;
             // Imperfect gravity compensation: a residual that varies with the arm's configuration.
             let gravity = dy.gravity_residual[j]
                 * (self.run.q[1] + self.run.q[0] * 0.5 + self.run.gravity_phase[j]).sin();
@@ -704,7 +734,10 @@ impl Simulation {
             self.run.drift[j] =
                 drift_keep * self.run.drift[j] + drift_kick * dy.effort_drift[j] * g;
             let noise = dy.effort_noise[j] * self.run.gauss();
-            effort[j] = tau_c[j] + k * (friction + gravity + inertia + self.run.drift[j]) + noise;
+            let true_effort = tau_c[j]
+                + load_friction
+                + k * (friction + gravity + inertia + self.run.drift[j]);
+            effort[j] = self.run.effort_gain[j] * true_effort + noise;
         }
         let grasped = self.run.contact.is_some_and(|c| c.grasped);
         // Jaw effort: the grasp squeeze, plus noise.

@@ -58,6 +58,10 @@
 //! inertia_residual = [..6]        # kg·m² or kg, times joint acceleration
 //! effort_noise = [..6]            # white noise std per 1 kHz sample
 //! effort_drift = [..6]            # slowly varying bias std (first-order, 2 s correlation)
+//! # multiplicative (load-scaled) errors: the fit's offset cannot absorb these (optional, default 0)
+//! torque_gain_bias = [..6]        # systematic relative error of the current→torque constants
+//! torque_gain_spread = [..6]      # std of its per-demonstration variation (relative)
+//! load_friction = [..6]           # transmission friction as a fraction of the contact torque
 //!
 //! [sensor]
 //! noise_n = 0.02                   # white noise std per axis
@@ -332,6 +336,19 @@ pub struct DynamicsSpec {
     pub effort_noise: [f64; CHAIN_JOINTS],
     /// Std of a slowly varying bias (first-order, 2 s correlation).
     pub effort_drift: [f64; CHAIN_JOINTS],
+    /// Systematic relative error of the current→torque constants (the robot's calibration, the
+    /// same in every demonstration): the measured effort is `(1 + bias + spread·N(0,1))` times the
+    /// true one. In −0.5 … 0.5; default 0.
+    #[serde(default)]
+    pub torque_gain_bias: [f64; CHAIN_JOINTS],
+    /// Std of the per-demonstration variation of that gain (cable re-tensioning, motor heating,
+    /// a re-mounted tool), relative; the draw is clamped to ±2.5 std. In 0 … 0.3; default 0.
+    #[serde(default)]
+    pub torque_gain_spread: [f64; CHAIN_JOINTS],
+    /// Load-dependent transmission friction: a fraction of the contact torque's magnitude, opposing
+    /// the joint's motion (cable and capstan friction grow with tension). In 0 … 0.5; default 0.
+    #[serde(default)]
+    pub load_friction: [f64; CHAIN_JOINTS],
 }
 
 /// `[sensor]`: the force sensor under the tissue.
@@ -695,6 +712,25 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
             p.non_negative(&format!("dynamics.{name}[{j}]"), *v);
         }
     }
+    for (name, values, lo, hi) in [
+        ("torque_gain_bias", &dy.torque_gain_bias, -0.5, 0.5),
+        ("torque_gain_spread", &dy.torque_gain_spread, 0.0, 0.3),
+        ("load_friction", &dy.load_friction, 0.0, 0.5),
+    ] {
+        for (j, v) in values.iter().enumerate() {
+            p.range(&format!("dynamics.{name}[{j}]"), *v, lo, hi);
+        }
+    }
+    for j in 0..CHAIN_JOINTS {
+        // The gain must stay positive over the whole clamped draw.
+        let lowest = 1.0 + dy.torque_gain_bias[j] - 2.5 * dy.torque_gain_spread[j];
+        if lowest < 0.1 {
+            p.push(
+                format!("dynamics.torque_gain_spread[{j}]"),
+                format!("with torque_gain_bias[{j}] the gain can fall to {lowest:.2}: 1 + bias − 2.5·spread must be at least 0.1"),
+            );
+        }
+    }
 
     p.range("sensor.noise_n", s.sensor.noise_n, 0.0, 1.0);
     p.range("sensor.bias_n", s.sensor.bias_n, 0.0, 1.0);
@@ -822,6 +858,43 @@ mod tests {
         ] {
             assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
         }
+    }
+
+    #[test]
+    fn multiplicative_effort_errors_are_optional_and_checked() {
+        // Absent keys default to no multiplicative error.
+        let plain: String = silicone_text()
+            .lines()
+            .filter(|l| {
+                !l.starts_with("torque_gain_bias")
+                    && !l.starts_with("torque_gain_spread")
+                    && !l.starts_with("load_friction")
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let s = Scenario::from_toml_str(&plain, "t").unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(s.spec().dynamics.torque_gain_bias, [0.0; CHAIN_JOINTS]);
+        assert_eq!(s.spec().dynamics.load_friction, [0.0; CHAIN_JOINTS]);
+        let bad = plain.replace(
+            "effort_drift = ",
+            "torque_gain_bias = [nan, 0.0, 0.0, 0.0, 0.0, 0.0]\n\
+             torque_gain_spread = [0.0, 0.35, 0.0, 0.0, 0.0, 0.0]\n\
+             load_friction = [0.0, 0.0, -0.1, 0.0, 0.0, 0.0]\neffort_drift = ",
+        );
+        let keys = problem_keys(&bad);
+        for k in [
+            "dynamics.torque_gain_bias[0]",
+            "dynamics.torque_gain_spread[1]",
+            "dynamics.load_friction[2]",
+        ] {
+            assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
+        }
+        let negative = plain.replace(
+            "effort_drift = ",
+            "torque_gain_bias = [-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]\n\
+             torque_gain_spread = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]\neffort_drift = ",
+        );
+        assert_eq!(problem_keys(&negative), ["dynamics.torque_gain_spread[0]"]);
     }
 
     #[test]
