@@ -7,14 +7,24 @@
 //! computes it (`Psm::wrench_from_efforts`, base axes); PosDiff is `F = d·(p_des − p) + e` per
 //! axis, `d, e` fitted per demonstration by least squares against F_PSM (all samples).
 //!
-//! Knobs: `[dynamics]` (friction, gravity and inertia residuals, drifting bias, white noise) set the
-//! F_PSM error; `[controller]` (servo bandwidth: tracking lag; joint stiffness: contact deflection)
-//! sets PosDiff's. Figures reached (release, all test demonstrations):
+//! Knobs: `[dynamics]` sets the F_PSM error: additive terms (friction, gravity and inertia
+//! residuals, drifting bias, white noise) and load-scaled ones (`torque_gain_bias`,
+//! `torque_gain_spread`: current→torque gain errors per joint, systematic and per demonstration;
+//! `load_friction`: transmission friction proportional to the contact torque). The per-demonstration
+//! offset of the stiffness fit absorbs the additive part; the gains are what makes K_PSM differ from
+//! K_FS (the paper's Table 3), so C_V-K_PSM lands between C_V-K_FS and F_PSM. `[controller]` (servo
+//! bandwidth: tracking lag; joint stiffness: contact deflection) sets PosDiff's error. Figures
+//! reached (release, all test demonstrations):
 //!
 //! | suite | F_PSM (paper) | PosDiff (paper) |
 //! |---|---|---|
-//! | silicone, 22 test demos | 0.077 (0.079) | 0.089 (0.088) |
-//! | realistic, 28 test demos | 0.205 (0.198) | 0.138 (0.132) |
+//! | silicone, 22 test demos | 0.094 (0.079) | 0.102 (0.088) |
+//! | realistic, 28 test demos | 0.183 (0.198) | 0.145 (0.132) |
+//!
+//! With these, `haptics eval` (ground-truth contact, paper protocol) gives C_V-K_FS < C_V-K_PSM <
+//! F_PSM, PosDiff on both suites: silicone 0.074 < 0.084 < 0.094, 0.102; realistic 0.115 < 0.129 <
+//! 0.183, 0.145; mean K_PSM − K_FS (C_V-K_PSM vs C_FS-K_FS, X Y) −45 +38 N/m silicone (paper −44
+//! +37), −32 −16 N/m realistic (paper −32 −12).
 
 use crate::estimation::metrics::force_nrmse;
 use crate::estimation::stiffness::fit_line;

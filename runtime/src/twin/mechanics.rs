@@ -837,6 +837,84 @@ mod tests {
     }
 
     #[test]
+    fn effort_gains_are_drawn_per_demonstration_from_its_seed() {
+        let dy = suite("silicone").spec().dynamics.clone();
+        assert_eq!(draw_effort_gains(&dy, 7), draw_effort_gains(&dy, 7));
+        assert_ne!(draw_effort_gains(&dy, 7), draw_effort_gains(&dy, 8));
+        for seed in 0..200 {
+            for (j, g) in draw_effort_gains(&dy, seed).iter().enumerate() {
+                let mid = 1.0 + dy.torque_gain_bias[j];
+                assert!((g - mid).abs() <= GAIN_CLAMP_STD * dy.torque_gain_spread[j] + 1e-12);
+            }
+        }
+        let none = DynamicsSpec {
+            torque_gain_bias: [0.0; CHAIN_JOINTS],
+            torque_gain_spread: [0.0; CHAIN_JOINTS],
+            ..dy
+        };
+        assert_eq!(draw_effort_gains(&none, 7), [1.0; CHAIN_JOINTS]);
+    }
+
+    #[test]
+    fn an_insertion_gain_error_scales_f_psm_along_the_shaft() {
+        // Only the contact torque and a +20 % gain on the insertion joint: F_PSM in Z (along the
+        // near-vertical shaft) reads about 20 % high, and exactly the truth without the gain.
+        let zero = "[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]";
+        let base: String = include_str!("../../../config/suites/silicone.toml")
+            .lines()
+            .map(|l| {
+                let key = l.split(" = ").next().unwrap_or("");
+                let zeroed = [
+                    "coulomb_friction",
+                    "viscous_friction",
+                    "gravity_residual",
+                    "inertia_residual",
+                    "effort_noise",
+                    "effort_drift",
+                    "torque_gain_bias",
+                    "torque_gain_spread",
+                    "load_friction",
+                ];
+                if zeroed.contains(&key) {
+                    format!("{key} = {zero}\n")
+                } else {
+                    format!("{l}\n")
+                }
+            })
+            .collect();
+        let ratio_z = |text: &str| {
+            let s = Scenario::from_toml_str(text, "t").unwrap();
+            let demo = s
+                .demonstrations()
+                .into_iter()
+                .find(|d| d.kind == DemoKind::Palpation)
+                .unwrap();
+            let mut sim = Simulation::new(&s, &[demo.id]).unwrap();
+            for _ in 0..demo.duration_ns / STEP_NS {
+                let x = *sim.step();
+                if x.true_force_n[2] < -1.0 {
+                    let q: [f64; 6] = std::array::from_fn(|j| x.q[j]);
+                    let e: [f64; 6] = std::array::from_fn(|j| x.effort[j]);
+                    let w = sim
+                        .psm()
+                        .wrench_from_efforts(&q, &e, crate::kinematics::WrenchFrame::Base);
+                    return w.force_n.z / x.true_force_n[2];
+                }
+            }
+            panic!("no press above 1 N");
+        };
+        let exact = ratio_z(&base);
+        assert!((exact - 1.0).abs() < 1e-6, "no gain error: {exact}");
+        let gained = base.replacen(
+            &format!("torque_gain_bias = {zero}"),
+            "torque_gain_bias = [0.0, 0.0, 0.2, 0.0, 0.0, 0.0]",
+            1,
+        );
+        let r = ratio_z(&gained);
+        assert!((1.12..1.25).contains(&r), "F_PSM z / true z = {r}");
+    }
+
+    #[test]
     fn a_schedule_loops_through_its_demonstrations() {
         let s = suite("realistic");
         let demos = s.demonstrations();
