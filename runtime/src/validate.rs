@@ -75,6 +75,11 @@ impl Problems {
     }
 }
 
+/// Every problem on one line, `; `-separated (for error messages).
+pub fn join_problems(problems: &[Problem]) -> String {
+    problems.iter().map(Problem::to_string).collect::<Vec<_>>().join("; ")
+}
+
 /// Joins a parent key path and a child key.
 pub fn key(parent: &str, child: &str) -> String {
     if parent.is_empty() { child.to_owned() } else { format!("{parent}.{child}") }

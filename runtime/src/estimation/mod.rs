@@ -45,10 +45,4 @@ pub enum EstimationError {
     UnknownMethod(String),
 }
 
-fn join_problems(problems: &[Problem]) -> String {
-    problems
-        .iter()
-        .map(|p| p.to_string())
-        .collect::<Vec<_>>()
-        .join("; ")
-}
+use crate::validate::join_problems;

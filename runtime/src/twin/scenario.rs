@@ -121,13 +121,7 @@ pub enum ScenarioError {
     UnknownSuite(String),
 }
 
-fn join_problems(problems: &[Problem]) -> String {
-    problems
-        .iter()
-        .map(|p| p.to_string())
-        .collect::<Vec<_>>()
-        .join("; ")
-}
+use crate::validate::join_problems;
 
 /// A normal distribution clamped to `[min, max]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
