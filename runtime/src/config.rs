@@ -120,6 +120,9 @@ pub enum ContactSource {
     /// Benchmark mode (the paper's C_FS condition): contact read from the twin's ground truth at
     /// each frame's capture time. Needs a source that publishes ground truth.
     GroundTruthBenchmark,
+    /// The vision models: keypoints → crop at the jaw-middle keypoint → contact classifier.
+    /// Needs `[vision.models.keypoints]` and `[vision.models.contact]`.
+    Model,
 }
 
 /// `[vision]`: the vision-inference service.
@@ -128,11 +131,311 @@ pub enum ContactSource {
 pub struct VisionConfig {
     pub contact_source: ContactSource,
     pub cpu: Option<usize>,
+    /// The ONNX Runtime 1.31 library (`libonnxruntime.so.1.31.x`). Absent: `ORT_DYLIB_PATH`, then
+    /// the copy the build fetched from PyPI.
+    pub onnxruntime_library: Option<PathBuf>,
+    /// Keypoint scores below this make the contact (crop keypoint) or position (mean score)
+    /// estimate invalid for that frame.
+    pub min_keypoint_score: f64,
+    /// `[vision.models.*]`: the ONNX models; each is optional.
+    pub models: VisionModels,
 }
 
 impl Default for VisionConfig {
     fn default() -> Self {
-        Self { contact_source: ContactSource::GroundTruthBenchmark, cpu: None }
+        Self {
+            contact_source: ContactSource::GroundTruthBenchmark,
+            cpu: None,
+            onnxruntime_library: None,
+            min_keypoint_score: 0.5,
+            models: VisionModels::default(),
+        }
+    }
+}
+
+/// `[vision.models]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VisionModels {
+    /// Stereo keypoint heatmap model (DeepLabCut-style); needed by the other two.
+    pub keypoints: Option<KeypointModelConfig>,
+    /// Contact classifier on a crop of the left view.
+    pub contact: Option<ContactModelConfig>,
+    /// Normalised tool position from the 16 keypoints (FullVision).
+    pub position: Option<PositionModelConfig>,
+}
+
+/// Memory layout of an image input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TensorLayout {
+    /// Batch, channel (R, G, B), row, column.
+    #[default]
+    Nchw,
+}
+
+/// How u8 RGB becomes a network input: `"imagenet"`, `"unit"` (x/255) or `{ mean = [r, g, b],
+/// std = [r, g, b] }` applied after /255.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum NormalisationConfig {
+    Named(String),
+    MeanStd { mean: [f64; 3], std: [f64; 3] },
+}
+
+impl Default for NormalisationConfig {
+    fn default() -> Self {
+        Self::Named("imagenet".into())
+    }
+}
+
+impl NormalisationConfig {
+    /// `(mean, std)` per channel after /255, or None for an unknown name.
+    pub fn mean_std(&self) -> Option<([f64; 3], [f64; 3])> {
+        match self {
+            Self::Named(n) if n == "imagenet" => Some(([0.485, 0.456, 0.406], [0.229, 0.224, 0.225])),
+            Self::Named(n) if n == "unit" => Some(([0.0; 3], [1.0; 3])),
+            Self::Named(_) => None,
+            Self::MeanStd { mean, std } => Some((*mean, *std)),
+        }
+    }
+
+    fn validate(&self, key: &str, p: &mut Problems) {
+        match self.mean_std() {
+            None => p.push(key, format!("{self:?} is not \"imagenet\", \"unit\" or {{ mean = [r, g, b], std = [r, g, b] }}")),
+            Some((mean, std)) => {
+                for c in 0..3 {
+                    p.range(&format!("{key}.mean[{c}]"), mean[c], -1e3, 1e3);
+                    p.range(&format!("{key}.std[{c}]"), std[c], 1e-6, 1e3);
+                }
+            }
+        }
+    }
+}
+
+/// `[vision.models.keypoints]`: input `[2, 3, size[0], size[1]]` (both views, left first, each
+/// area-downscaled from 960×540 by an integer factor); outputs `heatmaps` `[2, 8, H, W]` logits
+/// and `locref` `[2, 16, H, W]` (channel 2k = x, 2k+1 = y offsets).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KeypointModelConfig {
+    pub file: PathBuf,
+    /// Name of the image input.
+    pub input: String,
+    pub layout: TensorLayout,
+    /// Network input `[height, width]`; must divide 540×960.
+    pub size: [usize; 2],
+    pub normalisation: NormalisationConfig,
+    pub outputs: KeypointOutputs,
+    /// Intra-op threads.
+    pub threads: usize,
+}
+
+impl Default for KeypointModelConfig {
+    fn default() -> Self {
+        Self {
+            file: PathBuf::new(),
+            input: "image".into(),
+            layout: TensorLayout::Nchw,
+            size: [270, 480],
+            normalisation: NormalisationConfig::default(),
+            outputs: KeypointOutputs::default(),
+            threads: 1,
+        }
+    }
+}
+
+/// `[vision.models.keypoints.outputs]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KeypointOutputs {
+    /// Output holding per-keypoint heatmap logits.
+    pub heatmaps: String,
+    /// Output holding location refinement offsets.
+    pub locref: String,
+    /// Network input pixels per heatmap cell.
+    pub stride: f64,
+    /// Scale of the locref offsets (DeepLabCut's `locref_stdev`).
+    pub locref_stdev: f64,
+}
+
+impl Default for KeypointOutputs {
+    fn default() -> Self {
+        Self { heatmaps: "heatmaps".into(), locref: "locref".into(), stride: 8.0, locref_stdev: 7.2801 }
+    }
+}
+
+/// How contact logits become a probability.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+pub enum ContactActivation {
+    /// Two logits `[no contact, contact]`: p = softmax[1].
+    #[default]
+    #[serde(rename = "softmax2")]
+    Softmax2,
+    /// One logit: p = sigmoid.
+    #[serde(rename = "sigmoid1")]
+    Sigmoid1,
+}
+
+/// `[vision.models.contact]`: input `[1, 3, size[0], size[1]]`, a crop of the left view at full
+/// resolution centred on keypoint 4 (jaw-1 middle), clamped inside the image.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactModelConfig {
+    pub file: PathBuf,
+    pub input: String,
+    pub layout: TensorLayout,
+    /// Crop `[height, width]` in full-frame pixels.
+    pub size: [usize; 2],
+    pub normalisation: NormalisationConfig,
+    pub outputs: ContactOutputs,
+    pub threads: usize,
+}
+
+impl Default for ContactModelConfig {
+    fn default() -> Self {
+        Self {
+            file: PathBuf::new(),
+            input: "crop".into(),
+            layout: TensorLayout::Nchw,
+            size: [234, 234],
+            normalisation: NormalisationConfig::default(),
+            outputs: ContactOutputs::default(),
+            threads: 1,
+        }
+    }
+}
+
+/// `[vision.models.contact.outputs]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactOutputs {
+    pub logits: String,
+    pub activation: ContactActivation,
+}
+
+impl Default for ContactOutputs {
+    fn default() -> Self {
+        Self { logits: "logits".into(), activation: ContactActivation::Softmax2 }
+    }
+}
+
+/// `[vision.models.position]`: input `[1, 32]` = for keypoints 0..16 (left 0..8, right 0..8)
+/// `u / 960, v / 540` interleaved; output `[1, 3]` normalised position.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PositionModelConfig {
+    pub file: PathBuf,
+    pub input: String,
+    pub outputs: PositionOutputs,
+    pub threads: usize,
+}
+
+impl Default for PositionModelConfig {
+    fn default() -> Self {
+        Self { file: PathBuf::new(), input: "keypoints".into(), outputs: PositionOutputs::default(), threads: 1 }
+    }
+}
+
+/// `[vision.models.position.outputs]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PositionOutputs {
+    pub position: String,
+}
+
+impl Default for PositionOutputs {
+    fn default() -> Self {
+        Self { position: "position".into() }
+    }
+}
+
+impl VisionConfig {
+    fn resolve_paths(&mut self, base: &Path) {
+        let fix = |path: &mut PathBuf| {
+            if path.is_relative() && !path.as_os_str().is_empty() {
+                *path = base.join(&*path);
+            }
+        };
+        if let Some(lib) = &mut self.onnxruntime_library {
+            fix(lib);
+        }
+        if let Some(m) = &mut self.models.keypoints {
+            fix(&mut m.file);
+        }
+        if let Some(m) = &mut self.models.contact {
+            fix(&mut m.file);
+        }
+        if let Some(m) = &mut self.models.position {
+            fix(&mut m.file);
+        }
+    }
+
+    /// Every problem of `[vision]`, with key paths.
+    pub fn validate(&self, p: &mut Problems) {
+        use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX};
+        p.range("vision.min_keypoint_score", self.min_keypoint_score, 0.0, 1.0);
+        if let Some(lib) = &self.onnxruntime_library
+            && !lib.is_file()
+        {
+            p.push("vision.onnxruntime_library", format!("{} is not a file", lib.display()));
+        }
+        fn file(p: &mut Problems, key: &str, f: &Path) {
+            if f.as_os_str().is_empty() {
+                p.push(key, "required: the .onnx model file");
+            } else if !f.is_file() {
+                p.push(key, format!("{} is not a file", f.display()));
+            }
+        }
+        fn name(p: &mut Problems, key: &str, n: &str) {
+            if n.is_empty() {
+                p.push(key, "must name a model input or output");
+            }
+        }
+        let (fw, fh) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+        if let Some(k) = &self.models.keypoints {
+            let key = "vision.models.keypoints";
+            file(p, &format!("{key}.file"), &k.file);
+            name(p, &format!("{key}.input"), &k.input);
+            name(p, &format!("{key}.outputs.heatmaps"), &k.outputs.heatmaps);
+            name(p, &format!("{key}.outputs.locref"), &k.outputs.locref);
+            let [h, w] = k.size;
+            if h == 0 || w == 0 || fh % h != 0 || fw % w != 0 {
+                p.push(format!("{key}.size"), format!("[{h}, {w}] must divide the {fh}×{fw} frame (area downscale by an integer factor), e.g. [270, 480]"));
+            }
+            k.normalisation.validate(&format!("{key}.normalisation"), p);
+            p.range(&format!("{key}.outputs.stride"), k.outputs.stride, 1.0, 256.0);
+            p.range(&format!("{key}.outputs.locref_stdev"), k.outputs.locref_stdev, 0.0, 1e3);
+            p.count(&format!("{key}.threads"), k.threads as u64, 1, 64);
+        }
+        if let Some(c) = &self.models.contact {
+            let key = "vision.models.contact";
+            file(p, &format!("{key}.file"), &c.file);
+            name(p, &format!("{key}.input"), &c.input);
+            name(p, &format!("{key}.outputs.logits"), &c.outputs.logits);
+            let [h, w] = c.size;
+            if h == 0 || w == 0 || h > fh || w > fw {
+                p.push(format!("{key}.size"), format!("[{h}, {w}] must fit inside the {fh}×{fw} frame, e.g. [234, 234]"));
+            }
+            c.normalisation.validate(&format!("{key}.normalisation"), p);
+            p.count(&format!("{key}.threads"), c.threads as u64, 1, 64);
+            if self.models.keypoints.is_none() {
+                p.push(key, "needs [vision.models.keypoints]: the crop centres on a keypoint");
+            }
+        }
+        if let Some(m) = &self.models.position {
+            let key = "vision.models.position";
+            file(p, &format!("{key}.file"), &m.file);
+            name(p, &format!("{key}.input"), &m.input);
+            name(p, &format!("{key}.outputs.position"), &m.outputs.position);
+            p.count(&format!("{key}.threads"), m.threads as u64, 1, 64);
+            if self.models.keypoints.is_none() {
+                p.push(key, "needs [vision.models.keypoints]: its input is the 16 keypoints");
+            }
+        }
+        if self.contact_source == ContactSource::Model && (self.models.keypoints.is_none() || self.models.contact.is_none()) {
+            p.push("vision.contact_source", "\"model\" needs [vision.models.keypoints] and [vision.models.contact]");
+        }
     }
 }
 
@@ -286,6 +589,7 @@ impl Config {
         };
         fix(&mut self.camera.image_sequence.dir);
         fix(&mut self.kinematics.replay.file);
+        self.vision.resolve_paths(base);
     }
 
     /// Every problem in the config, with key paths.
@@ -324,6 +628,7 @@ impl Config {
                 ),
             );
         }
+        self.vision.validate(&mut p);
         p.count("kinematics.period_us", self.kinematics.period_us, 100, 100_000);
         if self.kinematics.source == KinematicsSource::Replay {
             match &self.kinematics.replay.file {

@@ -3,10 +3,11 @@
 //! Layers, bottom up:
 //! - [`contract`]: the messages every process exchanges (no logic);
 //! - pure math, no I/O and no clock reads (time is passed in): [`kinematics`], [`estimation`],
-//!   [`twin`] mechanics and rendering;
+//!   [`twin`] mechanics and rendering, [`vision`] pre/post-processing;
 //! - [`config`] and [`validate`]: the TOML config and its checks;
 //! - [`clock`], [`cycle`], [`latency`]: time, absolute-deadline loops, per-stage histograms;
 //! - [`transport`]: the one module that names iceoryx2;
+//! - [`inference`]: the one module that names `ort` (ONNX Runtime, loaded at run time);
 //! - [`robot_io`]: parsing of robot datagrams and recordings.
 
 pub mod clock;
@@ -14,6 +15,7 @@ pub mod config;
 pub mod contract;
 pub mod cycle;
 pub mod estimation;
+pub mod inference;
 pub mod kinematics;
 pub mod latency;
 pub mod lifecycle;
@@ -21,3 +23,4 @@ pub mod robot_io;
 pub mod transport;
 pub mod twin;
 pub mod validate;
+pub mod vision;

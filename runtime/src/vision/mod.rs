@@ -1,0 +1,102 @@
+//! Vision pre- and post-processing around the ONNX models (DESIGN.md §6). Pure: no I/O, no
+//! clock reads (time is passed in), no allocation per frame.
+//!
+//! - [`preprocess`]: a 960×540 RGB view → area-downscaled, normalised NCHW floats; the contact
+//!   crop centred on keypoint 4 (jaw-1 middle), clamped inside the image.
+//! - [`decode`]: DeepLabCut heatmap decoding, contact activations, position-model features.
+//! - [`pipeline`]: one stereo frame through keypoints → contact and position, with per-stage times.
+//!
+//! [`setup`] turns `[vision]` config into the model descriptions [`crate::inference`] checks
+//! files against and the [`pipeline::PipelineParams`].
+
+pub mod decode;
+pub mod pipeline;
+pub mod preprocess;
+
+use crate::config::{ContactActivation, NormalisationConfig, VisionConfig};
+use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
+use crate::inference::{Dim, ModelDesc, TensorDesc};
+use pipeline::{ContactStage, KeypointStage, PipelineParams};
+use preprocess::Normalisation;
+
+pub use pipeline::{FrameOutcome, Model, Pipeline, PipelineError};
+pub use preprocess::View;
+
+/// A model to load: its description and intra-op threads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelSetup {
+    pub desc: ModelDesc,
+    pub threads: usize,
+}
+
+/// Everything the vision models need, from config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VisionSetup {
+    pub params: PipelineParams,
+    pub keypoints: ModelSetup,
+    pub contact: Option<ModelSetup>,
+    pub position: Option<ModelSetup>,
+}
+
+fn normalisation(n: &NormalisationConfig) -> Normalisation {
+    let (mean, std) = n.mean_std().unwrap_or(([0.0; 3], [1.0; 3]));
+    Normalisation { mean: mean.map(|v| v as f32), std: std.map(|v| v as f32) }
+}
+
+/// The models of a (validated) `[vision]` config; None when it names no keypoint model.
+pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
+    let k = v.models.keypoints.as_ref()?;
+    let [h, w] = k.size;
+    let keypoints = ModelSetup {
+        desc: ModelDesc {
+            role: "keypoints".into(),
+            file: k.file.clone(),
+            inputs: vec![TensorDesc::fixed(k.input.clone(), &[2, 3, h, w])],
+            outputs: vec![
+                TensorDesc::new(k.outputs.heatmaps.clone(), &[Dim::Fixed(2), Dim::Fixed(KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any]),
+                TensorDesc::new(k.outputs.locref.clone(), &[Dim::Fixed(2), Dim::Fixed(2 * KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any]),
+            ],
+        },
+        threads: k.threads,
+    };
+    let contact = v.models.contact.as_ref().map(|c| {
+        let classes = match c.outputs.activation {
+            ContactActivation::Softmax2 => 2,
+            ContactActivation::Sigmoid1 => 1,
+        };
+        ModelSetup {
+            desc: ModelDesc {
+                role: "contact".into(),
+                file: c.file.clone(),
+                inputs: vec![TensorDesc::fixed(c.input.clone(), &[1, 3, c.size[0], c.size[1]])],
+                outputs: vec![TensorDesc::fixed(c.outputs.logits.clone(), &[1, classes])],
+            },
+            threads: c.threads,
+        }
+    });
+    let position = v.models.position.as_ref().map(|m| ModelSetup {
+        desc: ModelDesc {
+            role: "position".into(),
+            file: m.file.clone(),
+            inputs: vec![TensorDesc::fixed(m.input.clone(), &[1, 2 * STEREO_KEYPOINTS])],
+            outputs: vec![TensorDesc::fixed(m.outputs.position.clone(), &[1, 3])],
+        },
+        threads: m.threads,
+    });
+    let params = PipelineParams {
+        keypoints: KeypointStage {
+            size: k.size,
+            normalisation: normalisation(&k.normalisation),
+            stride: k.outputs.stride as f32,
+            locref_stdev: k.outputs.locref_stdev as f32,
+        },
+        contact: v.models.contact.as_ref().map(|c| ContactStage {
+            size: c.size,
+            normalisation: normalisation(&c.normalisation),
+            two_class: c.outputs.activation == ContactActivation::Softmax2,
+        }),
+        position: position.is_some(),
+        min_keypoint_score: v.min_keypoint_score as f32,
+    };
+    Some(VisionSetup { params, keypoints, contact, position })
+}
