@@ -1,14 +1,26 @@
 //! vision-inference: takes the newest stereo frame in place in shared memory and publishes one
 //! VisionEstimate per processed frame. Older frames are dropped and counted (by sequence gaps).
 //!
-//! Lifecycle: create (ports, contact source) → tick (poll for the newest frame, estimate,
-//! publish) → stop (report). Contact sources: `ground-truth-benchmark` (the paper's C_FS
-//! condition: contact read from the twin's ground truth at the frame's capture time).
+//! Lifecycle: create (ports, ONNX Runtime and models, contact source) → tick (poll for the newest
+//! frame, estimate, publish) → stop (report). Contact sources: `ground-truth-benchmark` (the
+//! paper's C_FS condition: contact read from the twin's ground truth at the frame's capture time)
+//! and `model` (keypoints → crop at keypoint 4 → contact classifier).
+//!
+//! With `[vision.models.keypoints]` configured, every processed frame runs the models of
+//! [`haptics_runtime::vision::Pipeline`] on the frame's pixels read in place in shared memory:
+//! preprocess both views → keypoints → crop → contact, and keypoints → position (each timed into
+//! `vision.<stage>` and `VisionEstimate::stage_ns`). A model slower than the frame period does not
+//! queue frames: the next receive takes the newest frame and the ones in between are counted as
+//! skipped. In benchmark mode the contact model does not run (contact comes from ground truth);
+//! keypoints and position still do.
 
 use crate::common::{self, ServiceArgs};
-use haptics_runtime::config::ContactSource;
+use anyhow::Context;
+use haptics_runtime::config::{ContactSource, VisionConfig};
 use haptics_runtime::contract::{GroundTruth, VisionEstimate, vision_flags, vision_stage};
+use haptics_runtime::inference::{self, OnnxModel};
 use haptics_runtime::latency::StageSet;
+use haptics_runtime::vision::{self, Pipeline, View};
 use haptics_runtime::{clock, lifecycle};
 use std::collections::VecDeque;
 
@@ -55,6 +67,28 @@ pub fn is_in_shared_memory(addr: usize) -> bool {
     })
 }
 
+/// Loads ONNX Runtime and the configured models into a pipeline; None when no keypoint model is
+/// configured. In benchmark mode the contact model is left out (contact comes from ground truth).
+pub fn load_pipeline(v: &VisionConfig) -> anyhow::Result<Option<Pipeline<OnnxModel>>> {
+    let Some(mut setup) = vision::setup(v) else { return Ok(None) };
+    if v.contact_source == ContactSource::GroundTruthBenchmark {
+        setup.contact = None;
+        setup.params.contact = None;
+    }
+    let rt = inference::init_runtime(v.onnxruntime_library.as_deref())?;
+    eprintln!("[{SERVICE}] ONNX Runtime {} ({})", rt.library().display(), rt.origin());
+    let load = |m: &vision::ModelSetup| -> anyhow::Result<OnnxModel> {
+        let model = OnnxModel::load(&m.desc, m.threads)?;
+        eprintln!("[{SERVICE}] {} model {} ({} intra-op thread(s))", m.desc.role, m.desc.file.display(), m.threads);
+        Ok(model)
+    };
+    let keypoints = load(&setup.keypoints)?;
+    let contact = setup.contact.as_ref().map(load).transpose()?;
+    let position = setup.position.as_ref().map(load).transpose()?;
+    let pipeline = Pipeline::new(setup.params, keypoints, contact, position).map_err(anyhow::Error::msg)?;
+    Ok(Some(pipeline))
+}
+
 /// The vision-inference process.
 pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let started = common::start(args, SERVICE)?;
@@ -64,7 +98,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let estimates = started.endpoint.publisher::<VisionEstimate>()?;
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let transport_frame = stages.add("transport.frame");
+    let sub_stages = [
+        (vision_stage::PREPROCESS, stages.add("vision.preprocess")),
+        (vision_stage::KEYPOINTS, stages.add("vision.keypoints")),
+        (vision_stage::CROP, stages.add("vision.crop")),
+        (vision_stage::CONTACT, stages.add("vision.contact")),
+        (vision_stage::POSITION, stages.add("vision.position")),
+    ];
     let total = stages.add("vision.total");
+    let mut pipeline = load_pipeline(&config.vision).context("vision models")?;
     if let Some(cpu) = config.vision.cpu {
         for r in lifecycle::make_realtime(Some(cpu), None, false).refused {
             common::warn(SERVICE, r);
@@ -73,6 +115,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut history = GroundTruthHistory { samples: VecDeque::with_capacity(GROUND_TRUTH_HISTORY) };
     let _epoch = common::wait_for_epoch(args)?;
     let (mut processed, mut skipped, mut in_shm, mut not_in_shm, mut bad_frames, mut no_truth) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut failed, mut contact_low, mut position_low, mut non_finite) = (0u64, 0u64, 0u64, 0u64);
     let mut last_seq: Option<u64> = None;
     let mut next_poll = clock::now_ns();
     while !lifecycle::stop_requested() {
@@ -86,7 +129,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             }
             last_seq = Some(header.seq);
             let pixels = frame.pixels();
-            let (Some(_left), Some(_right)) = (header.view_range(false, pixels.len()), header.view_range(true, pixels.len())) else {
+            let (Some(left), Some(right)) = (header.view_range(false, pixels.len()), header.view_range(true, pixels.len())) else {
                 bad_frames += 1;
                 eprintln!("[{SERVICE}] frame {} rejected: header views do not fit its {} byte payload", header.seq, pixels.len());
                 continue;
@@ -102,7 +145,37 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                 demo_id: header.demo_id,
                 ..VisionEstimate::default()
             };
+            if let Some(p) = pipeline.as_mut() {
+                let view = |range: std::ops::Range<usize>| View {
+                    pixels: &pixels[range],
+                    width: header.width_px as usize,
+                    height: header.height_px as usize,
+                    row_stride: header.row_stride_bytes as usize,
+                };
+                match p.process(&view(left), &view(right), &clock::now_ns, &mut estimate) {
+                    Ok(outcome) => {
+                        contact_low += outcome.contact_low_confidence as u64;
+                        position_low += outcome.position_low_confidence as u64;
+                        non_finite += outcome.non_finite as u64;
+                        for (index, stage) in sub_stages {
+                            if estimate.stage_ns[index] > 0 {
+                                stages.record(stage, estimate.stage_ns[index]);
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        // Published with no valid value: the force loop sees a live but empty estimate.
+                        if failed == 0 {
+                            eprintln!("[{SERVICE}] frame {} not estimated: {e} (further failures are counted)", header.seq);
+                        }
+                        failed += 1;
+                        estimate.flags = 0;
+                        estimate.keypoints = Default::default();
+                    }
+                }
+            }
             match config.vision.contact_source {
+                ContactSource::Model => {}
                 ContactSource::GroundTruthBenchmark => {
                     // The frame is the vision input, but contact is the truth at its capture time.
                     ground_truth.drain(|g| history.push(g))?;
@@ -135,6 +208,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             ("frames_skipped", skipped),
             ("frames_rejected", bad_frames),
             ("frames_without_ground_truth", no_truth),
+            ("frames_failed", failed),
+            ("frames_contact_low_confidence", contact_low),
+            ("frames_position_low_confidence", position_low),
+            ("frames_non_finite_output", non_finite),
             ("frame_read_in_shared_memory", in_shm),
             ("frame_not_in_shared_memory", not_in_shm),
         ],

@@ -1,0 +1,342 @@
+//! Vision models through ONNX Runtime: model load errors, the pipeline on the hand-made fixtures
+//! of `tests/fixtures/make_fixtures.py` (exact answers), and the vision service with
+//! `contact_source = "model"` in a real run.
+
+use haptics_runtime::config::{Config, ConfigLoadError};
+use haptics_runtime::contract::{STEREO_KEYPOINTS, VIEW_BYTES, VisionEstimate, vision_flags, vision_stage};
+use haptics_runtime::inference::{self, Dim, Mismatch, ModelDesc, ModelLoadError, OnnxModel, RuntimeInitError, TensorDesc};
+use haptics_runtime::transport::Endpoint;
+use haptics_runtime::vision::{self, Pipeline, View};
+use haptics_tests::{Launched, scratch_dir, unique_instance, write_config};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures")
+}
+
+fn contact_desc(file: &str) -> ModelDesc {
+    ModelDesc {
+        role: "contact".into(),
+        file: fixtures().join(file),
+        inputs: vec![TensorDesc::fixed("crop", &[1, 3, 234, 234])],
+        outputs: vec![TensorDesc::fixed("logits", &[1, 2])],
+    }
+}
+
+fn load_err(desc: &ModelDesc) -> ModelLoadError {
+    OnnxModel::load(desc, 1).expect_err("the model must not load")
+}
+
+#[test]
+fn a_missing_model_file_is_named() {
+    let desc = contact_desc("no_such_model.onnx");
+    let err = load_err(&desc);
+    assert!(matches!(err, ModelLoadError::Missing { .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains("contact model") && text.contains("no_such_model.onnx") && text.contains("does not exist"), "{text}");
+}
+
+#[test]
+fn a_corrupt_model_file_is_not_onnx() {
+    let err = load_err(&contact_desc("corrupt.onnx"));
+    assert!(matches!(err, ModelLoadError::NotOnnx { .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains("corrupt.onnx") && text.contains("is not a valid ONNX model"), "{text}");
+}
+
+#[test]
+fn a_wrong_input_shape_names_the_dim() {
+    let err = load_err(&contact_desc("contact_wrong_shape.onnx"));
+    let ModelLoadError::Mismatch { mismatch, .. } = &err else { panic!("{err:?}") };
+    assert!(matches!(mismatch, Mismatch::Dim { axis: 2, .. }), "{mismatch:?}");
+    let text = err.to_string();
+    assert!(text.contains("contact_wrong_shape.onnx"), "{text}");
+    assert!(text.contains("input `crop` has shape [1, 3, 224, 224], expected [1, 3, 234, 234]: dim 2 is 224, expected 234"), "{text}");
+}
+
+#[test]
+fn a_wrong_output_name_lists_the_model_outputs() {
+    let mut desc = contact_desc("contact.onnx");
+    desc.outputs[0].name = "probability".into();
+    let text = load_err(&desc).to_string();
+    assert!(text.contains("contact.onnx") && text.contains("has no output named `probability` (its outputs: logits)"), "{text}");
+}
+
+#[test]
+fn wrong_input_name_rank_and_class_count_are_each_named() {
+    let mut desc = contact_desc("contact.onnx");
+    desc.inputs[0].name = "image".into();
+    let text = load_err(&desc).to_string();
+    assert!(text.contains("has no input named `image` (its inputs: crop)"), "{text}");
+
+    let mut desc = contact_desc("contact.onnx");
+    desc.inputs[0] = TensorDesc::fixed("crop", &[3, 234, 234]);
+    let text = load_err(&desc).to_string();
+    assert!(text.contains("input `crop` has rank 4 [1, 3, 234, 234], expected rank 3 [3, 234, 234]"), "{text}");
+
+    // A sigmoid1 export configured as softmax2.
+    let text = load_err(&contact_desc("contact_sigmoid1.onnx")).to_string();
+    assert!(text.contains("output `logits` has shape [1, 1], expected [1, 2]: dim 1 is 1, expected 2"), "{text}");
+
+    // A model with an input the description does not feed.
+    let desc = ModelDesc { inputs: vec![], ..contact_desc("contact.onnx") };
+    let text = load_err(&desc).to_string();
+    assert!(text.contains("takes an input `crop` that the description does not provide"), "{text}");
+}
+
+#[test]
+fn a_dynamic_batch_accepts_the_described_batch_and_dims_of_any_size_are_read_back() {
+    let desc = ModelDesc {
+        role: "keypoints".into(),
+        file: fixtures().join("keypoints.onnx"),
+        inputs: vec![TensorDesc::fixed("image", &[2, 3, 270, 480])],
+        outputs: vec![TensorDesc::new("heatmaps", &[Dim::Fixed(2), Dim::Fixed(8), Dim::Any, Dim::Any])],
+    };
+    let mut model = OnnxModel::load(&desc, 1).unwrap();
+    let input = vec![0.0; 2 * 3 * 270 * 480];
+    model.run(&[&input]).unwrap();
+    let (shape, values) = model.output(0);
+    assert_eq!(shape, &[2, 8, 34, 60]);
+    assert_eq!(values.len(), 2 * 8 * 34 * 60);
+    // Wrong input length: an error, not a panic.
+    let err = model.run(&[&input[1..]]).unwrap_err();
+    assert!(err.to_string().contains("input `image` holds 777599 values"), "{err}");
+}
+
+#[test]
+fn a_named_library_that_does_not_exist_is_an_error_not_a_fallback() {
+    let err = inference::resolve_library(Some(Path::new("/nonexistent/libonnxruntime.so.1.31.1"))).unwrap_err();
+    assert!(matches!(err, RuntimeInitError::Missing { origin: inference::LibraryOrigin::Config, .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains("/nonexistent/libonnxruntime.so.1.31.1") && text.contains("vision.onnxruntime_library"), "{text}");
+    // Without config and environment the build-time copy is used.
+    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+        let (path, origin) = inference::resolve_library(None).expect("runtime/build.rs fetched ONNX Runtime");
+        assert_eq!(origin, inference::LibraryOrigin::BuildFetched);
+        assert!(path.ends_with("libonnxruntime.so.1.31.1"), "{}", path.display());
+    }
+}
+
+/// A vision config over the fixtures; relative model paths resolve against the fixtures dir.
+fn fixture_config(extra: &str) -> Config {
+    let text = format!(
+        "[vision]\ncontact_source = \"model\"\n{extra}\n\
+         [vision.models.keypoints]\nfile = \"keypoints.onnx\"\n\
+         [vision.models.contact]\nfile = \"contact.onnx\"\n\
+         [vision.models.position]\nfile = \"position.onnx\"\n"
+    );
+    Config::from_toml_str(&text, &fixtures().join("fixture-config.toml")).unwrap()
+}
+
+fn fixture_pipeline(config: &Config) -> Pipeline<OnnxModel> {
+    let setup = vision::setup(&config.vision).unwrap();
+    let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads).unwrap();
+    Pipeline::new(setup.params, load(&setup.keypoints), setup.contact.as_ref().map(load), setup.position.as_ref().map(load)).unwrap()
+}
+
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Mean over channels of the ImageNet-normalised value of a uniform grey level.
+fn normalised_mean(level: u8) -> f32 {
+    (0..3).map(|c| (level as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]).sum::<f32>() / 3.0
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Left view uniform grey 128, right view white.
+fn process_fixture_frame(pipeline: &mut Pipeline<OnnxModel>) -> VisionEstimate {
+    let left = vec![128u8; VIEW_BYTES];
+    let right = vec![255u8; VIEW_BYTES];
+    fn view(pixels: &[u8]) -> View<'_> {
+        View { pixels, width: 960, height: 540, row_stride: 960 * 3 }
+    }
+    let mut est = VisionEstimate::default();
+    pipeline.process(&view(&left), &view(&right), &haptics_runtime::clock::now_ns, &mut est).unwrap();
+    est
+}
+
+#[test]
+fn the_fixture_models_decode_to_the_hand_computed_keypoints_contact_and_position() {
+    let config = fixture_config("");
+    let mut pipeline = fixture_pipeline(&config);
+    let est = process_fixture_frame(&mut pipeline);
+    let stdev = 7.2801f32;
+    for k in 0..8 {
+        // Left (m ≈ 0.235 < 1): the primary cell (6 + 6k, 4 + 3k) with locref ±0.1(k + 1).
+        let off = 0.1 * (k + 1) as f32 * stdev;
+        let (u, v) = (2.0 * ((6 + 6 * k) as f32 * 8.0 + 4.0 + off), 2.0 * ((4 + 3 * k) as f32 * 8.0 + 4.0 - off));
+        let got = est.keypoints[k];
+        assert!((got.u_px - u).abs() < 1e-3 && (got.v_px - v).abs() < 1e-3, "left {k}: {got:?} vs ({u}, {v})");
+        assert!((got.score - sigmoid(3.0)).abs() < 1e-5, "left {k}: {got:?}");
+        // Right (white, m ≈ 2.44 > 1): the second cell (50 − 5k, 30 − 2k), logit 3m, locref 0.
+        let got = est.keypoints[8 + k];
+        let (u, v) = (2.0 * ((50 - 5 * k) as f32 * 8.0 + 4.0), 2.0 * ((30 - 2 * k) as f32 * 8.0 + 4.0));
+        assert!((got.u_px - u).abs() < 1e-3 && (got.v_px - v).abs() < 1e-3, "right {k}: {got:?} vs ({u}, {v})");
+        assert!((got.score - sigmoid(3.0 * normalised_mean(255))).abs() < 1e-4, "right {k}: {got:?}");
+    }
+    // Contact: softmax([0, mean of the normalised crop])[1] on a uniform grey crop.
+    assert!(est.has(vision_flags::KEYPOINTS_VALID | vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID), "flags {:#b}", est.flags);
+    assert!((est.contact_probability - sigmoid(normalised_mean(128))).abs() < 1e-5, "{}", est.contact_probability);
+    // Position: (x[0], x[17], 0.5·x[8] + 0.25) = (u_L0 / 960, v_R0 / 540, 0.5·u_L4 / 960 + 0.25).
+    let kp = &est.keypoints;
+    let want = [kp[0].u_px / 960.0, kp[8].v_px / 540.0, 0.5 * kp[4].u_px / 960.0 + 0.25];
+    for (got, want) in est.normalised_position.iter().zip(want) {
+        assert!((got - want).abs() < 1e-5, "{:?} vs {want:?}", est.normalised_position);
+    }
+    for stage in [vision_stage::PREPROCESS, vision_stage::KEYPOINTS, vision_stage::CROP, vision_stage::CONTACT, vision_stage::POSITION] {
+        assert!(est.stage_ns[stage] > 0 && est.stage_ns[stage] <= est.stage_ns[vision_stage::TOTAL], "{:?}", est.stage_ns);
+    }
+    assert_eq!(est.keypoints.len(), STEREO_KEYPOINTS);
+}
+
+#[test]
+fn low_keypoint_confidence_invalidates_contact_then_position() {
+    // Crop keypoint (left 4) scores sigmoid(3) ≈ 0.953; the mean over 16 is ≈ 0.976.
+    let mut pipeline = fixture_pipeline(&fixture_config("min_keypoint_score = 0.96"));
+    let est = process_fixture_frame(&mut pipeline);
+    assert!(!est.has(vision_flags::CONTACT_VALID) && est.contact_probability == 0.0, "{est:?}");
+    assert!(est.has(vision_flags::POSITION_VALID), "{est:?}");
+    assert_eq!(est.stage_ns[vision_stage::CONTACT], 0, "the contact model did not run");
+
+    let mut pipeline = fixture_pipeline(&fixture_config("min_keypoint_score = 0.99"));
+    let est = process_fixture_frame(&mut pipeline);
+    assert!(!est.has(vision_flags::CONTACT_VALID) && !est.has(vision_flags::POSITION_VALID) && !est.has(vision_flags::KEYPOINTS_VALID), "{est:?}");
+    assert_eq!(est.normalised_position, [0.0; 3]);
+}
+
+#[test]
+fn a_sigmoid1_contact_model_drops_in_by_config() {
+    let text = "[vision]\ncontact_source = \"model\"\n\
+                [vision.models.keypoints]\nfile = \"keypoints.onnx\"\n\
+                [vision.models.contact]\nfile = \"contact_sigmoid1.onnx\"\noutputs = { logits = \"logits\", activation = \"sigmoid1\" }\n";
+    let config = Config::from_toml_str(text, &fixtures().join("x.toml")).unwrap();
+    let mut pipeline = fixture_pipeline(&config);
+    let est = process_fixture_frame(&mut pipeline);
+    assert!((est.contact_probability - sigmoid(normalised_mean(128))).abs() < 1e-5);
+    assert!(!est.has(vision_flags::POSITION_VALID), "no position model configured");
+}
+
+fn config_problems(text: &str) -> Vec<String> {
+    match Config::from_toml_str(text, &fixtures().join("x.toml")) {
+        Err(ConfigLoadError::Invalid { problems, .. }) => problems.into_iter().map(|p| p.to_string()).collect(),
+        other => panic!("expected problems, got {other:?}"),
+    }
+}
+
+#[test]
+fn vision_config_problems_name_their_keys() {
+    let problems = config_problems("[vision]\ncontact_source = \"model\"\nmin_keypoint_score = 1.5\n");
+    assert!(problems.iter().any(|p| p.starts_with("vision.min_keypoint_score:")), "{problems:?}");
+    assert!(problems.iter().any(|p| p.starts_with("vision.contact_source:") && p.contains("needs [vision.models.keypoints]")), "{problems:?}");
+    let problems = config_problems(
+        "[vision.models.keypoints]\nfile = \"missing.onnx\"\nsize = [256, 480]\nnormalisation = \"imagenett\"\nthreads = 0\n\
+         [vision.models.contact]\nfile = \"contact.onnx\"\nsize = [600, 234]\nnormalisation = { mean = [0.5, 0.5, 0.5], std = [0.0, 1.0, 1.0] }\n",
+    );
+    for key in [
+        "vision.models.keypoints.file:",
+        "vision.models.keypoints.size:",
+        "vision.models.keypoints.normalisation:",
+        "vision.models.keypoints.threads:",
+        "vision.models.contact.size:",
+        "vision.models.contact.normalisation.std[0]:",
+    ] {
+        assert!(problems.iter().any(|p| p.starts_with(key)), "{key} not in {problems:?}");
+    }
+    assert!(problems.iter().any(|p| p.contains("missing.onnx is not a file")), "{problems:?}");
+}
+
+/// A run with the twin's kinematics, a test-pattern camera and the fixture models.
+fn model_run_config(dir: &Path, instance: &str, vision_extra: &str) -> PathBuf {
+    let f = fixtures();
+    write_config(
+        dir,
+        "run.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n\
+             [vision]\ncontact_source = \"model\"\nmin_keypoint_score = 0.1\n{vision_extra}\n\
+             [vision.models.keypoints]\nfile = \"{}\"\n[vision.models.contact]\nfile = \"{}\"\n[vision.models.position]\nfile = \"{}\"\n",
+            f.join("keypoints.onnx").display(),
+            f.join("contact.onnx").display(),
+            f.join("position.onnx").display()
+        ),
+    )
+}
+
+#[test]
+fn the_vision_service_runs_the_models_and_publishes_estimates_with_stage_timings() {
+    let dir = scratch_dir("vision-model");
+    let instance = unique_instance("vmodel");
+    let config = model_run_config(&dir, &instance, "");
+    let report = dir.join("report");
+    let endpoint = Endpoint::open(&instance, "observer").unwrap();
+    let estimates = endpoint.subscriber::<VisionEstimate>().unwrap();
+    let args = ["run".to_owned(), "--config".into(), config.to_str().unwrap().into(), "--report".into(), report.to_str().unwrap().into(), "--duration".into(), "4".into()];
+    let driver = std::thread::spawn(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let run = Launched::start(&args);
+        run.finish(Duration::from_secs(90))
+    });
+    let mut seen = Vec::new();
+    while !driver.is_finished() {
+        estimates.drain(|e| seen.push(*e)).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    estimates.drain(|e| seen.push(*e)).unwrap();
+    let (code, output) = driver.join().unwrap();
+    assert_eq!(code, 0, "launcher output:\n{output}");
+    assert!(output.contains("keypoints model") && output.contains("ONNX Runtime"), "{output}");
+    assert!(seen.len() > 10, "{} estimates\n{output}", seen.len());
+    for e in &seen {
+        assert!(e.has(vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID), "{e:?}");
+        assert!(!e.has(vision_flags::CONTACT_FROM_GROUND_TRUTH));
+        assert!((0.0..=1.0).contains(&e.contact_probability));
+        for stage in [vision_stage::PREPROCESS, vision_stage::KEYPOINTS, vision_stage::CROP, vision_stage::CONTACT, vision_stage::POSITION] {
+            assert!(e.stage_ns[stage] > 0, "stage {stage} untimed: {:?}", e.stage_ns);
+        }
+        assert!(e.stage_ns[vision_stage::TOTAL] >= e.stage_ns[..vision_stage::TOTAL].iter().sum::<u64>());
+        assert!(e.received_ns + e.stage_ns[vision_stage::TOTAL] <= e.published_ns);
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
+    for stage in ["vision.preprocess", "vision.keypoints", "vision.crop", "vision.contact", "vision.position", "vision.total"] {
+        assert!(summary["stages"][stage]["count"].as_u64().unwrap_or(0) > 10, "{stage} in {summary}");
+    }
+    assert_eq!(summary["counters"]["frames_failed"], 0, "{summary}");
+    assert_eq!(summary["counters"]["frame_read_in_shared_memory"], 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_run_with_a_wrong_model_or_library_fails_at_start_naming_the_file_and_the_mismatch() {
+    let dir = scratch_dir("vision-bad");
+    let f = fixtures();
+    for (tag, extra, needles) in [
+        (
+            "badlib",
+            format!("onnxruntime_library = \"{}\"", f.join("corrupt.onnx").display()),
+            vec!["vision-inference", "corrupt.onnx (from vision.onnxruntime_library) cannot be loaded"],
+        ),
+        (
+            "badshape",
+            String::new(),
+            vec!["vision-inference", "contact_wrong_shape.onnx does not match its description", "dim 2 is 224, expected 234"],
+        ),
+    ] {
+        let instance = unique_instance(tag);
+        let config = model_run_config(&dir, &instance, &extra);
+        if tag == "badshape" {
+            let text = std::fs::read_to_string(&config).unwrap().replace("contact.onnx", "contact_wrong_shape.onnx");
+            std::fs::write(&config, text).unwrap();
+        }
+        let run = Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "3"]);
+        let (code, output) = run.finish(Duration::from_secs(60));
+        assert_ne!(code, 0, "{tag}: the run must fail:\n{output}");
+        for needle in needles {
+            assert!(output.contains(needle), "{tag}: `{needle}` not in:\n{output}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
