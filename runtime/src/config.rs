@@ -400,7 +400,7 @@ impl VisionConfig {
             name(p, &format!("{key}.outputs.heatmaps"), &k.outputs.heatmaps);
             name(p, &format!("{key}.outputs.locref"), &k.outputs.locref);
             let [h, w] = k.size;
-            if h == 0 || w == 0 || fh % h != 0 || fw % w != 0 {
+            if h == 0 || w == 0 || !fh.is_multiple_of(h) || !fw.is_multiple_of(w) {
                 p.push(format!("{key}.size"), format!("[{h}, {w}] must divide the {fh}×{fw} frame (area downscale by an integer factor), e.g. [270, 480]"));
             }
             k.normalisation.validate(&format!("{key}.normalisation"), p);

@@ -259,7 +259,7 @@ pub enum ModelLoadError {
     #[error("{role} model {} is not a valid ONNX model: {message}", file.display())]
     NotOnnx { role: String, file: PathBuf, message: String },
     #[error("{role} model {} does not match its description: it {mismatch}", file.display())]
-    Mismatch { role: String, file: PathBuf, mismatch: Mismatch },
+    Mismatch { role: String, file: PathBuf, mismatch: Box<Mismatch> },
     #[error("{role} model {}: the description is unusable: {message}", file.display())]
     Description { role: String, file: PathBuf, message: String },
     #[error("{role} model {}: ONNX Runtime session setup failed: {message}", file.display())]
@@ -368,7 +368,7 @@ impl OnnxModel {
                 _ => ModelLoadError::Session { role: role.clone(), file: file.clone(), message: e.to_string() },
             }
         })?;
-        let mismatch = |mismatch: Mismatch| ModelLoadError::Mismatch { role: role.clone(), file: file.clone(), mismatch };
+        let mismatch = |mismatch: Mismatch| ModelLoadError::Mismatch { role: role.clone(), file: file.clone(), mismatch: Box::new(mismatch) };
         let names = |outlets: &[ort::value::Outlet]| outlets.iter().map(|o| o.name().to_owned()).collect::<Vec<_>>();
         for input in &desc.inputs {
             let Some(outlet) = session.inputs().iter().find(|o| o.name() == input.name) else {

@@ -49,7 +49,7 @@ fn a_corrupt_model_file_is_not_onnx() {
 fn a_wrong_input_shape_names_the_dim() {
     let err = load_err(&contact_desc("contact_wrong_shape.onnx"));
     let ModelLoadError::Mismatch { mismatch, .. } = &err else { panic!("{err:?}") };
-    assert!(matches!(mismatch, Mismatch::Dim { axis: 2, .. }), "{mismatch:?}");
+    assert!(matches!(**mismatch, Mismatch::Dim { axis: 2, .. }), "{mismatch:?}");
     let text = err.to_string();
     assert!(text.contains("contact_wrong_shape.onnx"), "{text}");
     assert!(text.contains("input `crop` has shape [1, 3, 224, 224], expected [1, 3, 234, 234]: dim 2 is 224, expected 234"), "{text}");

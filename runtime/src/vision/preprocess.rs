@@ -63,7 +63,7 @@ impl View<'_> {
 /// integer factors) and normalises it into `out` (3 planes of `out_h × out_w`).
 pub fn downscale_into(view: &View<'_>, out_w: usize, out_h: usize, norm: &Normalisation, out: &mut [f32]) -> Result<(), PreprocessError> {
     view.check()?;
-    if out_w == 0 || out_h == 0 || view.width % out_w != 0 || view.height % out_h != 0 {
+    if out_w == 0 || out_h == 0 || !view.width.is_multiple_of(out_w) || !view.height.is_multiple_of(out_h) {
         return Err(PreprocessError::Factor { width: view.width, height: view.height, out_width: out_w, out_height: out_h });
     }
     let plane = out_w * out_h;
