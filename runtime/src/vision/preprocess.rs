@@ -104,7 +104,7 @@ pub struct CropRect {
     pub height: usize,
 }
 
-/// The `width × height` rectangle centred on `(u, v)` (pixels, pixel centres at +0.5), moved
+/// The `width × height` rectangle centred on `(u, v)` (pixels), moved
 /// inside a `view_w × view_h` image where it would cross a border. A non-finite centre gives the
 /// image centre (the caller flags such a frame invalid anyway).
 pub fn crop_rect(u: f32, v: f32, width: usize, height: usize, view_w: usize, view_h: usize) -> CropRect {
@@ -113,8 +113,10 @@ pub fn crop_rect(u: f32, v: f32, width: usize, height: usize, view_w: usize, vie
         if !centre.is_finite() {
             return max / 2;
         }
-        let start = (centre - size as f32 / 2.0).round();
-        if start <= 0.0 { 0 } else { (start as usize).min(max) }
+        // round(centre) − size / 2 (integer half, ties to even like numpy/Python, which the
+        // training pipeline uses), clamped.
+        let start = centre.round_ties_even() as i64 - (size / 2) as i64;
+        start.clamp(0, max as i64) as usize
     };
     CropRect { x: place(u, width, view_w), y: place(v, height, view_h), width, height }
 }
@@ -209,6 +211,8 @@ mod tests {
         assert_eq!((r(117.0, 117.0).x, r(117.0, 117.0).y), (0, 0), "exactly touching");
         assert_eq!((r(843.0, 423.0).x, r(843.0, 423.0).y), (726, 306), "exactly touching");
         assert_eq!(r(f32::NAN, 270.0).x, 363);
+        // Ties round to even, as in the training pipeline: round(480.5) = 480, round(481.5) = 482.
+        assert_eq!((r(480.5, 270.0).x, r(481.5, 270.0).x), (363, 365));
     }
 
     #[test]
