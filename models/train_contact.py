@@ -1,0 +1,266 @@
+"""Contact classifiers on a 234x234 crop of the LEFT 960x540 view centred on keypoint 4 (jaw-1 middle).
+
+Input  crop   [1,3,234,234]  [0,1], ImageNet-normalised
+Output logits [1,2]          p(contact) = softmax(logits)[1]
+
+Models: the paper's small CNN (6 conv 8-16-32-16-8-4, stride 2 first, avg-pool after every 3 convs,
+FC 100, 2 outputs) and torchvision efficientnet_b3(weights=None) with a 2-way head.
+Labels: averaged crowd labels (soft targets, default) or contact_gt (comparison).
+"""
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common as C
+
+JITTER = 75
+
+
+class SmallCNN(nn.Module):
+    def __init__(self):
+        super().__init__()
+        ch = [3, 8, 16, 32, 16, 8, 4]
+        layers = []
+        for i in range(6):
+            layers += [nn.Conv2d(ch[i], ch[i + 1], 3, stride=2 if i == 0 else 1, padding=1), nn.ReLU(inplace=True)]
+            if i in (2, 5):
+                layers.append(nn.AvgPool2d(2, 2))
+        self.features = nn.Sequential(*layers)        # 234 -> 117 -> pool 58 -> pool 29
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(4 * 29 * 29, 100), nn.ReLU(inplace=True), nn.Linear(100, 2))
+
+    def forward(self, crop):
+        return self.fc(self.features(crop))
+
+
+def efficientnet_b3():
+    import torchvision
+    m = torchvision.models.efficientnet_b3(weights=None)
+    m.classifier[1] = nn.Linear(m.classifier[1].in_features, 2)
+    return m
+
+
+MODELS = dict(small_cnn=SmallCNN, efficientnet_b3=efficientnet_b3)
+
+
+def kp4(f):
+    return float(f["kl"][4, 0]), float(f["kl"][4, 1])
+
+
+def cache_full(suite, split, require_crowd):
+    """Full left images (uint8) of the contact-labelled frames, for jittered crops."""
+    path = os.path.join(C.CACHE_DIR, f"contact_full_{suite}_{split}.npz")
+    if os.path.exists(path):
+        z = np.load(path)
+        return z["imgs"], z["centre"], z["crowd"], z["gt"], z["demo"]
+    fs = [f for f in C.load_suite(suite) if f["split"] == split and f["left"] and (not require_crowd or np.isfinite(f["crowd"]))]
+    imgs = np.stack([C.load_rgb(f["left"]) for f in fs])
+    centre = np.array([kp4(f) for f in fs], np.float32)
+    crowd = np.array([f["crowd"] for f in fs], np.float32)
+    gt = np.array([f["contact_gt"] for f in fs], np.int64)
+    demo = np.array([f["demo"] for f in fs])
+    os.makedirs(C.CACHE_DIR, exist_ok=True)
+    np.savez(path, imgs=imgs, centre=centre, crowd=crowd, gt=gt, demo=demo)
+    return imgs, centre, crowd, gt, demo
+
+
+def cache_crops(suite, split):
+    """Exact (un-jittered) crops of every image frame of a split, for evaluation."""
+    path = os.path.join(C.CACHE_DIR, f"contact_crops_{suite}_{split}.npz")
+    if os.path.exists(path):
+        z = np.load(path)
+        return z["crops"], z["gt"], z["crowd"], z["demo"], z["frame"]
+    fs = [f for f in C.load_suite(suite) if f["split"] == split and f["left"]]
+    crops = []
+    for f in fs:
+        im = C.load_rgb(f["left"])
+        x0, y0 = C.crop_origin(*kp4(f))
+        crops.append(im[y0:y0 + C.CROP, x0:x0 + C.CROP])
+    z = dict(crops=np.stack(crops), gt=np.array([f["contact_gt"] for f in fs]), crowd=np.array([f["crowd"] for f in fs], np.float32),
+             demo=np.array([f["demo"] for f in fs]), frame=np.array([f["frame"] for f in fs]))
+    np.savez(path, **z)
+    return z["crops"], z["gt"], z["crowd"], z["demo"], z["frame"]
+
+
+MEAN = torch.tensor(C.IMAGENET_MEAN).view(1, 3, 1, 1)
+STD = torch.tensor(C.IMAGENET_STD).view(1, 3, 1, 1)
+
+
+def norm(u8_nhwc):
+    x = torch.from_numpy(np.ascontiguousarray(u8_nhwc)).permute(0, 3, 1, 2).float() / 255.0
+    return (x - MEAN) / STD
+
+
+def augment_batch(imgs, centre, idx, rng):
+    """Paper augmentations: crop-centre jitter +-75 px, random rotation, flips, colour jitter, random erasing."""
+    from torchvision.transforms.v2 import functional as TF
+    out = []
+    for i in idx:
+        cu, cv = centre[i] + rng.uniform(-JITTER, JITTER, 2)
+        x0, y0 = C.crop_origin(cu, cv)
+        out.append(imgs[i, y0:y0 + C.CROP, x0:x0 + C.CROP])
+    x = torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255.0
+    res = []
+    for b in range(x.shape[0]):
+        xi = x[b]
+        if rng.rand() < 0.5:
+            xi = xi.flip(-1)
+        if rng.rand() < 0.2:
+            xi = xi.flip(-2)
+        if rng.rand() < 0.5:
+            xi = TF.rotate(xi, float(rng.uniform(-15, 15)))
+        xi = TF.adjust_brightness(xi, float(rng.uniform(0.7, 1.3)))
+        xi = TF.adjust_contrast(xi, float(rng.uniform(0.7, 1.3)))
+        xi = TF.adjust_saturation(xi, float(rng.uniform(0.7, 1.3)))
+        xi = TF.adjust_hue(xi, float(rng.uniform(-0.04, 0.04)))
+        if rng.rand() < 0.3:  # random erasing of a small rectangle
+            eh, ew = rng.randint(20, 70, 2)
+            ey, ex = rng.randint(0, C.CROP - eh), rng.randint(0, C.CROP - ew)
+            xi = xi.clone(); xi[:, ey:ey + eh, ex:ex + ew] = torch.rand(3, 1, 1)
+        res.append(xi.clamp(0, 1))
+    x = torch.stack(res)
+    return (x - MEAN) / STD
+
+
+@torch.no_grad()
+def predict(model, crops_u8, bs=32):
+    model.eval()
+    ps = []
+    for s in range(0, len(crops_u8), bs):
+        ps.append(F.softmax(model(norm(crops_u8[s:s + bs])), 1)[:, 1].numpy())
+    return np.concatenate(ps)
+
+
+def metrics(p, gt, demo=None):
+    def m(p, gt):
+        pr = p >= 0.5
+        tp = int((pr & (gt == 1)).sum()); fp = int((pr & (gt == 0)).sum()); fn = int((~pr & (gt == 1)).sum())
+        acc = float((pr == (gt == 1)).mean())
+        prec = tp / (tp + fp) if tp + fp else 0.0
+        rec = tp / (tp + fn) if tp + fn else 0.0
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        return dict(accuracy=acc, precision=prec, recall=rec, f1=f1)
+    r = dict(pooled=m(p, gt), n=int(len(gt)), positives=int(gt.sum()))
+    if demo is not None:
+        per = [m(p[demo == d], gt[demo == d]) for d in np.unique(demo) if gt[demo == d].sum() > 0]
+        r["per_demo_mean"] = {k: float(np.mean([x[k] for x in per])) for k in per[0]}
+        r["per_demo_std"] = {k: float(np.std([x[k] for x in per])) for k in per[0]}
+    return r
+
+
+def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, select_on_train=False):
+    imgs, centre, crowd, gt, _ = data
+    target = crowd if label == "crowd" else gt.astype(np.float32)
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=wd)
+    rng = np.random.RandomState(C.SEED)
+    t = C.Timer(); best = None; log = []
+    for ep in range(epochs):
+        model.train()
+        perm = rng.permutation(len(imgs))
+        tl = []
+        for s in range(0, len(perm), bs):
+            idx = perm[s:s + bs]
+            if len(idx) < 2:
+                continue
+            x = augment_batch(imgs, centre, idx, rng)
+            y = torch.from_numpy(target[idx])
+            loss = F.cross_entropy(model(x), torch.stack([1 - y, y], 1))  # soft targets
+            opt.zero_grad(); loss.backward(); opt.step()
+            tl.append(loss.item())
+            if t() > minutes * 60:
+                break
+        if select_on_train:
+            score = -float(np.mean(tl)); vm = None
+        else:
+            vc, vgt, vcrowd = val
+            pv = predict(model, vc)
+            vt = vcrowd if label == "crowd" else vgt.astype(np.float32)
+            # model selection on validation loss against the same kind of label
+            score = -float(np.mean(-(vt * np.log(pv + 1e-6) + (1 - vt) * np.log(1 - pv + 1e-6))))
+            vm = metrics(pv, vgt)["pooled"]
+        log.append(dict(epoch=ep + 1, t=t(), train_loss=float(np.mean(tl)), sel=score, val_vs_gt=vm))
+        if best is None or score > best:
+            best = score; torch.save(model.state_dict(), ckpt)
+        if ep % 5 == 0 or t() > minutes * 60:
+            print(f"[{tag}] ep {ep + 1} t={t():.0f}s train={np.mean(tl):.4f} sel={score:.4f} val={vm}", flush=True)
+        if t() > minutes * 60:
+            print(f"[{tag}] time budget reached after {ep + 1} epochs", flush=True)
+            break
+    model.load_state_dict(torch.load(ckpt))
+    return model, log
+
+
+def export(model, path):
+    model.eval()
+    torch.onnx.export(model, (torch.zeros(1, 3, C.CROP, C.CROP),), path, input_names=["crop"], output_names=["logits"],
+                      dynamic_axes={"crop": {0: "N"}, "logits": {0: "N"}}, opset_version=17, dynamo=False)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default="small_cnn", choices=list(MODELS))
+    ap.add_argument("--labels", default="crowd,gt")
+    ap.add_argument("--epochs", type=int, default=150)
+    ap.add_argument("--minutes", type=float, default=4)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--wd", type=float, default=1e-4)
+    ap.add_argument("--bs", type=int, default=32)
+    ap.add_argument("--onnx-out", default=None, help="where the silicone crowd-label model goes (default models/onnx)")
+    ap.add_argument("--no-finetune", action="store_true")
+    args = ap.parse_args()
+    os.makedirs(C.CKPT_DIR, exist_ok=True); os.makedirs(C.ONNX_DIR, exist_ok=True)
+    tr = cache_full("silicone", "train", True)
+    va_full = cache_full("silicone", "validation", True)
+    vcrops = []
+    for i in range(len(va_full[0])):
+        x0, y0 = C.crop_origin(*va_full[1][i])
+        vcrops.append(va_full[0][i, y0:y0 + C.CROP, x0:x0 + C.CROP])
+    val = (np.stack(vcrops), va_full[3], va_full[2])
+    rtr = cache_full("realistic", "train", True)
+    st = cache_crops("silicone", "test")
+    rt = cache_crops("realistic", "test")
+    print(f"[contact] train {len(tr[0])} (crowd mean {tr[2].mean():.2f}, gt mean {tr[3].mean():.2f}), val {len(val[0])}, "
+          f"realistic ft {len(rtr[0])}, test silicone {len(st[0])} realistic {len(rt[0])}", flush=True)
+    out_path = os.path.join(C.MODELS_DIR, "results", f"contact_{args.model}.json")
+    res = json.load(open(out_path)) if os.path.exists(out_path) else {}
+    for label in args.labels.split(","):
+        C.seed_all()
+        tag = f"{args.model}-{label}"
+        t = C.Timer()
+        model = MODELS[args.model]()
+        model, log = train(model, tr, val, label, args.epochs, args.lr, args.wd, args.bs, args.minutes,
+                           os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}.pt"), tag)
+        r = dict(train_s=t(), epochs=len(log), params=sum(p.numel() for p in model.parameters()))
+        suffix = "" if label == "crowd" else "_gt"
+        out = os.path.join(C.ONNX_DIR, f"contact_{args.model}{suffix}.onnx")
+        if args.onnx_out and label == "crowd":
+            out = args.onnx_out
+        if label == "crowd" or args.model == "small_cnn":
+            export(model, out); r["onnx"] = out
+        r["silicone_test"] = metrics(predict(model, st[0]), st[1], st[2])
+        r["realistic_test_zero_shot"] = metrics(predict(model, rt[0]), rt[1], rt[3])
+        print(f"[contact] {tag} silicone test {r['silicone_test']['pooled']}", flush=True)
+        if not args.no_finetune:
+            t = C.Timer()
+            model, log2 = train(model, rtr, None, label, args.epochs, args.lr, args.wd, args.bs, args.minutes,
+                                os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}_realistic.pt"), tag + "-ft",
+                                select_on_train=True)
+            r.update(ft_s=t(), ft_epochs=len(log2))
+            if label == "crowd" or args.model == "small_cnn":
+                out = out.replace(".onnx", "_realistic.onnx")
+                export(model, out); r["onnx_realistic"] = out
+            r["realistic_test"] = metrics(predict(model, rt[0]), rt[1], rt[3])
+            print(f"[contact] {tag} realistic test {r['realistic_test']['pooled']}", flush=True)
+        r["log_tail"] = log[-3:]
+        res[label] = r
+        C.save_json(out_path, res)
+
+
+if __name__ == "__main__":
+    main()
