@@ -9,6 +9,7 @@
 //! with `try_send` (a full queue drops and counts the row; the loop never waits on I/O). Nothing
 //! on it allocates: the estimator, histograms and channel are preallocated.
 
+use crate::alloc_count::{self, Scope};
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
 use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate};
@@ -24,6 +25,8 @@ pub const SERVICE: &str = "force-synthesis";
 
 /// Rows the recorder queue holds (4 s at 1 kHz) before the loop starts dropping them.
 const RECORD_QUEUE: usize = 4096;
+/// Ticks before allocations on the hot path are counted (connections and buffers settle).
+const HOT_PATH_WARM_UP_TICKS: u64 = 500;
 /// The recorder flushes at least this often (rows), so a crash loses at most ~1 s.
 const RECORD_FLUSH_ROWS: u64 = 1000;
 
@@ -91,7 +94,7 @@ fn start_recorder(path: &Path) -> anyhow::Result<(crossbeam_channel::Sender<Reco
         for row in rx {
             write_row(&mut out, &row)?;
             rows += 1;
-            if rows % RECORD_FLUSH_ROWS == 0 {
+            if rows.is_multiple_of(RECORD_FLUSH_ROWS) {
                 out.flush()?;
             }
         }
@@ -137,12 +140,20 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut last_frame_used = 0u64;
     let (mut records_dropped, mut stop_tick) = (0u64, None::<u64>);
     let mut command;
+    let mut first_deadline_ns = None;
     loop {
         let tick = cycle.wait_next();
+        first_deadline_ns.get_or_insert(tick.deadline_ns);
         stages.record(tick_lateness, tick.lateness_ns());
         if stop_tick.is_none() && lifecycle::stop_requested() {
             stop_tick = Some(tick.seq);
             shaper.begin_shutdown();
+        }
+        // After a warm-up (first connections, first samples), every allocation on this thread
+        // during a tick is counted: the report's `hot_path_allocations` must stay 0.
+        let counted = tick.seq >= HOT_PATH_WARM_UP_TICKS && stop_tick.is_none();
+        if counted {
+            alloc_count::enter(Scope::HotPath);
         }
         let t0 = clock::now_ns();
         kinematics.drain(|k| {
@@ -169,7 +180,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             command.force_n = [0.0; 3];
         }
         command.published_ns = clock::now_ns();
+        let scope = alloc_count::enter(if counted { Scope::TransportSend } else { Scope::Outside });
         commands.send(command)?;
+        alloc_count::enter(scope);
         let done = clock::now_ns();
         stages.record(tick_compute, done - t0);
         stages.record_between(e2e_sample, output.kinematics_sample_ns, command.published_ns);
@@ -183,6 +196,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                 records_dropped += 1;
             }
         }
+        alloc_count::enter(Scope::Outside);
         cycle.finish(&tick, done);
         if last_tick {
             break;
@@ -204,11 +218,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         SERVICE,
         &[
             ("force_ticks", counts.ticks),
+            // Deadlines spanned, first to last tick (includes the shutdown fade), for ticks/s.
+            ("force_span_us", (command.deadline_ns - first_deadline_ns.unwrap_or(command.deadline_ns)) / 1000 + period_ns / 1000),
             ("force_ticks_on_time", on_time),
             ("late_ticks", counts.late),
             ("overruns", counts.overruns),
             ("records_written", recorded),
             ("records_dropped", records_dropped),
+            ("hot_path_allocations", alloc_count::hot_path_allocations()),
+            ("transport_send_allocations", alloc_count::transport_send_allocations()),
             ("last_command_zero", u64::from(command.force_n == [0.0; 3])),
             ("inputs_rejected", inputs.kinematics_rejected + inputs.vision_non_finite + inputs.ground_truth_rejected),
             ("vision_dropped", inputs.vision_dropped),

@@ -1,9 +1,11 @@
 //! The runtime's processes. Each binary is a thin `main` over a `run` function here, so tests
 //! can call the same code.
 
+pub mod alloc_count;
 pub mod camera;
 pub mod cli;
 pub mod common;
+pub mod eval;
 pub mod force;
 pub mod kinematics;
 pub mod launcher;
