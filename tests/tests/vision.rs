@@ -147,15 +147,17 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
+/// A tight 960×540 RGB view.
+fn full_view(pixels: &[u8]) -> View<'_> {
+    View { pixels, width: 960, height: 540, row_stride: 960 * 3 }
+}
+
 /// Left view uniform grey 128, right view white.
 fn process_fixture_frame(pipeline: &mut Pipeline<OnnxModel>) -> VisionEstimate {
     let left = vec![128u8; VIEW_BYTES];
     let right = vec![255u8; VIEW_BYTES];
-    fn view(pixels: &[u8]) -> View<'_> {
-        View { pixels, width: 960, height: 540, row_stride: 960 * 3 }
-    }
     let mut est = VisionEstimate::default();
-    pipeline.process(&view(&left), &view(&right), &haptics_runtime::clock::now_ns, &mut est).unwrap();
+    pipeline.process(&full_view(&left), &full_view(&right), &haptics_runtime::clock::now_ns, &mut est).unwrap();
     est
 }
 
@@ -340,3 +342,152 @@ fn a_run_with_a_wrong_model_or_library_fails_at_start_naming_the_file_and_the_mi
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The trained models of `models/onnx/` (branch `train`), or None with a note when absent.
+fn trained_vision_config() -> Option<haptics_runtime::config::VisionConfig> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_owned();
+    let onnx = root.join("models/onnx");
+    let files = ["keypoints.onnx", "position_fcn.onnx"];
+    if let Some(missing) = files.iter().find(|f| !onnx.join(f).is_file()) {
+        eprintln!("note: trained model {missing} not in models/onnx; accuracy check skipped");
+        return None;
+    }
+    let mut text = format!(
+        "[vision]\n[vision.models.keypoints]\nfile = \"{}\"\n[vision.models.position]\nfile = \"{}\"\n",
+        onnx.join("keypoints.onnx").display(),
+        onnx.join("position_fcn.onnx").display()
+    );
+    let contact = onnx.join("contact_small_cnn.onnx");
+    if contact.is_file() {
+        text = text.replace("[vision]\n", "[vision]\ncontact_source = \"model\"\n");
+        text.push_str(&format!("[vision.models.contact]\nfile = \"{}\"\n", contact.display()));
+    } else {
+        eprintln!("note: models/onnx/contact_small_cnn.onnx absent; contact F1 not checked");
+    }
+    Some(Config::from_toml_str(&text, &root.join("config/trained.toml")).unwrap().vision)
+}
+
+/// Accuracy of the Rust pipeline with the trained models on frames rendered now by the twin
+/// (silicone suite, test split: demonstrations and viewpoints unseen in training).
+#[derive(Debug, Default)]
+struct Accuracy {
+    frames: usize,
+    keypoint_errors_px: Vec<f32>,
+    /// (predicted, true) per frame with a valid contact estimate.
+    contact: Vec<(bool, bool)>,
+    contact_invalid: usize,
+    /// Per demonstration: RMSE of the normalised position per axis, averaged over the axes.
+    position_rmse: Vec<f64>,
+    /// The same with the true keypoints as the position model's input (isolates the model).
+    position_rmse_true_keypoints: Vec<f64>,
+}
+
+fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
+    use haptics_runtime::twin::mechanics::Simulation;
+    use haptics_runtime::twin::render::StereoRenderer;
+    use haptics_runtime::twin::scenario::Scenario;
+    let v = trained_vision_config()?;
+    let position_setup = vision::setup(&v).unwrap().position.unwrap();
+    let mut position_model = OnnxModel::load(&position_setup.desc, 1).unwrap();
+    let mut pipeline = fixture_pipeline(&Config { vision: v, ..Config::default() });
+    let scenario = Scenario::suite("silicone").unwrap();
+    let mut acc = Accuracy::default();
+    let mut frame = vec![0u8; haptics_runtime::contract::STEREO_FRAME_BYTES];
+    for demo in scenario.demonstrations().iter().filter(|d| d.split.as_str() == "test") {
+        let mut sim = Simulation::new(&scenario, &[demo.id]).unwrap();
+        let mut renderer = StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64).unwrap();
+        let period_ns = 1_000_000_000 / 30;
+        let frames = (demo.duration_ns / period_ns) as usize;
+        // Pass 1: the tip at every 30 Hz frame, for the per-demonstration min–max (paper Eq. 4).
+        let mut tips = Vec::with_capacity(frames);
+        for i in 0..frames {
+            tips.push(sim.advance_to(i as u64 * period_ns).tip_pos_m);
+        }
+        let lo: [f64; 3] = std::array::from_fn(|a| tips.iter().map(|t| t[a]).fold(f64::INFINITY, f64::min));
+        let hi: [f64; 3] = std::array::from_fn(|a| tips.iter().map(|t| t[a]).fold(f64::NEG_INFINITY, f64::max));
+        // Pass 2: render every nth frame and run the pipeline.
+        let mut sim = Simulation::new(&scenario, &[demo.id]).unwrap();
+        let (mut sq, mut n, mut sq_true) = ([0.0f64; 3], 0usize, [0.0f64; 3]);
+        for i in (0..frames).step_by(every_nth_frame) {
+            let sample = *sim.advance_to(i as u64 * period_ns);
+            let truth = renderer.render_into(&sim.scene(), &mut frame).unwrap();
+            let (l, r) = frame.split_at(VIEW_BYTES);
+            let mut est = VisionEstimate::default();
+            pipeline.process(&full_view(l), &full_view(r), &haptics_runtime::clock::now_ns, &mut est).unwrap();
+            acc.frames += 1;
+            for (got, want) in est.keypoints.iter().zip(&truth) {
+                if want.score > 0.0 {
+                    acc.keypoint_errors_px.push(((got.u_px - want.u_px).powi(2) + (got.v_px - want.v_px).powi(2)).sqrt());
+                }
+            }
+            let in_contact = sample.sensor_force_n.iter().map(|f| f * f).sum::<f64>().sqrt() > 0.2;
+            if est.has(vision_flags::CONTACT_VALID) {
+                acc.contact.push((est.contact_probability >= 0.5, in_contact));
+            } else {
+                acc.contact_invalid += 1;
+            }
+            if est.has(vision_flags::POSITION_VALID) {
+                let mut features = [0.0f32; 32];
+                vision::decode::position_features(&truth, 960.0, 540.0, &mut features);
+                position_model.run(&[&features]).unwrap();
+                let from_truth = position_model.output(0).1;
+                for a in 0..3 {
+                    let want = (sample.tip_pos_m[a] - lo[a]) / (hi[a] - lo[a]).max(1e-12);
+                    sq[a] += (est.normalised_position[a] as f64 - want).powi(2);
+                    sq_true[a] += (from_truth[a] as f64 - want).powi(2);
+                }
+                n += 1;
+            }
+        }
+        if n > 0 {
+            // Per axis, then the mean of the three axes (as the paper's table and models/results).
+            let rmse = |sq: [f64; 3]| sq.iter().map(|s| (s / n as f64).sqrt()).sum::<f64>() / 3.0;
+            acc.position_rmse.push(rmse(sq));
+            acc.position_rmse_true_keypoints.push(rmse(sq_true));
+        }
+    }
+    Some(acc)
+}
+
+fn f1(pairs: &[(bool, bool)]) -> f64 {
+    let tp = pairs.iter().filter(|(p, t)| *p && *t).count() as f64;
+    let fp = pairs.iter().filter(|(p, t)| *p && !*t).count() as f64;
+    let fneg = pairs.iter().filter(|(p, t)| !*p && *t).count() as f64;
+    if tp == 0.0 { 0.0 } else { 2.0 * tp / (2.0 * tp + fp + fneg) }
+}
+
+#[test]
+fn trained_models_on_freshly_rendered_test_demonstrations() {
+    let Some(acc) = measure_trained(15) else { return };
+    let mut errs = acc.keypoint_errors_px.clone();
+    errs.sort_by(f32::total_cmp);
+    let median = errs[errs.len() / 2];
+    let p90 = errs[errs.len() * 9 / 10];
+    let pos = acc.position_rmse.iter().sum::<f64>() / acc.position_rmse.len().max(1) as f64;
+    let pos_true = acc.position_rmse_true_keypoints.iter().sum::<f64>() / acc.position_rmse.len().max(1) as f64;
+    eprintln!(
+        "trained models on {} fresh test frames: keypoint error median {median:.1} px, p90 {p90:.1} px; position RMSE (mean over {} demos) {pos:.3} ({pos_true:.3} from the true keypoints); contact F1 {:.3} on {} frames ({} without a contact estimate)",
+        acc.frames,
+        acc.position_rmse.len(),
+        f1(&acc.contact),
+        acc.contact.len(),
+        acc.contact_invalid
+    );
+    assert!(acc.frames > 100, "{acc:?}");
+    // Thresholds: the measured values of the committed models with margin (see the comments).
+    assert!(median < KEYPOINT_MEDIAN_PX_MAX, "keypoint median error {median} px");
+    assert!(pos < POSITION_RMSE_MAX, "normalised position RMSE {pos}");
+    if !acc.contact.is_empty() {
+        assert!(f1(&acc.contact) > CONTACT_F1_MIN, "contact F1 {}", f1(&acc.contact));
+    }
+}
+
+// Measured with the committed models (train branch a0c354c/735246f) through this Rust pipeline on
+// 1112 frames of the 22 silicone test demonstrations (every 15th frame): keypoint median error
+// 9.0 px (the training pipeline's validation median: 8.1 px); normalised position RMSE 0.52 from
+// predicted keypoints (0.29 from the true keypoints; models/results/position.json: 0.27 on all
+// frames). Thresholds leave a margin for float differences, not for a worse model.
+const KEYPOINT_MEDIAN_PX_MAX: f32 = 11.0;
+const POSITION_RMSE_MAX: f64 = 0.6;
+// No contact model committed yet: checked only when models/onnx/contact_small_cnn.onnx exists.
+const CONTACT_F1_MIN: f64 = 0.5;

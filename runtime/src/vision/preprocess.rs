@@ -74,6 +74,22 @@ pub fn downscale_into(view: &View<'_>, out_w: usize, out_h: usize, norm: &Normal
     let affine = norm.affine(fx * fy);
     let (r_plane, rest) = out.split_at_mut(plane);
     let (g_plane, b_plane) = rest.split_at_mut(plane);
+    if (fx, fy) == (2, 2) {
+        // The contract's case (960×540 → 480×270): two rows at a time, six bytes per output pixel.
+        for oy in 0..out_h {
+            let top = &view.pixels[2 * oy * view.row_stride..][..out_w * 6];
+            let bottom = &view.pixels[(2 * oy + 1) * view.row_stride..][..out_w * 6];
+            let o = oy * out_w;
+            let (r_row, g_row, b_row) = (&mut r_plane[o..o + out_w], &mut g_plane[o..o + out_w], &mut b_plane[o..o + out_w]);
+            for (ox, (t, b)) in top.chunks_exact(6).zip(bottom.chunks_exact(6)).enumerate() {
+                let sum = |c: usize| (t[c] as u32 + t[c + 3] as u32 + b[c] as u32 + b[c + 3] as u32) as f32;
+                r_row[ox] = sum(0) * affine[0].0 + affine[0].1;
+                g_row[ox] = sum(1) * affine[1].0 + affine[1].1;
+                b_row[ox] = sum(2) * affine[2].0 + affine[2].1;
+            }
+        }
+        return Ok(());
+    }
     for oy in 0..out_h {
         let rows = &view.pixels[oy * fy * view.row_stride..];
         let (r_row, g_row, b_row) = (&mut r_plane[oy * out_w..][..out_w], &mut g_plane[oy * out_w..][..out_w], &mut b_plane[oy * out_w..][..out_w]);
@@ -178,6 +194,30 @@ mod tests {
         let r = (55.0 / 255.0 - 0.485) / 0.229;
         let b = (77.0 / 255.0 - 0.406) / 0.225;
         assert!((out[0] - r).abs() < 1e-5 && (out[5] - b).abs() < 1e-5, "{out:?}");
+    }
+
+    #[test]
+    fn the_2x2_path_matches_the_general_one() {
+        // 8×4 → 4×2 takes the 2×2 path; the same image padded to 8×6 → 4×3 (factor 2) too, so
+        // compare against the block means computed here.
+        let px = image(8, 4, |x, y, c| ((x * 37 + y * 91 + c * 53) % 256) as u8);
+        let view = View { pixels: &px, width: 8, height: 4, row_stride: 24 };
+        let mut out = vec![0.0; 3 * 4 * 2];
+        downscale_into(&view, 4, 2, &Normalisation::IMAGENET, &mut out).unwrap();
+        for c in 0..3 {
+            for oy in 0..2 {
+                for ox in 0..4 {
+                    let sum: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)].iter().map(|(dx, dy)| px[((2 * oy + dy) * 8 + 2 * ox + dx) * 3 + c] as u32).sum();
+                    let want = (sum as f32 / 4.0 / 255.0 - Normalisation::IMAGENET.mean[c]) / Normalisation::IMAGENET.std[c];
+                    assert!((out[c * 8 + oy * 4 + ox] - want).abs() < 1e-5);
+                }
+            }
+        }
+        // And a 4×4 block (factor 4) through the general path.
+        let mut one = vec![0.0; 3 * 2];
+        downscale_into(&view, 2, 1, &Normalisation::UNIT, &mut one).unwrap();
+        let sum: u32 = (0..4).flat_map(|y| (0..4).map(move |x| (x, y))).map(|(x, y)| px[(y * 8 + x) * 3] as u32).sum();
+        assert!((one[0] - sum as f32 / 16.0 / 255.0).abs() < 1e-6);
     }
 
     #[test]
