@@ -98,33 +98,39 @@ def norm(u8_nhwc):
 
 
 def augment_batch(imgs, centre, idx, rng):
-    """Paper augmentations: crop-centre jitter +-75 px, random rotation, flips, colour jitter, random erasing."""
-    from torchvision.transforms.v2 import functional as TF
+    """Paper augmentations, vectorised over the batch: crop-centre jitter +-75 px, flips, random rotation
+    (+-15 deg), colour jitter (brightness / contrast / saturation), random erasing."""
     out = []
     for i in idx:
         cu, cv = centre[i] + rng.uniform(-JITTER, JITTER, 2)
         x0, y0 = C.crop_origin(cu, cv)
         out.append(imgs[i, y0:y0 + C.CROP, x0:x0 + C.CROP])
     x = torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255.0
-    res = []
-    for b in range(x.shape[0]):
-        xi = x[b]
-        if rng.rand() < 0.5:
-            xi = xi.flip(-1)
-        if rng.rand() < 0.2:
-            xi = xi.flip(-2)
-        if rng.rand() < 0.5:
-            xi = TF.rotate(xi, float(rng.uniform(-15, 15)))
-        xi = TF.adjust_brightness(xi, float(rng.uniform(0.7, 1.3)))
-        xi = TF.adjust_contrast(xi, float(rng.uniform(0.7, 1.3)))
-        xi = TF.adjust_saturation(xi, float(rng.uniform(0.7, 1.3)))
-        xi = TF.adjust_hue(xi, float(rng.uniform(-0.04, 0.04)))
-        if rng.rand() < 0.3:  # random erasing of a small rectangle
-            eh, ew = rng.randint(20, 70, 2)
+    b = x.shape[0]
+    hf = torch.from_numpy(rng.rand(b) < 0.5)
+    x[hf] = x[hf].flip(-1)
+    vf = torch.from_numpy(rng.rand(b) < 0.2)
+    x[vf] = x[vf].flip(-2)
+    ang = torch.from_numpy(np.where(rng.rand(b) < 0.3, rng.uniform(-15, 15, b), 0.0) * np.pi / 180).float()
+    theta = torch.zeros(b, 2, 3)
+    theta[:, 0, 0] = torch.cos(ang); theta[:, 0, 1] = -torch.sin(ang)
+    theta[:, 1, 0] = torch.sin(ang); theta[:, 1, 1] = torch.cos(ang)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    def u(lo, hi):
+        return torch.from_numpy(rng.uniform(lo, hi, (b, 1, 1, 1))).float()
+    x = x * u(0.7, 1.3)                                              # brightness
+    m = x.mean((1, 2, 3), keepdim=True)
+    x = (x - m) * u(0.7, 1.3) + m                                    # contrast
+    g = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
+    x = (x - g) * u(0.7, 1.3) + g                                    # saturation
+    x = x * (1 + torch.from_numpy(rng.uniform(-0.05, 0.05, (b, 3, 1, 1))).float())  # mild colour cast
+    for j in range(b):                                               # random erasing
+        if rng.rand() < 0.3:
+            eh, ew = rng.randint(15, 50, 2)
             ey, ex = rng.randint(0, C.CROP - eh), rng.randint(0, C.CROP - ew)
-            xi = xi.clone(); xi[:, ey:ey + eh, ex:ex + ew] = torch.rand(3, 1, 1)
-        res.append(xi.clamp(0, 1))
-    x = torch.stack(res)
+            x[j, :, ey:ey + eh, ex:ex + ew] = torch.from_numpy(rng.rand(3, 1, 1)).float()
+    x = x.clamp(0, 1)
     return (x - MEAN) / STD
 
 
@@ -208,6 +214,7 @@ def main():
     ap.add_argument("--labels", default="crowd,gt")
     ap.add_argument("--epochs", type=int, default=150)
     ap.add_argument("--minutes", type=float, default=4)
+    ap.add_argument("--ft-minutes", type=float, default=2)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--wd", type=float, default=1e-4)
     ap.add_argument("--bs", type=int, default=32)
@@ -248,7 +255,7 @@ def main():
         print(f"[contact] {tag} silicone test {r['silicone_test']['pooled']}", flush=True)
         if not args.no_finetune:
             t = C.Timer()
-            model, log2 = train(model, rtr, None, label, args.epochs, args.lr, args.wd, args.bs, args.minutes,
+            model, log2 = train(model, rtr, None, label, args.epochs, args.lr, args.wd, args.bs, args.ft_minutes,
                                 os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}_realistic.pt"), tag + "-ft",
                                 select_on_train=True)
             r.update(ft_s=t(), ft_epochs=len(log2))
