@@ -29,7 +29,10 @@ class SmallCNN(nn.Module):
         ch = [3, 8, 16, 32, 16, 8, 4]
         layers = []
         for i in range(6):
-            layers += [nn.Conv2d(ch[i], ch[i + 1], 3, stride=2 if i == 0 else 1, padding=1), nn.ReLU(inplace=True)]
+            # BatchNorm after each conv (not in the paper): without it the net did not leave the label prior
+            # within the few hundred Adam steps this CPU allows; it folds into the conv at inference.
+            layers += [nn.Conv2d(ch[i], ch[i + 1], 3, stride=2 if i == 0 else 1, padding=1, bias=False),
+                       nn.BatchNorm2d(ch[i + 1]), nn.ReLU(inplace=True)]
             if i in (2, 5):
                 layers.append(nn.AvgPool2d(2, 2))
         self.features = nn.Sequential(*layers)        # 234 -> 117 -> pool 58 -> pool 29
