@@ -6,7 +6,7 @@
 //! Frames are rendered up front by the twin (silicone suite, test split), so their content is what
 //! the service sees; the pipeline then loops over them.
 //!
-//! `cargo run --release -p haptics-bench --bin bench-vision [-- --config config/vision.toml --frames 200]`
+//! `cargo run --release -p haptics-bench --bin bench-vision [-- --config config/default.toml --frames 200]`
 
 use clap::Parser;
 use haptics_bench::{Series, print_table, time_each};
@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 
 #[derive(Parser)]
 struct Args {
-    /// Config whose `[vision]` names the models (default: config/vision.toml when its models
+    /// Config whose `[vision]` names the models (default: config/default.toml when its models
     /// exist, else the test fixtures).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -135,7 +135,7 @@ fn measure(label: &str, pipeline: &mut Pipeline<OnnxModel>, frames: &[Vec<u8>], 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let root = workspace();
-    let config_path = args.config.clone().unwrap_or_else(|| root.join("config/vision.toml"));
+    let config_path = args.config.clone().unwrap_or_else(|| root.join("config/default.toml"));
     let mut config = match Config::load(&config_path) {
         Ok(c) => Some(c),
         Err(e) => {
