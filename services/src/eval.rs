@@ -14,12 +14,20 @@
 //!   sensor (‖F‖ > 0.2 N) at capture time, and its normalised position is the true tip position
 //!   min–max normalised per demonstration (paper Eq. 4): an oracle, not a learned estimate. So
 //!   C_V contact equals C_FS contact sampled at 30 Hz.
-//! - `vision`: the ONNX contact and position models; not configured yet (an error, never faked).
+//! - `vision`: at every `--frame-stride`-th 30 Hz frame the twin's renderer draws the stereo frame
+//!   and the live service's vision pipeline ([`haptics_runtime::vision::Pipeline`], ONNX models
+//!   and parameters from `[vision]` of `--config`, default `config/vision.toml`) gives the contact
+//!   probability and the normalised position (FullVision's p̂). Frames in between are not
+//!   recorded, so both protocols hold the last estimate (as the live force loop holds the newest
+//!   estimate). Invalid (low-confidence) contact is delivered as probability 0 ("no contact");
+//!   an invalid position is not delivered. Also prints the paper's Table 1 (contact) and Table 2
+//!   (position) on the evaluated frames.
 //!
 //! Output: the tables on stdout, a progress bar on stderr, and with `--report DIR`: `eval.json`
 //! and SVG figures (force over time per method, stiffness fits).
 
 mod svg;
+mod vision;
 
 use crate::twin_source::{demos_in_split, load_scenario};
 use anyhow::Context;
@@ -52,6 +60,8 @@ use svg::{PALETTE, Panel, Series, Style};
 pub const DEFAULT_VISION_LATENCY_MS: f64 = 35.0;
 /// The classifier threshold of the paper's protocol.
 pub const CONTACT_THRESHOLD: f64 = 0.5;
+/// Default `--frame-stride`: vision at 10 Hz.
+pub const DEFAULT_FRAME_STRIDE: u32 = 3;
 /// Samples kept per plotted point (1 kHz → 100 Hz in the figures).
 const PLOT_STRIDE: usize = 10;
 
@@ -60,7 +70,7 @@ const PLOT_STRIDE: usize = 10;
 pub enum ContactMode {
     /// Sensor ground truth (‖F‖ > 0.2 N) at capture time and the oracle position (benchmark mode).
     GroundTruth,
-    /// The ONNX vision models (not configured yet).
+    /// Rendered twin frames through the ONNX vision pipeline (`[vision]` of `--config`).
     Vision,
 }
 
@@ -96,9 +106,16 @@ pub struct EvalArgs {
     #[arg(long)]
     pub demos: Option<usize>,
     /// Take the live estimator's parameters from this runtime config's `[force.estimator]`
-    /// (default: the built-in defaults with the stiffness prior of the scenario's tissue).
+    /// (default: the built-in defaults with the stiffness prior of the scenario's tissue), and
+    /// with `--contact vision` the models and parameters of its `[vision]` (default: the
+    /// repository's config/vision.toml).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// With `--contact vision`: render and run the vision models on every Nth 30 Hz frame only
+    /// (3 → 10 Hz); the force tables hold the last estimate in between. Rendering + inference
+    /// cost about 20 ms a frame, so 1 (every frame) triples the wall time.
+    #[arg(long, default_value_t = DEFAULT_FRAME_STRIDE, value_parser = clap::value_parser!(u32).range(1..=30))]
+    pub frame_stride: u32,
     /// Worker threads (default: available cores, at most the number of demonstrations).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -131,8 +148,17 @@ impl Recorded {
 /// the kinematics service sees them); F_PSM, p and p_des come from `Psm::fill_state` exactly as
 /// the kinematics service computes them. A frame captured at `t` shows the first sample at or
 /// after `t` (the twin camera's convention, `Simulation::advance_to`).
-fn record(scenario: &Scenario, demo: &DemoSpec, mode: ContactMode) -> anyhow::Result<Recorded> {
-    anyhow::ensure!(mode == ContactMode::GroundTruth, "only ground-truth frames can be simulated");
+///
+/// With a vision worker, every `stride`-th frame is rendered from the simulation's state at that
+/// sample and run through the vision pipeline (one progress tick each); only those frames are
+/// recorded. Without one, every frame carries the ground truth and the oracle position.
+fn record(
+    scenario: &Scenario,
+    demo: &DemoSpec,
+    mut vision: Option<&mut vision::VisionWorker>,
+    stride: usize,
+    progress: &indicatif::ProgressBar,
+) -> anyhow::Result<(Recorded, Option<vision::DemoVision>)> {
     let mut sim = Simulation::new(scenario, &[demo.id])?;
     let n = (demo.duration_ns / STEP_NS) as usize;
     let mut r = Recorded {
@@ -144,7 +170,11 @@ fn record(scenario: &Scenario, demo: &DemoSpec, mode: ContactMode) -> anyhow::Re
         frames: Vec::new(),
     };
     let mut state = KinematicState::default();
-    for _ in 0..n {
+    // (capture time, sample index, vision output) of every recorded frame.
+    let mut frames: Vec<(u64, usize, Option<vision::FrameVision>)> = Vec::new();
+    let mut timing = vision::Timing::default();
+    let mut next_frame = 0usize;
+    for i in 0..n {
         let s = *sim.step();
         sim.psm().fill_state(&s.q, &s.q_des, &s.effort, &mut state);
         r.sample_ns.push(s.demo_t_ns);
@@ -152,25 +182,58 @@ fn record(scenario: &Scenario, demo: &DemoSpec, mode: ContactMode) -> anyhow::Re
         r.desired_pos_m.push(state.desired_pos_m);
         r.f_psm_n.push(state.f_psm_n);
         r.sensor_force_n.push(s.sensor_force_n);
+        // This sample is the first at or after every capture time not yet passed.
+        while frame_time_ns(next_frame) <= s.demo_t_ns {
+            let capture_ns = frame_time_ns(next_frame);
+            match vision.as_deref_mut() {
+                None => frames.push((capture_ns, i, None)),
+                Some(worker) if next_frame % stride == 0 => {
+                    let out = worker
+                        .process(scenario, &sim, &mut timing)
+                        .with_context(|| format!("demonstration {}: frame {next_frame}", demo.id))?;
+                    frames.push((capture_ns, i, Some(out)));
+                    progress.inc(1);
+                }
+                Some(_) => {}
+            }
+            next_frame += 1;
+        }
     }
     anyhow::ensure!(n > 0, "demonstration {} has no samples", demo.id);
-    // Oracle normalised position (paper Eq. 4, per demonstration).
+    // True normalised position (paper Eq. 4, per demonstration): the oracle, and the reference
+    // of Table 2.
     let p_hat = normalise_min_max(&r.tip_pos_m);
-    let last = *r.sample_ns.last().unwrap_or(&0);
-    let first = r.sample_ns[0];
-    for f in 0.. {
-        let capture_ns = frame_time_ns(f);
-        if capture_ns > last {
-            break;
-        }
-        let i = r.sample_ns.partition_point(|&t| t < capture_ns.max(first));
-        r.frames.push(FrameRecord {
-            capture_ns,
-            contact_probability: if sensor_in_contact(&r.sensor_force_n[i]) { 1.0 } else { 0.0 },
-            normalised_position: Some(p_hat[i]),
-        });
+    let mut dv = vision.is_some().then(|| vision::DemoVision { timing, ..Default::default() });
+    for (capture_ns, i, out) in frames {
+        let truth = sensor_in_contact(&r.sensor_force_n[i]);
+        let frame = match (out, dv.as_mut()) {
+            (Some(out), Some(dv)) => {
+                dv.predicted.push(out.contact.is_some_and(|p| p > CONTACT_THRESHOLD));
+                dv.truth.push(truth);
+                dv.contact_invalid += out.contact.is_none() as usize;
+                dv.position_invalid += out.position.is_none() as usize;
+                dv.failed += out.failed as usize;
+                if let Some(p) = out.position {
+                    dv.position_est.push(p);
+                    dv.position_true.push(p_hat[i]);
+                }
+                FrameRecord { capture_ns, contact_probability: out.contact.unwrap_or(0.0), normalised_position: out.position }
+            }
+            _ => FrameRecord {
+                capture_ns,
+                contact_probability: if truth { 1.0 } else { 0.0 },
+                normalised_position: Some(p_hat[i]),
+            },
+        };
+        r.frames.push(frame);
     }
-    Ok(r)
+    Ok((r, dv))
+}
+
+/// Frames `record` runs the vision pipeline on for a demonstration.
+fn vision_frames(demo: &DemoSpec, stride: usize) -> u64 {
+    let last = demo.duration_ns / STEP_NS * STEP_NS;
+    (0..).take_while(|&f| frame_time_ns(f) <= last).filter(|f| f % stride == 0).count() as u64
 }
 
 /// Downsampled series of one demonstration for the figures.
@@ -199,6 +262,8 @@ struct DemoEval {
     /// Live RLS stiffness at the end of the demonstration: C_FS-K_FS, C_V-K_FS, C_V-K_PSM.
     k_online: [[f64; DIRECTIONS]; 3],
     plot: Option<PlotData>,
+    /// With `--contact vision`: the pipeline's results at the evaluated frames.
+    vision: Option<vision::DemoVision>,
 }
 
 const K_METHODS: [Method; 3] = [Method::CfsKfs, Method::CvKfs, Method::CvKpsm];
@@ -233,8 +298,10 @@ fn evaluate_demo(
     args: &EvalArgs,
     params: &EstimatorParams,
     keep_plot: bool,
+    vision: Option<&mut vision::VisionWorker>,
+    progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<DemoEval> {
-    let rec = record(scenario, demo, args.contact)?;
+    let (rec, vision) = record(scenario, demo, vision, args.frame_stride as usize, progress)?;
     let r = rec.recording();
     let latency_ns = (args.vision_latency_ms * 1e6).round() as u64;
     let off = evaluate_offline(&r, CONTACT_THRESHOLD)
@@ -275,6 +342,7 @@ fn evaluate_demo(
         k_offline,
         k_online,
         plot,
+        vision,
     })
 }
 
@@ -514,7 +582,9 @@ fn demo_json(d: &DemoEval) -> Value {
         stiff.insert(format!("{}.offline", m.name()), dirs(d.k_offline[i]));
         stiff.insert(format!("{}.online", m.name()), dirs(d.k_online[i].map(Some)));
     }
+    let vision = d.vision.as_ref().map_or(Value::Null, vision::demo_json);
     json!({
+        "vision": vision,
         "id": d.spec.id,
         "kind": match d.spec.kind { DemoKind::Palpation => "palpation", DemoKind::Retraction => "retraction" },
         "viewpoint": d.spec.viewpoint,
@@ -683,12 +753,6 @@ pub fn estimator_params(scenario: &Scenario) -> EstimatorParams {
 
 /// Runs `haptics eval`; returns the exit code.
 pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
-    if args.contact == ContactMode::Vision {
-        anyhow::bail!(
-            "--contact vision: the vision models (ONNX contact classifier and position estimator) are not configured yet; \
-             use --contact ground-truth (the benchmark mode: sensor contact at capture time and the oracle tip position)"
-        );
-    }
     anyhow::ensure!(
         args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms),
         "--vision-latency-ms must be within 0..=10000, got {}",
@@ -721,14 +785,25 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         }
     }
     let keep_plots = args.report.is_some();
+    let stride = args.frame_stride as usize;
+    let vision_path = args.config.clone().unwrap_or_else(vision::default_config_path);
+    let vision_config = match args.contact {
+        ContactMode::Vision => Some(vision::load_config(&vision_path)?),
+        ContactMode::GroundTruth => None,
+    };
 
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .clamp(1, specs.len());
-    let progress = indicatif::ProgressBar::new(specs.len() as u64);
+    // Vision: one tick per rendered frame; otherwise one per demonstration.
+    let (total, unit) = match vision_config {
+        Some(_) => (specs.iter().map(|d| vision_frames(d, stride)).sum(), "frames"),
+        None => (specs.len() as u64, "demos"),
+    };
+    let progress = indicatif::ProgressBar::new(total);
     progress.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} eval [{bar:30}] {pos}/{len} demos {elapsed_precise} {msg}")
+        indicatif::ProgressStyle::with_template(&format!("{{spinner}} eval [{{bar:30}}] {{pos}}/{{len}} {unit} {{elapsed_precise}} (eta {{eta}}) {{msg}}"))
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
@@ -737,11 +812,20 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
+                // Each worker loads its own models (they hold their run buffers).
+                let mut worker = vision_config.as_ref().map(vision::VisionWorker::new);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(spec) = specs.get(i) else { break };
-                    let r = evaluate_demo(&scenario, spec, args, &params, keep_plots && plot_ids.contains(&spec.id));
-                    progress.inc(1);
+                    let keep_plot = keep_plots && plot_ids.contains(&spec.id);
+                    let r = match worker.as_mut() {
+                        None => evaluate_demo(&scenario, spec, args, &params, keep_plot, None, &progress),
+                        Some(Ok(w)) => evaluate_demo(&scenario, spec, args, &params, keep_plot, Some(w), &progress),
+                        Some(Err(e)) => Err(anyhow::anyhow!("vision models: {e:#}")),
+                    };
+                    if vision_config.is_none() {
+                        progress.inc(1);
+                    }
                     if let Ok(mut slots) = results.lock() {
                         slots[i] = Some(r);
                     }
@@ -761,9 +845,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
 
     let s = summarise(&demos);
     let c = checks(&s);
+    let vs = vision_config.as_ref().map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
     let mode = match args.contact {
-        ContactMode::GroundTruth => "contact: ground truth (benchmark mode)",
-        ContactMode::Vision => "contact: vision",
+        ContactMode::GroundTruth => "contact: ground truth (benchmark mode)".to_owned(),
+        ContactMode::Vision => format!("contact: vision (every {stride}. frame rendered and run through the models)"),
     };
     println!(
         "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
@@ -783,6 +868,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
             "FullVision uses the ORACLE normalised position (true tip, min–max per demonstration, paper Eq. 4), not a learned one (benchmark mode)."
                 .to_owned(),
         );
+    } else {
+        notes.push(format!(
+            "Vision contact: C_V-* use the contact model's probability > {CONTACT_THRESHOLD} on twin frames rendered at {:.0} Hz (every {stride}. frame, the last estimate held in between); invalid (low-confidence) frames count as no contact.",
+            30.0 / stride as f64
+        ));
+        notes.push("FullVision uses the LEARNED normalised position of the position model (invalid frames: the last valid estimate held).".to_owned());
     }
     let mut offline_notes = notes.clone();
     offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());
@@ -795,6 +886,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     print_table4(&format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name), &s.offline, dataset, &offline_notes);
     print_table4(&format!("Table 4 — force NRMSE, causal online, {} test set", scenario.spec().name), &s.online, dataset, &online_notes);
     print_table3(&s, dataset);
+    if let Some(vs) = &vs {
+        vision::print(vs, &scenario.spec().name, dataset, stride, &vision_path);
+    }
     println!("\nChecks (Norm, paper protocol):");
     for (what, ok) in &c.ordering {
         println!("  [{}] {what}", if *ok { "ok" } else { "FAIL" });
@@ -808,7 +902,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
 
     if let Some(dir) = &args.report {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-        let value = report_json(args, &scenario, dataset, &params, &demos, &s, &c, wall_s);
+        let mut value = report_json(args, &scenario, dataset, &params, &demos, &s, &c, wall_s);
+        if let (Some(vs), Some(obj)) = (&vs, value.as_object_mut()) {
+            let (contact, position) = vision::report_json(vs, stride, &vision_path);
+            obj.insert("contact".into(), contact);
+            obj.insert("position".into(), position);
+            obj.insert("full_vision_position".into(), "learned: the position model's normalised position".into());
+            obj.insert("frame_stride".into(), stride.into());
+        }
         let path = dir.join("eval.json");
         let tmp = dir.join("eval.json.tmp");
         std::fs::write(&tmp, serde_json::to_string_pretty(&value)?).with_context(|| format!("write {}", tmp.display()))?;

@@ -1,0 +1,289 @@
+//! `--contact vision`: every evaluated 30 Hz frame is rendered by the twin's stereo renderer and
+//! run through the same [`Pipeline`] the vision-inference service runs (models and parameters
+//! from `[vision]` of the runtime config). Scores: the paper's Table 1 (contact accuracy,
+//! precision, recall, F1 against ‖F_sensor‖ > 0.2 N at capture) and Table 2 (normalised position
+//! RMSE per axis against the true tip min–max normalised per demonstration, paper Eq. 4).
+
+use anyhow::Context;
+use haptics_runtime::config::{Config, VisionConfig};
+use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_flags};
+use haptics_runtime::estimation::metrics::{MeanStd, contact_scores, mean_std, position_rmse};
+use haptics_runtime::inference::{self, OnnxModel};
+use haptics_runtime::twin::mechanics::Simulation;
+use haptics_runtime::twin::render::StereoRenderer;
+use haptics_runtime::twin::scenario::Scenario;
+use haptics_runtime::vision::{self, Pipeline, View};
+use serde_json::{Value, json};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// The runtime config whose `[vision]` eval uses without `--config`: the repository's
+/// `config/vision.toml` (the trained models of `models/onnx/`).
+pub fn default_config_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/vision.toml")
+}
+
+/// The `[vision]` section eval runs, checked for what `--contact vision` needs.
+pub fn load_config(path: &Path) -> anyhow::Result<VisionConfig> {
+    let v = Config::load(path).with_context(|| format!("--contact vision: runtime config {}", path.display()))?.vision;
+    let Some(setup) = vision::setup(&v) else {
+        anyhow::bail!("--contact vision: {} has no [vision.models.keypoints]", path.display());
+    };
+    anyhow::ensure!(setup.contact.is_some(), "--contact vision: {} has no [vision.models.contact] (the contact classifier)", path.display());
+    anyhow::ensure!(setup.position.is_some(), "--contact vision: {} has no [vision.models.position] (the normalised position model)", path.display());
+    let rt = inference::init_runtime(v.onnxruntime_library.as_deref())?;
+    eprintln!("eval: ONNX Runtime {} ({})", rt.library().display(), rt.origin());
+    for m in [Some(&setup.keypoints), setup.contact.as_ref(), setup.position.as_ref()].into_iter().flatten() {
+        eprintln!("eval: {} model {} ({} intra-op thread(s) per worker)", m.desc.role, m.desc.file.display(), m.threads);
+    }
+    Ok(v)
+}
+
+/// One worker's models, renderers (one per viewpoint) and frame buffer.
+pub struct VisionWorker {
+    pipeline: Pipeline<OnnxModel>,
+    renderers: HashMap<usize, StereoRenderer>,
+    frame: Vec<u8>,
+}
+
+/// What the pipeline gave for one rendered frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameVision {
+    /// Contact probability when the estimate is valid.
+    pub contact: Option<f64>,
+    pub position: Option<[f64; 3]>,
+    /// The pipeline returned an error (nothing valid).
+    pub failed: bool,
+}
+
+impl VisionWorker {
+    /// Loads the models of `v` (ONNX Runtime was initialised by [`load_config`]). The contact
+    /// model always runs: `contact_source` only selects what the live service publishes.
+    pub fn new(v: &VisionConfig) -> anyhow::Result<Self> {
+        let setup = vision::setup(v).context("no [vision.models.keypoints]")?;
+        let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads);
+        let keypoints = load(&setup.keypoints)?;
+        let contact = setup.contact.as_ref().map(load).transpose()?;
+        let position = setup.position.as_ref().map(load).transpose()?;
+        let pipeline = Pipeline::new(setup.params, keypoints, contact, position).map_err(anyhow::Error::msg)?;
+        Ok(Self { pipeline, renderers: HashMap::new(), frame: vec![0; STEREO_FRAME_BYTES] })
+    }
+
+    /// Renders the simulation's current scene (the camera service's renderer and seed for the
+    /// viewpoint) and runs the pipeline on it; adds the render and pipeline times.
+    pub fn process(&mut self, scenario: &Scenario, sim: &Simulation, times: &mut Timing) -> anyhow::Result<FrameVision> {
+        let t0 = haptics_runtime::clock::now_ns();
+        let vp = sim.demo().viewpoint;
+        let renderer = match self.renderers.entry(vp) {
+            std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ vp as u64)?)
+            }
+        };
+        renderer.render_into(&sim.scene(), &mut self.frame)?;
+        let t1 = haptics_runtime::clock::now_ns();
+        let (l, r) = self.frame.split_at(VIEW_BYTES);
+        let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let mut est = VisionEstimate::default();
+        let out = match self.pipeline.process(&view(l), &view(r), &haptics_runtime::clock::now_ns, &mut est) {
+            Ok(_) => FrameVision {
+                contact: est.has(vision_flags::CONTACT_VALID).then_some(est.contact_probability as f64),
+                position: est.has(vision_flags::POSITION_VALID).then(|| est.normalised_position.map(f64::from)),
+                failed: false,
+            },
+            Err(_) => FrameVision { contact: None, position: None, failed: true },
+        };
+        let t2 = haptics_runtime::clock::now_ns();
+        times.render_ns += t1 - t0;
+        times.pipeline_ns += t2 - t1;
+        times.frames += 1;
+        Ok(out)
+    }
+}
+
+/// Summed per-frame times of one demonstration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Timing {
+    pub frames: u64,
+    pub render_ns: u64,
+    pub pipeline_ns: u64,
+}
+
+/// One demonstration's vision results at the evaluated frames.
+#[derive(Debug, Clone, Default)]
+pub struct DemoVision {
+    /// Per evaluated frame: predicted contact (invalid → false), sensor contact at capture.
+    pub predicted: Vec<bool>,
+    pub truth: Vec<bool>,
+    pub contact_invalid: usize,
+    pub position_invalid: usize,
+    pub failed: usize,
+    /// Valid position estimates and the true normalised tip at the same frames.
+    pub position_est: Vec<[f64; 3]>,
+    pub position_true: Vec<[f64; 3]>,
+    pub timing: Timing,
+}
+
+/// Accuracy, precision, recall, F1.
+pub type ContactRow = [f64; 4];
+
+impl DemoVision {
+    pub fn contact(&self) -> Option<ContactRow> {
+        let s = contact_scores(&self.predicted, &self.truth).ok()?;
+        (!self.truth.is_empty()).then_some([s.accuracy, s.precision, s.recall, s.f1])
+    }
+
+    /// RMSE per axis `[x, y, z]` and overall (the mean of the three axes, as the paper's Table 2).
+    pub fn position(&self) -> Option<[f64; 4]> {
+        if self.position_est.is_empty() {
+            return None;
+        }
+        let r = position_rmse(&self.position_est, &self.position_true).ok()?;
+        Some([(r.axis[0] + r.axis[1] + r.axis[2]) / 3.0, r.axis[0], r.axis[1], r.axis[2]])
+    }
+}
+
+/// Table 1 and 2 over the test demonstrations.
+pub struct VisionSummary {
+    pub frames: usize,
+    pub contact_invalid: usize,
+    pub position_invalid: usize,
+    pub failed: usize,
+    /// Over all evaluated frames of all demonstrations.
+    pub contact_pooled: Option<ContactRow>,
+    pub contact_per_demo: [Option<MeanStd>; 4],
+    /// `[overall, x, y, z]`, mean ± std over demonstrations.
+    pub position: [Option<MeanStd>; 4],
+    pub render_ms: f64,
+    pub pipeline_ms: f64,
+}
+
+pub fn summarise(demos: &[&DemoVision]) -> VisionSummary {
+    let predicted: Vec<bool> = demos.iter().flat_map(|d| d.predicted.iter().copied()).collect();
+    let truth: Vec<bool> = demos.iter().flat_map(|d| d.truth.iter().copied()).collect();
+    let contact_pooled = contact_scores(&predicted, &truth)
+        .ok()
+        .filter(|_| !truth.is_empty())
+        .map(|s| [s.accuracy, s.precision, s.recall, s.f1]);
+    let per_contact: Vec<ContactRow> = demos.iter().filter_map(|d| d.contact()).collect();
+    let per_position: Vec<[f64; 4]> = demos.iter().filter_map(|d| d.position()).collect();
+    let timing = demos.iter().fold(Timing::default(), |a, d| Timing {
+        frames: a.frames + d.timing.frames,
+        render_ns: a.render_ns + d.timing.render_ns,
+        pipeline_ns: a.pipeline_ns + d.timing.pipeline_ns,
+    });
+    let per_frame_ms = |ns: u64| if timing.frames == 0 { 0.0 } else { ns as f64 * 1e-6 / timing.frames as f64 };
+    VisionSummary {
+        frames: truth.len(),
+        contact_invalid: demos.iter().map(|d| d.contact_invalid).sum(),
+        position_invalid: demos.iter().map(|d| d.position_invalid).sum(),
+        failed: demos.iter().map(|d| d.failed).sum(),
+        contact_pooled,
+        contact_per_demo: std::array::from_fn(|i| mean_std(per_contact.iter().map(|r| r[i]))),
+        position: std::array::from_fn(|i| mean_std(per_position.iter().map(|r| r[i]))),
+        render_ms: per_frame_ms(timing.render_ns),
+        pipeline_ms: per_frame_ms(timing.pipeline_ns),
+    }
+}
+
+/// The paper's Table 1 rows (accuracy, precision, recall, F1; MTurk labels, as our crowd labels):
+/// (model, silicone, realistic).
+const PAPER_TABLE1: [(&str, ContactRow, ContactRow); 2] = [
+    ("small CNN", [0.916, 0.992, 0.908, 0.948], [0.848, 0.861, 0.909, 0.882]),
+    ("EfficientNet", [0.959, 0.990, 0.960, 0.975], [0.899, 0.873, 0.986, 0.925]),
+];
+/// The paper's Table 2 FCN row (overall, X, Y, Z): silicone, realistic.
+const PAPER_TABLE2_FCN: ([f64; 4], [f64; 4]) = ([0.085, 0.047, 0.122, 0.085], [0.088, 0.043, 0.133, 0.087]);
+
+fn pm(m: Option<MeanStd>) -> String {
+    m.map_or_else(|| "—".to_owned(), |m| format!("{:.3} ± {:.3}", m.mean, m.std))
+}
+
+fn paper_pick<T: Copy>(silicone: T, realistic: T, dataset: &str) -> T {
+    if dataset == "realistic" { realistic } else { silicone }
+}
+
+pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, config: &Path) {
+    println!("\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, every {stride}. frame)", s.frames);
+    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "source", "accuracy", "precision", "recall", "F1");
+    let f = |v: f64| format!("{v:.3}");
+    if let Some(r) = s.contact_pooled {
+        println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run, all frames", f(r[0]), f(r[1]), f(r[2]), f(r[3]));
+    }
+    let c = &s.contact_per_demo;
+    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run, per-demo mean ± std", pm(c[0]), pm(c[1]), pm(c[2]), pm(c[3]));
+    for (model, sil, real) in PAPER_TABLE1 {
+        let p = paper_pick(sil, real, dataset);
+        println!("{:<34} {:>15} {:>15} {:>15} {:>15}", format!("paper {model} (MTurk), {dataset}"), f(p[0]), f(p[1]), f(p[2]), f(p[3]));
+    }
+    println!("  Truth: ‖F_sensor‖ > 0.2 N at the frame's capture time; predicted: probability > 0.5.");
+    println!(
+        "  Invalid contact estimates (crop keypoint below min_keypoint_score, non-finite output, or a failed frame): {} of {} frames, scored as \"no contact\".",
+        s.contact_invalid, s.frames
+    );
+    println!("  Precision is 0 when a set has no predicted contact (F1 then 0).");
+
+    println!("\nTable 2 — normalised position RMSE, {suite} test set (mean ± std over demonstrations)");
+    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "source", "overall", "X", "Y", "Z");
+    let p = &s.position;
+    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run (position model)", pm(p[0]), pm(p[1]), pm(p[2]), pm(p[3]));
+    let fcn = paper_pick(PAPER_TABLE2_FCN.0, PAPER_TABLE2_FCN.1, dataset);
+    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", format!("paper FCN, {dataset}"), f(fcn[0]), f(fcn[1]), f(fcn[2]), f(fcn[3]));
+    println!("  Truth: the true tip min–max normalised per demonstration (paper Eq. 4); overall = mean of the three axes (as the paper's table).");
+    println!("  Frames without a valid position (mean keypoint score below the floor, non-finite, failed): {} of {}, left out.", s.position_invalid, s.frames);
+    println!(
+        "  Models and parameters: [vision] of {}; per frame {:.1} ms render + {:.1} ms pipeline; {} frames failed in the pipeline.",
+        config.display(),
+        s.render_ms,
+        s.pipeline_ms,
+        s.failed
+    );
+}
+
+fn ms_json(m: Option<MeanStd>) -> Value {
+    m.map_or(json!({"mean": null, "std": null}), |m| json!({"mean": m.mean, "std": m.std}))
+}
+
+/// `contact` and `position` of eval.json.
+pub fn report_json(s: &VisionSummary, stride: usize, config: &Path) -> (Value, Value) {
+    let pooled = s.contact_pooled.map_or([Value::Null, Value::Null, Value::Null, Value::Null], |r| r.map(Value::from));
+    let c = &s.contact_per_demo;
+    let contact = json!({
+        "accuracy": pooled[0], "precision": pooled[1], "recall": pooled[2], "f1": pooled[3],
+        "per_demo": {"accuracy": ms_json(c[0]), "precision": ms_json(c[1]), "recall": ms_json(c[2]), "f1": ms_json(c[3])},
+        "frames": s.frames,
+        "invalid_frames": s.contact_invalid,
+        "failed_frames": s.failed,
+        "invalid_scored_as": "no contact",
+        "truth": "sensor |F| > 0.2 N at capture",
+        "threshold": 0.5,
+        "frame_stride": stride,
+        "vision_config": config.display().to_string(),
+        "render_ms_per_frame": s.render_ms,
+        "pipeline_ms_per_frame": s.pipeline_ms,
+    });
+    let p = &s.position;
+    let mean = |m: Option<MeanStd>| m.map_or(Value::Null, |m| Value::from(m.mean));
+    let position = json!({
+        "rmse": {"overall": mean(p[0]), "x": mean(p[1]), "y": mean(p[2]), "z": mean(p[3])},
+        "rmse_per_demo": {"overall": ms_json(p[0]), "x": ms_json(p[1]), "y": ms_json(p[2]), "z": ms_json(p[3])},
+        "overall_is": "mean of the x, y, z RMSE; each RMSE per demonstration, then the mean over demonstrations",
+        "invalid_frames": s.position_invalid,
+    });
+    (contact, position)
+}
+
+/// Per-demonstration vision values for eval.json's `demos`.
+pub fn demo_json(d: &DemoVision) -> Value {
+    let c = d.contact();
+    let p = d.position();
+    json!({
+        "frames": d.truth.len(),
+        "contact": c.map(|r| json!({"accuracy": r[0], "precision": r[1], "recall": r[2], "f1": r[3]})),
+        "position_rmse": p.map(|r| json!({"overall": r[0], "x": r[1], "y": r[2], "z": r[3]})),
+        "contact_invalid": d.contact_invalid,
+        "position_invalid": d.position_invalid,
+        "failed": d.failed,
+    })
+}
