@@ -848,7 +848,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     let vs = vision_config.as_ref().map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
     let mode = match args.contact {
         ContactMode::GroundTruth => "contact: ground truth (benchmark mode)".to_owned(),
-        ContactMode::Vision => format!("contact: vision (every {stride}. frame rendered and run through the models)"),
+        ContactMode::Vision => format!("contact: vision (frame stride {stride}: {:.0} Hz of rendered frames through the models)", 30.0 / stride as f64),
     };
     println!(
         "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
@@ -870,7 +870,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         );
     } else {
         notes.push(format!(
-            "Vision contact: C_V-* use the contact model's probability > {CONTACT_THRESHOLD} on twin frames rendered at {:.0} Hz (every {stride}. frame, the last estimate held in between); invalid (low-confidence) frames count as no contact.",
+            "Vision contact: C_V-* use the contact model's probability > {CONTACT_THRESHOLD} on twin frames rendered at {:.0} Hz (frame stride {stride}, the last estimate held in between); invalid (low-confidence) frames count as no contact.",
             30.0 / stride as f64
         ));
         notes.push("FullVision uses the LEARNED normalised position of the position model (invalid frames: the last valid estimate held).".to_owned());

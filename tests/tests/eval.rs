@@ -1,8 +1,10 @@
 //! End to end: `haptics eval` on a small user scenario (the silicone suite cut down to a few
-//! short demonstrations) writes a complete eval.json, figures, and keeps the paper's ordering.
+//! short demonstrations) writes a complete eval.json, figures, and keeps the paper's ordering;
+//! with `--contact vision` it renders the frames, runs the trained models and adds Tables 1 and 2.
 
-use haptics_tests::{bin_dir, scratch_dir, small_scenario};
+use haptics_tests::{bin_dir, scratch_dir, small_scenario, write_config};
 use serde_json::Value;
+use std::path::Path;
 use std::process::Command;
 
 const METHODS: [&str; 6] = ["F_PSM", "C_FS-K_FS", "C_V-K_FS", "C_V-K_PSM", "PosDiff", "FullVision"];
@@ -67,10 +69,79 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     }
 }
 
+/// The repository's trained models (config/vision.toml), or None with a note when absent.
+fn trained_models_present() -> bool {
+    let onnx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
+    let missing: Vec<_> = ["keypoints.onnx", "contact_small_cnn.onnx", "position_fcn.onnx"].into_iter().filter(|f| !onnx.join(f).is_file()).collect();
+    if !missing.is_empty() {
+        eprintln!("note: {missing:?} not in models/onnx; eval --contact vision not checked");
+    }
+    missing.is_empty()
+}
+
+// Measured on this small scenario (3 test demonstrations, 274 frames at stride 3) with the
+// committed models (keypoints a0c354c, position_fcn 735246f, contact_small_cnn d12220e): position
+// RMSE overall 0.657 (x 0.62, y 0.42, z 0.93); contact F1 0.000 (the committed classifier never
+// reaches p = 0.5; it is being retrained), accuracy 0.87. The bound is loose on purpose: it only
+// catches a pipeline that breaks further (e.g. garbage keypoints). Note that it does not prove the
+// position model useful: a constant p̂ = 0.5 would score about 0.3 on uniformly spread positions.
+const SMALL_POSITION_RMSE_MAX: f64 = 0.8;
+
 #[test]
-fn vision_contact_is_refused_until_the_models_exist() {
-    let out = haptics(&["eval", "--suite", "silicone", "--contact", "vision", "--demos", "1"]);
+fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
+    if !trained_models_present() {
+        return;
+    }
+    let dir = scratch_dir("eval-vision");
+    let scenario = small_scenario(&dir);
+    let report = dir.join("report");
+    let out = haptics(&["eval", "--scenario", scenario.to_str().unwrap(), "--contact", "vision", "--report", report.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "haptics eval --contact vision failed:\n{stdout}\n{stderr}");
+    for needle in ["Table 1", "Table 2", "contact: vision", "LEARNED", "scored as \"no contact\"", "paper small CNN", "paper FCN"] {
+        assert!(stdout.contains(needle), "no `{needle}` in:\n{stdout}");
+    }
+    assert!(!stdout.contains("ORACLE"), "{stdout}");
+    assert!(stderr.contains("ONNX Runtime") && stderr.contains("contact model"), "{stderr}");
+
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["contact_mode"], "vision");
+    assert_eq!(json["frame_stride"], 3);
+    for key in ["accuracy", "precision", "recall", "f1"] {
+        let v = finite(&json["contact"][key], &format!("contact.{key}"));
+        assert!((0.0..=1.0).contains(&v), "contact.{key} = {v}");
+    }
+    for key in ["overall", "x", "y", "z"] {
+        let v = finite(&json["position"]["rmse"][key], &format!("position.rmse.{key}"));
+        assert!(v >= 0.0, "position.rmse.{key} = {v}");
+    }
+    let rmse = finite(&json["position"]["rmse"]["overall"], "position.rmse.overall");
+    assert!(rmse < SMALL_POSITION_RMSE_MAX, "normalised position RMSE {rmse} ≥ {SMALL_POSITION_RMSE_MAX}");
+    // Frame accounting: 3 demonstrations of 8–10 s at 30 Hz / 3 → 80–100 frames each.
+    let frames = json["contact"]["frames"].as_u64().expect("contact.frames");
+    assert!((240..=303).contains(&frames), "{frames} frames evaluated");
+    assert!(json["contact"]["invalid_frames"].as_u64().is_some_and(|n| n <= frames));
+    // The force tables use the vision contact and position.
+    for m in METHODS {
+        for protocol in ["offline", "online"] {
+            finite(&json["methods"][m][protocol]["nrmse"]["norm"]["mean"], &format!("methods.{m}.{protocol}.nrmse.norm.mean"));
+        }
+    }
+    for d in json["demos"].as_array().unwrap() {
+        assert!(d["vision"]["frames"].as_u64().is_some_and(|n| n > 0), "{d}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn vision_contact_needs_a_contact_model_in_the_config() {
+    let dir = scratch_dir("eval-vision-cfg");
+    let onnx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
+    let config = write_config(&dir, "no-contact.toml", &format!("[vision.models.keypoints]\nfile = \"{}\"\n", onnx.join("keypoints.onnx").display()));
+    let out = haptics(&["eval", "--suite", "silicone", "--contact", "vision", "--demos", "1", "--config", config.to_str().unwrap()]);
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("not configured yet"), "{stderr}");
+    assert!(stderr.contains("has no [vision.models.contact]") && stderr.contains("no-contact.toml"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -20,7 +20,8 @@ use std::path::{Path, PathBuf};
 /// The runtime config whose `[vision]` eval uses without `--config`: the repository's
 /// `config/vision.toml` (the trained models of `models/onnx/`).
 pub fn default_config_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/vision.toml")
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/vision.toml");
+    std::fs::canonicalize(&path).unwrap_or(path)
 }
 
 /// The `[vision]` section eval runs, checked for what `--contact vision` needs.
@@ -146,6 +147,7 @@ impl DemoVision {
 
 /// Table 1 and 2 over the test demonstrations.
 pub struct VisionSummary {
+    pub demos: usize,
     pub frames: usize,
     pub contact_invalid: usize,
     pub position_invalid: usize,
@@ -175,6 +177,7 @@ pub fn summarise(demos: &[&DemoVision]) -> VisionSummary {
     });
     let per_frame_ms = |ns: u64| if timing.frames == 0 { 0.0 } else { ns as f64 * 1e-6 / timing.frames as f64 };
     VisionSummary {
+        demos: demos.len(),
         frames: truth.len(),
         contact_invalid: demos.iter().map(|d| d.contact_invalid).sum(),
         position_invalid: demos.iter().map(|d| d.position_invalid).sum(),
@@ -205,17 +208,17 @@ fn paper_pick<T: Copy>(silicone: T, realistic: T, dataset: &str) -> T {
 }
 
 pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, config: &Path) {
-    println!("\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, every {stride}. frame)", s.frames);
-    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "source", "accuracy", "precision", "recall", "F1");
+    println!("\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, frame stride {stride})", s.frames);
+    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "accuracy", "precision", "recall", "F1");
     let f = |v: f64| format!("{v:.3}");
     if let Some(r) = s.contact_pooled {
-        println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run, all frames", f(r[0]), f(r[1]), f(r[2]), f(r[3]));
+        println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run, all frames", f(r[0]), f(r[1]), f(r[2]), f(r[3]));
     }
     let c = &s.contact_per_demo;
-    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run, per-demo mean ± std", pm(c[0]), pm(c[1]), pm(c[2]), pm(c[3]));
+    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run, per-demo mean ± std", pm(c[0]), pm(c[1]), pm(c[2]), pm(c[3]));
     for (model, sil, real) in PAPER_TABLE1 {
         let p = paper_pick(sil, real, dataset);
-        println!("{:<34} {:>15} {:>15} {:>15} {:>15}", format!("paper {model} (MTurk), {dataset}"), f(p[0]), f(p[1]), f(p[2]), f(p[3]));
+        println!("{:<38} {:>15} {:>15} {:>15} {:>15}", format!("paper {model} (MTurk), {dataset}"), f(p[0]), f(p[1]), f(p[2]), f(p[3]));
     }
     println!("  Truth: ‖F_sensor‖ > 0.2 N at the frame's capture time; predicted: probability > 0.5.");
     println!(
@@ -225,11 +228,15 @@ pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, confi
     println!("  Precision is 0 when a set has no predicted contact (F1 then 0).");
 
     println!("\nTable 2 — normalised position RMSE, {suite} test set (mean ± std over demonstrations)");
-    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "source", "overall", "X", "Y", "Z");
+    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "overall", "X", "Y", "Z");
     let p = &s.position;
-    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", "this run (position model)", pm(p[0]), pm(p[1]), pm(p[2]), pm(p[3]));
+    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run (position model)", pm(p[0]), pm(p[1]), pm(p[2]), pm(p[3]));
+    let with_position = p[0].map_or(0, |m| m.n);
+    if with_position < s.demos {
+        println!("  Only {with_position} of {} demonstrations have a valid position estimate; the mean is over those.", s.demos);
+    }
     let fcn = paper_pick(PAPER_TABLE2_FCN.0, PAPER_TABLE2_FCN.1, dataset);
-    println!("{:<34} {:>15} {:>15} {:>15} {:>15}", format!("paper FCN, {dataset}"), f(fcn[0]), f(fcn[1]), f(fcn[2]), f(fcn[3]));
+    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", format!("paper FCN, {dataset}"), f(fcn[0]), f(fcn[1]), f(fcn[2]), f(fcn[3]));
     println!("  Truth: the true tip min–max normalised per demonstration (paper Eq. 4); overall = mean of the three axes (as the paper's table).");
     println!("  Frames without a valid position (mean keypoint score below the floor, non-finite, failed): {} of {}, left out.", s.position_invalid, s.frames);
     println!(
@@ -270,6 +277,7 @@ pub fn report_json(s: &VisionSummary, stride: usize, config: &Path) -> (Value, V
         "rmse_per_demo": {"overall": ms_json(p[0]), "x": ms_json(p[1]), "y": ms_json(p[2]), "z": ms_json(p[3])},
         "overall_is": "mean of the x, y, z RMSE; each RMSE per demonstration, then the mean over demonstrations",
         "invalid_frames": s.position_invalid,
+        "demos_with_position": p[0].map_or(0, |m| m.n),
     });
     (contact, position)
 }
