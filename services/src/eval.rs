@@ -187,7 +187,7 @@ fn record(
             let capture_ns = frame_time_ns(next_frame);
             match vision.as_deref_mut() {
                 None => frames.push((capture_ns, i, None)),
-                Some(worker) if next_frame % stride == 0 => {
+                Some(worker) if next_frame.is_multiple_of(stride) => {
                     let out = worker
                         .process(scenario, &sim, &mut timing)
                         .with_context(|| format!("demonstration {}: frame {next_frame}", demo.id))?;
@@ -233,7 +233,7 @@ fn record(
 /// Frames `record` runs the vision pipeline on for a demonstration.
 fn vision_frames(demo: &DemoSpec, stride: usize) -> u64 {
     let last = demo.duration_ns / STEP_NS * STEP_NS;
-    (0..).take_while(|&f| frame_time_ns(f) <= last).filter(|f| f % stride == 0).count() as u64
+    (0..).take_while(|&f| frame_time_ns(f) <= last).filter(|f| f.is_multiple_of(stride)).count() as u64
 }
 
 /// Downsampled series of one demonstration for the figures.
