@@ -16,7 +16,7 @@
 //!   C_V contact equals C_FS contact sampled at 30 Hz.
 //! - `vision`: at every `--frame-stride`-th 30 Hz frame the twin's renderer draws the stereo frame
 //!   and the live service's vision pipeline ([`haptics_runtime::vision::Pipeline`], ONNX models
-//!   and parameters from `[vision]` of `--config`, default `config/vision.toml`) gives the contact
+//!   and parameters from `[vision]` of `--config`, default `config/default.toml`) gives the contact
 //!   probability and the normalised position (FullVision's p̂). Frames in between are not
 //!   recorded, so both protocols hold the last estimate (as the live force loop holds the newest
 //!   estimate). Invalid (low-confidence) contact is delivered as probability 0 ("no contact");
@@ -108,7 +108,7 @@ pub struct EvalArgs {
     /// Take the live estimator's parameters from this runtime config's `[force.estimator]`
     /// (default: the built-in defaults with the stiffness prior of the scenario's tissue), and
     /// with `--contact vision` the models and parameters of its `[vision]` (default: the
-    /// repository's config/vision.toml).
+    /// repository's config/default.toml).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// With `--contact vision`: render and run the vision models on every Nth 30 Hz frame only

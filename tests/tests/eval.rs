@@ -69,7 +69,7 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     }
 }
 
-/// The repository's trained models (config/vision.toml), or None with a note when absent.
+/// The repository's trained models (config/default.toml), or None with a note when absent.
 fn trained_models_present() -> bool {
     let onnx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
     let missing: Vec<_> = ["keypoints.onnx", "contact_small_cnn.onnx", "position_fcn.onnx"].into_iter().filter(|f| !onnx.join(f).is_file()).collect();

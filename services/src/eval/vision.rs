@@ -18,9 +18,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// The runtime config whose `[vision]` eval uses without `--config`: the repository's
-/// `config/vision.toml` (the trained models of `models/onnx/`).
+/// `config/default.toml` (the trained models of `models/onnx/`).
 pub fn default_config_path() -> PathBuf {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/vision.toml");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/default.toml");
     std::fs::canonicalize(&path).unwrap_or(path)
 }
 
