@@ -85,7 +85,18 @@ fn download_and_extract(cache: &Path, wheel_dir: &Path, lib_name: &str, platform
     let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let status = Command::new(&python)
         .args(["-m", "pip", "download", &format!("onnxruntime=={ORT_VERSION}"), "--no-deps", "--only-binary=:all:"])
-        .args(["--python-version", "3.12", "--platform", platform, "--timeout", "30", "--retries", "2", "--quiet", "-d"])
+        .args([
+            "--python-version",
+            "3.12",
+            "--platform",
+            platform,
+            "--timeout",
+            "30",
+            "--retries",
+            "2",
+            "--quiet",
+            "-d",
+        ])
         .arg(wheel_dir)
         .stdout(std::process::Stdio::null())
         .status()
@@ -113,5 +124,6 @@ fn download_and_extract(cache: &Path, wheel_dir: &Path, lib_name: &str, platform
         let _ = std::fs::remove_file(&partial);
         return Err(format!("extracting onnxruntime/capi/{lib_name} from the wheel failed ({status})"));
     }
-    std::fs::rename(&partial, cache.join(lib_name)).map_err(|e| format!("cannot move the library into {}: {e}", cache.display()))
+    std::fs::rename(&partial, cache.join(lib_name))
+        .map_err(|e| format!("cannot move the library into {}: {e}", cache.display()))
 }

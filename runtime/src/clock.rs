@@ -20,9 +20,7 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     // EINTR (a signal) ends the sleep early; callers re-check their stop flag and deadline.
     // SAFETY: clock_nanosleep reads the timespec we own; no remaining-time pointer is needed
     // for TIMER_ABSTIME.
-    unsafe {
-        libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
-    };
+    unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
 }
 
 /// Converts a duration to nanoseconds, saturating.

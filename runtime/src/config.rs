@@ -206,7 +206,10 @@ impl NormalisationConfig {
 
     fn validate(&self, key: &str, p: &mut Problems) {
         match self.mean_std() {
-            None => p.push(key, format!("{self:?} is not \"imagenet\", \"unit\" or {{ mean = [r, g, b], std = [r, g, b] }}")),
+            None => p.push(
+                key,
+                format!("{self:?} is not \"imagenet\", \"unit\" or {{ mean = [r, g, b], std = [r, g, b] }}"),
+            ),
             Some((mean, std)) => {
                 for c in 0..3 {
                     p.range(&format!("{key}.mean[{c}]"), mean[c], -1e3, 1e3);
@@ -419,7 +422,10 @@ impl VisionConfig {
             name(p, &format!("{key}.outputs.logits"), &c.outputs.logits);
             let [h, w] = c.size;
             if h == 0 || w == 0 || h > fh || w > fw {
-                p.push(format!("{key}.size"), format!("[{h}, {w}] must fit inside the {fh}×{fw} frame, e.g. [234, 234]"));
+                p.push(
+                    format!("{key}.size"),
+                    format!("[{h}, {w}] must fit inside the {fh}×{fw} frame, e.g. [234, 234]"),
+                );
             }
             c.normalisation.validate(&format!("{key}.normalisation"), p);
             p.count(&format!("{key}.threads"), c.threads as u64, 1, 64);
@@ -437,7 +443,9 @@ impl VisionConfig {
                 p.push(key, "needs [vision.models.keypoints]: its input is the 16 keypoints");
             }
         }
-        if self.contact_source == ContactSource::Model && (self.models.keypoints.is_none() || self.models.contact.is_none()) {
+        if self.contact_source == ContactSource::Model
+            && (self.models.keypoints.is_none() || self.models.contact.is_none())
+        {
             p.push("vision.contact_source", "\"model\" needs [vision.models.keypoints] and [vision.models.contact]");
         }
     }
@@ -556,7 +564,10 @@ pub struct ForceConfig {
 
 impl Default for ForceConfig {
     fn default() -> Self {
-        Self { period_us: 1000, spin_us: 150, late_tolerance_us: 250,
+        Self {
+            period_us: 1000,
+            spin_us: 150,
+            late_tolerance_us: 250,
             phase_offset_us: 300,
             cpu: None,
             realtime_priority: None,
@@ -570,13 +581,15 @@ impl Default for ForceConfig {
 impl Config {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigLoadError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
         Self::from_toml_str(&text, path)
     }
 
     /// Parses and validates config text; `path` names it in errors and anchors relative paths.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, ConfigLoadError> {
-        let mut config: Config = toml::from_str(text).map_err(|e| ConfigLoadError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        let mut config: Config = toml::from_str(text)
+            .map_err(|e| ConfigLoadError::Parse { path: path.to_owned(), message: e.to_string() })?;
         config.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         config.validate().map_err(|problems| ConfigLoadError::Invalid { path: path.to_owned(), problems })?;
         Ok(config)
@@ -601,7 +614,10 @@ impl Config {
     pub fn validate(&self) -> Result<(), Vec<Problem>> {
         let mut p = Problems::new();
         if !crate::transport::is_valid_instance(&self.run.instance) {
-            p.push("run.instance", format!("`{}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'", self.run.instance));
+            p.push(
+                "run.instance",
+                format!("`{}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'", self.run.instance),
+            );
         }
         if let Some(d) = self.run.duration_s {
             p.range("run.duration_s", d, 0.1, 1e7);
@@ -615,10 +631,20 @@ impl Config {
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;
             match (&seq.dir, &seq.frames) {
-                (None, None) => p.push("camera.image_sequence.dir", "required when camera.source = \"image-sequence\" (or give image_sequence.frames)"),
-                (Some(_), Some(_)) => p.push("camera.image_sequence.frames", "give either image_sequence.dir or image_sequence.frames, not both"),
-                (Some(dir), None) if !dir.is_dir() => p.push("camera.image_sequence.dir", format!("{} is not a directory", dir.display())),
-                (None, Some(f)) if !f.is_file() => p.push("camera.image_sequence.frames", format!("{} is not a file", f.display())),
+                (None, None) => p.push(
+                    "camera.image_sequence.dir",
+                    "required when camera.source = \"image-sequence\" (or give image_sequence.frames)",
+                ),
+                (Some(_), Some(_)) => p.push(
+                    "camera.image_sequence.frames",
+                    "give either image_sequence.dir or image_sequence.frames, not both",
+                ),
+                (Some(dir), None) if !dir.is_dir() => {
+                    p.push("camera.image_sequence.dir", format!("{} is not a directory", dir.display()))
+                }
+                (None, Some(f)) if !f.is_file() => {
+                    p.push("camera.image_sequence.frames", format!("{} is not a file", f.display()))
+                }
                 _ => {}
             }
         }
@@ -626,7 +652,10 @@ impl Config {
         // vision contact (F_PSM, PosDiff) can be commanded.
         if self.vision.contact_source == ContactSource::GroundTruthBenchmark
             && self.kinematics.source == KinematicsSource::Udp
-            && !matches!(self.force.estimator.method, crate::estimation::Method::FPsm | crate::estimation::Method::PosDiff)
+            && !matches!(
+                self.force.estimator.method,
+                crate::estimation::Method::FPsm | crate::estimation::Method::PosDiff
+            )
         {
             p.push(
                 "force.estimator.method",
@@ -658,7 +687,12 @@ impl Config {
             p.count("force.realtime_priority", prio.max(0) as u64, 1, 99);
         }
         self.force.output.validate("force.output", &mut p);
-        let cpus = [("camera.cpu", self.camera.cpu), ("vision.cpu", self.vision.cpu), ("kinematics.cpu", self.kinematics.cpu), ("force.cpu", self.force.cpu)];
+        let cpus = [
+            ("camera.cpu", self.camera.cpu),
+            ("vision.cpu", self.vision.cpu),
+            ("kinematics.cpu", self.kinematics.cpu),
+            ("force.cpu", self.force.cpu),
+        ];
         for (name, cpu) in cpus {
             if let Some(cpu) = cpu {
                 p.count(name, cpu as u64, 0, 1023);
@@ -701,7 +735,9 @@ mod tests {
 
     #[test]
     fn every_bad_value_is_reported_with_its_key() {
-        let errs = problems("[run]\ninstance = \"Bad Name\"\n[camera]\nfps = nan\n[force]\nspin_us = 5000\n[twin]\nsplit = \"tests\"\n");
+        let errs = problems(
+            "[run]\ninstance = \"Bad Name\"\n[camera]\nfps = nan\n[force]\nspin_us = 5000\n[twin]\nsplit = \"tests\"\n",
+        );
         assert_eq!(errs, ["run.instance", "twin.split", "camera.fps", "force.spin_us"]);
     }
 

@@ -70,8 +70,7 @@ impl StereoFrameHeader {
         let start = if right { self.right_offset_bytes } else { self.left_offset_bytes } as usize;
         let len = self.row_stride_bytes as usize * self.height_px as usize;
         let end = start.checked_add(len)?;
-        (end <= payload_len && self.row_stride_bytes >= self.width_px * RGB_BYTES_PER_PX)
-            .then_some(start..end)
+        (end <= payload_len && self.row_stride_bytes >= self.width_px * RGB_BYTES_PER_PX).then_some(start..end)
     }
 }
 

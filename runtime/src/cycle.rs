@@ -48,7 +48,14 @@ impl Cycle {
     /// A cycle whose tick 0 is due at `start_ns`. `late_tolerance_ns` is the lateness above which a
     /// tick counts as late.
     pub fn new(start_ns: u64, period_ns: u64, spin_ns: u64, late_tolerance_ns: u64) -> Self {
-        Self { start_ns, period_ns: period_ns.max(1), spin_ns: spin_ns.min(period_ns), late_tolerance_ns, next_seq: 0, counts: CycleCounts::default() }
+        Self {
+            start_ns,
+            period_ns: period_ns.max(1),
+            spin_ns: spin_ns.min(period_ns),
+            late_tolerance_ns,
+            next_seq: 0,
+            counts: CycleCounts::default(),
+        }
     }
 
     pub fn period_ns(&self) -> u64 {

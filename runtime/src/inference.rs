@@ -200,13 +200,34 @@ pub struct ModelDesc {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Mismatch {
     /// A described input or output is not in the model.
-    MissingTensor { kind: &'static str, name: String, available: Vec<String> },
+    MissingTensor {
+        kind: &'static str,
+        name: String,
+        available: Vec<String>,
+    },
     /// The model takes an input that the description does not feed.
-    UnexpectedInput { name: String },
+    UnexpectedInput {
+        name: String,
+    },
     /// Not a float32 tensor.
-    ElementType { kind: &'static str, name: String, found: String },
-    Rank { kind: &'static str, name: String, expected: Vec<Dim>, found: Vec<i64> },
-    Dim { kind: &'static str, name: String, axis: usize, expected: Vec<Dim>, found: Vec<i64> },
+    ElementType {
+        kind: &'static str,
+        name: String,
+        found: String,
+    },
+    Rank {
+        kind: &'static str,
+        name: String,
+        expected: Vec<Dim>,
+        found: Vec<i64>,
+    },
+    Dim {
+        kind: &'static str,
+        name: String,
+        axis: usize,
+        expected: Vec<Dim>,
+        found: Vec<i64>,
+    },
 }
 
 fn shape_text(dims: &[i64]) -> String {
@@ -225,8 +246,12 @@ impl fmt::Display for Mismatch {
             Self::MissingTensor { kind, name, available } => {
                 write!(f, "has no {kind} named `{name}` (its {kind}s: {})", available.join(", "))
             }
-            Self::UnexpectedInput { name } => write!(f, "takes an input `{name}` that the description does not provide"),
-            Self::ElementType { kind, name, found } => write!(f, "{kind} `{name}` is {found}, expected a float32 tensor"),
+            Self::UnexpectedInput { name } => {
+                write!(f, "takes an input `{name}` that the description does not provide")
+            }
+            Self::ElementType { kind, name, found } => {
+                write!(f, "{kind} `{name}` is {found}, expected a float32 tensor")
+            }
             Self::Rank { kind, name, expected, found } => write!(
                 f,
                 "{kind} `{name}` has rank {} {}, expected rank {} {}",
@@ -343,10 +368,15 @@ impl OnnxModel {
     pub fn load(desc: &ModelDesc, threads: usize) -> Result<Self, ModelLoadError> {
         let role = desc.role.clone();
         let file = desc.file.clone();
-        let description = |message: String| ModelLoadError::Description { role: role.clone(), file: file.clone(), message };
+        let description =
+            |message: String| ModelLoadError::Description { role: role.clone(), file: file.clone(), message };
         let mut input_shapes = Vec::with_capacity(desc.inputs.len());
         for input in &desc.inputs {
-            input_shapes.push(input.fixed_dims().ok_or_else(|| description(format!("input `{}` needs every dim fixed", input.name)))?);
+            input_shapes.push(
+                input
+                    .fixed_dims()
+                    .ok_or_else(|| description(format!("input `{}` needs every dim fixed", input.name)))?,
+            );
         }
         if threads == 0 {
             return Err(description("threads must be at least 1".into()));
@@ -354,7 +384,9 @@ impl OnnxModel {
         match std::fs::metadata(&desc.file) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(ModelLoadError::Missing { role, file }),
             Err(e) => return Err(ModelLoadError::Unreadable { role, file, message: e.to_string() }),
-            Ok(m) if !m.is_file() => return Err(ModelLoadError::Unreadable { role, file, message: "not a regular file".into() }),
+            Ok(m) if !m.is_file() => {
+                return Err(ModelLoadError::Unreadable { role, file, message: "not a regular file".into() });
+            }
             Ok(_) => {}
         }
         let rt = init_runtime(None)?;
@@ -368,11 +400,19 @@ impl OnnxModel {
                 _ => ModelLoadError::Session { role: role.clone(), file: file.clone(), message: e.to_string() },
             }
         })?;
-        let mismatch = |mismatch: Mismatch| ModelLoadError::Mismatch { role: role.clone(), file: file.clone(), mismatch: Box::new(mismatch) };
+        let mismatch = |mismatch: Mismatch| ModelLoadError::Mismatch {
+            role: role.clone(),
+            file: file.clone(),
+            mismatch: Box::new(mismatch),
+        };
         let names = |outlets: &[ort::value::Outlet]| outlets.iter().map(|o| o.name().to_owned()).collect::<Vec<_>>();
         for input in &desc.inputs {
             let Some(outlet) = session.inputs().iter().find(|o| o.name() == input.name) else {
-                return Err(mismatch(Mismatch::MissingTensor { kind: "input", name: input.name.clone(), available: names(session.inputs()) }));
+                return Err(mismatch(Mismatch::MissingTensor {
+                    kind: "input",
+                    name: input.name.clone(),
+                    available: names(session.inputs()),
+                }));
             };
             check_tensor("input", input, outlet.dtype()).map_err(mismatch)?;
         }
@@ -383,14 +423,19 @@ impl OnnxModel {
         let mut outputs = Vec::with_capacity(desc.outputs.len());
         for output in &desc.outputs {
             let Some(outlet) = session.outputs().iter().find(|o| o.name() == output.name) else {
-                return Err(mismatch(Mismatch::MissingTensor { kind: "output", name: output.name.clone(), available: names(session.outputs()) }));
+                return Err(mismatch(Mismatch::MissingTensor {
+                    kind: "output",
+                    name: output.name.clone(),
+                    available: names(session.outputs()),
+                }));
             };
             check_tensor("output", output, outlet.dtype()).map_err(mismatch)?;
             selector = selector.with(output.name.clone());
             let mut buffer = OutputBuffer::default();
             if let Some(shape) = output.fixed_dims() {
-                let tensor = Tensor::<f32>::new(&Allocator::default(), shape.clone())
-                    .map_err(|e| ModelLoadError::Session { role: role.clone(), file: file.clone(), message: e.to_string() })?;
+                let tensor = Tensor::<f32>::new(&Allocator::default(), shape.clone()).map_err(|e| {
+                    ModelLoadError::Session { role: role.clone(), file: file.clone(), message: e.to_string() }
+                })?;
                 selector = selector.preallocate(output.name.clone(), tensor);
                 buffer.data = vec![0.0; shape.iter().product()];
                 buffer.shape = shape;
@@ -413,14 +458,24 @@ impl OnnxModel {
     pub fn run(&mut self, inputs: &[&[f32]]) -> Result<(), InferenceError> {
         let role = &self.desc.role;
         if inputs.len() != self.desc.inputs.len() {
-            return Err(InferenceError::InputCount { role: role.clone(), expected: self.desc.inputs.len(), given: inputs.len() });
+            return Err(InferenceError::InputCount {
+                role: role.clone(),
+                expected: self.desc.inputs.len(),
+                given: inputs.len(),
+            });
         }
         let run_err = |e: ort::Error| InferenceError::Run { role: role.clone(), message: e.to_string() };
         let mut values = Vec::with_capacity(inputs.len());
         for ((data, shape), desc) in inputs.iter().zip(&self.input_shapes).zip(&self.desc.inputs) {
             let expected: usize = shape.iter().product();
             if data.len() != expected {
-                return Err(InferenceError::InputLength { role: role.clone(), input: desc.name.clone(), shape: shape.clone(), expected, given: data.len() });
+                return Err(InferenceError::InputLength {
+                    role: role.clone(),
+                    input: desc.name.clone(),
+                    shape: shape.clone(),
+                    expected,
+                    given: data.len(),
+                });
             }
             let value = TensorRef::from_array_view((shape.as_slice(), *data)).map_err(run_err)?;
             values.push((desc.name.as_str(), value));
@@ -428,11 +483,17 @@ impl OnnxModel {
         let results = self.session.run_with_options(values, &self.options).map_err(run_err)?;
         for (desc, buffer) in self.desc.outputs.iter().zip(&mut self.outputs) {
             let Some(value) = results.get(&desc.name) else {
-                return Err(InferenceError::Run { role: role.clone(), message: format!("output `{}` was not produced", desc.name) });
+                return Err(InferenceError::Run {
+                    role: role.clone(),
+                    message: format!("output `{}` was not produced", desc.name),
+                });
             };
             let (shape, data) = value.try_extract_tensor::<f32>().map_err(run_err)?;
             let fits = shape.len() == desc.dims.len()
-                && shape.iter().zip(&desc.dims).all(|(s, d)| *s >= 0 && matches!(d, Dim::Any) || *d == Dim::Fixed(*s as usize));
+                && shape
+                    .iter()
+                    .zip(&desc.dims)
+                    .all(|(s, d)| *s >= 0 && matches!(d, Dim::Any) || *d == Dim::Fixed(*s as usize));
             if !fits {
                 return Err(InferenceError::OutputShape {
                     role: role.clone(),
@@ -445,7 +506,8 @@ impl OnnxModel {
                 buffer.data.resize(data.len(), 0.0);
             }
             buffer.data.copy_from_slice(data);
-            if buffer.shape.len() != shape.len() || buffer.shape.iter().zip(shape.iter()).any(|(a, b)| *a as i64 != *b) {
+            if buffer.shape.len() != shape.len() || buffer.shape.iter().zip(shape.iter()).any(|(a, b)| *a as i64 != *b)
+            {
                 buffer.shape = shape.iter().map(|&s| s as usize).collect();
             }
         }

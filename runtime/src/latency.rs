@@ -118,7 +118,12 @@ impl StageSet {
     }
 
     /// Writes `<dir>/<service>.hlog` (HdrHistogram interval log) and `<dir>/<service>.json`.
-    pub fn write_reports(&self, dir: &Path, now_ns: u64, counters: &[(&str, u64)]) -> Result<ServiceReport, ReportWriteError> {
+    pub fn write_reports(
+        &self,
+        dir: &Path,
+        now_ns: u64,
+        counters: &[(&str, u64)],
+    ) -> Result<ServiceReport, ReportWriteError> {
         let io_err = |path: &Path| {
             let path = path.to_owned();
             move |source| ReportWriteError::Io { path, source }

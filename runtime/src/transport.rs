@@ -106,7 +106,8 @@ fn instance_prefix(instance: &str) -> Result<FileName, NodeCreateError> {
     if !valid {
         return Err(NodeCreateError::InvalidInstance(instance.to_owned()));
     }
-    FileName::new(format!("hx_{instance}_").as_bytes()).map_err(|_| NodeCreateError::InvalidInstance(instance.to_owned()))
+    FileName::new(format!("hx_{instance}_").as_bytes())
+        .map_err(|_| NodeCreateError::InvalidInstance(instance.to_owned()))
 }
 
 /// Whether `instance` is a valid instance name.
@@ -143,7 +144,8 @@ impl Endpoint {
     }
 
     fn service_name(service: &str) -> Result<ServiceName, PortCreateError> {
-        ServiceName::new(service).map_err(|e| PortCreateError::Service { service: service.to_owned(), message: format!("{e:?}") })
+        ServiceName::new(service)
+            .map_err(|e| PortCreateError::Service { service: service.to_owned(), message: format!("{e:?}") })
     }
 
     /// Publisher of fixed-size messages of type `T`.
@@ -160,17 +162,16 @@ impl Endpoint {
     /// Subscriber of fixed-size messages of type `T`.
     pub fn subscriber<T: Message>(&self) -> Result<Subscriber<T>, PortCreateError> {
         let service = self.message_service::<T>()?;
-        let inner = service.subscriber_builder().buffer_size(T::SUBSCRIBER_BUFFER).create().map_err(|e| PortCreateError::Port {
-            service: T::SERVICE.to_owned(),
-            port: "subscriber",
-            message: e.to_string(),
+        let inner = service.subscriber_builder().buffer_size(T::SUBSCRIBER_BUFFER).create().map_err(|e| {
+            PortCreateError::Port { service: T::SERVICE.to_owned(), port: "subscriber", message: e.to_string() }
         })?;
         Ok(Subscriber { inner })
     }
 
     fn message_service<T: Message>(
         &self,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, PortCreateError> {
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, PortCreateError>
+    {
         self.node
             .service_builder(&Self::service_name(T::SERVICE)?)
             .publish_subscribe::<T>()
@@ -186,8 +187,10 @@ impl Endpoint {
 
     fn frame_service(
         &self,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], StereoFrameHeader>, PortCreateError>
-    {
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], StereoFrameHeader>,
+        PortCreateError,
+    > {
         self.node
             .service_builder(&Self::service_name(FRAME_SERVICE)?)
             .publish_subscribe::<[u8]>()
@@ -204,7 +207,8 @@ impl Endpoint {
 
     /// The frame publisher: statically allocated for one stereo frame of `STEREO_FRAME_BYTES`.
     pub fn frame_publisher(&self) -> Result<FramePublisher, PortCreateError> {
-        let port_err = |message: String| PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "publisher", message };
+        let port_err =
+            |message: String| PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "publisher", message };
         let inner = self
             .frame_service()?
             .publisher_builder()
@@ -219,10 +223,8 @@ impl Endpoint {
 
     /// The frame subscriber: holds at most the newest frame.
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortCreateError> {
-        let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| PortCreateError::Port {
-            service: FRAME_SERVICE.to_owned(),
-            port: "subscriber",
-            message: e.to_string(),
+        let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| {
+            PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "subscriber", message: e.to_string() }
         })?;
         Ok(FrameSubscriber { inner })
     }
@@ -249,7 +251,9 @@ impl<T: Message> Subscriber<T> {
     /// Takes every buffered message, oldest first. Never blocks.
     pub fn drain(&self, mut each: impl FnMut(&T)) -> Result<usize, ReceiveError> {
         let mut n = 0;
-        while let Some(sample) = self.inner.receive().map_err(|e| ReceiveError { service: T::SERVICE, message: e.to_string() })? {
+        while let Some(sample) =
+            self.inner.receive().map_err(|e| ReceiveError { service: T::SERVICE, message: e.to_string() })?
+        {
             each(sample.payload());
             n += 1;
         }
@@ -277,7 +281,10 @@ pub struct FrameLoan {
 impl FramePublisher {
     /// Loans the shared-memory sample the next frame is produced into.
     pub fn loan(&self) -> Result<FrameLoan, SendError> {
-        let inner = self.inner.loan_slice_uninit(STEREO_FRAME_BYTES).map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
+        let inner = self
+            .inner
+            .loan_slice_uninit(STEREO_FRAME_BYTES)
+            .map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
         Ok(FrameLoan { inner })
     }
 }
@@ -320,7 +327,9 @@ impl FrameSubscriber {
     /// The newest frame, if one arrived since the last call. Never blocks.
     pub fn receive(&self) -> Result<Option<FrameSample>, ReceiveError> {
         let mut newest = None;
-        while let Some(s) = self.inner.receive().map_err(|e| ReceiveError { service: FRAME_SERVICE, message: e.to_string() })? {
+        while let Some(s) =
+            self.inner.receive().map_err(|e| ReceiveError { service: FRAME_SERVICE, message: e.to_string() })?
+        {
             newest = Some(FrameSample { inner: s });
         }
         Ok(newest)

@@ -1,9 +1,7 @@
 //! The estimator's hot path (`push_*` + `tick`) and the shaper must not allocate (DESIGN.md §9).
 //! A counting global allocator is only possible in its own test binary, hence this file.
 
-use haptics_runtime::contract::{
-    GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags,
-};
+use haptics_runtime::contract::{GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags};
 use haptics_runtime::estimation::{Estimator, EstimatorParams, Shaper, ShapingParams};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -39,28 +37,17 @@ fn step(est: &mut Estimator, shaper: &mut Shaper, i: u64) -> f64 {
     let z = 0.008 * phase.sin();
     let p = [0.003 * phase.cos(), 0.002 * (2.0 * phase).sin(), z];
     let contact = z < 0.0;
-    let f = if contact {
-        [0.2, -0.1, 300.0 * z]
-    } else {
-        [0.0; 3]
-    };
+    let f = if contact { [0.2, -0.1, 300.0 * z] } else { [0.0; 3] };
     est.push_kinematics(&KinematicState {
         seq: i,
         sample_ns: t,
         tip_pos_m: p,
         desired_pos_m: [p[0], p[1], p[2] + f[2] / 500.0],
         f_psm_n: [f[0] + 0.05, f[1], f[2] * 0.9],
-        flags: kinematic_flags::MEASURED_VALID
-            | kinematic_flags::SETPOINT_VALID
-            | kinematic_flags::EFFORT_VALID,
+        flags: kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID,
         ..Default::default()
     });
-    est.push_ground_truth(&GroundTruth {
-        seq: i,
-        sample_ns: t,
-        sensor_force_n: f,
-        ..Default::default()
-    });
+    est.push_ground_truth(&GroundTruth { seq: i, sample_ns: t, sensor_force_n: f, ..Default::default() });
     if i.is_multiple_of(33) && t > 50 * MS {
         let flicker = i.is_multiple_of(1000);
         est.push_vision(&VisionEstimate {
@@ -97,12 +84,7 @@ fn tick_and_shape_do_not_allocate() {
     }
     let after = ALLOCATIONS.load(Ordering::SeqCst);
     assert!(sink.is_finite());
-    assert_eq!(
-        after - before,
-        0,
-        "{} allocations in 10 000 ticks",
-        after - before
-    );
+    assert_eq!(after - before, 0, "{} allocations in 10 000 ticks", after - before);
     // The run was not trivial: the vision contact was used and the force was nonzero.
     assert!(est.output().vision_onset_ns > 0);
 }

@@ -8,7 +8,10 @@
 use crate::common::{self, ServiceArgs};
 use anyhow::{Context, bail};
 use haptics_runtime::config::{CameraSource, Config};
-use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, FrameSource, PixelFormat, RGB_BYTES_PER_PX, STEREO_FRAME_BYTES, StereoFrameHeader, VIEW_BYTES};
+use haptics_runtime::contract::{
+    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, FrameSource, PixelFormat, RGB_BYTES_PER_PX, STEREO_FRAME_BYTES, StereoFrameHeader,
+    VIEW_BYTES,
+};
 use haptics_runtime::latency::StageSet;
 use haptics_runtime::{clock, lifecycle};
 use std::path::{Path, PathBuf};
@@ -90,7 +93,8 @@ pub struct ImageSequence {
 impl ImageSequence {
     /// Scans `dir` for pairs; an empty or unreadable directory, or a view without its partner, is an error.
     pub fn open(dir: &Path, repeat: bool) -> anyhow::Result<Self> {
-        let entries = std::fs::read_dir(dir).with_context(|| format!("cannot read image directory {}", dir.display()))?;
+        let entries =
+            std::fs::read_dir(dir).with_context(|| format!("cannot read image directory {}", dir.display()))?;
         let mut lefts = std::collections::BTreeMap::new();
         let mut rights = std::collections::BTreeMap::new();
         for entry in entries {
@@ -110,7 +114,9 @@ impl ImageSequence {
         for (suffix, left) in &lefts {
             match rights.remove(suffix) {
                 Some(right) => pairs.push((left.clone(), right)),
-                None => bail!("image {} has no right view (expected right{suffix} in {})", left.display(), dir.display()),
+                None => {
+                    bail!("image {} has no right view (expected right{suffix} in {})", left.display(), dir.display())
+                }
             }
         }
         if let Some(orphan) = rights.values().next() {
@@ -126,13 +132,16 @@ impl ImageSequence {
     /// without images are skipped). Frame times are mapped to the run's clock as
     /// `(time_s − origin_s) / speed`, so a replayed recording and its video stay aligned.
     pub fn open_timed(table: &Path, origin_s: f64, speed: f64) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(table).with_context(|| format!("cannot read frame table {}", table.display()))?;
+        let text =
+            std::fs::read_to_string(table).with_context(|| format!("cannot read frame table {}", table.display()))?;
         let base = table.parent().unwrap_or(Path::new("."));
         let mut lines = text.lines().enumerate();
         let (_, header) = lines.next().with_context(|| format!("frame table {} is empty", table.display()))?;
         let cols: Vec<&str> = header.split(',').map(str::trim).collect();
         let find = |name: &str| {
-            cols.iter().position(|c| *c == name).with_context(|| format!("frame table {}: missing column `{name}`", table.display()))
+            cols.iter()
+                .position(|c| *c == name)
+                .with_context(|| format!("frame table {}: missing column `{name}`", table.display()))
         };
         let (t_col, l_col, r_col) = (find("time_s")?, find("left_image")?, find("right_image")?);
         let mut pairs = Vec::new();
@@ -147,7 +156,11 @@ impl ImageSequence {
             }
             let at = |col: &str| format!("frame table {}, line {}, column `{col}`", table.display(), i + 1);
             anyhow::ensure!(!left.is_empty() && !right.is_empty(), "{}: a frame needs both views", at("left_image"));
-            let t: f64 = cell(t_col).parse().ok().filter(|t: &f64| t.is_finite()).with_context(|| format!("{}: `{}` is not a finite time", at("time_s"), cell(t_col)))?;
+            let t: f64 = cell(t_col)
+                .parse()
+                .ok()
+                .filter(|t: &f64| t.is_finite())
+                .with_context(|| format!("{}: `{}` is not a finite time", at("time_s"), cell(t_col)))?;
             anyhow::ensure!(t > last_t, "{}: time {t} does not increase", at("time_s"));
             anyhow::ensure!(t >= origin_s, "{}: time {t} is before the recording's start {origin_s}", at("time_s"));
             last_t = t;
@@ -243,14 +256,16 @@ impl FrameProducer for ImageSequence {
 pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn FrameProducer>> {
     Ok(match config.camera.source {
         CameraSource::TestPattern => Box::new(TestPattern),
-        CameraSource::ImageSequence => match (&config.camera.image_sequence.frames, &config.camera.image_sequence.dir) {
-            (Some(table), _) => {
-                let (origin_s, speed) = replay_clock(config)?;
-                Box::new(ImageSequence::open_timed(table, origin_s, speed)?)
+        CameraSource::ImageSequence => {
+            match (&config.camera.image_sequence.frames, &config.camera.image_sequence.dir) {
+                (Some(table), _) => {
+                    let (origin_s, speed) = replay_clock(config)?;
+                    Box::new(ImageSequence::open_timed(table, origin_s, speed)?)
+                }
+                (None, Some(dir)) => Box::new(ImageSequence::open(dir, config.camera.image_sequence.repeat)?),
+                (None, None) => anyhow::bail!("camera.image_sequence.dir or .frames is required"),
             }
-            (None, Some(dir)) => Box::new(ImageSequence::open(dir, config.camera.image_sequence.repeat)?),
-            (None, None) => anyhow::bail!("camera.image_sequence.dir or .frames is required"),
-        },
+        }
         CameraSource::Twin => Box::new(crate::twin_source::TwinFrames::open(config)?),
     })
 }

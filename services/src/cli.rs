@@ -70,7 +70,8 @@ fn dataset(command: &DatasetCommand) -> anyhow::Result<()> {
         (None, Some(path)) => Scenario::from_file(path)?,
         (None, None) => anyhow::bail!("give --suite NAME or --scenario FILE"),
     };
-    let options = ExportOptions { image_every_nth_frame: *every_nth_frame, demos: demos.clone(), overwrite: *overwrite };
+    let options =
+        ExportOptions { image_every_nth_frame: *every_nth_frame, demos: demos.clone(), overwrite: *overwrite };
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} demonstrations ({eta} left)")
@@ -121,7 +122,10 @@ pub enum PsmCommand {
 
 fn psm(command: &PsmCommand) -> anyhow::Result<()> {
     let parse = |arm: &str, tool: &str| -> anyhow::Result<(Arm, Tool)> {
-        Ok((arm.parse().map_err(|e| anyhow::anyhow!("--arm: {e}"))?, tool.parse().map_err(|e| anyhow::anyhow!("--tool: {e}"))?))
+        Ok((
+            arm.parse().map_err(|e| anyhow::anyhow!("--arm: {e}"))?,
+            tool.parse().map_err(|e| anyhow::anyhow!("--tool: {e}"))?,
+        ))
     };
     let value = match command {
         PsmCommand::Fk { tool, arm, q } => {

@@ -34,8 +34,7 @@ use anyhow::Context;
 use haptics_runtime::contract::KinematicState;
 use haptics_runtime::estimation::contact::sensor_in_contact;
 use haptics_runtime::estimation::metrics::{
-    ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse,
-    summarise_stiffness,
+    ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness,
 };
 use haptics_runtime::estimation::offline::{
     DemoRecording, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
@@ -217,7 +216,11 @@ fn record(
                     dv.position_est.push(p);
                     dv.position_true.push(p_hat[i]);
                 }
-                FrameRecord { capture_ns, contact_probability: out.contact.unwrap_or(0.0), normalised_position: out.position }
+                FrameRecord {
+                    capture_ns,
+                    contact_probability: out.contact.unwrap_or(0.0),
+                    normalised_position: out.position,
+                }
             }
             _ => FrameRecord {
                 capture_ns,
@@ -306,17 +309,13 @@ fn evaluate_demo(
     let latency_ns = (args.vision_latency_ms * 1e6).round() as u64;
     let off = evaluate_offline(&r, CONTACT_THRESHOLD)
         .with_context(|| format!("demonstration {}: paper protocol", demo.id))?;
-    let on = replay_online(&r, params, latency_ns)
-        .with_context(|| format!("demonstration {}: causal replay", demo.id))?;
+    let on =
+        replay_online(&r, params, latency_ns).with_context(|| format!("demonstration {}: causal replay", demo.id))?;
     let score = |series: &[[f64; 3]]| force_nrmse(series, &rec.sensor_force_n).ok();
     let nrmse_offline = Method::ALL.map(|m| score(off.forces.get(m)));
     let nrmse_online = Method::ALL.map(|m| score(on.forces.get(m)));
     let fits = &off.fits;
-    let k_offline = [
-        fits.k_fs_sensor_contact.k(),
-        fits.k_fs_vision_contact.k(),
-        fits.k_psm.k(),
-    ];
+    let k_offline = [fits.k_fs_sensor_contact.k(), fits.k_fs_vision_contact.k(), fits.k_psm.k()];
     let k_online = K_METHODS.map(|m| on.final_stiffness(m).unwrap_or([f64::NAN; DIRECTIONS]));
     let plot = keep_plot.then(|| {
         let pick = |v: &[[f64; 3]]| v.iter().step_by(PLOT_STRIDE).copied().collect::<Vec<_>>();
@@ -430,10 +429,8 @@ fn json_ms(m: Option<MeanStd>) -> Value {
 
 /// Mean ± std over demonstrations of `[norm, x, y, z]` for one method and protocol.
 fn table4_row(demos: &[DemoEval], m: Method, online: bool) -> [Option<MeanStd>; 4] {
-    let per: Vec<ForceNrmse> = demos
-        .iter()
-        .filter_map(|d| if online { d.nrmse_online } else { d.nrmse_offline }[m.index()])
-        .collect();
+    let per: Vec<ForceNrmse> =
+        demos.iter().filter_map(|d| if online { d.nrmse_online } else { d.nrmse_offline }[m.index()]).collect();
     match summarise_nrmse(&per) {
         Some(r) => r.map(Some),
         None => [None; 4],
@@ -473,10 +470,7 @@ fn summarise(demos: &[DemoEval]) -> Summary {
 
 fn print_table4(title: &str, rows: &[[Option<MeanStd>; 4]; Method::COUNT], dataset: &str, footnotes: &[String]) {
     println!("\n{title}");
-    println!(
-        "{:<12} {:>15} {:>15} {:>15} {:>15}   {:<}",
-        "method", "Norm", "X", "Y", "Z", "paper (Norm X Y Z)"
-    );
+    println!("{:<12} {:>15} {:>15} {:>15} {:>15}   {:<}", "method", "Norm", "X", "Y", "Z", "paper (Norm X Y Z)");
     for m in Method::ALL {
         let r = &rows[m.index()];
         let paper = pick_paper(paper_table4(m), dataset);
@@ -500,20 +494,10 @@ fn print_table4(title: &str, rows: &[[Option<MeanStd>; 4]; Method::COUNT], datas
 
 fn print_table3(s: &Summary, dataset: &str) {
     println!("\nTable 3 — stiffness (N/m), mean ± std over test demonstrations");
-    println!(
-        "{:<34} {:>11} {:>11} {:>11} {:>11}   paper (X Y Z+ Z-)",
-        "source", "X", "Y", "Z+", "Z-"
-    );
+    println!("{:<34} {:>11} {:>11} {:>11} {:>11}   paper (X Y Z+ Z-)", "source", "X", "Y", "Z+", "Z-");
     let row = |label: &str, k: &[Option<MeanStd>; DIRECTIONS], paper: Option<[(f64, f64); 4]>| {
         let p = paper.map_or_else(String::new, |p| format!("{:.0} {:.0} {:.0} {:.0}", p[0].0, p[1].0, p[2].0, p[3].0));
-        println!(
-            "{:<34} {:>11} {:>11} {:>11} {:>11}   {p}",
-            label,
-            pm(k[0], 0),
-            pm(k[1], 0),
-            pm(k[2], 0),
-            pm(k[3], 0)
-        );
+        println!("{:<34} {:>11} {:>11} {:>11} {:>11}   {p}", label, pm(k[0], 0), pm(k[1], 0), pm(k[2], 0), pm(k[3], 0));
     };
     row("twin truth (drawn per demo)", &s.k_true, None);
     for (i, m) in K_METHODS.iter().enumerate() {
@@ -523,7 +507,9 @@ fn print_table3(s: &Summary, dataset: &str) {
         row(&format!("{} online (RLS, end of demo)", m.name()), &s.k_online[i], None);
     }
     println!("  Offline: the paper's per-demonstration least squares F = k·s + c over in-contact samples.");
-    println!("  Online: the live estimator's causal RLS (prior from the tissue preset, clamped) at the end of each demo;");
+    println!(
+        "  Online: the live estimator's causal RLS (prior from the tissue preset, clamped) at the end of each demo;"
+    );
     println!("  directions never loaded past the displacement floor stay at the prior.");
 }
 
@@ -560,7 +546,8 @@ fn demo_json(d: &DemoEval) -> Value {
         for m in Method::ALL {
             map.insert(
                 m.name().to_owned(),
-                v[m.index()].map_or(Value::Null, |n| json!({"norm": n.norm, "x": n.axis[0], "y": n.axis[1], "z": n.axis[2]})),
+                v[m.index()]
+                    .map_or(Value::Null, |n| json!({"norm": n.norm, "x": n.axis[0], "y": n.axis[1], "z": n.axis[2]})),
             );
         }
         Value::Object(map)
@@ -709,7 +696,8 @@ fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>>
             .map(|dir_i| {
                 let line = |fit: &DirectionalFit, pts: &[(f64, f64)]| -> Vec<(f64, f64)> {
                     let Some(f) = fit.fits[dir_i] else { return Vec::new() };
-                    let (lo, hi) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+                    let (lo, hi) =
+                        pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
                     if !lo.is_finite() {
                         return Vec::new();
                     }
@@ -724,10 +712,30 @@ fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>>
                     x_label: "displacement since onset s (mm)".into(),
                     y_label: "force (N)".into(),
                     series: vec![
-                        Series { label: "F sensor (C_FS)".into(), color: PALETTE[2], style: Style::Dots, points: p.scatter_fs[dir_i].clone() },
-                        Series { label: "F_PSM (C_V)".into(), color: PALETTE[4], style: Style::Dots, points: p.scatter_psm[dir_i].clone() },
-                        Series { label: label("C_FS-K_FS", &p.fit_fs), color: PALETTE[0], style: Style::Line, points: line(&p.fit_fs, &p.scatter_fs[dir_i]) },
-                        Series { label: label("C_V-K_PSM", &p.fit_psm), color: PALETTE[1], style: Style::Dashed, points: line(&p.fit_psm, &p.scatter_psm[dir_i]) },
+                        Series {
+                            label: "F sensor (C_FS)".into(),
+                            color: PALETTE[2],
+                            style: Style::Dots,
+                            points: p.scatter_fs[dir_i].clone(),
+                        },
+                        Series {
+                            label: "F_PSM (C_V)".into(),
+                            color: PALETTE[4],
+                            style: Style::Dots,
+                            points: p.scatter_psm[dir_i].clone(),
+                        },
+                        Series {
+                            label: label("C_FS-K_FS", &p.fit_fs),
+                            color: PALETTE[0],
+                            style: Style::Line,
+                            points: line(&p.fit_fs, &p.scatter_fs[dir_i]),
+                        },
+                        Series {
+                            label: label("C_V-K_PSM", &p.fit_psm),
+                            color: PALETTE[1],
+                            style: Style::Dashed,
+                            points: line(&p.fit_psm, &p.scatter_psm[dir_i]),
+                        },
                     ],
                 }
             })
@@ -759,7 +767,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         args.vision_latency_ms
     );
     let started = Instant::now();
-    let source = args.suite.as_deref().map(str::to_owned).or_else(|| args.scenario.as_ref().map(|p| p.display().to_string()));
+    let source =
+        args.suite.as_deref().map(str::to_owned).or_else(|| args.scenario.as_ref().map(|p| p.display().to_string()));
     let source = source.context("give --suite NAME or --scenario FILE")?;
     let scenario = match (&args.suite, &args.scenario) {
         (_, Some(path)) => Scenario::from_file(path)?,
@@ -792,10 +801,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         ContactMode::GroundTruth => None,
     };
 
-    let jobs = args
-        .jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .clamp(1, specs.len());
+    let jobs =
+        args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, specs.len());
     // Vision: one tick per rendered frame; otherwise one per demonstration.
     let (total, unit) = match vision_config {
         Some(_) => (specs.iter().map(|d| vision_frames(d, stride)).sum(), "frames"),
@@ -803,9 +810,11 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     };
     let progress = indicatif::ProgressBar::new(total);
     progress.set_style(
-        indicatif::ProgressStyle::with_template(&format!("{{spinner}} eval [{{bar:30}}] {{pos}}/{{len}} {unit} {{elapsed_precise}} (eta {{eta}}) {{msg}}"))
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{spinner}} eval [{{bar:30}}] {{pos}}/{{len}} {unit} {{elapsed_precise}} (eta {{eta}}) {{msg}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<anyhow::Result<DemoEval>>>> = Mutex::new((0..specs.len()).map(|_| None).collect());
@@ -845,10 +854,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
 
     let s = summarise(&demos);
     let c = checks(&s);
-    let vs = vision_config.as_ref().map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
+    let vs = vision_config
+        .as_ref()
+        .map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
     let mode = match args.contact {
         ContactMode::GroundTruth => "contact: ground truth (benchmark mode)".to_owned(),
-        ContactMode::Vision => format!("contact: vision (frame stride {stride}: {:.0} Hz of rendered frames through the models)", 30.0 / stride as f64),
+        ContactMode::Vision => format!(
+            "contact: vision (frame stride {stride}: {:.0} Hz of rendered frames through the models)",
+            30.0 / stride as f64
+        ),
     };
     println!(
         "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
@@ -883,8 +897,18 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         args.vision_latency_ms,
         dataset
     ));
-    print_table4(&format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name), &s.offline, dataset, &offline_notes);
-    print_table4(&format!("Table 4 — force NRMSE, causal online, {} test set", scenario.spec().name), &s.online, dataset, &online_notes);
+    print_table4(
+        &format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name),
+        &s.offline,
+        dataset,
+        &offline_notes,
+    );
+    print_table4(
+        &format!("Table 4 — force NRMSE, causal online, {} test set", scenario.spec().name),
+        &s.online,
+        dataset,
+        &online_notes,
+    );
     print_table3(&s, dataset);
     if let Some(vs) = &vs {
         vision::print(vs, &scenario.spec().name, dataset, stride, &vision_path);
@@ -912,7 +936,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         }
         let path = dir.join("eval.json");
         let tmp = dir.join("eval.json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&value)?).with_context(|| format!("write {}", tmp.display()))?;
+        std::fs::write(&tmp, serde_json::to_string_pretty(&value)?)
+            .with_context(|| format!("write {}", tmp.display()))?;
         std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))?;
         let figures = write_figures(dir, &demos)?;
         println!("\nwrote {} and {} figures in {}", path.display(), figures.len(), dir.display());

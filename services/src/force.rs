@@ -43,13 +43,42 @@ pub struct RecordRow {
 /// The recording's CSV header (pandas reads it with `pd.read_csv`).
 pub fn record_header() -> String {
     let mut cols: Vec<String> = [
-        "tick_seq", "deadline_ns", "published_ns", "demo_id", "method", "contact", "faults",
-        "force_x_n", "force_y_n", "force_z_n", "raw_force_x_n", "raw_force_y_n", "raw_force_z_n",
-        "k_x_n_per_m", "k_y_n_per_m", "k_zpos_n_per_m", "k_zneg_n_per_m",
-        "frame_seq", "frame_capture_ns", "contact_probability", "kinematics_seq", "kinematics_sample_ns",
-        "tip_x_m", "tip_y_m", "tip_z_m", "desired_x_m", "desired_y_m", "desired_z_m",
-        "f_psm_x_n", "f_psm_y_n", "f_psm_z_n", "displacement_x_m", "displacement_y_m", "displacement_z_m",
-        "vision_contact", "sensor_contact",
+        "tick_seq",
+        "deadline_ns",
+        "published_ns",
+        "demo_id",
+        "method",
+        "contact",
+        "faults",
+        "force_x_n",
+        "force_y_n",
+        "force_z_n",
+        "raw_force_x_n",
+        "raw_force_y_n",
+        "raw_force_z_n",
+        "k_x_n_per_m",
+        "k_y_n_per_m",
+        "k_zpos_n_per_m",
+        "k_zneg_n_per_m",
+        "frame_seq",
+        "frame_capture_ns",
+        "contact_probability",
+        "kinematics_seq",
+        "kinematics_sample_ns",
+        "tip_x_m",
+        "tip_y_m",
+        "tip_z_m",
+        "desired_x_m",
+        "desired_y_m",
+        "desired_z_m",
+        "f_psm_x_n",
+        "f_psm_y_n",
+        "f_psm_z_n",
+        "displacement_x_m",
+        "displacement_y_m",
+        "displacement_z_m",
+        "vision_contact",
+        "sensor_contact",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -67,11 +96,25 @@ fn write_row(out: &mut impl Write, r: &RecordRow) -> std::io::Result<()> {
     let c = &r.command;
     let o = &r.output;
     let k = &r.kinematics;
-    write!(out, "{},{},{},{},{},{},{}", c.tick_seq, c.deadline_ns, c.published_ns, c.demo_id, Method::from_id(c.method).map(|m| m.name()).unwrap_or("?"), c.contact, c.faults)?;
+    write!(
+        out,
+        "{},{},{},{},{},{},{}",
+        c.tick_seq,
+        c.deadline_ns,
+        c.published_ns,
+        c.demo_id,
+        Method::from_id(c.method).map(|m| m.name()).unwrap_or("?"),
+        c.contact,
+        c.faults
+    )?;
     for v in c.force_n.iter().chain(&c.raw_force_n).chain(&c.stiffness_n_per_m) {
         write!(out, ",{v}")?;
     }
-    write!(out, ",{},{},{},{},{}", c.frame_seq, c.frame_capture_ns, r.vision.contact_probability, c.kinematics_seq, c.kinematics_sample_ns)?;
+    write!(
+        out,
+        ",{},{},{},{},{}",
+        c.frame_seq, c.frame_capture_ns, r.vision.contact_probability, c.kinematics_seq, c.kinematics_sample_ns
+    )?;
     for v in k.tip_pos_m.iter().chain(&k.desired_pos_m).chain(&k.f_psm_n).chain(&o.displacement_m) {
         write!(out, ",{v}")?;
     }
@@ -80,11 +123,17 @@ fn write_row(out: &mut impl Write, r: &RecordRow) -> std::io::Result<()> {
         write!(out, ",{},{},{}", f[0], f[1], f[2])?;
     }
     let t = &r.truth;
-    writeln!(out, ",{},{},{},{},{}", t.sample_ns, t.sensor_force_n[0], t.sensor_force_n[1], t.sensor_force_n[2], t.in_contact)
+    writeln!(
+        out,
+        ",{},{},{},{},{}",
+        t.sample_ns, t.sensor_force_n[0], t.sensor_force_n[1], t.sensor_force_n[2], t.in_contact
+    )
 }
 
 /// Starts the recorder thread writing `path`; returns the sender the loop feeds.
-fn start_recorder(path: &Path) -> anyhow::Result<(crossbeam_channel::Sender<RecordRow>, std::thread::JoinHandle<std::io::Result<u64>>)> {
+fn start_recorder(
+    path: &Path,
+) -> anyhow::Result<(crossbeam_channel::Sender<RecordRow>, std::thread::JoinHandle<std::io::Result<u64>>)> {
     let file = std::fs::File::create(path).with_context(|| format!("cannot create recording {}", path.display()))?;
     let (tx, rx) = crossbeam_channel::bounded::<RecordRow>(RECORD_QUEUE);
     let handle = std::thread::Builder::new().name("recorder".into()).spawn(move || {
@@ -131,7 +180,12 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         common::warn(SERVICE, format!("running without full real-time treatment: {}", rt.refused.join("; ")));
     }
     let period_ns = config.force.period_us * 1000;
-    let mut cycle = Cycle::new(epoch_ns + config.force.phase_offset_us * 1000, period_ns, config.force.spin_us * 1000, config.force.late_tolerance_us * 1000);
+    let mut cycle = Cycle::new(
+        epoch_ns + config.force.phase_offset_us * 1000,
+        period_ns,
+        config.force.spin_us * 1000,
+        config.force.late_tolerance_us * 1000,
+    );
     // The shutdown fade ends when the shaper reaches zero; this bounds it whatever the rate limit.
     let max_fade_ticks = (((config.force.output.shutdown_fade_ms + 2000.0) * 1e6) as u64).div_ceil(period_ns);
     let mut last_kin = KinematicState::default();
@@ -172,7 +226,13 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         })?;
         let output = *estimator.tick(tick.deadline_ns);
         let shaped = shaper.shape(tick.deadline_ns, &output.force_n, output.faults);
-        command = ForceCommand { tick_seq: tick.seq, deadline_ns: tick.deadline_ns, force_n: shaped.force_n, faults: shaped.flags, ..ForceCommand::default() };
+        command = ForceCommand {
+            tick_seq: tick.seq,
+            deadline_ns: tick.deadline_ns,
+            force_n: shaped.force_n,
+            faults: shaped.flags,
+            ..ForceCommand::default()
+        };
         output.fill_command(&mut command);
         let last_tick = shaper.is_shut_down() || stop_tick.is_some_and(|s| tick.seq >= s + max_fade_ticks);
         if last_tick {
@@ -219,7 +279,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         &[
             ("force_ticks", counts.ticks),
             // Deadlines spanned, first to last tick (includes the shutdown fade), for ticks/s.
-            ("force_span_us", (command.deadline_ns - first_deadline_ns.unwrap_or(command.deadline_ns)) / 1000 + period_ns / 1000),
+            (
+                "force_span_us",
+                (command.deadline_ns - first_deadline_ns.unwrap_or(command.deadline_ns)) / 1000 + period_ns / 1000,
+            ),
             ("force_ticks_on_time", on_time),
             ("late_ticks", counts.late),
             ("overruns", counts.overruns),

@@ -30,7 +30,14 @@ pub struct Produced {
 pub trait StateSource {
     /// Fills `state` (and `truth`, where the source knows it) for `tick`. `epoch_ns` is the run's
     /// start. Time fields are set by the source.
-    fn sample(&mut self, tick: &Tick, epoch_ns: u64, psm: &Psm, state: &mut KinematicState, truth: &mut GroundTruth) -> Produced;
+    fn sample(
+        &mut self,
+        tick: &Tick,
+        epoch_ns: u64,
+        psm: &Psm,
+        state: &mut KinematicState,
+        truth: &mut GroundTruth,
+    ) -> Produced;
     /// Counters for the report.
     fn counters(&self) -> Vec<(&'static str, u64)>;
 }
@@ -43,7 +50,14 @@ pub struct UdpSource {
 }
 
 impl StateSource for UdpSource {
-    fn sample(&mut self, tick: &Tick, _epoch_ns: u64, psm: &Psm, state: &mut KinematicState, _truth: &mut GroundTruth) -> Produced {
+    fn sample(
+        &mut self,
+        tick: &Tick,
+        _epoch_ns: u64,
+        psm: &Psm,
+        state: &mut KinematicState,
+        _truth: &mut GroundTruth,
+    ) -> Produced {
         let report = self.inner.poll(tick.woke_ns);
         if let Some(e) = &report.last_error {
             // Logged at most once per 1000 rejections so a bad stream cannot flood the log.

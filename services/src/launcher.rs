@@ -129,13 +129,17 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     }
     let cleanup = transport::remove_stale_resources(&instance)?;
     if cleanup.dead_nodes > 0 {
-        eprintln!("[haptics] removed stale shared memory of {} dead node(s) of an earlier run ({} failed)", cleanup.removed, cleanup.failed);
+        eprintln!(
+            "[haptics] removed stale shared memory of {} dead node(s) of an earlier run ({} failed)",
+            cleanup.removed, cleanup.failed
+        );
     }
     let report_dir = match &args.report {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("haptics-report-{}", std::process::id())),
     };
-    std::fs::create_dir_all(&report_dir).with_context(|| format!("cannot create report directory {}", report_dir.display()))?;
+    std::fs::create_dir_all(&report_dir)
+        .with_context(|| format!("cannot create report directory {}", report_dir.display()))?;
     for service in SERVICES {
         let _ = std::fs::remove_file(report_dir.join(format!("{service}.json")));
     }
@@ -143,7 +147,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     for service in SERVICES {
         let path = bins.join(service);
         if !path.is_file() {
-            bail!("service binary {} not found; build the workspace first (`cargo build --release --workspace`) or pass --bin-dir", path.display());
+            bail!(
+                "service binary {} not found; build the workspace first (`cargo build --release --workspace`) or pass --bin-dir",
+                path.display()
+            );
         }
     }
     lifecycle::install_termination_handlers();
@@ -217,10 +224,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     let epoch_ns = clock::now_ns() + 20_000_000;
     for r in &mut running {
         if let Some(stdin) = r.stdin.as_mut() {
-            writeln!(stdin, "{}{epoch_ns}", lifecycle::START_PREFIX).and_then(|_| stdin.flush()).with_context(|| format!("cannot start {}", r.name))?;
+            writeln!(stdin, "{}{epoch_ns}", lifecycle::START_PREFIX)
+                .and_then(|_| stdin.flush())
+                .with_context(|| format!("cannot start {}", r.name))?;
         }
     }
-    println!("[haptics] all services ready; running{}", duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into()));
+    println!(
+        "[haptics] all services ready; running{}",
+        duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
+    );
     let started = Instant::now();
     let mut failure: Option<String> = None;
     loop {
@@ -296,20 +308,33 @@ fn stop_all(running: &mut [Running], timeout: Duration) {
 }
 
 /// Merges the services' JSON reports into `summary.json`.
-pub fn collect_reports(dir: &Path, instance: &str, duration_s: f64, pids: BTreeMap<String, u32>) -> anyhow::Result<RunSummary> {
-    let mut summary = RunSummary { instance: instance.to_owned(), duration_s, pids, stages: BTreeMap::new(), counters: BTreeMap::new() };
+pub fn collect_reports(
+    dir: &Path,
+    instance: &str,
+    duration_s: f64,
+    pids: BTreeMap<String, u32>,
+) -> anyhow::Result<RunSummary> {
+    let mut summary = RunSummary {
+        instance: instance.to_owned(),
+        duration_s,
+        pids,
+        stages: BTreeMap::new(),
+        counters: BTreeMap::new(),
+    };
     for service in SERVICES {
         let path = dir.join(format!("{service}.json"));
         let Ok(bytes) = std::fs::read(&path) else {
             eprintln!("[haptics] no latency report from {service} ({} missing)", path.display());
             continue;
         };
-        let report: ServiceReport = serde_json::from_slice(&bytes).with_context(|| format!("report {} does not parse", path.display()))?;
+        let report: ServiceReport =
+            serde_json::from_slice(&bytes).with_context(|| format!("report {} does not parse", path.display()))?;
         summary.stages.extend(report.stages);
         summary.counters.extend(report.counters);
     }
     let path = dir.join("summary.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(summary)
 }
 
@@ -319,9 +344,21 @@ fn us(ns: u64) -> String {
 
 /// Prints the per-stage table (µs) and the counters.
 pub fn print_table(summary: &RunSummary) {
-    println!("\n{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}", "stage (µs)", "count", "p50", "p90", "p99", "p99.9", "max");
+    println!(
+        "\n{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "stage (µs)", "count", "p50", "p90", "p99", "p99.9", "max"
+    );
     for (name, s) in &summary.stages {
-        println!("{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}", name, s.count, us(s.p50_ns), us(s.p90_ns), us(s.p99_ns), us(s.p999_ns), us(s.max_ns));
+        println!(
+            "{:<28} {:>9} {:>10} {:>10} {:>10} {:>10} {:>10}",
+            name,
+            s.count,
+            us(s.p50_ns),
+            us(s.p90_ns),
+            us(s.p99_ns),
+            us(s.p999_ns),
+            us(s.max_ns)
+        );
     }
     let counters: Vec<String> = summary.counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
     println!("\ncounters: {}", counters.join(" "));

@@ -28,13 +28,26 @@ impl ReplaySource {
             ReplayFormat::KinematicsCsv => replay::read_kinematics_csv(file)?,
             ReplayFormat::Labels30hz => replay::read_labels_30hz(file)?,
         };
-        eprintln!("[kinematics] replaying {} ({} samples, {:.1} s) at {}×", file.display(), recording.len(), recording.duration_s(), r.speed);
+        eprintln!(
+            "[kinematics] replaying {} ({} samples, {:.1} s) at {}×",
+            file.display(),
+            recording.len(),
+            recording.duration_s(),
+            r.speed
+        );
         Ok(Self { recording, speed: r.speed, repeat: r.repeat, played: 0, finished: false })
     }
 }
 
 impl StateSource for ReplaySource {
-    fn sample(&mut self, tick: &Tick, epoch_ns: u64, psm: &Psm, state: &mut KinematicState, truth: &mut GroundTruth) -> Produced {
+    fn sample(
+        &mut self,
+        tick: &Tick,
+        epoch_ns: u64,
+        psm: &Psm,
+        state: &mut KinematicState,
+        truth: &mut GroundTruth,
+    ) -> Produced {
         let elapsed_ms = (tick.deadline_ns.saturating_sub(epoch_ns) as f64 / 1e6 * self.speed) as usize;
         let n = self.recording.len();
         if !self.repeat && elapsed_ms >= n {

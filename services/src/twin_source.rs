@@ -29,13 +29,23 @@ pub fn load_scenario(name_or_path: &str) -> anyhow::Result<Scenario> {
 
 /// Ids of the scenario's demonstrations in `split` (`train`, `validation`, `test`, `all`).
 pub fn demos_in_split(scenario: &Scenario, split: &str) -> Vec<u32> {
-    scenario.demonstrations().into_iter().filter(|d| split == "all" || d.split.as_str() == split).map(|d| d.id).collect()
+    scenario
+        .demonstrations()
+        .into_iter()
+        .filter(|d| split == "all" || d.split.as_str() == split)
+        .map(|d| d.id)
+        .collect()
 }
 
 fn live_simulation(config: &Config) -> anyhow::Result<Simulation> {
     let scenario = load_scenario(&config.twin.scenario).context("twin.scenario")?;
     let schedule = demos_in_split(&scenario, &config.twin.split);
-    anyhow::ensure!(!schedule.is_empty(), "twin.split: scenario {} has no `{}` demonstrations", scenario.origin(), config.twin.split);
+    anyhow::ensure!(
+        !schedule.is_empty(),
+        "twin.split: scenario {} has no `{}` demonstrations",
+        scenario.origin(),
+        config.twin.split
+    );
     Ok(Simulation::new(&scenario, &schedule)?)
 }
 
@@ -52,10 +62,18 @@ impl TwinFrames {
         let sim = live_simulation(config)?;
         let scenario = load_scenario(&config.twin.scenario)?;
         let mut renderers = HashMap::new();
-        for demo in scenario.demonstrations().iter().filter(|d| config.twin.split == "all" || d.split.as_str() == config.twin.split) {
+        for demo in scenario
+            .demonstrations()
+            .iter()
+            .filter(|d| config.twin.split == "all" || d.split.as_str() == config.twin.split)
+        {
             if let std::collections::hash_map::Entry::Vacant(slot) = renderers.entry(demo.viewpoint) {
                 let vp = &scenario.spec().viewpoints[demo.viewpoint];
-                slot.insert(StereoRenderer::new(vp, scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64)?);
+                slot.insert(StereoRenderer::new(
+                    vp,
+                    scenario.spec().look,
+                    scenario.spec().seed ^ demo.viewpoint as u64,
+                )?);
             }
         }
         Ok(Self { sim, renderers })
@@ -71,7 +89,10 @@ impl FrameProducer for TwinFrames {
         self.sim.advance_to(since_epoch_ns);
         let scene = self.sim.scene();
         let viewpoint = self.sim.demo().viewpoint;
-        let renderer = self.renderers.get_mut(&viewpoint).ok_or_else(|| ProduceError::Source(format!("no renderer for viewpoint {viewpoint}")))?;
+        let renderer = self
+            .renderers
+            .get_mut(&viewpoint)
+            .ok_or_else(|| ProduceError::Source(format!("no renderer for viewpoint {viewpoint}")))?;
         renderer.render_into(&scene, pixels).map_err(|e| ProduceError::Source(e.to_string()))?;
         Ok(self.sim.sample().demo_id)
     }
@@ -90,7 +111,14 @@ impl TwinKinematics {
 }
 
 impl StateSource for TwinKinematics {
-    fn sample(&mut self, tick: &Tick, epoch_ns: u64, _config_psm: &Psm, state: &mut KinematicState, truth: &mut GroundTruth) -> Produced {
+    fn sample(
+        &mut self,
+        tick: &Tick,
+        epoch_ns: u64,
+        _config_psm: &Psm,
+        state: &mut KinematicState,
+        truth: &mut GroundTruth,
+    ) -> Produced {
         // The twin drives its own PSM model; FK and F_PSM use it, as a real dVRK's own would.
         let s = *self.sim.advance_to(tick.deadline_ns.saturating_sub(epoch_ns));
         self.sim.psm().fill_state(&s.q, &s.q_des, &s.effort, state);

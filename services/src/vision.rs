@@ -114,7 +114,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let mut history = GroundTruthHistory { samples: VecDeque::with_capacity(GROUND_TRUTH_HISTORY) };
     let _epoch = common::wait_for_epoch(args)?;
-    let (mut processed, mut skipped, mut in_shm, mut not_in_shm, mut bad_frames, mut no_truth) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut processed, mut skipped, mut in_shm, mut not_in_shm, mut bad_frames, mut no_truth) =
+        (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let (mut failed, mut contact_low, mut position_low, mut non_finite) = (0u64, 0u64, 0u64, 0u64);
     let mut last_seq: Option<u64> = None;
     let mut next_poll = clock::now_ns();
@@ -129,9 +130,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             }
             last_seq = Some(header.seq);
             let pixels = frame.pixels();
-            let (Some(left), Some(right)) = (header.view_range(false, pixels.len()), header.view_range(true, pixels.len())) else {
+            let (Some(left), Some(right)) =
+                (header.view_range(false, pixels.len()), header.view_range(true, pixels.len()))
+            else {
                 bad_frames += 1;
-                eprintln!("[{SERVICE}] frame {} rejected: header views do not fit its {} byte payload", header.seq, pixels.len());
+                eprintln!(
+                    "[{SERVICE}] frame {} rejected: header views do not fit its {} byte payload",
+                    header.seq,
+                    pixels.len()
+                );
                 continue;
             };
             if processed == 0 {
@@ -166,7 +173,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                     Err(e) => {
                         // Published with no valid value: the force loop sees a live but empty estimate.
                         if failed == 0 {
-                            eprintln!("[{SERVICE}] frame {} not estimated: {e} (further failures are counted)", header.seq);
+                            eprintln!(
+                                "[{SERVICE}] frame {} not estimated: {e} (further failures are counted)",
+                                header.seq
+                            );
                         }
                         failed += 1;
                         estimate.flags = 0;

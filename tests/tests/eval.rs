@@ -26,7 +26,13 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{stderr}");
-    for needle in ["paper protocol (offline per-demo fits)", "causal online", "Table 3", "ground truth (benchmark mode)", "ORACLE"] {
+    for needle in [
+        "paper protocol (offline per-demo fits)",
+        "causal online",
+        "Table 3",
+        "ground truth (benchmark mode)",
+        "ORACLE",
+    ] {
         assert!(stdout.contains(needle), "no `{needle}` in:\n{stdout}");
     }
 
@@ -58,11 +64,24 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     }
     // The paper's ordering: the sensor best case is at least as good as the paper's approach.
     let norm = |m: &str| finite(&json["methods"][m]["offline"]["nrmse"]["norm"]["mean"], m);
-    assert!(norm("C_FS-K_FS") <= norm("C_V-K_PSM"), "C_FS-K_FS {} > C_V-K_PSM {}", norm("C_FS-K_FS"), norm("C_V-K_PSM"));
+    assert!(
+        norm("C_FS-K_FS") <= norm("C_V-K_PSM"),
+        "C_FS-K_FS {} > C_V-K_PSM {}",
+        norm("C_FS-K_FS"),
+        norm("C_V-K_PSM")
+    );
     assert!(json.get("contact").is_none() && json.get("position").is_none(), "no vision, no vision metrics");
 
-    let figures: Vec<_> = std::fs::read_dir(&report).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name().into_string().unwrap()).filter(|n| n.ends_with(".svg")).collect();
-    assert!(figures.iter().any(|n| n.starts_with("force_demo")) && figures.iter().any(|n| n.starts_with("stiffness_demo")), "{figures:?}");
+    let figures: Vec<_> = std::fs::read_dir(&report)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().into_string().unwrap())
+        .filter(|n| n.ends_with(".svg"))
+        .collect();
+    assert!(
+        figures.iter().any(|n| n.starts_with("force_demo")) && figures.iter().any(|n| n.starts_with("stiffness_demo")),
+        "{figures:?}"
+    );
     for f in &figures {
         let svg = std::fs::read_to_string(report.join(f)).unwrap();
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && !svg.contains("NaN"), "{f}");
@@ -72,7 +91,10 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
 /// The repository's trained models (config/default.toml), or None with a note when absent.
 fn trained_models_present() -> bool {
     let onnx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
-    let missing: Vec<_> = ["keypoints.onnx", "contact_small_cnn.onnx", "position_fcn.onnx"].into_iter().filter(|f| !onnx.join(f).is_file()).collect();
+    let missing: Vec<_> = ["keypoints.onnx", "contact_small_cnn.onnx", "position_fcn.onnx"]
+        .into_iter()
+        .filter(|f| !onnx.join(f).is_file())
+        .collect();
     if !missing.is_empty() {
         eprintln!("note: {missing:?} not in models/onnx; eval --contact vision not checked");
     }
@@ -95,11 +117,21 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
     let dir = scratch_dir("eval-vision");
     let scenario = small_scenario(&dir);
     let report = dir.join("report");
-    let out = haptics(&["eval", "--scenario", scenario.to_str().unwrap(), "--contact", "vision", "--report", report.to_str().unwrap()]);
+    let out = haptics(&[
+        "eval",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--contact",
+        "vision",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "haptics eval --contact vision failed:\n{stdout}\n{stderr}");
-    for needle in ["Table 1", "Table 2", "contact: vision", "LEARNED", "scored as \"no contact\"", "paper small CNN", "paper FCN"] {
+    for needle in
+        ["Table 1", "Table 2", "contact: vision", "LEARNED", "scored as \"no contact\"", "paper small CNN", "paper FCN"]
+    {
         assert!(stdout.contains(needle), "no `{needle}` in:\n{stdout}");
     }
     assert!(!stdout.contains("ORACLE"), "{stdout}");
@@ -125,7 +157,10 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
     // The force tables use the vision contact and position.
     for m in METHODS {
         for protocol in ["offline", "online"] {
-            finite(&json["methods"][m][protocol]["nrmse"]["norm"]["mean"], &format!("methods.{m}.{protocol}.nrmse.norm.mean"));
+            finite(
+                &json["methods"][m][protocol]["nrmse"]["norm"]["mean"],
+                &format!("methods.{m}.{protocol}.nrmse.norm.mean"),
+            );
         }
     }
     for d in json["demos"].as_array().unwrap() {
@@ -138,8 +173,22 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
 fn vision_contact_needs_a_contact_model_in_the_config() {
     let dir = scratch_dir("eval-vision-cfg");
     let onnx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
-    let config = write_config(&dir, "no-contact.toml", &format!("[vision.models.keypoints]\nfile = \"{}\"\n", onnx.join("keypoints.onnx").display()));
-    let out = haptics(&["eval", "--suite", "silicone", "--contact", "vision", "--demos", "1", "--config", config.to_str().unwrap()]);
+    let config = write_config(
+        &dir,
+        "no-contact.toml",
+        &format!("[vision.models.keypoints]\nfile = \"{}\"\n", onnx.join("keypoints.onnx").display()),
+    );
+    let out = haptics(&[
+        "eval",
+        "--suite",
+        "silicone",
+        "--contact",
+        "vision",
+        "--demos",
+        "1",
+        "--config",
+        config.to_str().unwrap(),
+    ]);
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("has no [vision.models.contact]") && stderr.contains("no-contact.toml"), "{stderr}");

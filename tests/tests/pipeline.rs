@@ -143,8 +143,20 @@ fn frames_estimates_kinematics_and_commands_flow_across_processes_and_sigterm_en
     assert!(seen.states.iter().all(|s| s.demo_id == 7));
 
     // Reports: summary.json with stable stage names; the HdrHistogram logs decode.
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
-    for stage in ["camera.produce", "transport.frame", "vision.total", "transport.estimate", "kinematics.compute", "transport.kinematics", "force.tick_compute", "force.tick_lateness", "e2e.capture_to_force", "e2e.sample_to_command"] {
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
+    for stage in [
+        "camera.produce",
+        "transport.frame",
+        "vision.total",
+        "transport.estimate",
+        "kinematics.compute",
+        "transport.kinematics",
+        "force.tick_compute",
+        "force.tick_lateness",
+        "e2e.capture_to_force",
+        "e2e.sample_to_command",
+    ] {
         let count = summary["stages"][stage]["count"].as_u64().unwrap_or(0);
         assert!(count > 0, "stage {stage} empty in {summary}");
         for key in ["p50_ns", "p90_ns", "p99_ns", "p999_ns", "max_ns"] {

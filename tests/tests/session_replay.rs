@@ -25,8 +25,15 @@ fn exported_video_and_kinematics_replay_together_on_one_clock() {
         let text = std::fs::read_to_string(demo.join("frames.csv")).unwrap();
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-        let (t, l) = (header.iter().position(|c| *c == "time_s").unwrap(), header.iter().position(|c| *c == "left_image").unwrap());
-        lines.map(|r| r.split(',').collect::<Vec<_>>()).filter(|c| !c[l].is_empty()).map(|c| c[t].parse().unwrap()).collect()
+        let (t, l) = (
+            header.iter().position(|c| *c == "time_s").unwrap(),
+            header.iter().position(|c| *c == "left_image").unwrap(),
+        );
+        lines
+            .map(|r| r.split(',').collect::<Vec<_>>())
+            .filter(|c| !c[l].is_empty())
+            .map(|c| c[t].parse().unwrap())
+            .collect()
     };
     assert!(frame_times.len() > 50, "{} frames exported", frame_times.len());
 
@@ -55,7 +62,12 @@ fn exported_video_and_kinematics_replay_together_on_one_clock() {
     }
     let (code, output) = driver.join().unwrap();
     assert_eq!(code, 0, "{output}");
-    assert!(seen_estimates.len() > 20 && seen_states.len() > 1000, "{} estimates, {} states", seen_estimates.len(), seen_states.len());
+    assert!(
+        seen_estimates.len() > 20 && seen_states.len() > 1000,
+        "{} estimates, {} states",
+        seen_estimates.len(),
+        seen_states.len()
+    );
 
     // One clock: the first kinematic sample of the recording (time 0) and the frame recorded at
     // time t are t apart on the monotonic clock; contact comes from the recording's sensor.
@@ -65,8 +77,15 @@ fn exported_video_and_kinematics_replay_together_on_one_clock() {
     for e in &seen_estimates {
         let recorded_s = frame_times[e.frame_seq as usize];
         let offset_s = (e.frame_capture_ns - epoch_ns) as f64 * 1e-9;
-        assert!((offset_s - recorded_s).abs() < 1e-6, "frame {} captured at {offset_s} s, recorded at {recorded_s} s", e.frame_seq);
-        assert!(e.flags & haptics_runtime::contract::vision_flags::CONTACT_VALID != 0, "no contact from the recording's sensor");
+        assert!(
+            (offset_s - recorded_s).abs() < 1e-6,
+            "frame {} captured at {offset_s} s, recorded at {recorded_s} s",
+            e.frame_seq
+        );
+        assert!(
+            e.flags & haptics_runtime::contract::vision_flags::CONTACT_VALID != 0,
+            "no contact from the recording's sensor"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -4,7 +4,9 @@
 
 use haptics_runtime::config::{Config, ConfigLoadError};
 use haptics_runtime::contract::{STEREO_KEYPOINTS, VIEW_BYTES, VisionEstimate, vision_flags, vision_stage};
-use haptics_runtime::inference::{self, Dim, Mismatch, ModelDesc, ModelLoadError, OnnxModel, RuntimeInitError, TensorDesc};
+use haptics_runtime::inference::{
+    self, Dim, Mismatch, ModelDesc, ModelLoadError, OnnxModel, RuntimeInitError, TensorDesc,
+};
 use haptics_runtime::transport::Endpoint;
 use haptics_runtime::vision::{self, Pipeline, View};
 use haptics_tests::{Launched, scratch_dir, unique_instance, write_config};
@@ -34,7 +36,10 @@ fn a_missing_model_file_is_named() {
     let err = load_err(&desc);
     assert!(matches!(err, ModelLoadError::Missing { .. }), "{err:?}");
     let text = err.to_string();
-    assert!(text.contains("contact model") && text.contains("no_such_model.onnx") && text.contains("does not exist"), "{text}");
+    assert!(
+        text.contains("contact model") && text.contains("no_such_model.onnx") && text.contains("does not exist"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -52,7 +57,10 @@ fn a_wrong_input_shape_names_the_dim() {
     assert!(matches!(**mismatch, Mismatch::Dim { axis: 2, .. }), "{mismatch:?}");
     let text = err.to_string();
     assert!(text.contains("contact_wrong_shape.onnx"), "{text}");
-    assert!(text.contains("input `crop` has shape [1, 3, 224, 224], expected [1, 3, 234, 234]: dim 2 is 224, expected 234"), "{text}");
+    assert!(
+        text.contains("input `crop` has shape [1, 3, 224, 224], expected [1, 3, 234, 234]: dim 2 is 224, expected 234"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -60,7 +68,10 @@ fn a_wrong_output_name_lists_the_model_outputs() {
     let mut desc = contact_desc("contact.onnx");
     desc.outputs[0].name = "probability".into();
     let text = load_err(&desc).to_string();
-    assert!(text.contains("contact.onnx") && text.contains("has no output named `probability` (its outputs: logits)"), "{text}");
+    assert!(
+        text.contains("contact.onnx") && text.contains("has no output named `probability` (its outputs: logits)"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -109,7 +120,10 @@ fn a_named_library_that_does_not_exist_is_an_error_not_a_fallback() {
     let err = inference::resolve_library(Some(Path::new("/nonexistent/libonnxruntime.so.1.31.1"))).unwrap_err();
     assert!(matches!(err, RuntimeInitError::Missing { origin: inference::LibraryOrigin::Config, .. }), "{err:?}");
     let text = err.to_string();
-    assert!(text.contains("/nonexistent/libonnxruntime.so.1.31.1") && text.contains("vision.onnxruntime_library"), "{text}");
+    assert!(
+        text.contains("/nonexistent/libonnxruntime.so.1.31.1") && text.contains("vision.onnxruntime_library"),
+        "{text}"
+    );
     // Without config and environment the build-time copy is used.
     if std::env::var_os("ORT_DYLIB_PATH").is_none() {
         let (path, origin) = inference::resolve_library(None).expect("runtime/build.rs fetched ONNX Runtime");
@@ -132,7 +146,13 @@ fn fixture_config(extra: &str) -> Config {
 fn fixture_pipeline(config: &Config) -> Pipeline<OnnxModel> {
     let setup = vision::setup(&config.vision).unwrap();
     let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads).unwrap();
-    Pipeline::new(setup.params, load(&setup.keypoints), setup.contact.as_ref().map(load), setup.position.as_ref().map(load)).unwrap()
+    Pipeline::new(
+        setup.params,
+        load(&setup.keypoints),
+        setup.contact.as_ref().map(load),
+        setup.position.as_ref().map(load),
+    )
+    .unwrap()
 }
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -181,7 +201,11 @@ fn the_fixture_models_decode_to_the_hand_computed_keypoints_contact_and_position
         assert!((got.score - sigmoid(3.0 * normalised_mean(255))).abs() < 1e-4, "right {k}: {got:?}");
     }
     // Contact: softmax([0, mean of the normalised crop])[1] on a uniform grey crop.
-    assert!(est.has(vision_flags::KEYPOINTS_VALID | vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID), "flags {:#b}", est.flags);
+    assert!(
+        est.has(vision_flags::KEYPOINTS_VALID | vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID),
+        "flags {:#b}",
+        est.flags
+    );
     assert!((est.contact_probability - sigmoid(normalised_mean(128))).abs() < 1e-5, "{}", est.contact_probability);
     // Position: (x[0], x[17], 0.5·x[8] + 0.25) = (u_L0 / 960, v_R0 / 540, 0.5·u_L4 / 960 + 0.25).
     let kp = &est.keypoints;
@@ -189,8 +213,18 @@ fn the_fixture_models_decode_to_the_hand_computed_keypoints_contact_and_position
     for (got, want) in est.normalised_position.iter().zip(want) {
         assert!((got - want).abs() < 1e-5, "{:?} vs {want:?}", est.normalised_position);
     }
-    for stage in [vision_stage::PREPROCESS, vision_stage::KEYPOINTS, vision_stage::CROP, vision_stage::CONTACT, vision_stage::POSITION] {
-        assert!(est.stage_ns[stage] > 0 && est.stage_ns[stage] <= est.stage_ns[vision_stage::TOTAL], "{:?}", est.stage_ns);
+    for stage in [
+        vision_stage::PREPROCESS,
+        vision_stage::KEYPOINTS,
+        vision_stage::CROP,
+        vision_stage::CONTACT,
+        vision_stage::POSITION,
+    ] {
+        assert!(
+            est.stage_ns[stage] > 0 && est.stage_ns[stage] <= est.stage_ns[vision_stage::TOTAL],
+            "{:?}",
+            est.stage_ns
+        );
     }
     assert_eq!(est.keypoints.len(), STEREO_KEYPOINTS);
 }
@@ -206,7 +240,12 @@ fn low_keypoint_confidence_invalidates_contact_then_position() {
 
     let mut pipeline = fixture_pipeline(&fixture_config("min_keypoint_score = 0.99"));
     let est = process_fixture_frame(&mut pipeline);
-    assert!(!est.has(vision_flags::CONTACT_VALID) && !est.has(vision_flags::POSITION_VALID) && !est.has(vision_flags::KEYPOINTS_VALID), "{est:?}");
+    assert!(
+        !est.has(vision_flags::CONTACT_VALID)
+            && !est.has(vision_flags::POSITION_VALID)
+            && !est.has(vision_flags::KEYPOINTS_VALID),
+        "{est:?}"
+    );
     assert_eq!(est.normalised_position, [0.0; 3]);
 }
 
@@ -233,7 +272,12 @@ fn config_problems(text: &str) -> Vec<String> {
 fn vision_config_problems_name_their_keys() {
     let problems = config_problems("[vision]\ncontact_source = \"model\"\nmin_keypoint_score = 1.5\n");
     assert!(problems.iter().any(|p| p.starts_with("vision.min_keypoint_score:")), "{problems:?}");
-    assert!(problems.iter().any(|p| p.starts_with("vision.contact_source:") && p.contains("needs [vision.models.keypoints]")), "{problems:?}");
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.starts_with("vision.contact_source:") && p.contains("needs [vision.models.keypoints]")),
+        "{problems:?}"
+    );
     let problems = config_problems(
         "[vision.models.keypoints]\nfile = \"missing.onnx\"\nsize = [256, 480]\nnormalisation = \"imagenett\"\nthreads = 0\n\
          [vision.models.contact]\nfile = \"contact.onnx\"\nsize = [600, 234]\nnormalisation = { mean = [0.5, 0.5, 0.5], std = [0.0, 1.0, 1.0] }\n",
@@ -276,7 +320,15 @@ fn the_vision_service_runs_the_models_and_publishes_estimates_with_stage_timings
     let report = dir.join("report");
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
     let estimates = endpoint.subscriber::<VisionEstimate>().unwrap();
-    let args = ["run".to_owned(), "--config".into(), config.to_str().unwrap().into(), "--report".into(), report.to_str().unwrap().into(), "--duration".into(), "4".into()];
+    let args = [
+        "run".to_owned(),
+        "--config".into(),
+        config.to_str().unwrap().into(),
+        "--report".into(),
+        report.to_str().unwrap().into(),
+        "--duration".into(),
+        "4".into(),
+    ];
     let driver = std::thread::spawn(move || {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let run = Launched::start(&args);
@@ -296,14 +348,23 @@ fn the_vision_service_runs_the_models_and_publishes_estimates_with_stage_timings
         assert!(e.has(vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID), "{e:?}");
         assert!(!e.has(vision_flags::CONTACT_FROM_GROUND_TRUTH));
         assert!((0.0..=1.0).contains(&e.contact_probability));
-        for stage in [vision_stage::PREPROCESS, vision_stage::KEYPOINTS, vision_stage::CROP, vision_stage::CONTACT, vision_stage::POSITION] {
+        for stage in [
+            vision_stage::PREPROCESS,
+            vision_stage::KEYPOINTS,
+            vision_stage::CROP,
+            vision_stage::CONTACT,
+            vision_stage::POSITION,
+        ] {
             assert!(e.stage_ns[stage] > 0, "stage {stage} untimed: {:?}", e.stage_ns);
         }
         assert!(e.stage_ns[vision_stage::TOTAL] >= e.stage_ns[..vision_stage::TOTAL].iter().sum::<u64>());
         assert!(e.received_ns + e.stage_ns[vision_stage::TOTAL] <= e.published_ns);
     }
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
-    for stage in ["vision.preprocess", "vision.keypoints", "vision.crop", "vision.contact", "vision.position", "vision.total"] {
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
+    for stage in
+        ["vision.preprocess", "vision.keypoints", "vision.crop", "vision.contact", "vision.position", "vision.total"]
+    {
         assert!(summary["stages"][stage]["count"].as_u64().unwrap_or(0) > 10, "{stage} in {summary}");
     }
     assert_eq!(summary["counters"]["frames_failed"], 0, "{summary}");
@@ -324,7 +385,11 @@ fn a_run_with_a_wrong_model_or_library_fails_at_start_naming_the_file_and_the_mi
         (
             "badshape",
             String::new(),
-            vec!["vision-inference", "contact_wrong_shape.onnx does not match its description", "dim 2 is 224, expected 234"],
+            vec![
+                "vision-inference",
+                "contact_wrong_shape.onnx does not match its description",
+                "dim 2 is 224, expected 234",
+            ],
         ),
     ] {
         let instance = unique_instance(tag);
@@ -401,7 +466,9 @@ fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
     let mut frame = vec![0u8; haptics_runtime::contract::STEREO_FRAME_BYTES];
     for demo in scenario.demonstrations().iter().filter(|d| d.split.as_str() == "test") {
         let mut sim = Simulation::new(&scenario, &[demo.id]).unwrap();
-        let mut renderer = StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64).unwrap();
+        let mut renderer =
+            StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64)
+                .unwrap();
         let period_ns = 1_000_000_000 / 30;
         let frames = (demo.duration_ns / period_ns) as usize;
         // Pass 1: the tip at every 30 Hz frame, for the per-demonstration min–max (paper Eq. 4).
@@ -423,7 +490,8 @@ fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
             acc.frames += 1;
             for (got, want) in est.keypoints.iter().zip(&truth) {
                 if want.score > 0.0 {
-                    acc.keypoint_errors_px.push(((got.u_px - want.u_px).powi(2) + (got.v_px - want.v_px).powi(2)).sqrt());
+                    acc.keypoint_errors_px
+                        .push(((got.u_px - want.u_px).powi(2) + (got.v_px - want.v_px).powi(2)).sqrt());
                 }
             }
             let in_contact = sample.sensor_force_n.iter().map(|f| f * f).sum::<f64>().sqrt() > 0.2;
@@ -436,7 +504,13 @@ fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
             if let Some(model) = contact_model.as_mut() {
                 let k = truth[haptics_runtime::twin::render::CROP_KEYPOINT];
                 let rect = vision::preprocess::crop_rect(k.u_px, k.v_px, 234, 234, 960, 540);
-                vision::preprocess::crop_into(&full_view(l), rect, &vision::preprocess::Normalisation::IMAGENET, &mut crop).unwrap();
+                vision::preprocess::crop_into(
+                    &full_view(l),
+                    rect,
+                    &vision::preprocess::Normalisation::IMAGENET,
+                    &mut crop,
+                )
+                .unwrap();
                 model.run(&[&crop]).unwrap();
                 let p = vision::decode::contact_probability(model.output(0).1, true).unwrap();
                 acc.contact_true_crop.push((p >= 0.5, in_contact));
@@ -506,7 +580,10 @@ fn trained_models_on_freshly_rendered_test_demonstrations() {
     if !acc.contact.is_empty() {
         let [out, inside] = acc.contact_p_by_truth;
         let separation = inside.0 / inside.1.max(1) as f64 - out.0 / out.1.max(1) as f64;
-        assert!(separation > CONTACT_SEPARATION_MIN, "mean contact probability in contact − out of contact = {separation}");
+        assert!(
+            separation > CONTACT_SEPARATION_MIN,
+            "mean contact probability in contact − out of contact = {separation}"
+        );
         assert!(f1(&acc.contact) >= CONTACT_F1_MIN, "contact F1 {}", f1(&acc.contact));
     }
 }

@@ -2,12 +2,8 @@
 //! baselines: a kinematic ring-buffer push alone, and the push_* calls of one tick.
 
 use haptics_bench::{print_table, time_each};
-use haptics_runtime::contract::{
-    GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags,
-};
-use haptics_runtime::estimation::{
-    Estimator, EstimatorParams, KinSample, KinematicHistory, Shaper, ShapingParams,
-};
+use haptics_runtime::contract::{GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags};
+use haptics_runtime::estimation::{Estimator, EstimatorParams, KinSample, KinematicHistory, Shaper, ShapingParams};
 use std::hint::black_box;
 
 const MS: u64 = 1_000_000;
@@ -21,28 +17,17 @@ fn inputs(i: u64) -> (KinematicState, GroundTruth, Option<VisionEstimate>) {
     let z = 0.008 * phase.sin();
     let p = [0.003 * phase.cos(), 0.002 * (2.0 * phase).sin(), z];
     let contact = z < 0.0;
-    let f = if contact {
-        [0.2, -0.1, 300.0 * z]
-    } else {
-        [0.0; 3]
-    };
+    let f = if contact { [0.2, -0.1, 300.0 * z] } else { [0.0; 3] };
     let kin = KinematicState {
         seq: i,
         sample_ns: t,
         tip_pos_m: p,
         desired_pos_m: [p[0], p[1], p[2] + f[2] / 500.0],
         f_psm_n: [f[0] + 0.05, f[1], f[2] * 0.9],
-        flags: kinematic_flags::MEASURED_VALID
-            | kinematic_flags::SETPOINT_VALID
-            | kinematic_flags::EFFORT_VALID,
+        flags: kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID,
         ..Default::default()
     };
-    let gt = GroundTruth {
-        seq: i,
-        sample_ns: t,
-        sensor_force_n: f,
-        ..Default::default()
-    };
+    let gt = GroundTruth { seq: i, sample_ns: t, sensor_force_n: f, ..Default::default() };
     let vision = (i.is_multiple_of(33) && t > 50 * MS).then(|| VisionEstimate {
         frame_seq: i / 33,
         frame_capture_ns: t - 50 * MS,

@@ -45,19 +45,13 @@ fn main() {
         black_box(psm.jacobian_body(black_box(&q)));
     });
     let wrench = time_each("wrench_from_efforts (FK+J+SVD)", WARMUP, ITERATIONS, || {
-        black_box(psm.wrench_from_efforts(
-            black_box(&next()),
-            black_box(&effort),
-            WrenchFrame::Base,
-        ));
+        black_box(psm.wrench_from_efforts(black_box(&next()), black_box(&effort), WrenchFrame::Base));
     });
     let mut state = KinematicState::default();
     let fill = time_each("fill_state (tip, p_des, F_PSM)", WARMUP, ITERATIONS, || {
         let q = next();
         let q7 = [q[0], q[1], q[2], q[3], q[4], q[5], 0.3];
-        let e7 = [
-            effort[0], effort[1], effort[2], effort[3], effort[4], effort[5], 0.0,
-        ];
+        let e7 = [effort[0], effort[1], effort[2], effort[3], effort[4], effort[5], 0.0];
         psm.fill_state(black_box(&q7), black_box(&q7), black_box(&e7), &mut state);
         black_box(&state);
     });
@@ -69,9 +63,5 @@ fn main() {
         let seed = configs[(k + CONFIGURATIONS - 1) % CONFIGURATIONS];
         black_box(psm.inverse(black_box(&targets[k]), black_box(&seed)).ok());
     });
-    print_table(
-        "PSM kinematics per sample (LND)",
-        &[&fk, &fk_jac, &wrench, &fill, &ik],
-        Some("forward (FK)"),
-    );
+    print_table("PSM kinematics per sample (LND)", &[&fk, &fk_jac, &wrench, &fill, &ik], Some("forward (FK)"));
 }

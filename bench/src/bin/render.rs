@@ -19,11 +19,7 @@ fn palpation(i: usize) -> SceneState {
     let dent = (-height).max(0.0) * 0.8;
     let (s, c) = (0.3f64.sin(), 0.3f64.cos());
     SceneState {
-        tip_pos_m: [
-            0.002 * phase.sin(),
-            0.0,
-            SURFACE_Z_M + height.max(0.0) - dent,
-        ],
+        tip_pos_m: [0.002 * phase.sin(), 0.0, SURFACE_Z_M + height.max(0.0) - dent],
         // Shaft tilted 0.3 rad about the x axis.
         tip_rotation: [1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c],
         jaw_rad: 0.4 * (1.0 + phase.sin()),
@@ -49,44 +45,26 @@ fn main() -> anyhow::Result<()> {
         black_box(&out);
     });
     let mut rows = vec![memcpy];
-    for (look, name) in [
-        (TissueLook::Silicone, "silicone"),
-        (TissueLook::ChickenSkin, "chicken"),
-    ] {
+    for (look, name) in [(TissueLook::Silicone, "silicone"), (TissueLook::ChickenSkin, "chicken")] {
         let mut r = StereoRenderer::new(&viewpoint, look, 1)?;
         let mut i = 0;
-        rows.push(time_each(
-            &format!("render stereo, {name} palpation"),
-            20,
-            FRAMES,
-            || {
-                black_box(r.render_into(&palpation(i), &mut out).expect("renders"));
-                i += 1;
-            },
-        ));
+        rows.push(time_each(&format!("render stereo, {name} palpation"), 20, FRAMES, || {
+            black_box(r.render_into(&palpation(i), &mut out).expect("renders"));
+            i += 1;
+        }));
         let mut free = palpation(0);
         free.tip_pos_m[2] += 0.02;
-        rows.push(time_each(
-            &format!("render stereo, {name} free (no dent)"),
-            20,
-            FRAMES,
-            || {
-                black_box(r.render_into(&free, &mut out).expect("renders"));
-            },
-        ));
+        rows.push(time_each(&format!("render stereo, {name} free (no dent)"), 20, FRAMES, || {
+            black_box(r.render_into(&free, &mut out).expect("renders"));
+        }));
     }
     // Background copy + RGB pack and little else: the tool is far out of view.
     let mut r = StereoRenderer::new(&viewpoint, TissueLook::Silicone, 1)?;
     let mut away = palpation(0);
     away.tip_pos_m = [5.0, 5.0, SURFACE_Z_M + 0.05];
-    rows.push(time_each(
-        "background copy + RGB pack (tool away)",
-        20,
-        FRAMES,
-        || {
-            black_box(r.render_into(&away, &mut out).expect("renders"));
-        },
-    ));
+    rows.push(time_each("background copy + RGB pack (tool away)", 20, FRAMES, || {
+        black_box(r.render_into(&away, &mut out).expect("renders"));
+    }));
     let mut i = 0;
     rows.push(time_each("project keypoints only", 20, FRAMES, || {
         black_box(r.project(&palpation(i)));
@@ -96,10 +74,6 @@ fn main() -> anyhow::Result<()> {
         black_box(StereoRenderer::new(&viewpoint, TissueLook::ChickenSkin, 2).expect("renderer"));
     }));
     let refs: Vec<_> = rows.iter().collect();
-    print_table(
-        "twin stereo renderer, 2×960×540 RGB per frame",
-        &refs,
-        Some("memcpy stereo frame (baseline)"),
-    );
+    print_table("twin stereo renderer, 2×960×540 RGB per frame", &refs, Some("memcpy stereo frame (baseline)"));
     Ok(())
 }

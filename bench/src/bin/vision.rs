@@ -46,7 +46,8 @@ fn workspace() -> PathBuf {
 /// `count` stereo frames of the silicone test split, 100 ms of twin time apart.
 fn render_frames(count: usize) -> anyhow::Result<Vec<Vec<u8>>> {
     let scenario = Scenario::suite("silicone")?;
-    let schedule: Vec<u32> = scenario.demonstrations().iter().filter(|d| d.split.as_str() == "test").map(|d| d.id).collect();
+    let schedule: Vec<u32> =
+        scenario.demonstrations().iter().filter(|d| d.split.as_str() == "test").map(|d| d.id).collect();
     let mut sim = Simulation::new(&scenario, &schedule)?;
     let mut renderers: HashMap<usize, StereoRenderer> = HashMap::new();
     let mut frames = Vec::with_capacity(count);
@@ -103,7 +104,13 @@ const STAGES: [(usize, &str); 6] = [
 ];
 
 /// Runs the pipeline over the frames; one series per sub-stage (only frames where it ran).
-fn measure(label: &str, pipeline: &mut Pipeline<OnnxModel>, frames: &[Vec<u8>], count: usize, budget: Duration) -> anyhow::Result<Vec<Series>> {
+fn measure(
+    label: &str,
+    pipeline: &mut Pipeline<OnnxModel>,
+    frames: &[Vec<u8>],
+    count: usize,
+    budget: Duration,
+) -> anyhow::Result<Vec<Series>> {
     let mut series: Vec<Series> = STAGES.iter().map(|(_, s)| Series::new(format!("{label}: {s}"))).collect();
     let now = haptics_runtime::clock::now_ns;
     for frame in frames.iter().cycle().take(10) {
@@ -154,7 +161,10 @@ fn main() -> anyhow::Result<()> {
             let text = "[vision]\ncontact_source = \"model\"\n[vision.models.keypoints]\nfile = \"keypoints.onnx\"\n\
                         [vision.models.contact]\nfile = \"contact.onnx\"\n[vision.models.position]\nfile = \"position.onnx\"\n";
             let c = Config::from_toml_str(text, &root.join("tests/fixtures/bench.toml"))?;
-            println!("note: {} has no usable models; timing the test fixtures (tiny graphs, not the trained models)", config_path.display());
+            println!(
+                "note: {} has no usable models; timing the test fixtures (tiny graphs, not the trained models)",
+                config_path.display()
+            );
             (c.vision, "tests/fixtures".to_owned())
         }
     };
@@ -178,7 +188,12 @@ fn main() -> anyhow::Result<()> {
         rows.extend(measure(&format!("default, {threads} thr"), &mut p, &frames, args.frames, budget)?);
     }
     let effnet = args.efficientnet.clone().or_else(|| {
-        [root.join("models/onnx/contact_efficientnet_b3.onnx"), PathBuf::from("/work/data/contact_efficientnet_b3.onnx")].into_iter().find(|p| p.is_file())
+        [
+            root.join("models/onnx/contact_efficientnet_b3.onnx"),
+            PathBuf::from("/work/data/contact_efficientnet_b3.onnx"),
+        ]
+        .into_iter()
+        .find(|p| p.is_file())
     });
     match effnet {
         Some(path) if path.is_file() => {
@@ -190,10 +205,18 @@ fn main() -> anyhow::Result<()> {
                 rows.extend(measure(&format!("EfficientNet-B3, {threads} thr"), &mut p, &frames, args.frames, budget)?);
             }
         }
-        _ => println!("skipped EfficientNet-B3: no contact_efficientnet_b3.onnx in models/onnx/ or /work/data/ (pass --efficientnet FILE)"),
+        _ => println!(
+            "skipped EfficientNet-B3: no contact_efficientnet_b3.onnx in models/onnx/ or /work/data/ (pass --efficientnet FILE)"
+        ),
     }
     let refs: Vec<&Series> = rows.iter().filter(|s| !s.hist.is_empty()).collect();
-    print_table("vision per stereo frame (2×960×540 RGB), ONNX Runtime CPU", &refs, Some("preprocess both views (baseline)"));
-    println!("frame period at 30 Hz: 33.3 ms; a total above it means the service skips frames (it always takes the newest)");
+    print_table(
+        "vision per stereo frame (2×960×540 RGB), ONNX Runtime CPU",
+        &refs,
+        Some("preprocess both views (baseline)"),
+    );
+    println!(
+        "frame period at 30 Hz: 33.3 ms; a total above it means the service skips frames (it always takes the newest)"
+    );
     Ok(())
 }

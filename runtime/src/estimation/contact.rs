@@ -63,45 +63,14 @@ impl ContactParams {
 
     /// Range checks, NaN-proof.
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
-        problems.range(
-            &key(key_prefix, "on_threshold"),
-            self.on_threshold,
-            0.0,
-            1e6,
-        );
-        problems.range(
-            &key(key_prefix, "off_threshold"),
-            self.off_threshold,
-            0.0,
-            1e6,
-        );
-        if self.off_threshold.is_finite()
-            && self.on_threshold.is_finite()
-            && self.off_threshold > self.on_threshold
-        {
-            problems.push(
-                key(key_prefix, "off_threshold"),
-                "must not exceed on_threshold (hysteresis)",
-            );
+        problems.range(&key(key_prefix, "on_threshold"), self.on_threshold, 0.0, 1e6);
+        problems.range(&key(key_prefix, "off_threshold"), self.off_threshold, 0.0, 1e6);
+        if self.off_threshold.is_finite() && self.on_threshold.is_finite() && self.off_threshold > self.on_threshold {
+            problems.push(key(key_prefix, "off_threshold"), "must not exceed on_threshold (hysteresis)");
         }
-        problems.range(
-            &key(key_prefix, "min_dwell_ms"),
-            self.min_dwell_ms,
-            0.0,
-            10_000.0,
-        );
-        problems.range(
-            &key(key_prefix, "release_ramp_ms"),
-            self.release_ramp_ms,
-            0.0,
-            10_000.0,
-        );
-        problems.range(
-            &key(key_prefix, "max_interp_gap_ms"),
-            self.max_interp_gap_ms,
-            0.0,
-            10_000.0,
-        );
+        problems.range(&key(key_prefix, "min_dwell_ms"), self.min_dwell_ms, 0.0, 10_000.0);
+        problems.range(&key(key_prefix, "release_ramp_ms"), self.release_ramp_ms, 0.0, 10_000.0);
+        problems.range(&key(key_prefix, "max_interp_gap_ms"), self.max_interp_gap_ms, 0.0, 10_000.0);
     }
 }
 
@@ -126,11 +95,7 @@ pub fn norm3(v: &[f64; 3]) -> f64 {
 
 /// Milliseconds (validated, non-negative) to nanoseconds.
 pub(crate) fn ms_to_ns(ms: f64) -> u64 {
-    if ms.is_finite() && ms > 0.0 {
-        (ms * 1e6).round() as u64
-    } else {
-        0
-    }
+    if ms.is_finite() && ms > 0.0 { (ms * 1e6).round() as u64 } else { 0 }
 }
 
 /// What one observation changed.
@@ -200,9 +165,7 @@ impl ContactTracker {
                 self.onset_ns = self.crossing_ns(capture_ns, value);
                 self.release_candidate_ns = None;
                 self.fade.set(1.0, now_ns);
-                ContactEvent::Onset {
-                    onset_ns: self.onset_ns,
-                }
+                ContactEvent::Onset { onset_ns: self.onset_ns }
             } else {
                 ContactEvent::None
             }
@@ -242,10 +205,7 @@ impl ContactTracker {
     fn crossing_ns(&self, capture_ns: u64, value: f64) -> u64 {
         match self.prev {
             Some((t0, v0))
-                if self.interpolate
-                    && t0 < capture_ns
-                    && capture_ns - t0 <= self.max_gap_ns
-                    && v0 < self.on =>
+                if self.interpolate && t0 < capture_ns && capture_ns - t0 <= self.max_gap_ns && v0 < self.on =>
             {
                 let frac = ((self.on - v0) / (value - v0)).clamp(0.0, 1.0);
                 t0 + (frac * (capture_ns - t0) as f64).round() as u64
@@ -257,11 +217,7 @@ impl ContactTracker {
     /// Advances the release ramp to `now_ns` and returns the contact gain in `[0, 1]`. Call once
     /// per tick. Hot path.
     pub fn gain(&mut self, now_ns: u64) -> f64 {
-        if self.in_contact {
-            1.0
-        } else {
-            self.fade.advance(now_ns, false, self.ramp_ns)
-        }
+        if self.in_contact { 1.0 } else { self.fade.advance(now_ns, false, self.ramp_ns) }
     }
 
     /// In contact (not releasing).
@@ -294,25 +250,13 @@ mod tests {
 
     #[test]
     fn hysteresis_band_keeps_contact() {
-        let mut c = ContactTracker::new(&ContactParams {
-            min_dwell_ms: 0.0,
-            ..ContactParams::vision_default()
-        });
+        let mut c = ContactTracker::new(&ContactParams { min_dwell_ms: 0.0, ..ContactParams::vision_default() });
         assert_eq!(c.observe(0, 0.5, 0), ContactEvent::None);
-        assert!(matches!(
-            c.observe(FRAME_NS, 0.7, FRAME_NS),
-            ContactEvent::Onset { .. }
-        ));
+        assert!(matches!(c.observe(FRAME_NS, 0.7, FRAME_NS), ContactEvent::Onset { .. }));
         // 0.45 is inside the band: stays in contact.
-        assert_eq!(
-            c.observe(2 * FRAME_NS, 0.45, 2 * FRAME_NS),
-            ContactEvent::None
-        );
+        assert_eq!(c.observe(2 * FRAME_NS, 0.45, 2 * FRAME_NS), ContactEvent::None);
         assert!(c.in_contact());
-        assert_eq!(
-            c.observe(3 * FRAME_NS, 0.3, 3 * FRAME_NS),
-            ContactEvent::Released
-        );
+        assert_eq!(c.observe(3 * FRAME_NS, 0.3, 3 * FRAME_NS), ContactEvent::Released);
         assert!(!c.in_contact());
     }
 
@@ -324,28 +268,14 @@ mod tests {
         let ContactEvent::Onset { onset_ns } = c.observe(1_000_000_000 + FRAME_NS, 1.0, 0) else {
             panic!("expected an onset")
         };
-        assert!(
-            onset_ns.abs_diff(1_000_000_000 + FRAME_NS / 2) <= 1,
-            "onset at {onset_ns}"
-        );
+        assert!(onset_ns.abs_diff(1_000_000_000 + FRAME_NS / 2) <= 1, "onset at {onset_ns}");
         // Without interpolation (or across a long gap): the frame's capture time.
-        let mut c = ContactTracker::new(&ContactParams {
-            interpolate_onset: false,
-            ..ContactParams::vision_default()
-        });
+        let mut c = ContactTracker::new(&ContactParams { interpolate_onset: false, ..ContactParams::vision_default() });
         c.observe(0, 0.2, 0);
-        assert_eq!(
-            c.observe(FRAME_NS, 1.0, 0),
-            ContactEvent::Onset { onset_ns: FRAME_NS }
-        );
+        assert_eq!(c.observe(FRAME_NS, 1.0, 0), ContactEvent::Onset { onset_ns: FRAME_NS });
         let mut c = ContactTracker::new(&ContactParams::vision_default());
         c.observe(0, 0.2, 0);
-        assert_eq!(
-            c.observe(10 * FRAME_NS, 1.0, 0),
-            ContactEvent::Onset {
-                onset_ns: 10 * FRAME_NS
-            }
-        );
+        assert_eq!(c.observe(10 * FRAME_NS, 1.0, 0), ContactEvent::Onset { onset_ns: 10 * FRAME_NS });
     }
 
     #[test]
@@ -353,25 +283,13 @@ mod tests {
         let mut c = ContactTracker::new(&ContactParams::vision_default());
         c.observe(0, 0.9, 0);
         assert_eq!(c.observe(FRAME_NS, 0.1, FRAME_NS), ContactEvent::None);
-        assert_eq!(
-            c.observe(2 * FRAME_NS, 0.9, 2 * FRAME_NS),
-            ContactEvent::None
-        );
+        assert_eq!(c.observe(2 * FRAME_NS, 0.9, 2 * FRAME_NS), ContactEvent::None);
         assert!(c.in_contact());
         assert_eq!(c.gain(2 * FRAME_NS), 1.0);
         // Off for 3 frames (span 66 ms ≥ 50 ms dwell) releases.
-        assert_eq!(
-            c.observe(3 * FRAME_NS, 0.1, 3 * FRAME_NS),
-            ContactEvent::None
-        );
-        assert_eq!(
-            c.observe(4 * FRAME_NS, 0.1, 4 * FRAME_NS),
-            ContactEvent::None
-        );
-        assert_eq!(
-            c.observe(5 * FRAME_NS, 0.1, 5 * FRAME_NS),
-            ContactEvent::Released
-        );
+        assert_eq!(c.observe(3 * FRAME_NS, 0.1, 3 * FRAME_NS), ContactEvent::None);
+        assert_eq!(c.observe(4 * FRAME_NS, 0.1, 4 * FRAME_NS), ContactEvent::None);
+        assert_eq!(c.observe(5 * FRAME_NS, 0.1, 5 * FRAME_NS), ContactEvent::Released);
         // Ramp: 100 ms to zero.
         let t = 5 * FRAME_NS;
         assert!((c.gain(t + 50_000_000) - 0.5).abs() < 1e-9);
@@ -387,12 +305,7 @@ mod tests {
         let mut c = ContactTracker::new(&ContactParams::sensor_default());
         assert_eq!(c.observe(1_000_000, 0.1, 1_000_000), ContactEvent::None);
         // 0.1 → 0.3 over 1 ms crosses 0.2 at 1.5 ms.
-        assert_eq!(
-            c.observe(2_000_000, 0.3, 2_000_000),
-            ContactEvent::Onset {
-                onset_ns: 1_500_000
-            }
-        );
+        assert_eq!(c.observe(2_000_000, 0.3, 2_000_000), ContactEvent::Onset { onset_ns: 1_500_000 });
         assert_eq!(c.observe(3_000_000, 0.2, 3_000_000), ContactEvent::Released);
         assert_eq!(c.gain(3_000_000), 0.0);
     }

@@ -11,10 +11,7 @@ pub struct Fade {
 impl Fade {
     /// A fade resting at `gain` (clamped to `[0, 1]`).
     pub fn at(gain: f64) -> Self {
-        Self {
-            gain: clamp_unit(gain),
-            last_ns: None,
-        }
+        Self { gain: clamp_unit(gain), last_ns: None }
     }
 
     /// The current gain.
@@ -38,11 +35,7 @@ impl Fade {
             self.gain = target;
         } else {
             let step = elapsed_ns as f64 / duration_ns as f64;
-            self.gain = if rising {
-                (self.gain + step).min(1.0)
-            } else {
-                (self.gain - step).max(0.0)
-            };
+            self.gain = if rising { (self.gain + step).min(1.0) } else { (self.gain - step).max(0.0) };
         }
         self.gain
     }

@@ -44,11 +44,7 @@ pub struct KinematicHistory {
 impl KinematicHistory {
     /// Preallocates room for `capacity` samples (at least 2).
     pub fn with_capacity(capacity: usize) -> Self {
-        Self {
-            buf: vec![KinSample::default(); capacity.max(2)],
-            head: 0,
-            len: 0,
-        }
+        Self { buf: vec![KinSample::default(); capacity.max(2)], head: 0, len: 0 }
     }
 
     /// How many samples fit.
@@ -96,26 +92,15 @@ impl KinematicHistory {
 
     /// Appends a sample, overwriting the oldest when full. Hot path: no allocation.
     pub fn push(&mut self, s: KinSample) -> Result<(), HistoryError> {
-        let finite = s
-            .tip_pos_m
-            .iter()
-            .chain(&s.desired_pos_m)
-            .chain(&s.f_psm_n)
-            .all(|v| v.is_finite())
-            && s.sensor_force_n
-                .is_none_or(|f| f.iter().all(|v| v.is_finite()));
+        let finite = s.tip_pos_m.iter().chain(&s.desired_pos_m).chain(&s.f_psm_n).all(|v| v.is_finite())
+            && s.sensor_force_n.is_none_or(|f| f.iter().all(|v| v.is_finite()));
         if !finite {
-            return Err(HistoryError::NonFinite {
-                sample_ns: s.sample_ns,
-            });
+            return Err(HistoryError::NonFinite { sample_ns: s.sample_ns });
         }
         if let Some(newest) = self.latest()
             && s.sample_ns <= newest.sample_ns
         {
-            return Err(HistoryError::NotMonotonic {
-                newest_ns: newest.sample_ns,
-                got_ns: s.sample_ns,
-            });
+            return Err(HistoryError::NotMonotonic { newest_ns: newest.sample_ns, got_ns: s.sample_ns });
         }
         let cap = self.buf.len();
         if self.len == cap {
@@ -146,11 +131,7 @@ impl KinematicHistory {
     pub fn nearest(&self, t_ns: u64) -> Option<&KinSample> {
         let i = self.lower_bound(t_ns);
         match (i.checked_sub(1).and_then(|j| self.get(j)), self.get(i)) {
-            (Some(a), Some(b)) => Some(if t_ns - a.sample_ns <= b.sample_ns - t_ns {
-                a
-            } else {
-                b
-            }),
+            (Some(a), Some(b)) => Some(if t_ns - a.sample_ns <= b.sample_ns - t_ns { a } else { b }),
             (a, b) => a.or(b),
         }
     }
@@ -192,11 +173,7 @@ mod tests {
     use super::*;
 
     fn sample(t_ns: u64, x: f64) -> KinSample {
-        KinSample {
-            sample_ns: t_ns,
-            tip_pos_m: [x, 2.0 * x, -x],
-            ..Default::default()
-        }
+        KinSample { sample_ns: t_ns, tip_pos_m: [x, 2.0 * x, -x], ..Default::default() }
     }
 
     #[test]
@@ -215,17 +192,8 @@ mod tests {
     fn rejects_non_monotonic_and_non_finite() {
         let mut h = KinematicHistory::with_capacity(4);
         h.push(sample(10, 0.0)).unwrap();
-        assert_eq!(
-            h.push(sample(10, 0.0)),
-            Err(HistoryError::NotMonotonic {
-                newest_ns: 10,
-                got_ns: 10
-            })
-        );
-        assert_eq!(
-            h.push(sample(20, f64::NAN)),
-            Err(HistoryError::NonFinite { sample_ns: 20 })
-        );
+        assert_eq!(h.push(sample(10, 0.0)), Err(HistoryError::NotMonotonic { newest_ns: 10, got_ns: 10 }));
+        assert_eq!(h.push(sample(20, f64::NAN)), Err(HistoryError::NonFinite { sample_ns: 20 }));
         assert_eq!(h.len(), 1);
     }
 

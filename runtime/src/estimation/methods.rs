@@ -10,8 +10,7 @@ use super::contact::{ContactEvent, ContactParams, ContactTracker, ms_to_ns, norm
 use super::history::{KinSample, KinematicHistory};
 use super::stiffness::{DIRECTIONS, OnlineStiffness, OnlineStiffnessParams, Rls2, apply_stiffness};
 use crate::contract::{
-    ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags,
-    kinematic_flags, vision_flags,
+    ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
 };
 use crate::validate::{Problems, key};
 use serde::Deserialize;
@@ -47,14 +46,8 @@ impl Method {
     /// How many methods there are.
     pub const COUNT: usize = 6;
     /// Every method, in id order (index `i` has id `i + 1`).
-    pub const ALL: [Method; Method::COUNT] = [
-        Method::FPsm,
-        Method::CfsKfs,
-        Method::CvKfs,
-        Method::CvKpsm,
-        Method::PosDiff,
-        Method::FullVision,
-    ];
+    pub const ALL: [Method; Method::COUNT] =
+        [Method::FPsm, Method::CfsKfs, Method::CvKfs, Method::CvKpsm, Method::PosDiff, Method::FullVision];
 
     /// Stable numeric id.
     pub fn id(self) -> u32 {
@@ -68,14 +61,7 @@ impl Method {
 
     /// The paper's name, also the config string.
     pub fn name(self) -> &'static str {
-        [
-            "F_PSM",
-            "C_FS-K_FS",
-            "C_V-K_FS",
-            "C_V-K_PSM",
-            "PosDiff",
-            "FullVision",
-        ][self.index()]
+        ["F_PSM", "C_FS-K_FS", "C_V-K_FS", "C_V-K_PSM", "PosDiff", "FullVision"][self.index()]
     }
 
     /// The method with this id.
@@ -153,25 +139,10 @@ impl Default for PosDiffParams {
 impl PosDiffParams {
     /// Range checks, NaN-proof.
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
-        problems.range(
-            &key(key_prefix, "forgetting_factor"),
-            self.forgetting_factor,
-            0.9,
-            1.0,
-        );
-        problems.positive(
-            &key(key_prefix, "prior_d_std_n_per_m"),
-            self.prior_d_std_n_per_m,
-        );
-        problems.positive(
-            &key(key_prefix, "prior_offset_std_n"),
-            self.prior_offset_std_n,
-        );
-        problems.ordered(
-            &key(key_prefix, "[d_min_n_per_m, d_max_n_per_m]"),
-            self.d_min_n_per_m,
-            self.d_max_n_per_m,
-        );
+        problems.range(&key(key_prefix, "forgetting_factor"), self.forgetting_factor, 0.9, 1.0);
+        problems.positive(&key(key_prefix, "prior_d_std_n_per_m"), self.prior_d_std_n_per_m);
+        problems.positive(&key(key_prefix, "prior_offset_std_n"), self.prior_offset_std_n);
+        problems.ordered(&key(key_prefix, "[d_min_n_per_m, d_max_n_per_m]"), self.d_min_n_per_m, self.d_max_n_per_m);
         problems.range(
             &key(key_prefix, "prior_d_n_per_m"),
             self.prior_d_n_per_m,
@@ -193,9 +164,7 @@ impl Default for FullVisionParams {
     fn default() -> Self {
         // ~10 N per unit: a 0.2 normalised indentation (1 cm of a 5 cm demonstration range)
         // gives 2 N, the order of the paper's forces.
-        Self {
-            gain_n: [10.0; DIRECTIONS],
-        }
+        Self { gain_n: [10.0; DIRECTIONS] }
     }
 }
 
@@ -245,45 +214,18 @@ impl Default for EstimatorParams {
 impl EstimatorParams {
     /// Range checks of every field, NaN-proof; problems are keyed under `key_prefix`.
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
-        problems.count(
-            &key(key_prefix, "history_capacity"),
-            self.history_capacity as u64,
-            2000,
-            1 << 20,
-        );
-        self.vision_contact
-            .validate(&key(key_prefix, "vision_contact"), problems);
+        problems.count(&key(key_prefix, "history_capacity"), self.history_capacity as u64, 2000, 1 << 20);
+        self.vision_contact.validate(&key(key_prefix, "vision_contact"), problems);
         if self.vision_contact.on_threshold > 1.0 {
-            problems.push(
-                key(key_prefix, "vision_contact.on_threshold"),
-                "a probability must be <= 1",
-            );
+            problems.push(key(key_prefix, "vision_contact.on_threshold"), "a probability must be <= 1");
         }
-        self.sensor_contact
-            .validate(&key(key_prefix, "sensor_contact"), problems);
-        problems.range(
-            &key(key_prefix, "vision_stale_ms"),
-            self.vision_stale_ms,
-            1.0,
-            10_000.0,
-        );
-        problems.range(
-            &key(key_prefix, "kinematics_stale_ms"),
-            self.kinematics_stale_ms,
-            0.5,
-            1000.0,
-        );
-        self.stiffness
-            .validate(&key(key_prefix, "stiffness"), problems);
-        self.pos_diff
-            .validate(&key(key_prefix, "pos_diff"), problems);
+        self.sensor_contact.validate(&key(key_prefix, "sensor_contact"), problems);
+        problems.range(&key(key_prefix, "vision_stale_ms"), self.vision_stale_ms, 1.0, 10_000.0);
+        problems.range(&key(key_prefix, "kinematics_stale_ms"), self.kinematics_stale_ms, 0.5, 1000.0);
+        self.stiffness.validate(&key(key_prefix, "stiffness"), problems);
+        self.pos_diff.validate(&key(key_prefix, "pos_diff"), problems);
         for (i, g) in self.full_vision.gain_n.iter().enumerate() {
-            problems.range(
-                &key(key_prefix, &format!("full_vision.gain_n[{i}]")),
-                *g,
-                0.0,
-                1e6,
-            );
+            problems.range(&key(key_prefix, &format!("full_vision.gain_n[{i}]")), *g, 0.0, 1e6);
         }
     }
 }
@@ -395,10 +337,7 @@ struct ContactSource {
 
 impl ContactSource {
     fn new(p: &ContactParams) -> Self {
-        Self {
-            tracker: ContactTracker::new(p),
-            p_tau_m: None,
-        }
+        Self { tracker: ContactTracker::new(p), p_tau_m: None }
     }
 
     fn reset(&mut self) {
@@ -412,16 +351,13 @@ impl ContactSource {
             && let Some(latest) = history.latest()
             && latest.sample_ns >= self.tracker.onset_ns()
         {
-            self.p_tau_m = history
-                .interpolated(self.tracker.onset_ns())
-                .map(|s| s.tip_pos_m);
+            self.p_tau_m = history.interpolated(self.tracker.onset_ns()).map(|s| s.tip_pos_m);
         }
     }
 
     /// `p − p_τ`, `None` before `p_τ` is known.
     fn displacement(&self, p: &[f64; 3]) -> Option<[f64; 3]> {
-        self.p_tau_m
-            .map(|t| [p[0] - t[0], p[1] - t[1], p[2] - t[2]])
+        self.p_tau_m.map(|t| [p[0] - t[0], p[1] - t[1], p[2] - t[2]])
     }
 }
 
@@ -467,9 +403,7 @@ impl Estimator {
     pub fn new(params: &EstimatorParams) -> Result<Self, EstimationError> {
         let mut problems = Problems::new();
         params.validate("", &mut problems);
-        problems
-            .into_result()
-            .map_err(EstimationError::InvalidParams)?;
+        problems.into_result().map_err(EstimationError::InvalidParams)?;
         let pd = &params.pos_diff;
         let pos_diff_rls = Rls2::new(
             [pd.prior_d_n_per_m, 0.0],
@@ -477,10 +411,7 @@ impl Estimator {
             pd.forgetting_factor,
             (pd.d_min_n_per_m, pd.d_max_n_per_m),
         );
-        let out = TickOutput {
-            method: params.method,
-            ..TickOutput::default()
-        };
+        let out = TickOutput { method: params.method, ..TickOutput::default() };
         Ok(Self {
             method: params.method,
             vision_stale_ns: ms_to_ns(params.vision_stale_ms),
@@ -567,22 +498,13 @@ impl Estimator {
         if self.reset_on_demo_change && self.demo_id.is_some_and(|d| d != s.demo_id) {
             self.reset();
         }
-        let sensor_force_n = self
-            .latest_ground_truth
-            .and_then(|(t, f)| (t.abs_diff(s.sample_ns) <= SENSOR_MATCH_NS).then_some(f));
+        let sensor_force_n =
+            self.latest_ground_truth.and_then(|(t, f)| (t.abs_diff(s.sample_ns) <= SENSOR_MATCH_NS).then_some(f));
         let sample = KinSample {
             sample_ns: s.sample_ns,
             tip_pos_m: s.tip_pos_m,
-            desired_pos_m: if s.has(kinematic_flags::SETPOINT_VALID) {
-                s.desired_pos_m
-            } else {
-                s.tip_pos_m
-            },
-            f_psm_n: if s.has(kinematic_flags::EFFORT_VALID) {
-                s.f_psm_n
-            } else {
-                [0.0; 3]
-            },
+            desired_pos_m: if s.has(kinematic_flags::SETPOINT_VALID) { s.desired_pos_m } else { s.tip_pos_m },
+            f_psm_n: if s.has(kinematic_flags::EFFORT_VALID) { s.f_psm_n } else { [0.0; 3] },
             sensor_force_n,
             flags: s.flags,
         };
@@ -594,8 +516,7 @@ impl Estimator {
                 self.demo_id = Some(s.demo_id);
             }
             Err(e) => {
-                self.non_finite_kinematics =
-                    matches!(e, super::history::HistoryError::NonFinite { .. });
+                self.non_finite_kinematics = matches!(e, super::history::HistoryError::NonFinite { .. });
                 self.counters.kinematics_rejected += 1;
             }
         }
@@ -604,14 +525,8 @@ impl Estimator {
     /// Takes a vision estimate (processed at the next tick, in arrival order). An estimate
     /// flagged `CONTACT_FROM_GROUND_TRUTH` is used like any other (benchmark mode). Hot path.
     pub fn push_vision(&mut self, v: &VisionEstimate) {
-        let mut probability = if v.has(vision_flags::CONTACT_VALID) {
-            v.contact_probability as f64
-        } else {
-            f64::NAN
-        };
-        let mut position = v
-            .has(vision_flags::POSITION_VALID)
-            .then(|| v.normalised_position.map(f64::from));
+        let mut probability = if v.has(vision_flags::CONTACT_VALID) { v.contact_probability as f64 } else { f64::NAN };
+        let mut position = v.has(vision_flags::POSITION_VALID).then(|| v.normalised_position.map(f64::from));
         let bad_p = v.has(vision_flags::CONTACT_VALID) && !probability.is_finite();
         let bad_pos = position.is_some_and(|p| !p.iter().all(|x| x.is_finite()));
         if bad_p || bad_pos {
@@ -625,12 +540,8 @@ impl Estimator {
             self.pending_len -= 1;
             self.counters.vision_dropped += 1;
         }
-        self.pending[self.pending_len] = FrameObs {
-            capture_ns: v.frame_capture_ns,
-            seq: v.frame_seq,
-            probability,
-            position,
-        };
+        self.pending[self.pending_len] =
+            FrameObs { capture_ns: v.frame_capture_ns, seq: v.frame_seq, probability, position };
         self.pending_len += 1;
     }
 
@@ -658,11 +569,7 @@ impl Estimator {
         }
         if f.probability.is_finite() {
             self.last_contact_frame_ns = Some(f.capture_ns);
-            if let ContactEvent::Onset { onset_ns } =
-                self.vision
-                    .tracker
-                    .observe(f.capture_ns, f.probability, now_ns)
-            {
+            if let ContactEvent::Onset { onset_ns } = self.vision.tracker.observe(f.capture_ns, f.probability, now_ns) {
                 self.vision.p_tau_m = None;
                 self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
             }
@@ -710,8 +617,7 @@ impl Estimator {
         if self.new_ground_truth {
             self.new_ground_truth = false;
             if let Some((t, f)) = self.latest_ground_truth
-                && let ContactEvent::Onset { .. } =
-                    self.sensor.tracker.observe(t, norm3(&f), now_ns)
+                && let ContactEvent::Onset { .. } = self.sensor.tracker.observe(t, norm3(&f), now_ns)
             {
                 self.sensor.p_tau_m = None;
             }
@@ -722,14 +628,8 @@ impl Estimator {
         let gain_sensor = self.sensor.tracker.gain(now_ns);
 
         let k = latest.unwrap_or_default();
-        let s_vision = self
-            .vision
-            .displacement(&k.tip_pos_m)
-            .filter(|_| gain_vision > 0.0);
-        let s_sensor = self
-            .sensor
-            .displacement(&k.tip_pos_m)
-            .filter(|_| gain_sensor > 0.0);
+        let s_vision = self.vision.displacement(&k.tip_pos_m).filter(|_| gain_vision > 0.0);
+        let s_sensor = self.sensor.displacement(&k.tip_pos_m).filter(|_| gain_sensor > 0.0);
 
         // Live fits learn only from a fresh, new sample, once per sample.
         if kinematics_fresh && std::mem::take(&mut self.new_kinematics) {
@@ -742,24 +642,18 @@ impl Estimator {
                     self.k_fs_vision.update(&s, &f);
                 }
             }
-            if let (Some(s), Some(f)) = (
-                s_sensor.filter(|_| self.sensor.tracker.in_contact()),
-                k.sensor_force_n,
-            ) {
+            if let (Some(s), Some(f)) = (s_sensor.filter(|_| self.sensor.tracker.in_contact()), k.sensor_force_n) {
                 self.k_fs_sensor.update(&s, &f);
             }
             if effort && k.flags & kinematic_flags::SETPOINT_VALID != 0 {
                 for axis in 0..3 {
-                    self.pos_diff[axis]
-                        .update(k.desired_pos_m[axis] - k.tip_pos_m[axis], k.f_psm_n[axis]);
+                    self.pos_diff[axis].update(k.desired_pos_m[axis] - k.tip_pos_m[axis], k.f_psm_n[axis]);
                 }
             }
         }
 
         let contact_force = |gain: f64, stiffness: &[f64; DIRECTIONS], s: Option<[f64; 3]>| {
-            s.map_or([0.0; 3], |s| {
-                apply_stiffness(stiffness, &s).map(|f| gain * f)
-            })
+            s.map_or([0.0; 3], |s| apply_stiffness(stiffness, &s).map(|f| gain * f))
         };
         let out = &mut self.out;
         let k_psm = self.k_psm.k_n_per_m();
@@ -767,24 +661,16 @@ impl Estimator {
         let k_fs_s = self.k_fs_sensor.k_n_per_m();
         let d = self.pos_diff.map(|r| r.slope());
         let phat_s = match (self.phat_tau, self.last_position) {
-            (Some(tau), Some((_, p))) if gain_vision > 0.0 => {
-                Some([p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]])
-            }
+            (Some(tau), Some((_, p))) if gain_vision > 0.0 => Some([p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]]),
             _ => None,
         };
         let forces = [
-            if latest.is_some() {
-                k.f_psm_n
-            } else {
-                [0.0; 3]
-            },
+            if latest.is_some() { k.f_psm_n } else { [0.0; 3] },
             contact_force(gain_sensor, &k_fs_s, s_sensor),
             contact_force(gain_vision, &k_fs_v, s_vision),
             contact_force(gain_vision, &k_psm, s_vision),
             if latest.is_some() {
-                std::array::from_fn(|a| {
-                    d[a] * (k.desired_pos_m[a] - k.tip_pos_m[a]) + self.pos_diff[a].offset()
-                })
+                std::array::from_fn(|a| d[a] * (k.desired_pos_m[a] - k.tip_pos_m[a]) + self.pos_diff[a].offset())
             } else {
                 [0.0; 3]
             },
@@ -793,23 +679,13 @@ impl Estimator {
         out.now_ns = now_ns;
         out.method = self.method;
         out.method_force_n = forces;
-        out.method_stiffness = [
-            [0.0; DIRECTIONS],
-            k_fs_s,
-            k_fs_v,
-            k_psm,
-            [d[0], d[1], d[2], d[2]],
-            self.full_vision_gain,
-        ];
+        out.method_stiffness =
+            [[0.0; DIRECTIONS], k_fs_s, k_fs_v, k_psm, [d[0], d[1], d[2], d[2]], self.full_vision_gain];
         out.force_n = forces[self.method.index()];
         out.stiffness_n_per_m = out.method_stiffness[self.method.index()];
         out.vision_contact = self.vision.tracker.code();
         out.sensor_contact = self.sensor.tracker.code();
-        out.contact = if self.method == Method::CfsKfs {
-            out.sensor_contact
-        } else {
-            out.vision_contact
-        };
+        out.contact = if self.method == Method::CfsKfs { out.sensor_contact } else { out.vision_contact };
         out.vision_onset_ns = self.vision.tracker.onset_ns();
         out.displacement_m = s_vision.unwrap_or_default();
         out.all_faults = faults;
@@ -825,11 +701,7 @@ impl Estimator {
 
 /// p̂ at `t_ns`, interpolated between the previous and the newest position frame when `t_ns`
 /// falls between them, else the newest.
-fn position_at(
-    prev: Option<(u64, [f64; 3])>,
-    cur: Option<(u64, [f64; 3])>,
-    t_ns: u64,
-) -> Option<[f64; 3]> {
+fn position_at(prev: Option<(u64, [f64; 3])>, cur: Option<(u64, [f64; 3])>, t_ns: u64) -> Option<[f64; 3]> {
     let (t1, p1) = cur?;
     match prev {
         Some((t0, p0)) if t0 < t1 && t0 <= t_ns && t_ns <= t1 => {

@@ -29,10 +29,7 @@ fn check_lengths(est: usize, truth: usize) -> Result<(), MetricsError> {
         return Err(MetricsError::Empty);
     }
     if est != truth {
-        return Err(MetricsError::LengthMismatch {
-            expected: truth,
-            got: est,
-        });
+        return Err(MetricsError::LengthMismatch { expected: truth, got: est });
     }
     Ok(())
 }
@@ -41,25 +38,14 @@ fn check_lengths(est: usize, truth: usize) -> Result<(), MetricsError> {
 pub fn nrmse(est: &[f64], truth: &[f64]) -> Result<f64, MetricsError> {
     check_lengths(est.len(), truth.len())?;
     if let Some(index) = est.iter().chain(truth).position(|v| !v.is_finite()) {
-        return Err(MetricsError::NonFinite {
-            index: index % truth.len(),
-        });
+        return Err(MetricsError::NonFinite { index: index % truth.len() });
     }
-    let (lo, hi) = truth
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v), hi.max(v))
-        });
+    let (lo, hi) = truth.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
     let range = hi - lo;
     if range <= 0.0 {
         return Err(MetricsError::ZeroRange);
     }
-    let mse = est
-        .iter()
-        .zip(truth)
-        .map(|(e, t)| (e - t).powi(2))
-        .sum::<f64>()
-        / truth.len() as f64;
+    let mse = est.iter().zip(truth).map(|(e, t)| (e - t).powi(2)).sum::<f64>() / truth.len() as f64;
     Ok(mse.sqrt() / range)
 }
 
@@ -106,34 +92,19 @@ pub fn mean_std(values: impl IntoIterator<Item = f64>) -> Option<MeanStd> {
     }
     let n = v.len();
     let mean = v.iter().sum::<f64>() / n as f64;
-    let var = if n > 1 {
-        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64
-    } else {
-        0.0
-    };
-    Some(MeanStd {
-        mean,
-        std: var.sqrt(),
-        n,
-    })
+    let var = if n > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+    Some(MeanStd { mean, std: var.sqrt(), n })
 }
 
 /// Mean ± std over demonstrations of `[norm, x, y, z]` NRMSE (a Table 4 row).
 pub fn summarise_nrmse(per_demo: &[ForceNrmse]) -> Option<[MeanStd; 4]> {
     let get = |f: fn(&ForceNrmse) -> f64| mean_std(per_demo.iter().map(f));
-    Some([
-        get(|d| d.norm)?,
-        get(|d| d.axis[0])?,
-        get(|d| d.axis[1])?,
-        get(|d| d.axis[2])?,
-    ])
+    Some([get(|d| d.norm)?, get(|d| d.axis[0])?, get(|d| d.axis[1])?, get(|d| d.axis[2])?])
 }
 
 /// Mean ± std over demonstrations per stiffness direction `[x, y, z+, z-]` (a Table 3 row);
 /// unfitted directions (`None`) are left out.
-pub fn summarise_stiffness(
-    per_demo: &[[Option<f64>; DIRECTIONS]],
-) -> [Option<MeanStd>; DIRECTIONS] {
+pub fn summarise_stiffness(per_demo: &[[Option<f64>; DIRECTIONS]]) -> [Option<MeanStd>; DIRECTIONS] {
     std::array::from_fn(|d| mean_std(per_demo.iter().filter_map(|k| k[d])))
 }
 
@@ -173,11 +144,7 @@ pub fn contact_scores(predicted: &[bool], truth: &[bool]) -> Result<ContactScore
     let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
     let precision = ratio(tp, tp + fp);
     let recall = ratio(tp, tp + fn_);
-    let f1 = if precision + recall > 0.0 {
-        2.0 * precision * recall / (precision + recall)
-    } else {
-        0.0
-    };
+    let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
     Ok(ContactScores {
         true_positive: tp,
         false_positive: fp,
@@ -209,15 +176,7 @@ pub fn normalise_min_max(pos_m: &[[f64; 3]]) -> Vec<[f64; 3]> {
     }
     pos_m
         .iter()
-        .map(|p| {
-            std::array::from_fn(|a| {
-                if hi[a] > lo[a] {
-                    (p[a] - lo[a]) / (hi[a] - lo[a])
-                } else {
-                    0.0
-                }
-            })
-        })
+        .map(|p| std::array::from_fn(|a| if hi[a] > lo[a] { (p[a] - lo[a]) / (hi[a] - lo[a]) } else { 0.0 }))
         .collect()
 }
 
@@ -244,10 +203,7 @@ pub fn position_rmse(est: &[[f64; 3]], truth: &[[f64; 3]]) -> Result<PositionRms
         }
     }
     let n = truth.len() as f64;
-    Ok(PositionRmse {
-        axis: sum.map(|s| (s / n).sqrt()),
-        overall: ((sum[0] + sum[1] + sum[2]) / (3.0 * n)).sqrt(),
-    })
+    Ok(PositionRmse { axis: sum.map(|s| (s / n).sqrt()), overall: ((sum[0] + sum[1] + sum[2]) / (3.0 * n)).sqrt() })
 }
 
 #[cfg(test)]
@@ -261,21 +217,9 @@ mod tests {
         let est = [1.0, 3.0, 3.0, 0.0];
         assert!((nrmse(&est, &truth).unwrap() - 0.25).abs() < 1e-12);
         assert_eq!(nrmse(&truth, &truth).unwrap(), 0.0);
-        assert_eq!(
-            nrmse(&[1.0, 1.0], &[2.0, 2.0]),
-            Err(MetricsError::ZeroRange)
-        );
-        assert_eq!(
-            nrmse(&[1.0], &[2.0, 3.0]),
-            Err(MetricsError::LengthMismatch {
-                expected: 2,
-                got: 1
-            })
-        );
-        assert_eq!(
-            nrmse(&[f64::NAN, 1.0], &[2.0, 3.0]),
-            Err(MetricsError::NonFinite { index: 0 })
-        );
+        assert_eq!(nrmse(&[1.0, 1.0], &[2.0, 2.0]), Err(MetricsError::ZeroRange));
+        assert_eq!(nrmse(&[1.0], &[2.0, 3.0]), Err(MetricsError::LengthMismatch { expected: 2, got: 1 }));
+        assert_eq!(nrmse(&[f64::NAN, 1.0], &[2.0, 3.0]), Err(MetricsError::NonFinite { index: 0 }));
     }
 
     #[test]
@@ -298,15 +242,7 @@ mod tests {
         let pred = [true, true, true, false, false, true, false, false];
         let truth = [true, true, false, true, false, true, false, false];
         let s = contact_scores(&pred, &truth).unwrap();
-        assert_eq!(
-            (
-                s.true_positive,
-                s.false_positive,
-                s.true_negative,
-                s.false_negative
-            ),
-            (3, 1, 3, 1)
-        );
+        assert_eq!((s.true_positive, s.false_positive, s.true_negative, s.false_negative), (3, 1, 3, 1));
         assert_eq!(s.accuracy, 0.75);
         assert_eq!(s.precision, 0.75);
         assert_eq!(s.recall, 0.75);
@@ -314,10 +250,7 @@ mod tests {
         let s = contact_scores(&[true, false], &[true, true]).unwrap();
         assert!((s.f1 - 2.0 / 3.0).abs() < 1e-12);
         assert_eq!(contact_scores(&[false], &[false]).unwrap().f1, 0.0);
-        assert_eq!(
-            sensor_contact_labels(&[[0.2, 0.0, 0.0], [0.0, 0.0, 0.3]]),
-            [false, true]
-        );
+        assert_eq!(sensor_contact_labels(&[[0.2, 0.0, 0.0], [0.0, 0.0, 0.3]]), [false, true]);
     }
 
     #[test]
@@ -327,23 +260,11 @@ mod tests {
         assert!((m.std - (32.0f64 / 7.0).sqrt()).abs() < 1e-12);
         assert_eq!(mean_std([3.0]).unwrap().std, 0.0);
         assert!(mean_std([f64::NAN]).is_none());
-        let k = summarise_stiffness(&[
-            [Some(100.0), None, Some(1.0), None],
-            [Some(200.0), None, Some(3.0), None],
-        ]);
+        let k = summarise_stiffness(&[[Some(100.0), None, Some(1.0), None], [Some(200.0), None, Some(3.0), None]]);
         assert_eq!(k[0].unwrap().mean, 150.0);
         assert!(k[1].is_none());
         assert_eq!(k[2].unwrap().mean, 2.0);
-        let rows = [
-            ForceNrmse {
-                norm: 0.1,
-                axis: [0.2, 0.3, 0.4],
-            },
-            ForceNrmse {
-                norm: 0.3,
-                axis: [0.2, 0.3, 0.4],
-            },
-        ];
+        let rows = [ForceNrmse { norm: 0.1, axis: [0.2, 0.3, 0.4] }, ForceNrmse { norm: 0.3, axis: [0.2, 0.3, 0.4] }];
         let s = summarise_nrmse(&rows).unwrap();
         assert!((s[0].mean - 0.2).abs() < 1e-12 && s[1].std == 0.0);
     }

@@ -53,11 +53,7 @@ pub enum OfflineError {
     Empty,
     /// An array's length differs from `sample_ns`.
     #[error("`{field}` has {got} entries, `sample_ns` has {expected}")]
-    LengthMismatch {
-        field: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    LengthMismatch { field: &'static str, expected: usize, got: usize },
     /// Times not strictly increasing.
     #[error("`{field}` is not strictly increasing at index {index}")]
     NotIncreasing { field: &'static str, index: usize },
@@ -84,42 +80,24 @@ impl DemoRecording<'_> {
         ];
         for (field, a) in arrays {
             if a.len() != n {
-                return Err(OfflineError::LengthMismatch {
-                    field,
-                    expected: n,
-                    got: a.len(),
-                });
+                return Err(OfflineError::LengthMismatch { field, expected: n, got: a.len() });
             }
             if let Some(index) = a.iter().position(|v| !v.iter().all(|x| x.is_finite())) {
                 return Err(OfflineError::NonFinite { field, index });
             }
         }
         if let Some(i) = self.sample_ns.windows(2).position(|w| w[1] <= w[0]) {
-            return Err(OfflineError::NotIncreasing {
-                field: "sample_ns",
-                index: i + 1,
-            });
+            return Err(OfflineError::NotIncreasing { field: "sample_ns", index: i + 1 });
         }
-        if let Some(i) = self
-            .frames
-            .windows(2)
-            .position(|w| w[1].capture_ns <= w[0].capture_ns)
-        {
-            return Err(OfflineError::NotIncreasing {
-                field: "frames.capture_ns",
-                index: i + 1,
-            });
+        if let Some(i) = self.frames.windows(2).position(|w| w[1].capture_ns <= w[0].capture_ns) {
+            return Err(OfflineError::NotIncreasing { field: "frames.capture_ns", index: i + 1 });
         }
         let bad_frame = |f: &FrameRecord| {
             !f.contact_probability.is_finite()
-                || f.normalised_position
-                    .is_some_and(|p| !p.iter().all(|x| x.is_finite()))
+                || f.normalised_position.is_some_and(|p| !p.iter().all(|x| x.is_finite()))
         };
         if let Some(index) = self.frames.iter().position(bad_frame) {
-            return Err(OfflineError::NonFinite {
-                field: "frames",
-                index,
-            });
+            return Err(OfflineError::NonFinite { field: "frames", index });
         }
         Ok(n)
     }
@@ -186,10 +164,7 @@ pub fn displacement_since_onset(pos: &[[f64; 3]], in_contact: &[bool]) -> Vec<[f
 /// The paper's Eq. 2: `k·s` in contact, 0 otherwise.
 fn contact_conditional(fit: &DirectionalFit, s: &[[f64; 3]], in_contact: &[bool]) -> Vec<[f64; 3]> {
     let k = fit.k_or_zero();
-    s.iter()
-        .zip(in_contact)
-        .map(|(s, &c)| if c { apply_stiffness(&k, s) } else { [0.0; 3] })
-        .collect()
+    s.iter().zip(in_contact).map(|(s, &c)| if c { apply_stiffness(&k, s) } else { [0.0; 3] }).collect()
 }
 
 /// Index of the newest frame captured at or before `t_ns`, advancing `cursor` (times increase).
@@ -202,36 +177,24 @@ fn latest_frame(frames: &[FrameRecord], cursor: &mut usize, t_ns: u64) -> Option
 
 /// The paper's protocol on one demonstration; `contact_threshold` is the vision probability
 /// threshold (the paper's classifier threshold, 0.5).
-pub fn evaluate_offline(
-    demo: &DemoRecording<'_>,
-    contact_threshold: f64,
-) -> Result<OfflineResult, OfflineError> {
+pub fn evaluate_offline(demo: &DemoRecording<'_>, contact_threshold: f64) -> Result<OfflineResult, OfflineError> {
     let n = demo.check()?;
     let sensor_contact: Vec<bool> = demo.sensor_force_n.iter().map(sensor_in_contact).collect();
     let (mut cursor, mut pos_cursor) = (0, 0);
     let mut vision_contact = Vec::with_capacity(n);
     let mut phat = Vec::with_capacity(n);
-    let position_frames: Vec<FrameRecord> = demo
-        .frames
-        .iter()
-        .copied()
-        .filter(|f| f.normalised_position.is_some())
-        .collect();
+    let position_frames: Vec<FrameRecord> =
+        demo.frames.iter().copied().filter(|f| f.normalised_position.is_some()).collect();
     for &t in demo.sample_ns {
         let c = latest_frame(demo.frames, &mut cursor, t)
             .is_some_and(|i| demo.frames[i].contact_probability > contact_threshold);
         vision_contact.push(c);
         phat.push(
-            latest_frame(&position_frames, &mut pos_cursor, t)
-                .and_then(|i| position_frames[i].normalised_position),
+            latest_frame(&position_frames, &mut pos_cursor, t).and_then(|i| position_frames[i].normalised_position),
         );
     }
     // FullVision has contact only where a position exists.
-    let fv_contact: Vec<bool> = vision_contact
-        .iter()
-        .zip(&phat)
-        .map(|(&c, p)| c && p.is_some())
-        .collect();
+    let fv_contact: Vec<bool> = vision_contact.iter().zip(&phat).map(|(&c, p)| c && p.is_some()).collect();
     let phat: Vec<[f64; 3]> = phat.into_iter().map(|p| p.unwrap_or_default()).collect();
 
     let s_v = displacement_since_onset(demo.tip_pos_m, &vision_contact);
@@ -242,9 +205,7 @@ pub fn evaluate_offline(
         k_fs_vision_contact: fit_directional(&s_v, demo.sensor_force_n, &vision_contact),
         k_psm: fit_directional(&s_v, demo.f_psm_n, &vision_contact),
         pos_diff: std::array::from_fn(|a| {
-            let xs: Vec<f64> = (0..n)
-                .map(|i| demo.desired_pos_m[i][a] - demo.tip_pos_m[i][a])
-                .collect();
+            let xs: Vec<f64> = (0..n).map(|i| demo.desired_pos_m[i][a] - demo.tip_pos_m[i][a]).collect();
             let ys: Vec<f64> = demo.f_psm_n.iter().map(|f| f[a]).collect();
             fit_line(&xs, &ys)
         }),
@@ -253,9 +214,7 @@ pub fn evaluate_offline(
     let pos_diff: Vec<[f64; 3]> = (0..n)
         .map(|i| {
             std::array::from_fn(|a| {
-                fits.pos_diff[a].map_or(0.0, |f| {
-                    f.k * (demo.desired_pos_m[i][a] - demo.tip_pos_m[i][a]) + f.c
-                })
+                fits.pos_diff[a].map_or(0.0, |f| f.k * (demo.desired_pos_m[i][a] - demo.tip_pos_m[i][a]) + f.c)
             })
         })
         .collect();
@@ -269,12 +228,7 @@ pub fn evaluate_offline(
             contact_conditional(&fits.full_vision, &s_hat, &fv_contact),
         ],
     };
-    Ok(OfflineResult {
-        forces,
-        fits,
-        vision_contact,
-        sensor_contact,
-    })
+    Ok(OfflineResult { forces, fits, vision_contact, sensor_contact })
 }
 
 /// Result of [`replay_online`].
@@ -303,10 +257,7 @@ pub fn replay_online(
 ) -> Result<OnlineResult, OfflineError> {
     let n = demo.check()?;
     let mut est = Estimator::new(params)?;
-    let mut result = OnlineResult {
-        ticks: Vec::with_capacity(n),
-        ..Default::default()
-    };
+    let mut result = OnlineResult { ticks: Vec::with_capacity(n), ..Default::default() };
     for series in &mut result.forces.force_n {
         series.reserve(n);
     }
@@ -320,9 +271,7 @@ pub fn replay_online(
             tip_pos_m: demo.tip_pos_m[i],
             desired_pos_m: demo.desired_pos_m[i],
             f_psm_n: demo.f_psm_n[i],
-            flags: kinematic_flags::MEASURED_VALID
-                | kinematic_flags::SETPOINT_VALID
-                | kinematic_flags::EFFORT_VALID,
+            flags: kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID,
             ..Default::default()
         });
         est.push_ground_truth(&GroundTruth {
@@ -333,10 +282,7 @@ pub fn replay_online(
             in_contact: sensor_in_contact(&demo.sensor_force_n[i]) as u32,
             ..Default::default()
         });
-        while let Some(f) = demo
-            .frames
-            .get(next_frame)
-            .filter(|f| f.capture_ns.saturating_add(vision_latency_ns) <= t)
+        while let Some(f) = demo.frames.get(next_frame).filter(|f| f.capture_ns.saturating_add(vision_latency_ns) <= t)
         {
             let mut v = VisionEstimate {
                 frame_seq: next_frame as u64,
@@ -377,27 +323,15 @@ mod tests {
         // s_z > 0 are still in true compression.
         let k = r.fits.k_fs_sensor_contact.k_or_zero();
         for d in [0, 1, 3] {
-            assert!(
-                (k[d] - K_TRUE[d]).abs() < 1e-6 * K_TRUE[d],
-                "dir {d}: {}",
-                k[d]
-            );
+            assert!((k[d] - K_TRUE[d]).abs() < 1e-6 * K_TRUE[d], "dir {d}: {}", k[d]);
         }
         assert!((k[2] - K_TRUE[2]).abs() < 0.1 * K_TRUE[2], "z+ {}", k[2]);
         // Vision contact holds one frame past the release (sample-and-hold of 30 Hz): X and Z−,
         // loaded while contact is unambiguous, stay within 1 %.
         let kv = r.fits.k_fs_vision_contact.k_or_zero();
-        assert!(
-            (kv[0] - K_TRUE[0]).abs() < 0.01 * K_TRUE[0]
-                && (kv[3] - K_TRUE[3]).abs() < 0.01 * K_TRUE[3],
-            "{kv:?}"
-        );
+        assert!((kv[0] - K_TRUE[0]).abs() < 0.01 * K_TRUE[0] && (kv[3] - K_TRUE[3]).abs() < 0.01 * K_TRUE[3], "{kv:?}");
         let cfs = r.forces.get(Method::CfsKfs);
-        let err = cfs
-            .iter()
-            .zip(demo.sensor_force_n.iter())
-            .map(|(a, b)| (a[2] - b[2]).abs())
-            .fold(0.0, f64::max);
+        let err = cfs.iter().zip(demo.sensor_force_n.iter()).map(|(a, b)| (a[2] - b[2]).abs()).fold(0.0, f64::max);
         // Only the onset sample (force exactly 0 there, just above the threshold after) differs.
         assert!(err < 0.25, "max error {err}");
         // F_PSM = 0.9 F + 0.1: K_PSM = 0.9 k, the offset absorbed by c.
@@ -416,11 +350,7 @@ mod tests {
         let on = replay_online(&rec, &EstimatorParams::default(), 60 * MS).unwrap();
         assert_eq!(on.forces.get(Method::CvKfs).len(), demo.sample_ns.len());
         let rmse = |est: &[[f64; 3]]| {
-            (est.iter()
-                .zip(&demo.sensor_force_n)
-                .map(|(a, b)| (a[2] - b[2]).powi(2))
-                .sum::<f64>()
-                / est.len() as f64)
+            (est.iter().zip(&demo.sensor_force_n).map(|(a, b)| (a[2] - b[2]).powi(2)).sum::<f64>() / est.len() as f64)
                 .sqrt()
         };
         // Causal, 60 ms late contact: worse than the paper protocol but tracking (peak ~3.3 N).
@@ -436,11 +366,7 @@ mod tests {
         rec.f_psm_n = &demo.f_psm_n[1..];
         assert_eq!(
             evaluate_offline(&rec, 0.5).unwrap_err(),
-            OfflineError::LengthMismatch {
-                field: "f_psm_n",
-                expected: 3000,
-                got: 2999
-            }
+            OfflineError::LengthMismatch { field: "f_psm_n", expected: 3000, got: 2999 }
         );
         let times = vec![5u64, 5];
         let two = [[0.0; 3]; 2];
@@ -454,10 +380,7 @@ mod tests {
         };
         assert_eq!(
             evaluate_offline(&rec, 0.5).unwrap_err(),
-            OfflineError::NotIncreasing {
-                field: "sample_ns",
-                index: 1
-            }
+            OfflineError::NotIncreasing { field: "sample_ns", index: 1 }
         );
     }
 }

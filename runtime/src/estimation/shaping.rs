@@ -46,36 +46,11 @@ impl Default for ShapingParams {
 impl ShapingParams {
     /// Range checks, NaN-proof.
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
-        problems.range(
-            &key(key_prefix, "max_force_n"),
-            self.max_force_n,
-            0.0,
-            1000.0,
-        );
-        problems.range(
-            &key(key_prefix, "max_rate_n_per_s"),
-            self.max_rate_n_per_s,
-            0.0,
-            1e6,
-        );
-        problems.range(
-            &key(key_prefix, "lowpass_cutoff_hz"),
-            self.lowpass_cutoff_hz,
-            0.0,
-            500.0,
-        );
-        problems.range(
-            &key(key_prefix, "fault_fade_ms"),
-            self.fault_fade_ms,
-            0.0,
-            10_000.0,
-        );
-        problems.range(
-            &key(key_prefix, "shutdown_fade_ms"),
-            self.shutdown_fade_ms,
-            0.0,
-            10_000.0,
-        );
+        problems.range(&key(key_prefix, "max_force_n"), self.max_force_n, 0.0, 1000.0);
+        problems.range(&key(key_prefix, "max_rate_n_per_s"), self.max_rate_n_per_s, 0.0, 1e6);
+        problems.range(&key(key_prefix, "lowpass_cutoff_hz"), self.lowpass_cutoff_hz, 0.0, 500.0);
+        problems.range(&key(key_prefix, "fault_fade_ms"), self.fault_fade_ms, 0.0, 10_000.0);
+        problems.range(&key(key_prefix, "shutdown_fade_ms"), self.shutdown_fade_ms, 0.0, 10_000.0);
     }
 }
 
@@ -113,9 +88,7 @@ impl Shaper {
     pub fn new(p: &ShapingParams) -> Result<Self, EstimationError> {
         let mut problems = Problems::new();
         p.validate("", &mut problems);
-        problems
-            .into_result()
-            .map_err(EstimationError::InvalidParams)?;
+        problems.into_result().map_err(EstimationError::InvalidParams)?;
         Ok(Self {
             max_force_n: p.max_force_n,
             max_rate_n_per_s: p.max_rate_n_per_s,
@@ -149,9 +122,7 @@ impl Shaper {
     /// fades the output to zero. Pass the selected method's faults. Hot path.
     pub fn shape(&mut self, now_ns: u64, raw_force_n: &[f64; 3], faults: u32) -> Shaped {
         let mut flags = 0;
-        let dt_ns = self
-            .last_ns
-            .map_or(0, |t| now_ns.saturating_sub(t).min(MAX_DT_NS));
+        let dt_ns = self.last_ns.map_or(0, |t| now_ns.saturating_sub(t).min(MAX_DT_NS));
         self.last_ns = Some(now_ns);
         let dt_s = dt_ns as f64 * 1e-9;
 
@@ -209,10 +180,7 @@ mod tests {
 
     #[test]
     fn clamps_magnitude_and_keeps_direction() {
-        let mut s = shaper(ShapingParams {
-            max_rate_n_per_s: 1e6,
-            ..Default::default()
-        });
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 1e6, ..Default::default() });
         s.shape(0, &[0.0; 3], 0);
         let o = s.shape(MS, &[30.0, 0.0, 40.0], 0);
         assert!((norm3(&o.force_n) - 10.0).abs() < 1e-9);
@@ -222,24 +190,14 @@ mod tests {
 
     #[test]
     fn rate_limits_steps() {
-        let mut s = shaper(ShapingParams {
-            max_rate_n_per_s: 100.0,
-            ..Default::default()
-        });
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 100.0, ..Default::default() });
         s.shape(0, &[0.0; 3], 0);
         // A 5 N step rises at 0.1 N per 1 ms tick: 50 ticks.
         for i in 1..=50u64 {
             let o = s.shape(i * MS, &[0.0, 0.0, 5.0], 0);
-            assert!(
-                (o.force_n[2] - 0.1 * i as f64).abs() < 1e-9,
-                "tick {i}: {}",
-                o.force_n[2]
-            );
+            assert!((o.force_n[2] - 0.1 * i as f64).abs() < 1e-9, "tick {i}: {}", o.force_n[2]);
             if i < 50 {
-                assert_eq!(
-                    o.flags & fault_flags::RATE_LIMITED,
-                    fault_flags::RATE_LIMITED
-                );
+                assert_eq!(o.flags & fault_flags::RATE_LIMITED, fault_flags::RATE_LIMITED);
             }
         }
         s.shape(51 * MS, &[0.0, 0.0, 5.0], 0);
@@ -248,19 +206,14 @@ mod tests {
 
     #[test]
     fn fades_to_zero_on_fault_and_recovers() {
-        let mut s = shaper(ShapingParams {
-            max_rate_n_per_s: 1e6,
-            ..Default::default()
-        });
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 1e6, ..Default::default() });
         s.shape(0, &[2.0, 0.0, 0.0], 0);
         assert_eq!(s.shape(MS, &[2.0, 0.0, 0.0], 0).force_n[0], 2.0);
         let mut t = MS;
         let mut last = 2.0;
         for _ in 0..100 {
             t += MS;
-            let f = s
-                .shape(t, &[2.0, 0.0, 0.0], fault_flags::VISION_STALE)
-                .force_n[0];
+            let f = s.shape(t, &[2.0, 0.0, 0.0], fault_flags::VISION_STALE).force_n[0];
             assert!(f < last);
             last = f;
         }
@@ -271,10 +224,7 @@ mod tests {
         assert!((f - 1.0).abs() < 1e-9, "{f}");
         // Non-finite input: zero input, flagged, fading.
         let o = s.shape(t + MS, &[f64::NAN, 0.0, 0.0], 0);
-        assert_eq!(
-            o.flags & fault_flags::NON_FINITE_INPUT,
-            fault_flags::NON_FINITE_INPUT
-        );
+        assert_eq!(o.flags & fault_flags::NON_FINITE_INPUT, fault_flags::NON_FINITE_INPUT);
         assert_eq!(o.force_n[0], 0.0);
     }
 
@@ -290,10 +240,7 @@ mod tests {
         while !s.is_shut_down() {
             t += MS;
             let o = s.shape(t, &[0.0, 3.0, 0.0], 0);
-            assert_eq!(
-                o.flags & fault_flags::SHUTTING_DOWN,
-                fault_flags::SHUTTING_DOWN
-            );
+            assert_eq!(o.flags & fault_flags::SHUTTING_DOWN, fault_flags::SHUTTING_DOWN);
             assert!(t < 500 * MS, "shutdown took too long");
         }
         // 200 ms fade (the rate limit is faster here).
@@ -303,11 +250,7 @@ mod tests {
 
     #[test]
     fn lowpass_smooths_a_step() {
-        let mut s = shaper(ShapingParams {
-            max_rate_n_per_s: 1e6,
-            lowpass_cutoff_hz: 10.0,
-            ..Default::default()
-        });
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 1e6, lowpass_cutoff_hz: 10.0, ..Default::default() });
         s.shape(0, &[0.0; 3], 0);
         let mut f = 0.0;
         for i in 1..=16u64 {
@@ -315,29 +258,14 @@ mod tests {
         }
         // One time constant (1 / (2π·10 Hz) ≈ 15.9 ms): about 63 %.
         assert!((f - (1.0 - (-16.0f64 / 15.915).exp())).abs() < 0.01, "{f}");
-        let mut off = shaper(ShapingParams {
-            max_rate_n_per_s: 1e6,
-            ..Default::default()
-        });
+        let mut off = shaper(ShapingParams { max_rate_n_per_s: 1e6, ..Default::default() });
         off.shape(0, &[0.0; 3], 0);
         assert_eq!(off.shape(MS, &[1.0, 0.0, 0.0], 0).force_n[0], 1.0);
     }
 
     #[test]
     fn rejects_bad_params() {
-        assert!(
-            Shaper::new(&ShapingParams {
-                max_force_n: f64::NAN,
-                ..Default::default()
-            })
-            .is_err()
-        );
-        assert!(
-            Shaper::new(&ShapingParams {
-                lowpass_cutoff_hz: -1.0,
-                ..Default::default()
-            })
-            .is_err()
-        );
+        assert!(Shaper::new(&ShapingParams { max_force_n: f64::NAN, ..Default::default() }).is_err());
+        assert!(Shaper::new(&ShapingParams { lowpass_cutoff_hz: -1.0, ..Default::default() }).is_err());
     }
 }

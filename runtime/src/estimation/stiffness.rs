@@ -24,12 +24,7 @@ pub enum Direction {
 
 impl Direction {
     /// All directions in array order.
-    pub const ALL: [Direction; DIRECTIONS] = [
-        Direction::X,
-        Direction::Y,
-        Direction::ZPlus,
-        Direction::ZMinus,
-    ];
+    pub const ALL: [Direction; DIRECTIONS] = [Direction::X, Direction::Y, Direction::ZPlus, Direction::ZMinus];
 
     /// Short label: `x`, `y`, `z+`, `z-`.
     pub fn label(self) -> &'static str {
@@ -56,9 +51,7 @@ impl Direction {
 
 /// `k·s` per axis, Z using k[z+] or k[z-] by the sign of `s_z`.
 pub fn apply_stiffness(k: &[f64; DIRECTIONS], s: &[f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|axis| {
-        Direction::of(axis, s[axis]).map_or(0.0, |d| k[d as usize] * s[axis])
-    })
+    std::array::from_fn(|axis| Direction::of(axis, s[axis]).map_or(0.0, |d| k[d as usize] * s[axis]))
 }
 
 /// Tissue presets for the live estimator's prior (the paper's Table 3, C_FS-K_FS means).
@@ -102,11 +95,7 @@ pub fn fit_line(xs: &[f64], ys: &[f64]) -> Option<LineFit> {
     if n < 2 {
         return None;
     }
-    let (lo, hi) = xs[..n]
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
-            (lo.min(x), hi.max(x))
-        });
+    let (lo, hi) = xs[..n].iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)));
     // No spread in x (relative to its magnitude): the slope is undetermined.
     let spread = hi - lo;
     if spread.is_nan() || spread <= 1e-12 * hi.abs().max(lo.abs()).max(1e-300) {
@@ -115,11 +104,7 @@ pub fn fit_line(xs: &[f64], ys: &[f64]) -> Option<LineFit> {
     let a = DMatrix::from_fn(n, 2, |r, c| if c == 0 { xs[r] } else { 1.0 });
     let b = DVector::from_column_slice(&ys[..n]);
     let sol = a.svd(true, true).solve(&b, 1e-14).ok()?;
-    (sol[0].is_finite() && sol[1].is_finite()).then(|| LineFit {
-        k: sol[0],
-        c: sol[1],
-        samples: n,
-    })
+    (sol[0].is_finite() && sol[1].is_finite()).then(|| LineFit { k: sol[0], c: sol[1], samples: n })
 }
 
 /// Per-direction fits of one demonstration.
@@ -143,11 +128,7 @@ impl DirectionalFit {
 
 /// The paper's protocol: per direction, least squares `F ≈ k·s + c` over in-contact samples
 /// (Z split by the sign of `s_z`). Offline only: allocates.
-pub fn fit_directional(
-    s: &[[f64; 3]],
-    force_n: &[[f64; 3]],
-    in_contact: &[bool],
-) -> DirectionalFit {
+pub fn fit_directional(s: &[[f64; 3]], force_n: &[[f64; 3]], in_contact: &[bool]) -> DirectionalFit {
     let n = s.len().min(force_n.len()).min(in_contact.len());
     let mut out = DirectionalFit::default();
     for d in Direction::ALL {
@@ -178,13 +159,7 @@ impl Rls2 {
     /// `lambda` in (0, 1], and the slope projected onto `slope_range` after every update.
     pub fn new(theta: [f64; 2], std: [f64; 2], lambda: f64, slope_range: (f64, f64)) -> Self {
         let p_max = [std[0] * std[0], std[1] * std[1]];
-        let mut r = Self {
-            theta,
-            p: [[p_max[0], 0.0], [0.0, p_max[1]]],
-            p_max,
-            lambda,
-            slope_range,
-        };
+        let mut r = Self { theta, p: [[p_max[0], 0.0], [0.0, p_max[1]]], p_max, lambda, slope_range };
         r.theta[0] = r.theta[0].clamp(slope_range.0, slope_range.1);
         r
     }
@@ -196,10 +171,7 @@ impl Rls2 {
             return;
         }
         let phi = [x, 1.0];
-        let pphi = [
-            self.p[0][0] * phi[0] + self.p[0][1],
-            self.p[1][0] * phi[0] + self.p[1][1],
-        ];
+        let pphi = [self.p[0][0] * phi[0] + self.p[0][1], self.p[1][0] * phi[0] + self.p[1][1]];
         let denom = self.lambda + phi[0] * pphi[0] + pphi[1];
         let gain = [pphi[0] / denom, pphi[1] / denom];
         let err = y - (self.theta[0] * phi[0] + self.theta[1]);
@@ -213,8 +185,7 @@ impl Rls2 {
             }
         }
         // Forget only while below the prior: stops covariance wind-up during long holds.
-        let forget =
-            p[0][0] / self.lambda <= self.p_max[0] && p[1][1] / self.lambda <= self.p_max[1];
+        let forget = p[0][0] / self.lambda <= self.p_max[0] && p[1][1] / self.lambda <= self.p_max[1];
         let scale = if forget { 1.0 / self.lambda } else { 1.0 };
         let off = 0.5 * (p[0][1] + p[1][0]) * scale;
         self.p = [[p[0][0] * scale, off], [off, p[1][1] * scale]];
@@ -283,51 +254,16 @@ impl OnlineStiffnessParams {
 
     /// Range checks, NaN-proof.
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
-        problems.range(
-            &key(key_prefix, "forgetting_factor"),
-            self.forgetting_factor,
-            0.9,
-            1.0,
-        );
-        problems.range(
-            &key(key_prefix, "displacement_floor_m"),
-            self.displacement_floor_m,
-            0.0,
-            0.1,
-        );
-        problems.range(
-            &key(key_prefix, "k_min_n_per_m"),
-            self.k_min_n_per_m,
-            0.0,
-            1e6,
-        );
-        problems.range(
-            &key(key_prefix, "k_max_n_per_m"),
-            self.k_max_n_per_m,
-            0.0,
-            1e6,
-        );
-        problems.ordered(
-            &key(key_prefix, "[k_min_n_per_m, k_max_n_per_m]"),
-            self.k_min_n_per_m,
-            self.k_max_n_per_m,
-        );
-        problems.positive(
-            &key(key_prefix, "prior_k_std_n_per_m"),
-            self.prior_k_std_n_per_m,
-        );
-        problems.positive(
-            &key(key_prefix, "prior_offset_std_n"),
-            self.prior_offset_std_n,
-        );
+        problems.range(&key(key_prefix, "forgetting_factor"), self.forgetting_factor, 0.9, 1.0);
+        problems.range(&key(key_prefix, "displacement_floor_m"), self.displacement_floor_m, 0.0, 0.1);
+        problems.range(&key(key_prefix, "k_min_n_per_m"), self.k_min_n_per_m, 0.0, 1e6);
+        problems.range(&key(key_prefix, "k_max_n_per_m"), self.k_max_n_per_m, 0.0, 1e6);
+        problems.ordered(&key(key_prefix, "[k_min_n_per_m, k_max_n_per_m]"), self.k_min_n_per_m, self.k_max_n_per_m);
+        problems.positive(&key(key_prefix, "prior_k_std_n_per_m"), self.prior_k_std_n_per_m);
+        problems.positive(&key(key_prefix, "prior_offset_std_n"), self.prior_offset_std_n);
         for (d, k) in Direction::ALL.iter().zip(self.prior_k()) {
             let name = format!("prior_k_n_per_m[{}]", d.label());
-            problems.range(
-                &key(key_prefix, &name),
-                k,
-                self.k_min_n_per_m,
-                self.k_max_n_per_m,
-            );
+            problems.range(&key(key_prefix, &name), k, self.k_min_n_per_m, self.k_max_n_per_m);
         }
     }
 }
@@ -350,13 +286,7 @@ impl OnlineStiffness {
         let range = (p.k_min_n_per_m, p.k_max_n_per_m.max(p.k_min_n_per_m));
         let std = [p.prior_k_std_n_per_m, p.prior_offset_std_n];
         let prior = prior_k.map(|k| Rls2::new([k, 0.0], std, p.forgetting_factor, range));
-        Self {
-            rls: prior,
-            prior,
-            floor_m: p.displacement_floor_m,
-            adapt: p.adapt,
-            updates: [0; DIRECTIONS],
-        }
+        Self { rls: prior, prior, floor_m: p.displacement_floor_m, adapt: p.adapt, updates: [0; DIRECTIONS] }
     }
 
     /// Back to the prior (e.g. a new demonstration / tissue).
@@ -404,11 +334,7 @@ mod tests {
         (0..n)
             .map(|i| {
                 let t = i as f64 / n as f64 * std::f64::consts::TAU;
-                [
-                    0.008 * t.sin(),
-                    0.006 * (2.0 * t).sin(),
-                    0.01 * (t + 0.3).sin(),
-                ]
+                [0.008 * t.sin(), 0.006 * (2.0 * t).sin(), 0.01 * (t + 0.3).sin()]
             })
             .collect()
     }
@@ -436,12 +362,7 @@ mod tests {
         let fit = fit_directional(&s, &f, &vec![true; s.len()]);
         for d in Direction::ALL {
             let lf = fit.fits[d as usize].unwrap();
-            assert!(
-                (lf.k - K_TRUE[d as usize]).abs() < 1e-6,
-                "{} k {}",
-                d.label(),
-                lf.k
-            );
+            assert!((lf.k - K_TRUE[d as usize]).abs() < 1e-6, "{} k {}", d.label(), lf.k);
             assert!((lf.c - C_TRUE[d.axis()]).abs() < 1e-9);
         }
         // Z+ and Z- saw different samples and got their own k.
@@ -457,22 +378,14 @@ mod tests {
             .iter()
             .map(|s| {
                 let f = force(s, &C_TRUE);
-                [
-                    f[0] + noise.sample(&mut rng),
-                    f[1] + noise.sample(&mut rng),
-                    f[2] + noise.sample(&mut rng),
-                ]
+                [f[0] + noise.sample(&mut rng), f[1] + noise.sample(&mut rng), f[2] + noise.sample(&mut rng)]
             })
             .collect();
         let contact: Vec<bool> = (0..s.len()).map(|_| rng.random_bool(0.9)).collect();
         let k = fit_directional(&s, &f, &contact).k_or_zero();
         for d in 0..4 {
             // 0.1 N noise over ~1–3 N swings: within 3 %.
-            assert!(
-                (k[d] - K_TRUE[d]).abs() < 0.03 * K_TRUE[d],
-                "dir {d}: {}",
-                k[d]
-            );
+            assert!((k[d] - K_TRUE[d]).abs() < 0.03 * K_TRUE[d], "dir {d}: {}", k[d]);
         }
     }
 
@@ -497,21 +410,13 @@ mod tests {
         }
         let k = est.k_n_per_m();
         for d in 0..4 {
-            assert!(
-                (k[d] - K_TRUE[d]).abs() < 0.03 * K_TRUE[d],
-                "dir {d}: {} vs {}",
-                k[d],
-                K_TRUE[d]
-            );
+            assert!((k[d] - K_TRUE[d]).abs() < 0.03 * K_TRUE[d], "dir {d}: {} vs {}", k[d], K_TRUE[d]);
         }
     }
 
     #[test]
     fn rls_respects_clamp_and_noise_floor() {
-        let p = OnlineStiffnessParams {
-            k_max_n_per_m: 400.0,
-            ..Default::default()
-        };
+        let p = OnlineStiffnessParams { k_max_n_per_m: 400.0, ..Default::default() };
         let mut est = OnlineStiffness::new(&p);
         // Below the floor: nothing moves, no matter how wild the force.
         for _ in 0..1000 {
@@ -526,14 +431,8 @@ mod tests {
         }
         assert_eq!(est.k_n_per_m()[0], 400.0);
         // Non-adapting: fixed prior.
-        let mut fixed = OnlineStiffness::new(&OnlineStiffnessParams {
-            adapt: false,
-            ..Default::default()
-        });
+        let mut fixed = OnlineStiffness::new(&OnlineStiffnessParams { adapt: false, ..Default::default() });
         fixed.update(&[0.01, 0.01, 0.01], &[9.0, 9.0, 9.0]);
-        assert_eq!(
-            fixed.k_n_per_m(),
-            TissuePreset::Silicone.k_n_per_m().unwrap()
-        );
+        assert_eq!(fixed.k_n_per_m(), TissuePreset::Silicone.k_n_per_m().unwrap());
     }
 }

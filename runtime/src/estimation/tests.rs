@@ -4,8 +4,7 @@ use super::methods::{Estimator, EstimatorParams, Method};
 use super::offline::{DemoRecording, FrameRecord};
 use super::stiffness::{OnlineStiffnessParams, apply_stiffness};
 use crate::contract::{
-    ContactCode, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags,
-    vision_flags,
+    ContactCode, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
 };
 use crate::validate::Problems;
 use rand::SeedableRng;
@@ -43,25 +42,15 @@ impl SimDemo {
 
 pub(super) fn pos_at(t_ns: u64) -> [f64; 3] {
     let t = t_ns as f64 * 1e-9;
-    let z = if t < 1.5 {
-        0.005 - 0.01 * t
-    } else {
-        -0.01 + 0.015 * (t - 1.5)
-    };
-    [
-        0.004 * (std::f64::consts::TAU * 0.5 * t).sin(),
-        0.003 * (std::f64::consts::TAU * 0.7 * t).sin(),
-        z,
-    ]
+    let z = if t < 1.5 { 0.005 - 0.01 * t } else { -0.01 + 0.015 * (t - 1.5) };
+    [0.004 * (std::f64::consts::TAU * 0.5 * t).sin(), 0.003 * (std::f64::consts::TAU * 0.7 * t).sin(), z]
 }
 
 /// Vision probability: linear in time, crossing 0.6 exactly at the true onset and 0.5 exactly
 /// at the true release.
 pub(super) fn probability_at(t_ns: u64) -> f64 {
     let t = t_ns as f64 * 1e-9;
-    (0.6 + 3.0 * (t - 0.5))
-        .min(0.5 + 3.0 * (2.5 - t))
-        .clamp(0.0, 1.0)
+    (0.6 + 3.0 * (t - 0.5)).min(0.5 + 3.0 * (2.5 - t)).clamp(0.0, 1.0)
 }
 
 pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> SimDemo {
@@ -87,8 +76,7 @@ pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> SimDemo {
         let f_psm = f.map(|f| 0.9 * f + 0.1 + noise.sample(&mut rng));
         d.sample_ns.push(t);
         d.tip_pos_m.push(p);
-        d.desired_pos_m
-            .push(std::array::from_fn(|a| p[a] + f_psm[a] / 400.0));
+        d.desired_pos_m.push(std::array::from_fn(|a| p[a] + f_psm[a] / 400.0));
         d.f_psm_n.push(f_psm);
         d.sensor_force_n.push(f);
     }
@@ -113,19 +101,12 @@ pub(super) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> K
         tip_pos_m: p,
         desired_pos_m: p_des,
         f_psm_n: f_psm,
-        flags: kinematic_flags::MEASURED_VALID
-            | kinematic_flags::SETPOINT_VALID
-            | kinematic_flags::EFFORT_VALID,
+        flags: kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID | kinematic_flags::EFFORT_VALID,
         ..Default::default()
     }
 }
 
-pub(super) fn vision(
-    seq: u64,
-    capture_ns: u64,
-    probability: f64,
-    position: Option<[f64; 3]>,
-) -> VisionEstimate {
+pub(super) fn vision(seq: u64, capture_ns: u64, probability: f64, position: Option<[f64; 3]>) -> VisionEstimate {
     let mut v = VisionEstimate {
         frame_seq: seq,
         frame_capture_ns: capture_ns,
@@ -154,28 +135,17 @@ fn run(
     let mut next_frame = 0;
     for i in 0..demo.sample_ns.len() {
         let t = demo.sample_ns[i];
-        est.push_kinematics(&kin(
-            t,
-            demo.tip_pos_m[i],
-            demo.desired_pos_m[i],
-            demo.f_psm_n[i],
-        ));
+        est.push_kinematics(&kin(t, demo.tip_pos_m[i], demo.desired_pos_m[i], demo.f_psm_n[i]));
         est.push_ground_truth(&GroundTruth {
             sample_ns: t,
             sensor_force_n: demo.sensor_force_n[i],
             ..Default::default()
         });
-        while next_frame < demo.frames.len() && demo.frames[next_frame].capture_ns + latency_ns <= t
-        {
+        while next_frame < demo.frames.len() && demo.frames[next_frame].capture_ns + latency_ns <= t {
             let f = &demo.frames[next_frame];
             if f.capture_ns + latency_ns <= vision_until_ns {
                 let p = frame_override(next_frame, f.contact_probability);
-                est.push_vision(&vision(
-                    next_frame as u64,
-                    f.capture_ns,
-                    p,
-                    f.normalised_position,
-                ));
+                est.push_vision(&vision(next_frame as u64, f.capture_ns, p, f.normalised_position));
             }
             next_frame += 1;
         }
@@ -185,13 +155,7 @@ fn run(
 }
 
 fn fixed_k() -> EstimatorParams {
-    EstimatorParams {
-        stiffness: OnlineStiffnessParams {
-            adapt: false,
-            ..Default::default()
-        },
-        ..Default::default()
-    }
+    EstimatorParams { stiffness: OnlineStiffnessParams { adapt: false, ..Default::default() }, ..Default::default() }
 }
 
 #[test]
@@ -228,12 +192,7 @@ fn onset_without_interpolation_is_the_capture_time_not_arrival() {
     let mut params = fixed_k();
     params.vision_contact.interpolate_onset = false;
     let demo = sim_demo(1, 0.0);
-    let first_frame_in = demo
-        .frames
-        .iter()
-        .find(|f| f.contact_probability > 0.6)
-        .unwrap()
-        .capture_ns;
+    let first_frame_in = demo.frames.iter().find(|f| f.contact_probability > 0.6).unwrap().capture_ns;
     let mut onset = None;
     run(
         &params,
@@ -255,11 +214,7 @@ fn onset_without_interpolation_is_the_capture_time_not_arrival() {
 #[test]
 fn one_frame_dropout_causes_no_force_jump() {
     let demo = sim_demo(2, 0.0);
-    let drop = demo
-        .frames
-        .iter()
-        .position(|f| f.capture_ns > 1000 * MS)
-        .unwrap();
+    let drop = demo.frames.iter().position(|f| f.capture_ns > 1000 * MS).unwrap();
     let mut prev: Option<[f64; 3]> = None;
     let mut worst_step = 0.0f64;
     let mut dropped_contact = false;
@@ -302,46 +257,19 @@ fn stale_vision_flags_fault_and_fades_contact_force() {
                 at_stop = o.force_of(Method::CvKpsm)[2];
             }
             if o.now_ns > stop_ns {
-                forces.push((
-                    o.now_ns,
-                    o.force_of(Method::CvKpsm)[2],
-                    o.faults,
-                    o.vision_contact,
-                ));
+                forces.push((o.now_ns, o.force_of(Method::CvKpsm)[2], o.faults, o.vision_contact));
             }
         },
     );
     assert!(at_stop.abs() > 0.5);
     // Last frame captured at ≤ 1160 ms; stale after 250 ms; then a 100 ms ramp.
-    let first_stale = forces
-        .iter()
-        .find(|f| f.2 & fault_flags::VISION_STALE != 0)
-        .unwrap();
-    assert!(
-        first_stale.0 > stop_ns + 150 * MS && first_stale.0 < stop_ns + 260 * MS,
-        "{}",
-        first_stale.0
-    );
+    let first_stale = forces.iter().find(|f| f.2 & fault_flags::VISION_STALE != 0).unwrap();
+    assert!(first_stale.0 > stop_ns + 150 * MS && first_stale.0 < stop_ns + 260 * MS, "{}", first_stale.0);
     let ramp: Vec<_> = forces.iter().filter(|f| f.0 >= first_stale.0).collect();
     assert_eq!(ramp[0].3, ContactCode::Releasing);
-    assert!(
-        ramp.windows(2)
-            .take(100)
-            .all(|w| w[1].1.abs() <= w[0].1.abs() + 1e-9),
-        "fades monotonically"
-    );
-    assert!(
-        ramp.iter()
-            .find(|f| f.0 == first_stale.0 + 100 * MS)
-            .unwrap()
-            .1
-            == 0.0
-    );
-    assert!(
-        ramp.iter()
-            .skip(101)
-            .all(|f| f.1 == 0.0 && f.3 == ContactCode::Free)
-    );
+    assert!(ramp.windows(2).take(100).all(|w| w[1].1.abs() <= w[0].1.abs() + 1e-9), "fades monotonically");
+    assert!(ramp.iter().find(|f| f.0 == first_stale.0 + 100 * MS).unwrap().1 == 0.0);
+    assert!(ramp.iter().skip(101).all(|f| f.1 == 0.0 && f.3 == ContactCode::Free));
     // F_PSM does not depend on vision: its relevant faults stay clear.
     assert_eq!(Method::FPsm.fault_mask() & fault_flags::VISION_STALE, 0);
 }
@@ -350,60 +278,29 @@ fn stale_vision_flags_fault_and_fades_contact_force() {
 fn stale_kinematics_and_no_input_faults() {
     let mut est = Estimator::new(&EstimatorParams::default()).unwrap();
     let o = est.tick(0);
-    assert_eq!(
-        o.faults & fault_flags::NO_VISION_YET,
-        fault_flags::NO_VISION_YET
-    );
-    assert_eq!(
-        o.faults & fault_flags::NO_KINEMATICS_YET,
-        fault_flags::NO_KINEMATICS_YET
-    );
+    assert_eq!(o.faults & fault_flags::NO_VISION_YET, fault_flags::NO_VISION_YET);
+    assert_eq!(o.faults & fault_flags::NO_KINEMATICS_YET, fault_flags::NO_KINEMATICS_YET);
     est.push_kinematics(&kin(MS, [0.0; 3], [0.0; 3], [1.0, 0.0, 0.0]));
     assert_eq!(est.tick(5 * MS).faults & fault_flags::KINEMATICS_STALE, 0);
-    assert_eq!(
-        est.tick(7 * MS).faults & fault_flags::KINEMATICS_STALE,
-        fault_flags::KINEMATICS_STALE
-    );
+    assert_eq!(est.tick(7 * MS).faults & fault_flags::KINEMATICS_STALE, fault_flags::KINEMATICS_STALE);
     est.push_kinematics(&kin(8 * MS, [f64::NAN; 3], [0.0; 3], [0.0; 3]));
     let o = est.tick(8 * MS);
-    assert_eq!(
-        o.faults & fault_flags::NON_FINITE_INPUT,
-        fault_flags::NON_FINITE_INPUT
-    );
+    assert_eq!(o.faults & fault_flags::NON_FINITE_INPUT, fault_flags::NON_FINITE_INPUT);
     assert_eq!(est.counters().kinematics_rejected, 1);
 }
 
 #[test]
 fn live_k_psm_converges_and_separates_z_directions() {
     let demo = sim_demo(4, 0.05);
-    let est = run(
-        &EstimatorParams::default(),
-        &demo,
-        60 * MS,
-        |_, p| p,
-        u64::MAX,
-        |_| {},
-    );
+    let est = run(&EstimatorParams::default(), &demo, 60 * MS, |_, p| p, u64::MAX, |_| {});
     let o = est.output();
     let k_fs = o.stiffness_of(Method::CfsKfs);
     // Z- learned from the indentation, Z+ from the pull-up; each near its own true value.
-    assert!(
-        (k_fs[3] - K_TRUE[3]).abs() < 0.05 * K_TRUE[3],
-        "z- {}",
-        k_fs[3]
-    );
-    assert!(
-        (k_fs[2] - K_TRUE[2]).abs() < 0.10 * K_TRUE[2],
-        "z+ {}",
-        k_fs[2]
-    );
+    assert!((k_fs[3] - K_TRUE[3]).abs() < 0.05 * K_TRUE[3], "z- {}", k_fs[3]);
+    assert!((k_fs[2] - K_TRUE[2]).abs() < 0.10 * K_TRUE[2], "z+ {}", k_fs[2]);
     // K_PSM sees F_PSM = 0.9·F + bias + noise: slope ≈ 0.9 k.
     let k_psm = o.stiffness_of(Method::CvKpsm);
-    assert!(
-        (k_psm[3] - 0.9 * K_TRUE[3]).abs() < 0.08 * K_TRUE[3],
-        "z- {}",
-        k_psm[3]
-    );
+    assert!((k_psm[3] - 0.9 * K_TRUE[3]).abs() < 0.08 * K_TRUE[3], "z- {}", k_psm[3]);
 }
 
 #[test]

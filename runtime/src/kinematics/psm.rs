@@ -4,9 +4,7 @@
 //! nalgebra types on the stack), so it is safe on a 1 kHz hot path.
 
 use crate::contract::{KinematicState, PSM_JOINTS, kinematic_flags};
-use nalgebra::{
-    Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
-};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
 use std::fmt;
 use std::str::FromStr;
 
@@ -93,14 +91,11 @@ impl FromStr for Arm {
     type Err = UnknownNameError;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Arm::ALL
-            .into_iter()
-            .find(|a| a.name() == s)
-            .ok_or_else(|| UnknownNameError {
-                kind: "arm",
-                name: s.to_owned(),
-                valid: "psm, psm-si",
-            })
+        Arm::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| UnknownNameError {
+            kind: "arm",
+            name: s.to_owned(),
+            valid: "psm, psm-si",
+        })
     }
 }
 
@@ -121,13 +116,8 @@ pub enum Tool {
 
 impl Tool {
     /// Every tool, in CLI order.
-    pub const ALL: [Tool; 5] = [
-        Tool::LargeNeedleDriver,
-        Tool::Cadiere,
-        Tool::DeBakey,
-        Tool::MarylandBipolar,
-        Tool::ProGrasp,
-    ];
+    pub const ALL: [Tool; 5] =
+        [Tool::LargeNeedleDriver, Tool::Cadiere, Tool::DeBakey, Tool::MarylandBipolar, Tool::ProGrasp];
 
     /// The CLI / config name of the tool.
     pub fn name(self) -> &'static str {
@@ -159,14 +149,11 @@ impl FromStr for Tool {
     type Err = UnknownNameError;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Tool::ALL
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| UnknownNameError {
-                kind: "tool",
-                name: s.to_owned(),
-                valid: "large-needle-driver, cadiere, debakey, maryland-bipolar, prograsp",
-            })
+        Tool::ALL.into_iter().find(|t| t.name() == s).ok_or_else(|| UnknownNameError {
+            kind: "tool",
+            name: s.to_owned(),
+            valid: "large-needle-driver, cadiere, debakey, maryland-bipolar, prograsp",
+        })
     }
 }
 
@@ -196,11 +183,7 @@ impl FromStr for WrenchFrame {
         match s {
             "body" => Ok(WrenchFrame::Body),
             "base" => Ok(WrenchFrame::Base),
-            _ => Err(UnknownNameError {
-                kind: "wrench frame",
-                name: s.to_owned(),
-                valid: "body, base",
-            }),
+            _ => Err(UnknownNameError { kind: "wrench frame", name: s.to_owned(), valid: "body, base" }),
         }
     }
 }
@@ -258,25 +241,11 @@ struct Link {
 
 impl Link {
     const fn revolute(alpha_rad: f64, a_m: f64, d_m: f64, offset: f64) -> Self {
-        Link {
-            alpha_rad,
-            a_m,
-            theta_rad: 0.0,
-            d_m,
-            offset,
-            kind: JointKind::Revolute,
-        }
+        Link { alpha_rad, a_m, theta_rad: 0.0, d_m, offset, kind: JointKind::Revolute }
     }
 
     const fn prismatic(alpha_rad: f64, offset: f64) -> Self {
-        Link {
-            alpha_rad,
-            a_m: 0.0,
-            theta_rad: 0.0,
-            d_m: 0.0,
-            offset,
-            kind: JointKind::Prismatic,
-        }
+        Link { alpha_rad, a_m: 0.0, theta_rad: 0.0, d_m: 0.0, offset, kind: JointKind::Prismatic }
     }
 
     /// `Rx(α) · Tx(A) · Rz(θ) · Tz(D)` in closed form.
@@ -331,9 +300,7 @@ impl Psm {
         );
         let tooltip = Isometry3::from_parts(
             Translation3::identity(),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
-                tooltip_rotation,
-            )),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(tooltip_rotation)),
         );
         let limits = [
             (-1.588, 1.588),
@@ -343,13 +310,7 @@ impl Psm {
             (-1.396, 1.396),
             (-1.396, 1.396),
         ];
-        Psm {
-            arm,
-            tool,
-            links,
-            tooltip,
-            limits,
-        }
+        Psm { arm, tool, links, tooltip, limits }
     }
 
     /// The arm variant of this model.
@@ -417,40 +378,23 @@ impl Psm {
     /// Near a singularity the pseudo-inverse is damped (singular-value damping that fades in
     /// below [`WRENCH_SINGULAR_THRESHOLD`]) and `damped` is set. Non-finite inputs give a zero
     /// wrench with `damped` set; the result is never NaN.
-    pub fn wrench_from_efforts(
-        &self,
-        q: &[f64; 6],
-        effort: &[f64; 6],
-        frame: WrenchFrame,
-    ) -> Wrench {
-        let unusable = Wrench {
-            force_n: Vector3::zeros(),
-            torque_nm: Vector3::zeros(),
-            damped: true,
-        };
+    pub fn wrench_from_efforts(&self, q: &[f64; 6], effort: &[f64; 6], frame: WrenchFrame) -> Wrench {
+        let unusable = Wrench { force_n: Vector3::zeros(), torque_nm: Vector3::zeros(), damped: true };
         if !all_finite(q) || !all_finite(effort) {
             return unusable;
         }
         let (tip, spatial) = self.tip_and_spatial_jacobian(q);
         let jb = to_body(&tip, &spatial);
-        let (w, damped) =
-            match damped_pinv_solve(&jb.transpose(), &Vector6::from_column_slice(effort)) {
-                Some(solution) => solution,
-                None => return unusable,
-            };
-        let (mut force_n, mut torque_nm) = (
-            w.fixed_rows::<3>(0).into_owned(),
-            w.fixed_rows::<3>(3).into_owned(),
-        );
+        let (w, damped) = match damped_pinv_solve(&jb.transpose(), &Vector6::from_column_slice(effort)) {
+            Some(solution) => solution,
+            None => return unusable,
+        };
+        let (mut force_n, mut torque_nm) = (w.fixed_rows::<3>(0).into_owned(), w.fixed_rows::<3>(3).into_owned());
         if frame == WrenchFrame::Base {
             force_n = tip.rotation * force_n;
             torque_nm = tip.rotation * torque_nm;
         }
-        Wrench {
-            force_n,
-            torque_nm,
-            damped,
-        }
+        Wrench { force_n, torque_nm, damped }
     }
 
     /// Joint efforts that hold a tip wrench given in the tip frame: `J_bᵀ · [f; m]`.
@@ -509,11 +453,7 @@ impl Psm {
                 }
             }
         }
-        if converged(&err) {
-            Ok(q)
-        } else {
-            Err(not_converged(IK_MAX_ITERATIONS, &err))
-        }
+        if converged(&err) { Ok(q) } else { Err(not_converged(IK_MAX_ITERATIONS, &err)) }
     }
 
     /// Fills the kinematic fields of `out` from a 7-joint state (6 chain joints + jaw): tip pose,
@@ -593,10 +533,8 @@ fn all_finite(values: &[f64]) -> bool {
 fn to_body(tip: &Isometry3<f64>, spatial: &Matrix6<f64>) -> Matrix6<f64> {
     let rt = tip.rotation.to_rotation_matrix().into_inner().transpose();
     let mut body = Matrix6::zeros();
-    body.fixed_view_mut::<3, 6>(0, 0)
-        .copy_from(&(rt * spatial.fixed_view::<3, 6>(0, 0)));
-    body.fixed_view_mut::<3, 6>(3, 0)
-        .copy_from(&(rt * spatial.fixed_view::<3, 6>(3, 0)));
+    body.fixed_view_mut::<3, 6>(0, 0).copy_from(&(rt * spatial.fixed_view::<3, 6>(0, 0)));
+    body.fixed_view_mut::<3, 6>(3, 0).copy_from(&(rt * spatial.fixed_view::<3, 6>(3, 0)));
     body
 }
 
@@ -620,11 +558,7 @@ fn damped_pinv_solve(a: &Matrix6<f64>, b: &Vector6<f64>) -> Option<(Vector6<f64>
         let s = svd.singular_values[i];
         let denom = s * s + lambda_sq;
         // An exact zero σ with zero damping cannot occur (damped would be set); guard anyway.
-        scaled[i] = if denom > 0.0 {
-            s / denom * ut_b[i]
-        } else {
-            0.0
-        };
+        scaled[i] = if denom > 0.0 { s / denom * ut_b[i] } else { 0.0 };
     }
     Some((v_t.transpose() * scaled, damped))
 }
@@ -637,8 +571,7 @@ fn pose_error(target: &Isometry3<f64>, current: &Isometry3<f64>) -> Vector6<f64>
 }
 
 fn converged(err: &Vector6<f64>) -> bool {
-    err.fixed_rows::<3>(0).norm() < IK_POSITION_TOLERANCE_M
-        && err.fixed_rows::<3>(3).norm() < IK_ROTATION_TOLERANCE_RAD
+    err.fixed_rows::<3>(0).norm() < IK_POSITION_TOLERANCE_M && err.fixed_rows::<3>(3).norm() < IK_ROTATION_TOLERANCE_RAD
 }
 
 fn not_converged(iterations: usize, err: &Vector6<f64>) -> IkError {
@@ -664,11 +597,7 @@ mod tests {
     fn random_q(psm: &Psm, rng: &mut ChaCha8Rng) -> [f64; 6] {
         let mut q = [0.0; 6];
         for (i, (lo, hi)) in psm.joint_limits().into_iter().enumerate() {
-            let (lo, hi) = if i == 2 {
-                (0.05, hi)
-            } else {
-                (lo * 0.9, hi * 0.9)
-            };
+            let (lo, hi) = if i == 2 { (0.05, hi) } else { (lo * 0.9, hi * 0.9) };
             q[i] = rng.random_range(lo..hi);
         }
         q
@@ -678,46 +607,22 @@ mod tests {
     fn forward_matches_dvrk_sanity_values() {
         let psm = lnd();
         let p0 = psm.forward(&[0.0; 6]).translation.vector;
-        assert!(
-            (p0 - Vector3::new(0.0, 0.0, 0.0065)).norm() < 1e-5,
-            "q=0 gave {p0:?}"
-        );
-        let p1 = psm
-            .forward(&[0.0, 0.0, 0.12, 0.0, 0.0, 0.0])
-            .translation
-            .vector;
-        assert!(
-            (p1 - Vector3::new(0.0, 0.0, -0.1135)).norm() < 1e-5,
-            "q3=0.12 gave {p1:?}"
-        );
+        assert!((p0 - Vector3::new(0.0, 0.0, 0.0065)).norm() < 1e-5, "q=0 gave {p0:?}");
+        let p1 = psm.forward(&[0.0, 0.0, 0.12, 0.0, 0.0, 0.0]).translation.vector;
+        assert!((p1 - Vector3::new(0.0, 0.0, -0.1135)).norm() < 1e-5, "q3=0.12 gave {p1:?}");
     }
 
     #[test]
     fn si_arm_and_long_wrist_tools_shift_the_tip() {
         let q = [0.0, 0.0, 0.12, 0.0, 0.0, 0.0];
         let classic = lnd().forward(&q).translation.vector;
-        let si = Psm::new(Arm::PsmSi, Tool::LargeNeedleDriver)
-            .forward(&q)
-            .translation
-            .vector;
+        let si = Psm::new(Arm::PsmSi, Tool::LargeNeedleDriver).forward(&q).translation.vector;
         // Larger insertion offset: the tip sits 0.0508 m further along the insertion axis.
-        assert!(
-            (si.z - (classic.z + 0.0508)).abs() < 1e-6,
-            "{si:?} vs {classic:?}"
-        );
-        let prograsp = Psm::new(Arm::Psm, Tool::ProGrasp)
-            .forward(&q)
-            .translation
-            .vector;
+        assert!((si.z - (classic.z + 0.0508)).abs() < 1e-6, "{si:?} vs {classic:?}");
+        let prograsp = Psm::new(Arm::Psm, Tool::ProGrasp).forward(&q).translation.vector;
         // The longer wrist moves the tip 0.0016 m further along the insertion direction (−z).
-        assert!(
-            (prograsp.z - (classic.z - 0.0016)).abs() < 1e-5,
-            "{prograsp:?} vs {classic:?}"
-        );
-        assert_eq!(
-            Psm::new(Arm::PsmSi, Tool::Cadiere).joint_limits()[2],
-            (0.0, 0.29)
-        );
+        assert!((prograsp.z - (classic.z - 0.0016)).abs() < 1e-5, "{prograsp:?} vs {classic:?}");
+        assert_eq!(Psm::new(Arm::PsmSi, Tool::Cadiere).joint_limits()[2], (0.0, 0.29));
     }
 
     #[test]
@@ -742,10 +647,7 @@ mod tests {
                         let col = j.column(i);
                         let dv = (v - col.fixed_rows::<3>(0)).norm();
                         let dw = (w - col.fixed_rows::<3>(3)).norm();
-                        assert!(
-                            dv < 1e-6 && dw < 1e-6,
-                            "{arm} {tool} q={q:?} joint {i}: dv={dv:e} dw={dw:e}"
-                        );
+                        assert!(dv < 1e-6 && dw < 1e-6, "{arm} {tool} q={q:?} joint {i}: dv={dv:e} dw={dw:e}");
                     }
                     // Body Jacobian: the same twist seen from the tip frame.
                     let jb = psm.jacobian_body(&q);
@@ -763,24 +665,12 @@ mod tests {
         let psm = lnd();
         for _ in 0..200 {
             let q = random_q(&psm, &mut rng);
-            let f = Vector3::new(
-                rng.random_range(-3.0..3.0),
-                rng.random_range(-3.0..3.0),
-                rng.random_range(-3.0..3.0),
-            );
-            let m = Vector3::new(
-                rng.random_range(-0.1..0.1),
-                rng.random_range(-0.1..0.1),
-                rng.random_range(-0.1..0.1),
-            );
+            let f = Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0));
+            let m = Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1));
             let tau = psm.efforts_from_wrench(&q, &f, &m);
             let body = psm.wrench_from_efforts(&q, &tau, WrenchFrame::Body);
             assert!(!body.damped, "q={q:?} should be regular");
-            assert!(
-                (body.force_n - f).norm() < 1e-6 * (1.0 + f.norm()),
-                "q={q:?}: {:?} vs {f:?}",
-                body.force_n
-            );
+            assert!((body.force_n - f).norm() < 1e-6 * (1.0 + f.norm()), "q={q:?}: {:?} vs {f:?}", body.force_n);
             assert!((body.torque_nm - m).norm() < 1e-6, "q={q:?}");
             let base = psm.wrench_from_efforts(&q, &tau, WrenchFrame::Base);
             let r = psm.forward(&q).rotation;
@@ -810,18 +700,8 @@ mod tests {
         let q = [0.2, -0.1, 0.4318 - 0.4162, 0.3, 0.0, 0.0];
         let w = psm.wrench_from_efforts(&q, &[0.5, -0.3, 1.0, 0.01, 0.02, 0.0], WrenchFrame::Base);
         assert!(w.damped);
-        assert!(
-            w.force_n
-                .iter()
-                .chain(w.torque_nm.iter())
-                .all(|v| v.is_finite()),
-            "{w:?}"
-        );
-        let regular = psm.wrench_from_efforts(
-            &[0.2, -0.1, 0.12, 0.3, 0.0, 0.0],
-            &[0.0; 6],
-            WrenchFrame::Base,
-        );
+        assert!(w.force_n.iter().chain(w.torque_nm.iter()).all(|v| v.is_finite()), "{w:?}");
+        let regular = psm.wrench_from_efforts(&[0.2, -0.1, 0.12, 0.3, 0.0, 0.0], &[0.0; 6], WrenchFrame::Base);
         assert!(!regular.damped);
     }
 
@@ -834,11 +714,7 @@ mod tests {
             WrenchFrame::Body,
         );
         assert!(w.damped && w.force_n == Vector3::zeros() && w.torque_nm == Vector3::zeros());
-        let w = psm.wrench_from_efforts(
-            &[f64::INFINITY, 0.0, 0.1, 0.0, 0.0, 0.0],
-            &[0.0; 6],
-            WrenchFrame::Base,
-        );
+        let w = psm.wrench_from_efforts(&[f64::INFINITY, 0.0, 0.1, 0.0, 0.0, 0.0], &[0.0; 6], WrenchFrame::Base);
         assert!(w.damped && w.force_n == Vector3::zeros());
     }
 
@@ -852,15 +728,9 @@ mod tests {
                 let target = psm.forward(&q);
                 let mut seed = q;
                 for (i, s) in seed.iter_mut().enumerate() {
-                    *s += if i == 2 {
-                        rng.random_range(-0.02..0.02)
-                    } else {
-                        rng.random_range(-0.2..0.2)
-                    };
+                    *s += if i == 2 { rng.random_range(-0.02..0.02) } else { rng.random_range(-0.2..0.2) };
                 }
-                let solved = psm
-                    .inverse(&target, &seed)
-                    .unwrap_or_else(|e| panic!("q={q:?} seed={seed:?}: {e}"));
+                let solved = psm.inverse(&target, &seed).unwrap_or_else(|e| panic!("q={q:?} seed={seed:?}: {e}"));
                 let err = pose_error(&target, &psm.forward(&solved));
                 assert!(converged(&err), "q={q:?}: error {err:?}");
                 for (v, (lo, hi)) in solved.iter().zip(psm.joint_limits()) {
@@ -874,10 +744,7 @@ mod tests {
     fn inverse_reports_unreachable_and_non_finite_targets() {
         let psm = lnd();
         let far = Isometry3::translation(0.0, 0.0, -1.0);
-        assert!(matches!(
-            psm.inverse(&far, &[0.0, 0.0, 0.1, 0.0, 0.0, 0.0]),
-            Err(IkError::NotConverged { .. })
-        ));
+        assert!(matches!(psm.inverse(&far, &[0.0, 0.0, 0.1, 0.0, 0.0, 0.0]), Err(IkError::NotConverged { .. })));
         let nan = Isometry3::translation(f64::NAN, 0.0, 0.0);
         assert_eq!(psm.inverse(&nan, &[0.0; 6]), Err(IkError::NonFiniteInput));
     }
@@ -888,15 +755,10 @@ mod tests {
         let q = [0.1, 0.2, 0.26, 0.3, 0.1, -0.1];
         let target = lnd().forward(&q);
         let seed = [0.1, 0.2, 0.2, 0.3, 0.1, -0.1];
-        assert!(matches!(
-            lnd().inverse(&target, &seed),
-            Err(IkError::NotConverged { .. })
-        ));
+        assert!(matches!(lnd().inverse(&target, &seed), Err(IkError::NotConverged { .. })));
         let si = Psm::new(Arm::PsmSi, Tool::LargeNeedleDriver);
         let si_target = si.forward(&q);
-        let solved = si
-            .inverse(&si_target, &seed)
-            .expect("reachable on the Si arm");
+        let solved = si.inverse(&si_target, &seed).expect("reachable on the Si arm");
         assert!((solved[2] - 0.26).abs() < 1e-6, "{solved:?}");
     }
 
@@ -911,18 +773,10 @@ mod tests {
         let err = "scalpel".parse::<Tool>().unwrap_err();
         let text = err.to_string();
         assert!(
-            text.contains("scalpel")
-                && text.contains("large-needle-driver")
-                && text.contains("prograsp"),
+            text.contains("scalpel") && text.contains("large-needle-driver") && text.contains("prograsp"),
             "{text}"
         );
-        assert!(
-            "psm3"
-                .parse::<Arm>()
-                .unwrap_err()
-                .to_string()
-                .contains("psm-si")
-        );
+        assert!("psm3".parse::<Arm>().unwrap_err().to_string().contains("psm-si"));
         assert_eq!("base".parse::<WrenchFrame>(), Ok(WrenchFrame::Base));
         assert!("world".parse::<WrenchFrame>().is_err());
     }
@@ -937,19 +791,13 @@ mod tests {
         let effort = [tau6[0], tau6[1], tau6[2], tau6[3], tau6[4], tau6[5], 0.05];
         let mut q_des = q;
         q_des[2] += 0.01;
-        let mut state = KinematicState {
-            flags: kinematic_flags::STALE,
-            ..Default::default()
-        };
+        let mut state = KinematicState { flags: kinematic_flags::STALE, ..Default::default() };
         psm.fill_state(&q, &q_des, &effort, &mut state);
 
         let tip = psm.forward(&q6);
         let r = tip.rotation.to_rotation_matrix();
         assert_eq!(state.tip_pos_m, <[f64; 3]>::from(tip.translation.vector));
-        assert!(
-            (state.tip_rotation[1] - r[(0, 1)]).abs() < 1e-15
-                && (state.tip_rotation[3] - r[(1, 0)]).abs() < 1e-15
-        );
+        assert!((state.tip_rotation[1] - r[(0, 1)]).abs() < 1e-15 && (state.tip_rotation[3] - r[(1, 0)]).abs() < 1e-15);
         let f_base = Vector3::from(state.f_psm_n);
         assert!((f_base - r * f_body).norm() < 1e-6, "{f_base:?}");
         let des = Vector3::from(state.desired_pos_m);
@@ -964,9 +812,7 @@ mod tests {
         assert_eq!(state.desired_pos_m, [0.0; 3]);
         // Without measured joints there is no F_PSM either.
         psm.fill_state(&[f64::NAN; 7], &q_des, &effort, &mut state);
-        assert!(
-            !state.has(MEASURED_VALID) && !state.has(EFFORT_VALID) && state.has(SETPOINT_VALID)
-        );
+        assert!(!state.has(MEASURED_VALID) && !state.has(EFFORT_VALID) && state.has(SETPOINT_VALID));
         assert_eq!(state.f_psm_n, [0.0; 3]);
     }
 }

@@ -35,15 +35,11 @@ pub fn parse_joint_list<const N: usize>(text: &str) -> Result<[f64; N], JointLis
     let mut values = [0.0; N];
     for (i, (slot, item)) in values.iter_mut().zip(text.split(',')).enumerate() {
         let item = item.trim();
-        *slot = item
-            .parse::<f64>()
-            .ok()
-            .filter(|v| v.is_finite())
-            .ok_or_else(|| JointListError::BadItem {
-                position: i + 1,
-                expected: N,
-                item: item.to_owned(),
-            })?;
+        *slot = item.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| JointListError::BadItem {
+            position: i + 1,
+            expected: N,
+            item: item.to_owned(),
+        })?;
     }
     Ok(values)
 }
@@ -61,13 +57,7 @@ pub fn fk_json(arm: Arm, tool: Tool, q: &[f64; 6]) -> Value {
 
 /// `{"force_n":[..],"torque_nm":[..],"frame":"body|base","damped":bool}`: the tip wrench that
 /// explains `effort` at `q` (see [`Psm::wrench_from_efforts`]).
-pub fn wrench_json(
-    arm: Arm,
-    tool: Tool,
-    q: &[f64; 6],
-    effort: &[f64; 6],
-    frame: WrenchFrame,
-) -> Value {
+pub fn wrench_json(arm: Arm, tool: Tool, q: &[f64; 6], effort: &[f64; 6], frame: WrenchFrame) -> Value {
     let w = Psm::new(arm, tool).wrench_from_efforts(q, effort, frame);
     json!({
         "force_n": [w.force_n.x, w.force_n.y, w.force_n.z],
@@ -83,44 +73,18 @@ mod tests {
 
     #[test]
     fn joint_list_parses_and_names_the_bad_item() {
-        assert_eq!(
-            parse_joint_list::<3>(" 0.1, -2,3e-2 "),
-            Ok([0.1, -2.0, 0.03])
-        );
-        assert_eq!(
-            parse_joint_list::<6>("0,0,0.1"),
-            Err(JointListError::WrongCount {
-                expected: 6,
-                got: 3
-            })
-        );
+        assert_eq!(parse_joint_list::<3>(" 0.1, -2,3e-2 "), Ok([0.1, -2.0, 0.03]));
+        assert_eq!(parse_joint_list::<6>("0,0,0.1"), Err(JointListError::WrongCount { expected: 6, got: 3 }));
         let err = parse_joint_list::<3>("0,abc,1").unwrap_err();
-        assert_eq!(
-            err,
-            JointListError::BadItem {
-                position: 2,
-                expected: 3,
-                item: "abc".into()
-            }
-        );
+        assert_eq!(err, JointListError::BadItem { position: 2, expected: 3, item: "abc".into() });
         assert!(err.to_string().contains("item 2 of 3"), "{err}");
-        assert!(matches!(
-            parse_joint_list::<2>("1,NaN"),
-            Err(JointListError::BadItem { position: 2, .. })
-        ));
-        assert!(matches!(
-            parse_joint_list::<2>("1,"),
-            Err(JointListError::BadItem { position: 2, .. })
-        ));
+        assert!(matches!(parse_joint_list::<2>("1,NaN"), Err(JointListError::BadItem { position: 2, .. })));
+        assert!(matches!(parse_joint_list::<2>("1,"), Err(JointListError::BadItem { position: 2, .. })));
     }
 
     #[test]
     fn fk_json_reports_the_sanity_pose() {
-        let v = fk_json(
-            Arm::Psm,
-            Tool::LargeNeedleDriver,
-            &[0.0, 0.0, 0.12, 0.0, 0.0, 0.0],
-        );
+        let v = fk_json(Arm::Psm, Tool::LargeNeedleDriver, &[0.0, 0.0, 0.12, 0.0, 0.0, 0.0]);
         let z = v["position_m"][2].as_f64().unwrap_or(f64::NAN);
         assert!((z + 0.1135).abs() < 1e-5, "{v}");
         assert_eq!(v["rotation"].as_array().map(Vec::len), Some(3));
@@ -130,25 +94,11 @@ mod tests {
     #[test]
     fn wrench_json_names_its_frame() {
         let q = [0.1, 0.1, 0.12, 0.0, 0.0, 0.0];
-        let v = wrench_json(
-            Arm::Psm,
-            Tool::Cadiere,
-            &q,
-            &[0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-            WrenchFrame::Base,
-        );
+        let v = wrench_json(Arm::Psm, Tool::Cadiere, &q, &[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], WrenchFrame::Base);
         assert_eq!(v["frame"], "base");
         assert_eq!(v["damped"], false);
-        let f: Vec<f64> = v["force_n"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter_map(Value::as_f64)
-            .collect();
+        let f: Vec<f64> = v["force_n"].as_array().into_iter().flatten().filter_map(Value::as_f64).collect();
         // One newton of insertion effort is one newton along the shaft.
-        assert!(
-            (f.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs() < 1e-6,
-            "{v}"
-        );
+        assert!((f.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs() < 1e-6, "{v}");
     }
 }

@@ -83,9 +83,7 @@ impl Topic {
 
     /// The topic a datagram key names, CRTK or 1.7 spelling.
     pub fn from_key(key: &str) -> Option<Topic> {
-        Topic::ALL
-            .into_iter()
-            .find(|t| t.name() == key || t.legacy_name() == Some(key))
+        Topic::ALL.into_iter().find(|t| t.name() == key || t.legacy_name() == Some(key))
     }
 }
 
@@ -361,19 +359,12 @@ impl StreamerState {
 
     /// True when `topic` never arrived or its last good datagram is older than the bound.
     pub fn is_stale(&self, topic: Topic, now_ns: u64) -> bool {
-        self.last_recv_ns(topic)
-            .is_none_or(|t| now_ns.saturating_sub(t) > self.stale_after_ns)
+        self.last_recv_ns(topic).is_none_or(|t| now_ns.saturating_sub(t) > self.stale_after_ns)
     }
 
     fn parse_and_store(&mut self, datagram: &[u8], recv_ns: u64) -> Result<Applied, DatagramError> {
         let value: Value = serde_json::from_slice(datagram).map_err(|e| {
-            if e.is_eof() {
-                DatagramError::Truncated
-            } else {
-                DatagramError::Malformed {
-                    reason: e.to_string(),
-                }
-            }
+            if e.is_eof() { DatagramError::Truncated } else { DatagramError::Malformed { reason: e.to_string() } }
         })?;
         let Value::Object(outer) = value else {
             return Err(malformed("not a JSON object"));
@@ -398,23 +389,15 @@ impl StreamerState {
             return Err(DatagramError::Invalid { topic: name });
         }
         let timestamp_s = match body.get("Timestamp") {
-            Some(Value::Number(n)) => {
-                n.as_f64()
-                    .filter(|t| t.is_finite())
-                    .ok_or_else(|| DatagramError::NonFinite {
-                        field: format!("{name}.Timestamp"),
-                    })?
-            }
+            Some(Value::Number(n)) => n
+                .as_f64()
+                .filter(|t| t.is_finite())
+                .ok_or_else(|| DatagramError::NonFinite { field: format!("{name}.Timestamp") })?,
             Some(Value::Null) => {
-                return Err(DatagramError::NonFinite {
-                    field: format!("{name}.Timestamp"),
-                });
+                return Err(DatagramError::NonFinite { field: format!("{name}.Timestamp") });
             }
             _ => {
-                return Err(DatagramError::MissingField {
-                    topic: name,
-                    field: "Timestamp",
-                });
+                return Err(DatagramError::MissingField { topic: name, field: "Timestamp" });
             }
         };
 
@@ -422,11 +405,7 @@ impl StreamerState {
         if let Some(previous_s) = self.last_timestamp_s(topic)
             && timestamp_s <= previous_s
         {
-            return Err(DatagramError::OutOfOrder {
-                topic: name,
-                timestamp_s,
-                previous_s,
-            });
+            return Err(DatagramError::OutOfOrder { topic: name, timestamp_s, previous_s });
         }
         match topic {
             Topic::MeasuredJs => {
@@ -476,8 +455,7 @@ impl StreamerState {
     /// - a missing or stale jaw reads as 0 (the contract has no jaw validity bit).
     pub fn fill_kinematic_state(&self, psm: &Psm, now_ns: u64, out: &mut KinematicState) {
         let nan = [f64::NAN; PSM_JOINTS];
-        let fresh_jaw =
-            |topic: Topic, s: Option<JointSample<1>>| s.filter(|_| !self.is_stale(topic, now_ns));
+        let fresh_jaw = |topic: Topic, s: Option<JointSample<1>>| s.filter(|_| !self.is_stale(topic, now_ns));
         let jaw_measured = fresh_jaw(Topic::JawMeasuredJs, self.jaw_measured_js);
         let jaw_setpoint = fresh_jaw(Topic::JawSetpointJs, self.jaw_setpoint_js);
 
@@ -498,17 +476,13 @@ impl StreamerState {
         psm.fill_state(&q, &q_des, &effort, out);
 
         if !out.has(kinematic_flags::SETPOINT_VALID)
-            && let Some(cp) = self
-                .setpoint_cp
-                .filter(|_| !self.is_stale(Topic::SetpointCp, now_ns))
+            && let Some(cp) = self.setpoint_cp.filter(|_| !self.is_stale(Topic::SetpointCp, now_ns))
         {
             out.desired_pos_m = cp.pos_m;
             out.flags |= kinematic_flags::SETPOINT_VALID;
         }
         if !out.has(kinematic_flags::EFFORT_VALID)
-            && let Some(cs) = self
-                .measured_cs
-                .filter(|_| !self.is_stale(Topic::MeasuredCs, now_ns))
+            && let Some(cs) = self.measured_cs.filter(|_| !self.is_stale(Topic::MeasuredCs, now_ns))
             && let (Some(f), Some(m)) = (cs.force_n, cs.torque_nm)
         {
             out.f_psm_n = f;
@@ -526,15 +500,11 @@ impl StreamerState {
 }
 
 fn with_jaw(chain: &[f64; 6], jaw: f64) -> [f64; PSM_JOINTS] {
-    [
-        chain[0], chain[1], chain[2], chain[3], chain[4], chain[5], jaw,
-    ]
+    [chain[0], chain[1], chain[2], chain[3], chain[4], chain[5], jaw]
 }
 
 fn malformed(reason: &str) -> DatagramError {
-    DatagramError::Malformed {
-        reason: reason.to_owned(),
-    }
+    DatagramError::Malformed { reason: reason.to_owned() }
 }
 
 /// Exactly `N` finite numbers from a JSON array.
@@ -559,9 +529,7 @@ fn finite_array<const N: usize>(
             Value::Number(n) => n.as_f64().filter(|v| v.is_finite()),
             _ => None,
         }
-        .ok_or_else(|| DatagramError::NonFinite {
-            field: format!("{topic}.{field}"),
-        })?;
+        .ok_or_else(|| DatagramError::NonFinite { field: format!("{topic}.{field}") })?;
     }
     Ok(out)
 }
@@ -572,10 +540,7 @@ fn joint_sample<const N: usize>(
     timestamp_s: f64,
     recv_ns: u64,
 ) -> Result<JointSample<N>, DatagramError> {
-    let position = body.get("Position").ok_or(DatagramError::MissingField {
-        topic,
-        field: "Position",
-    })?;
+    let position = body.get("Position").ok_or(DatagramError::MissingField { topic, field: "Position" })?;
     let position = finite_array::<N>(position, topic, "Position")?;
     // Setpoints in position mode often stream an empty Effort: treat it as absent.
     let effort = match body.get("Effort") {
@@ -583,12 +548,7 @@ fn joint_sample<const N: usize>(
         Some(Value::Array(a)) if a.is_empty() => None,
         Some(v) => Some(finite_array::<N>(v, topic, "Effort")?),
     };
-    Ok(JointSample {
-        position,
-        effort,
-        timestamp_s,
-        recv_ns,
-    })
+    Ok(JointSample { position, effort, timestamp_s, recv_ns })
 }
 
 fn pose_sample(
@@ -598,21 +558,13 @@ fn pose_sample(
     recv_ns: u64,
 ) -> Result<PoseSample, DatagramError> {
     let Some(Value::Object(pose)) = body.get("Position") else {
-        return Err(DatagramError::MissingField {
-            topic,
-            field: "Position",
-        });
+        return Err(DatagramError::MissingField { topic, field: "Position" });
     };
-    let translation = pose.get("Translation").ok_or(DatagramError::MissingField {
-        topic,
-        field: "Position.Translation",
-    })?;
+    let translation =
+        pose.get("Translation").ok_or(DatagramError::MissingField { topic, field: "Position.Translation" })?;
     let pos_m = finite_array::<3>(translation, topic, "Position.Translation")?;
     let Some(Value::Array(rows)) = pose.get("Rotation") else {
-        return Err(DatagramError::MissingField {
-            topic,
-            field: "Position.Rotation",
-        });
+        return Err(DatagramError::MissingField { topic, field: "Position.Rotation" });
     };
     if rows.len() != 3 {
         return Err(DatagramError::WrongJointCount {
@@ -626,12 +578,7 @@ fn pose_sample(
         let row = finite_array::<3>(row, topic, "Position.Rotation")?;
         rotation[r * 3..r * 3 + 3].copy_from_slice(&row);
     }
-    Ok(PoseSample {
-        pos_m,
-        rotation,
-        timestamp_s,
-        recv_ns,
-    })
+    Ok(PoseSample { pos_m, rotation, timestamp_s, recv_ns })
 }
 
 /// Why the UDP source could not start.
@@ -684,12 +631,8 @@ pub struct UdpStateSource {
 impl UdpStateSource {
     /// Binds `bind_addr` (e.g. `"127.0.0.1:48051"`, port 0 for an ephemeral port) non-blocking.
     pub fn bind(bind_addr: &str, stale_after_ns: u64) -> Result<Self, UdpSourceError> {
-        let addr: SocketAddr = bind_addr
-            .parse()
-            .map_err(|source| UdpSourceError::BadAddress {
-                addr: bind_addr.to_owned(),
-                source,
-            })?;
+        let addr: SocketAddr =
+            bind_addr.parse().map_err(|source| UdpSourceError::BadAddress { addr: bind_addr.to_owned(), source })?;
         let socket = UdpSocket::bind(addr)
             .and_then(|s| s.set_nonblocking(true).map(|()| s))
             .map_err(|source| UdpSourceError::Bind { addr, source })?;
@@ -772,112 +715,51 @@ mod tests {
         );
         type Case = (String, fn(&DatagramError) -> bool);
         let cases: Vec<Case> = vec![
-            ("{\"measured_js\":{\"Position\":[1,2".into(), |e| {
-                *e == DatagramError::Truncated
-            }),
-            ("not json".into(), |e| {
-                matches!(e, DatagramError::Malformed { .. })
-            }),
-            ("[1,2]".into(), |e| {
-                matches!(e, DatagramError::Malformed { .. })
-            }),
+            ("{\"measured_js\":{\"Position\":[1,2".into(), |e| *e == DatagramError::Truncated),
+            ("not json".into(), |e| matches!(e, DatagramError::Malformed { .. })),
+            ("[1,2]".into(), |e| matches!(e, DatagramError::Malformed { .. })),
             (js("measured_js", &[0.0; 5], &[0.0; 6], 2.0), |e| {
-                *e == DatagramError::WrongJointCount {
-                    field: "measured_js.Position".into(),
-                    expected: 6,
-                    got: 5,
-                }
+                *e == DatagramError::WrongJointCount { field: "measured_js.Position".into(), expected: 6, got: 5 }
             }),
-            (
-                js("measured_js", &q, &[0.0; 6], 2.0)
-                    .replace("\"Effort\":[0.0,", "\"Effort\":[null,"),
-                |e| {
-                    *e == DatagramError::NonFinite {
-                        field: "measured_js.Effort".into(),
-                    }
-                },
-            ),
+            (js("measured_js", &q, &[0.0; 6], 2.0).replace("\"Effort\":[0.0,", "\"Effort\":[null,"), |e| {
+                *e == DatagramError::NonFinite { field: "measured_js.Effort".into() }
+            }),
             (js("measured_js", &q, &[0.0; 6], 1.0), |e| {
-                matches!(
-                    e,
-                    DatagramError::OutOfOrder {
-                        topic: "measured_js",
-                        ..
-                    }
-                )
+                matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
             }),
             (js("measured_js", &q, &[0.0; 6], 0.5), |e| {
-                matches!(
-                    e,
-                    DatagramError::OutOfOrder {
-                        topic: "measured_js",
-                        ..
-                    }
-                )
+                matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
             }),
-            (
-                js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Valid\":true", "\"Valid\":false"),
-                |e| {
-                    *e == DatagramError::Invalid {
-                        topic: "measured_js",
-                    }
-                },
-            ),
+            (js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Valid\":true", "\"Valid\":false"), |e| {
+                *e == DatagramError::Invalid { topic: "measured_js" }
+            }),
             (js("measured_jp", &q, &[0.0; 6], 3.0), |e| {
-                *e == DatagramError::UnknownTopic {
-                    name: "measured_jp".into(),
-                }
+                *e == DatagramError::UnknownTopic { name: "measured_jp".into() }
             }),
-            (
-                js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Timestamp\":3,", ""),
-                |e| {
-                    *e == DatagramError::MissingField {
-                        topic: "measured_js",
-                        field: "Timestamp",
-                    }
-                },
-            ),
+            (js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Timestamp\":3,", ""), |e| {
+                *e == DatagramError::MissingField { topic: "measured_js", field: "Timestamp" }
+            }),
         ];
         for (datagram, expected) in &cases {
             let err = s.apply(datagram.as_bytes(), 2).expect_err(datagram);
             assert!(expected(&err), "{datagram} gave {err:?}");
         }
         // None of them changed the last good state.
-        assert_eq!(
-            s.measured_js.map(|m| (m.timestamp_s, m.recv_ns)),
-            Some((1.0, 1))
-        );
+        assert_eq!(s.measured_js.map(|m| (m.timestamp_s, m.recv_ns)), Some((1.0, 1)));
         let c = s.counters();
-        assert_eq!(
-            (c.applied, c.truncated, c.malformed, c.wrong_joint_count),
-            (1, 1, 2, 1)
-        );
-        assert_eq!(
-            (c.non_finite, c.out_of_order, c.invalid, c.unknown_topic),
-            (1, 2, 1, 1)
-        );
+        assert_eq!((c.applied, c.truncated, c.malformed, c.wrong_joint_count), (1, 1, 2, 1));
+        assert_eq!((c.non_finite, c.out_of_order, c.invalid, c.unknown_topic), (1, 2, 1, 1));
         assert_eq!(c.missing_field, 1);
         assert_eq!(c.total(), 1 + cases.len() as u64);
-        assert_eq!(
-            s.apply(br#"{"operating_state":{"State":"ENABLED"}}"#, 3),
-            Ok(Applied::Ignored)
-        );
+        assert_eq!(s.apply(br#"{"operating_state":{"State":"ENABLED"}}"#, 3), Ok(Applied::Ignored));
     }
 
     #[test]
     fn legacy_names_poses_and_staleness() {
         let mut s = StreamerState::new(10 * MS);
         assert!(s.is_stale(Topic::MeasuredJs, 0));
-        s.apply(
-            js("state_joint_current", &[0.0; 6], &[], 5.0).as_bytes(),
-            100 * MS,
-        )
-        .unwrap();
-        s.apply(
-            cp("position_cartesian_desired", [0.01, 0.02, -0.1], 5.0).as_bytes(),
-            100 * MS,
-        )
-        .unwrap();
+        s.apply(js("state_joint_current", &[0.0; 6], &[], 5.0).as_bytes(), 100 * MS).unwrap();
+        s.apply(cp("position_cartesian_desired", [0.01, 0.02, -0.1], 5.0).as_bytes(), 100 * MS).unwrap();
         assert_eq!(s.measured_js.and_then(|m| m.effort), None);
         assert_eq!(s.setpoint_cp.map(|p| p.pos_m), Some([0.01, 0.02, -0.1]));
         assert!(!s.is_stale(Topic::MeasuredJs, 110 * MS));
@@ -923,29 +805,18 @@ mod tests {
         let deadline = Instant::now() + Duration::from_secs(10);
         let mut now_ns = 1_000 * MS;
         while source.state().counters().total() < datagrams.len() as u64 {
-            assert!(
-                Instant::now() < deadline,
-                "saw {:?}",
-                source.state().counters()
-            );
+            assert!(Instant::now() < deadline, "saw {:?}", source.state().counters());
             source.poll(now_ns);
             now_ns += MS;
             std::thread::yield_now();
         }
         let c = *source.state().counters();
-        assert_eq!(
-            (c.applied, c.truncated, c.out_of_order, c.wrong_joint_count),
-            (5, 1, 1, 1)
-        );
+        assert_eq!((c.applied, c.truncated, c.out_of_order, c.wrong_joint_count), (5, 1, 1, 1));
 
         let mut out = KinematicState::default();
         source.fill_kinematic_state(&psm, now_ns, &mut out);
         use kinematic_flags::*;
-        assert!(
-            out.has(MEASURED_VALID | SETPOINT_VALID | EFFORT_VALID),
-            "flags {:#b}",
-            out.flags
-        );
+        assert!(out.has(MEASURED_VALID | SETPOINT_VALID | EFFORT_VALID), "flags {:#b}", out.flags);
         assert!(!out.has(STALE) && !out.has(WRENCH_DAMPED));
         assert_eq!(out.seq, 2);
         assert_eq!(out.joint_pos[..6], q);
@@ -953,13 +824,8 @@ mod tests {
         assert_eq!(out.joint_effort[6], 0.02);
         let tip = psm.forward(&q);
         assert_eq!(out.tip_pos_m, <[f64; 3]>::from(tip.translation.vector));
-        assert_eq!(
-            out.desired_pos_m,
-            <[f64; 3]>::from(psm.forward(&q_des).translation.vector)
-        );
-        let expected_f = psm
-            .wrench_from_efforts(&q, &effort, WrenchFrame::Base)
-            .force_n;
+        assert_eq!(out.desired_pos_m, <[f64; 3]>::from(psm.forward(&q_des).translation.vector));
+        let expected_f = psm.wrench_from_efforts(&q, &effort, WrenchFrame::Base).force_n;
         assert!((Vector3::from(out.f_psm_n) - expected_f).norm() < 1e-12);
         assert!((expected_f - tip.rotation * f_body).norm() < 1e-6);
 

@@ -86,12 +86,7 @@ pub struct RecordedSample {
 impl RecordedSample {
     /// Fills the kinematic fields of `out` via [`Psm::fill_state`], like every live source.
     pub fn fill_kinematic_state(&self, psm: &Psm, out: &mut KinematicState) {
-        psm.fill_state(
-            &self.joint_pos,
-            &self.joint_pos_desired,
-            &self.joint_effort,
-            out,
-        );
+        psm.fill_state(&self.joint_pos, &self.joint_pos_desired, &self.joint_effort, out);
         out.demo_id = self.demo_id.unwrap_or(u32::MAX);
     }
 }
@@ -233,12 +228,7 @@ impl<W: Write> KinematicsCsvWriter<W> {
     pub fn write(&mut self, s: &RecordedSample) -> io::Result<()> {
         let w = &mut self.inner;
         write!(w, "{}", s.time_s)?;
-        for v in s
-            .joint_pos
-            .iter()
-            .chain(&s.joint_pos_desired)
-            .chain(&s.joint_effort)
-        {
+        for v in s.joint_pos.iter().chain(&s.joint_pos_desired).chain(&s.joint_effort) {
             write!(w, ",{v}")?;
         }
         for v in s.measured_pos_m.iter().chain(&s.setpoint_pos_m) {
@@ -276,17 +266,12 @@ pub fn read_kinematics_csv(path: &Path) -> Result<Recording, ReplayError> {
 pub fn parse_kinematics_csv(reader: impl BufRead, file: &str) -> Result<Recording, ReplayError> {
     let mut lines = numbered_lines(reader, file);
     let Some(header) = lines.next().transpose()? else {
-        return Err(ReplayError::Empty {
-            file: file.to_owned(),
-        });
+        return Err(ReplayError::Empty { file: file.to_owned() });
     };
     let names: Vec<&str> = header.1.split(',').map(str::trim).collect();
     for (i, name) in names.iter().enumerate() {
         if names[..i].contains(name) {
-            return Err(ReplayError::DuplicateColumn {
-                file: file.to_owned(),
-                column: (*name).to_owned(),
-            });
+            return Err(ReplayError::DuplicateColumn { file: file.to_owned(), column: (*name).to_owned() });
         }
     }
     // index[k] = position of KINEMATICS_CSV_COLUMNS[k] in this file's rows.
@@ -295,10 +280,7 @@ pub fn parse_kinematics_csv(reader: impl BufRead, file: &str) -> Result<Recordin
         index[k] = names.iter().position(|n| n == column);
         let required = k < KINEMATICS_CSV_COLUMNS.len() - OPTIONAL_COLUMNS;
         if required && index[k].is_none() {
-            return Err(ReplayError::MissingColumn {
-                file: file.to_owned(),
-                column,
-            });
+            return Err(ReplayError::MissingColumn { file: file.to_owned(), column });
         }
     }
 
@@ -316,9 +298,7 @@ pub fn parse_kinematics_csv(reader: impl BufRead, file: &str) -> Result<Recordin
         }
         let cell = |k: usize| index[k].map(|i| cells[i]);
         let number = |k: usize| -> Result<f64, ReplayError> {
-            parse_finite(cell(k).unwrap_or(""), file, line, || {
-                KINEMATICS_CSV_COLUMNS[k].to_owned()
-            })
+            parse_finite(cell(k).unwrap_or(""), file, line, || KINEMATICS_CSV_COLUMNS[k].to_owned())
         };
         // Empty optional cells mean "not recorded in this row".
         let optional = |k: usize| cell(k).filter(|c| !c.is_empty());
@@ -351,30 +331,20 @@ pub fn parse_kinematics_csv(reader: impl BufRead, file: &str) -> Result<Recordin
                 "0" => false,
                 "1" => true,
                 _ => {
-                    return Err(bad_cell(
-                        file,
-                        line,
-                        KINEMATICS_CSV_COLUMNS[31].to_owned(),
-                        text,
-                    ));
+                    return Err(bad_cell(file, line, KINEMATICS_CSV_COLUMNS[31].to_owned(), text));
                 }
             });
         }
         if let Some(text) = optional(32) {
-            let id = text
-                .parse::<u32>()
-                .map_err(|_| bad_cell(file, line, KINEMATICS_CSV_COLUMNS[32].to_owned(), text))?;
+            let id =
+                text.parse::<u32>().map_err(|_| bad_cell(file, line, KINEMATICS_CSV_COLUMNS[32].to_owned(), text))?;
             s.demo_id = Some(id);
         }
-        check_increasing(samples.last(), s.time_s, file, line, || {
-            KINEMATICS_CSV_COLUMNS[0].to_owned()
-        })?;
+        check_increasing(samples.last(), s.time_s, file, line, || KINEMATICS_CSV_COLUMNS[0].to_owned())?;
         samples.push(s);
     }
     if samples.is_empty() {
-        return Err(ReplayError::Empty {
-            file: file.to_owned(),
-        });
+        return Err(ReplayError::Empty { file: file.to_owned() });
     }
     Ok(Recording { samples })
 }
@@ -477,9 +447,7 @@ pub fn parse_labels_30hz(reader: impl BufRead, file: &str) -> Result<Recording, 
         rows.push(row);
     }
     let (Some(first), Some(last)) = (rows.first(), rows.last()) else {
-        return Err(ReplayError::Empty {
-            file: file.to_owned(),
-        });
+        return Err(ReplayError::Empty { file: file.to_owned() });
     };
     let (t0, span_s) = (first.time_s, last.time_s - first.time_s);
     // A tiny tolerance keeps the last row's own time on the grid despite rounding.
@@ -493,11 +461,7 @@ pub fn parse_labels_30hz(reader: impl BufRead, file: &str) -> Result<Recording, 
         }
         let a = &rows[segment];
         let b = rows.get(segment + 1).unwrap_or(a);
-        let w = if b.time_s > a.time_s {
-            ((t - a.time_s) / (b.time_s - a.time_s)).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
+        let w = if b.time_s > a.time_s { ((t - a.time_s) / (b.time_s - a.time_s)).clamp(0.0, 1.0) } else { 0.0 };
         let force = lerp(&a.sensor_force_n, &b.sensor_force_n, w);
         let force_norm = force.iter().map(|f| f * f).sum::<f64>().sqrt();
         samples.push(RecordedSample {
@@ -524,12 +488,7 @@ fn lerp<const N: usize>(a: &[f64; N], b: &[f64; N], w: f64) -> [f64; N] {
 }
 
 fn open(path: &Path, file: &str) -> Result<BufReader<File>, ReplayError> {
-    File::open(path)
-        .map(BufReader::new)
-        .map_err(|source| ReplayError::Io {
-            file: file.to_owned(),
-            source,
-        })
+    File::open(path).map(BufReader::new).map_err(|source| ReplayError::Io { file: file.to_owned(), source })
 }
 
 /// Non-blank lines with their 1-based line numbers; read errors name the file.
@@ -541,42 +500,18 @@ fn numbered_lines<'a>(
         .lines()
         .enumerate()
         .map(move |(i, l)| {
-            l.map(|text| (i + 1, text))
-                .map_err(|source| ReplayError::Io {
-                    file: file.to_owned(),
-                    source,
-                })
+            l.map(|text| (i + 1, text)).map_err(|source| ReplayError::Io { file: file.to_owned(), source })
         })
         .filter(|r| r.as_ref().map_or(true, |(_, text)| !text.trim().is_empty()))
 }
 
 fn bad_cell(file: &str, line: usize, column: String, text: &str) -> ReplayError {
-    ReplayError::BadCell {
-        file: file.to_owned(),
-        line,
-        column,
-        text: text.to_owned(),
-    }
+    ReplayError::BadCell { file: file.to_owned(), line, column, text: text.to_owned() }
 }
 
-fn parse_finite(
-    text: &str,
-    file: &str,
-    line: usize,
-    column: impl Fn() -> String,
-) -> Result<f64, ReplayError> {
-    let v = text
-        .parse::<f64>()
-        .map_err(|_| bad_cell(file, line, column(), text))?;
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ReplayError::NonFinite {
-            file: file.to_owned(),
-            line,
-            column: column(),
-        })
-    }
+fn parse_finite(text: &str, file: &str, line: usize, column: impl Fn() -> String) -> Result<f64, ReplayError> {
+    let v = text.parse::<f64>().map_err(|_| bad_cell(file, line, column(), text))?;
+    if v.is_finite() { Ok(v) } else { Err(ReplayError::NonFinite { file: file.to_owned(), line, column: column() }) }
 }
 
 fn check_increasing(
@@ -633,11 +568,7 @@ mod tests {
         assert_eq!(rec.samples(), &samples[..]);
         assert_eq!(rec.len(), 20);
         assert!((rec.duration_s() - 0.019).abs() < 1e-12);
-        assert_eq!(
-            rec.sample(100),
-            samples[19],
-            "holds the last sample past the end"
-        );
+        assert_eq!(rec.sample(100), samples[19], "holds the last sample past the end");
     }
 
     #[test]
@@ -645,10 +576,7 @@ mod tests {
         // Reverse the required columns, drop the optional ones.
         let required = &KINEMATICS_CSV_COLUMNS[..KINEMATICS_CSV_COLUMNS.len() - OPTIONAL_COLUMNS];
         let header: Vec<&str> = required.iter().rev().copied().collect();
-        let row: Vec<String> = (0..required.len())
-            .rev()
-            .map(|k| format!("{}", k as f64 + 0.5))
-            .collect();
+        let row: Vec<String> = (0..required.len()).rev().map(|k| format!("{}", k as f64 + 0.5)).collect();
         let text = format!("{}\n{}\n", header.join(","), row.join(","));
         let rec = parse_kinematics_csv(text.as_bytes(), "rev.csv").expect("parse");
         let s = rec.sample(0);
@@ -677,12 +605,7 @@ mod tests {
         cells[3] = "0.1x".into();
         let bad = [lines[0], lines[1], &cells.join(","), lines[3]].join("\n");
         match parse_kinematics_csv(bad.as_bytes(), "b.csv") {
-            Err(ReplayError::BadCell {
-                file,
-                line,
-                column,
-                text,
-            }) => {
+            Err(ReplayError::BadCell { file, line, column, text }) => {
                 assert_eq!(
                     (file.as_str(), line, column.as_str(), text.as_str()),
                     ("b.csv", 3, "measured_js.position.2", "0.1x")
@@ -710,37 +633,18 @@ mod tests {
         contact[31] = "yes".into();
         let bad_contact = [lines[0], &contact.join(",")].join("\n");
         let err = parse_kinematics_csv(bad_contact.as_bytes(), "e.csv").unwrap_err();
-        assert!(
-            matches!(&err, ReplayError::BadCell { line: 2, column, .. } if column == "contact"),
-            "{err:?}"
-        );
+        assert!(matches!(&err, ReplayError::BadCell { line: 2, column, .. } if column == "contact"), "{err:?}");
 
         let short = [lines[0], "0.1,0.2"].join("\n");
         let err = parse_kinematics_csv(short.as_bytes(), "f.csv").unwrap_err();
-        assert!(
-            matches!(
-                err,
-                ReplayError::WrongCellCount {
-                    line: 2,
-                    expected: 33,
-                    got: 2,
-                    ..
-                }
-            ),
-            "{err:?}"
-        );
+        assert!(matches!(err, ReplayError::WrongCellCount { line: 2, expected: 33, got: 2, .. }), "{err:?}");
 
-        assert!(matches!(
-            parse_kinematics_csv(lines[0].as_bytes(), "g.csv"),
-            Err(ReplayError::Empty { .. })
-        ));
+        assert!(matches!(parse_kinematics_csv(lines[0].as_bytes(), "g.csv"), Err(ReplayError::Empty { .. })));
     }
 
     /// A 104-cell row: every cell `base + column/1000`, then the blocks we check set explicitly.
     fn labels_row(time_s: f64, q0: f64, force_z_n: f64) -> Vec<String> {
-        let mut cells: Vec<f64> = (0..LABELS_30HZ_COLUMNS)
-            .map(|c| c as f64 / 1000.0)
-            .collect();
+        let mut cells: Vec<f64> = (0..LABELS_30HZ_COLUMNS).map(|c| c as f64 / 1000.0).collect();
         cells[0] = time_s;
         cells[3] = force_z_n;
         cells[27] = q0;
@@ -751,24 +655,15 @@ mod tests {
     }
 
     fn labels_file(rows: &[Vec<String>]) -> String {
-        rows.iter()
-            .map(|r| r.join(","))
-            .collect::<Vec<_>>()
-            .join("\n")
-            + "\n"
+        rows.iter().map(|r| r.join(",")).collect::<Vec<_>>().join("\n") + "\n"
     }
 
     #[test]
     fn labels_30hz_is_resampled_linearly_onto_a_1ms_grid() {
         let dt = 1.0 / 30.0;
         let t0 = 100.0;
-        let rows = [
-            labels_row(t0, 0.0, 0.0),
-            labels_row(t0 + dt, 0.3, 0.6),
-            labels_row(t0 + 2.0 * dt, 0.6, 0.0),
-        ];
-        let rec =
-            parse_labels_30hz(labels_file(&rows).as_bytes(), "labels_30hz.txt").expect("parse");
+        let rows = [labels_row(t0, 0.0, 0.0), labels_row(t0 + dt, 0.3, 0.6), labels_row(t0 + 2.0 * dt, 0.6, 0.0)];
+        let rec = parse_labels_30hz(labels_file(&rows).as_bytes(), "labels_30hz.txt").expect("parse");
         // 2/30 s = 66.67 ms → samples at 0..=66 ms.
         assert_eq!(rec.len(), 67);
         for i in [0, 10, 33, 34, 50, 66] {
@@ -776,11 +671,7 @@ mod tests {
             let t = i as f64 * 0.001;
             assert!((s.time_s - (t0 + t)).abs() < 1e-9);
             // q0 = 9·t (0.3 rad per 1/30 s) on both segments.
-            assert!(
-                (s.joint_pos[0] - 9.0 * t).abs() < 1e-9,
-                "sample {i}: {}",
-                s.joint_pos[0]
-            );
+            assert!((s.joint_pos[0] - 9.0 * t).abs() < 1e-9, "sample {i}: {}", s.joint_pos[0]);
             assert!((s.joint_effort[2] - 18.0 * t).abs() < 1e-9);
             assert!((s.joint_pos_desired[0] - (9.0 * t + 0.01)).abs() < 1e-9);
             assert!((s.measured_pos_m[2] + 9.0 * t).abs() < 1e-9);
@@ -803,18 +694,7 @@ mod tests {
         short.truncate(100);
         let text = labels_file(&[labels_row(0.9, 0.0, 0.0), short]);
         let err = parse_labels_30hz(text.as_bytes(), "l.txt").unwrap_err();
-        assert!(
-            matches!(
-                err,
-                ReplayError::WrongCellCount {
-                    line: 2,
-                    expected: 104,
-                    got: 100,
-                    ..
-                }
-            ),
-            "{err:?}"
-        );
+        assert!(matches!(err, ReplayError::WrongCellCount { line: 2, expected: 104, got: 100, .. }), "{err:?}");
 
         let mut bad = labels_row(1.0, 0.0, 0.0);
         bad[41] = "abc".into();
@@ -834,10 +714,7 @@ mod tests {
 
         let text = labels_file(&[labels_row(1.0, 0.0, 0.0), labels_row(1.0, 0.0, 0.0)]);
         let err = parse_labels_30hz(text.as_bytes(), "l.txt").unwrap_err();
-        assert!(
-            matches!(err, ReplayError::TimeNotIncreasing { line: 2, .. }),
-            "{err:?}"
-        );
+        assert!(matches!(err, ReplayError::TimeNotIncreasing { line: 2, .. }), "{err:?}");
     }
 
     #[test]

@@ -46,9 +46,7 @@ pub(crate) fn baseline_nrmse(scenario: &Scenario, demo: &DemoSpec) -> (f64, f64)
         let w = sim.psm().wrench_from_efforts(&q, &e, WrenchFrame::Base);
         truth.push(s.sensor_force_n);
         f_psm.push([w.force_n.x, w.force_n.y, w.force_n.z]);
-        dp.push(std::array::from_fn::<f64, 3, _>(|i| {
-            s.desired_pos_m[i] - s.tip_pos_m[i]
-        }));
+        dp.push(std::array::from_fn::<f64, 3, _>(|i| s.desired_pos_m[i] - s.tip_pos_m[i]));
     }
     let mut posdiff = vec![[0.0; 3]; n];
     for axis in 0..3 {
@@ -59,24 +57,16 @@ pub(crate) fn baseline_nrmse(scenario: &Scenario, demo: &DemoSpec) -> (f64, f64)
             out[axis] = fit.k * xi + fit.c;
         }
     }
-    let psm = force_nrmse(&f_psm, &truth)
-        .expect("finite forces with range")
-        .norm;
-    let pd = force_nrmse(&posdiff, &truth)
-        .expect("finite forces with range")
-        .norm;
+    let psm = force_nrmse(&f_psm, &truth).expect("finite forces with range").norm;
+    let pd = force_nrmse(&posdiff, &truth).expect("finite forces with range").norm;
     (psm, pd)
 }
 
 /// Mean baseline NRMSE over a suite's test set (every `stride`-th test demonstration).
 pub(crate) fn suite_baselines(name: &str, stride: usize) -> (f64, f64, usize) {
     let scenario = Scenario::suite(name).expect("shipped suite");
-    let tests: Vec<DemoSpec> = scenario
-        .demonstrations()
-        .into_iter()
-        .filter(|d| d.split == Split::Test)
-        .step_by(stride)
-        .collect();
+    let tests: Vec<DemoSpec> =
+        scenario.demonstrations().into_iter().filter(|d| d.split == Split::Test).step_by(stride).collect();
     let (mut a, mut b) = (0.0, 0.0);
     for d in &tests {
         let (x, y) = baseline_nrmse(&scenario, d);
@@ -108,10 +98,7 @@ fn baselines_land_within_25_percent_of_the_paper() {
         })
         .collect();
     for (suite, psm, paper_psm, posdiff, paper_posdiff) in figures {
-        assert!(
-            (psm / paper_psm - 1.0).abs() <= 0.25,
-            "{suite}: F_PSM NRMSE {psm:.3} vs paper {paper_psm}"
-        );
+        assert!((psm / paper_psm - 1.0).abs() <= 0.25, "{suite}: F_PSM NRMSE {psm:.3} vs paper {paper_psm}");
         assert!(
             (posdiff / paper_posdiff - 1.0).abs() <= 0.25,
             "{suite}: PosDiff NRMSE {posdiff:.3} vs paper {paper_posdiff}"

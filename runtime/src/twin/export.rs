@@ -16,9 +16,7 @@
 //! Everything is written into a sibling temporary directory that is renamed into place at the
 //! end, so a failed export leaves nothing half-written at `out_dir`.
 
-use crate::contract::{
-    KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES,
-};
+use crate::contract::{KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES};
 use crate::estimation::contact::sensor_in_contact;
 use crate::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
 use crate::twin::labels::{self, CrowdLabel};
@@ -79,30 +77,20 @@ pub enum ExportError {
     Options(String),
     /// A file could not be written.
     #[error("cannot write {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     /// A demonstration could not be simulated.
     #[error(transparent)]
     Simulation(#[from] SimulationError),
     /// A frame could not be rendered.
     #[error("demonstration {demo}, frame {frame}: {source}")]
-    Render {
-        demo: u32,
-        frame: usize,
-        source: RenderError,
-    },
+    Render { demo: u32, frame: usize, source: RenderError },
     /// A PNG could not be encoded.
     #[error("cannot encode {path}: {message}")]
     Png { path: PathBuf, message: String },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ExportError + '_ {
-    move |source| ExportError::Io {
-        path: path.to_owned(),
-        source,
-    }
+    move |source| ExportError::Io { path: path.to_owned(), source }
 }
 
 /// One demonstration's manifest entry.
@@ -144,9 +132,7 @@ pub fn export_dataset(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<ExportSummary, ExportError> {
     if options.image_every_nth_frame.is_some_and(|n| n < 2) {
-        return Err(ExportError::Options(
-            "image_every_nth_frame must be at least 2".into(),
-        ));
+        return Err(ExportError::Options("image_every_nth_frame must be at least 2".into()));
     }
     if out_dir.exists() && !options.overwrite {
         return Err(ExportError::Exists(out_dir.to_owned()));
@@ -158,17 +144,12 @@ pub fn export_dataset(
             .iter()
             .map(|&id| {
                 all.get(id as usize).ok_or_else(|| {
-                    ExportError::Options(format!(
-                        "demonstration {id} does not exist ({} in the scenario)",
-                        all.len()
-                    ))
+                    ExportError::Options(format!("demonstration {id} does not exist ({} in the scenario)", all.len()))
                 })
             })
             .collect::<Result<_, _>>()?,
     };
-    let name = out_dir
-        .file_name()
-        .map_or_else(|| "dataset".into(), |n| n.to_string_lossy().into_owned());
+    let name = out_dir.file_name().map_or_else(|| "dataset".into(), |n| n.to_string_lossy().into_owned());
     let tmp = out_dir.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
@@ -232,18 +213,10 @@ fn write_all(
         demonstrations: entries,
     };
     let path = dir.join("manifest.json");
-    let text = serde_json::to_string_pretty(&manifest).map_err(|e| ExportError::Io {
-        path: path.clone(),
-        source: e.into(),
-    })?;
+    let text = serde_json::to_string_pretty(&manifest)
+        .map_err(|e| ExportError::Io { path: path.clone(), source: e.into() })?;
     fs::write(&path, text).map_err(io_err(&path))?;
-    Ok(ExportSummary {
-        out_dir: dir.to_owned(),
-        demonstrations: demos.len(),
-        frames,
-        images,
-        split_counts: counts,
-    })
+    Ok(ExportSummary { out_dir: dir.to_owned(), demonstrations: demos.len(), frames, images, split_counts: counts })
 }
 
 /// What a frame row needs, recorded while simulating.
@@ -266,30 +239,16 @@ fn write_demo<'a>(
     fs::create_dir_all(&image_dir).map_err(io_err(&image_dir))?;
 
     let n_steps = (demo.duration_ns / STEP_NS) as usize;
-    let n_frames = (0..)
-        .take_while(|&k| labels::frame_time_ns(k) < demo.duration_ns)
-        .count();
+    let n_frames = (0..).take_while(|&k| labels::frame_time_ns(k) < demo.duration_ns).count();
     let contact_frames: Vec<usize> = labels::contact_label_frames(n_frames).collect();
     let image_frames: BTreeSet<usize> = match options.image_every_nth_frame {
         Some(n) => (0..n_frames).step_by(n).collect(),
-        None => contact_frames
-            .iter()
-            .copied()
-            .chain(labels::position_label_frames(n_frames))
-            .collect(),
+        None => contact_frames.iter().copied().chain(labels::position_label_frames(n_frames)).collect(),
     };
 
     let mut sim = Simulation::new(scenario, &[demo.id])?;
-    let mut renderer = StereoRenderer::new(
-        &spec.viewpoints[demo.viewpoint],
-        spec.look,
-        mix_seed(demo.seed, 0x7E),
-    )
-    .map_err(|source| ExportError::Render {
-        demo: demo.id,
-        frame: 0,
-        source,
-    })?;
+    let mut renderer = StereoRenderer::new(&spec.viewpoints[demo.viewpoint], spec.look, mix_seed(demo.seed, 0x7E))
+        .map_err(|source| ExportError::Render { demo: demo.id, frame: 0, source })?;
     let mut pixels = vec![0u8; STEREO_FRAME_BYTES];
 
     let kin_path = demo_dir.join("kinematics.csv");
@@ -297,11 +256,7 @@ fn write_demo<'a>(
     let mut kin = KinematicsCsvWriter::new(BufWriter::new(file)).map_err(io_err(&kin_path))?;
     let mut records: Vec<FrameRecord> = Vec::with_capacity(n_frames);
     for step in 0..n_steps {
-        let s = if step == 0 {
-            *sim.sample()
-        } else {
-            *sim.step()
-        };
+        let s = if step == 0 { *sim.sample() } else { *sim.step() };
         kin.write(&RecordedSample {
             time_s: s.demo_t_ns as f64 * 1e-9,
             joint_pos: s.q,
@@ -320,13 +275,11 @@ fn write_demo<'a>(
             let scene = sim.scene();
             let image = image_frames.contains(&frame);
             let keypoints = if image {
-                let kp = renderer
-                    .render_into(&scene, &mut pixels)
-                    .map_err(|source| ExportError::Render {
-                        demo: demo.id,
-                        frame,
-                        source,
-                    })?;
+                let kp = renderer.render_into(&scene, &mut pixels).map_err(|source| ExportError::Render {
+                    demo: demo.id,
+                    frame,
+                    source,
+                })?;
                 for (view, side) in ["left", "right"].iter().enumerate() {
                     let path = image_dir.join(format!("{frame:06}_{side}.png"));
                     write_png(&path, &pixels[view * VIEW_BYTES..(view + 1) * VIEW_BYTES])?;
@@ -335,16 +288,10 @@ fn write_demo<'a>(
             } else {
                 renderer.project(&scene)
             };
-            records.push(FrameRecord {
-                sample: s,
-                keypoints,
-                image,
-            });
+            records.push(FrameRecord { sample: s, keypoints, image });
         }
     }
-    kin.finish()
-        .and_then(|mut w| w.flush())
-        .map_err(io_err(&kin_path))?;
+    kin.finish().and_then(|mut w| w.flush()).map_err(io_err(&kin_path))?;
 
     let visible: Vec<bool> = records.iter().map(|r| r.sample.in_contact).collect();
     let crowd = labels::crowd_labels(&visible, &contact_frames, mix_seed(demo.seed, 0xC20D));
@@ -376,33 +323,18 @@ fn write_frames_csv(
         "frame,time_s,demo_id,split,viewpoint,contact_gt,contact_visible,crowd_label,crowd_votes,position_label,tip_x_m,tip_y_m,tip_z_m,left_image,right_image",
     );
     for k in 0..STEREO_KEYPOINTS {
-        let (view, i) = if k < KEYPOINTS_PER_VIEW {
-            ("left", k)
-        } else {
-            ("right", k - KEYPOINTS_PER_VIEW)
-        };
-        header.push_str(&format!(
-            ",kp_{view}_{i}_u_px,kp_{view}_{i}_v_px,kp_{view}_{i}_visible"
-        ));
+        let (view, i) = if k < KEYPOINTS_PER_VIEW { ("left", k) } else { ("right", k - KEYPOINTS_PER_VIEW) };
+        header.push_str(&format!(",kp_{view}_{i}_u_px,kp_{view}_{i}_v_px,kp_{view}_{i}_visible"));
     }
     writeln!(w, "{header}").map_err(io_err(path))?;
     for (f, r) in records.iter().enumerate() {
         let s = &r.sample;
         let (label, votes) = match &crowd[f] {
-            Some(l) => (
-                l.mean.to_string(),
-                l.votes
-                    .iter()
-                    .map(|v| if *v { '1' } else { '0' })
-                    .collect::<String>(),
-            ),
+            Some(l) => (l.mean.to_string(), l.votes.iter().map(|v| if *v { '1' } else { '0' }).collect::<String>()),
             None => (String::new(), String::new()),
         };
         let (left, right) = if r.image {
-            (
-                format!("images/{f:06}_left.png"),
-                format!("images/{f:06}_right.png"),
-            )
+            (format!("images/{f:06}_left.png"), format!("images/{f:06}_right.png"))
         } else {
             (String::new(), String::new())
         };
@@ -420,12 +352,7 @@ fn write_frames_csv(
             s.tip_pos_m[2],
         );
         for k in &r.keypoints {
-            row.push_str(&format!(
-                ",{},{},{}",
-                k.u_px,
-                k.v_px,
-                u8::from(k.score > 0.5)
-            ));
+            row.push_str(&format!(",{},{},{}", k.u_px, k.v_px, u8::from(k.score > 0.5)));
         }
         writeln!(w, "{row}").map_err(io_err(path))?;
     }
@@ -434,18 +361,12 @@ fn write_frames_csv(
 
 fn write_png(path: &Path, rgb: &[u8]) -> Result<(), ExportError> {
     let file = File::create(path).map_err(io_err(path))?;
-    let mut enc = png::Encoder::new(
-        BufWriter::new(file),
-        crate::contract::FRAME_WIDTH_PX,
-        crate::contract::FRAME_HEIGHT_PX,
-    );
+    let mut enc =
+        png::Encoder::new(BufWriter::new(file), crate::contract::FRAME_WIDTH_PX, crate::contract::FRAME_HEIGHT_PX);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     enc.set_compression(png::Compression::Fast);
-    let png_err = |e: png::EncodingError| ExportError::Png {
-        path: path.to_owned(),
-        message: e.to_string(),
-    };
+    let png_err = |e: png::EncodingError| ExportError::Png { path: path.to_owned(), message: e.to_string() };
     let mut writer = enc.write_header().map_err(png_err)?;
     writer.write_image_data(rgb).map_err(png_err)?;
     writer.finish().map_err(png_err)
@@ -468,46 +389,27 @@ mod tests {
         let root = tmpdir("ok");
         let out = root.join("ds");
         let mut calls = Vec::new();
-        let opts = ExportOptions {
-            demos: Some(vec![0, 13]),
-            ..Default::default()
-        };
-        let summary =
-            export_dataset(&scenario, &out, &opts, &mut |d, t| calls.push((d, t))).unwrap();
+        let opts = ExportOptions { demos: Some(vec![0, 13]), ..Default::default() };
+        let summary = export_dataset(&scenario, &out, &opts, &mut |d, t| calls.push((d, t))).unwrap();
         assert_eq!(calls, [(1, 2), (2, 2)]);
-        assert_eq!(
-            summary.split_counts,
-            SplitCounts {
-                train: 1,
-                validation: 0,
-                test: 1
-            }
-        );
+        assert_eq!(summary.split_counts, SplitCounts { train: 1, validation: 0, test: 1 });
         let demos = scenario.demonstrations();
         let d0 = &demos[0];
-        let n_frames = (0..)
-            .take_while(|&k| labels::frame_time_ns(k) < d0.duration_ns)
-            .count();
+        let n_frames = (0..).take_while(|&k| labels::frame_time_ns(k) < d0.duration_ns).count();
         // Images: the union of contact (every 45th) and position (every 10th) frames only.
-        let expected: BTreeSet<usize> = labels::contact_label_frames(n_frames)
-            .chain(labels::position_label_frames(n_frames))
-            .collect();
+        let expected: BTreeSet<usize> =
+            labels::contact_label_frames(n_frames).chain(labels::position_label_frames(n_frames)).collect();
         let pngs = fs::read_dir(out.join("demo_000/images")).unwrap().count();
         assert_eq!(pngs, 2 * expected.len());
         assert!(pngs < 2 * n_frames);
         // The kinematics table reads back through the replay parser.
-        let rec =
-            crate::robot_io::replay::read_kinematics_csv(&out.join("demo_000/kinematics.csv"))
-                .unwrap();
+        let rec = crate::robot_io::replay::read_kinematics_csv(&out.join("demo_000/kinematics.csv")).unwrap();
         assert_eq!(rec.len() as u64, d0.duration_ns / STEP_NS);
         let frames = fs::read_to_string(out.join("demo_000/frames.csv")).unwrap();
         let rows: Vec<&str> = frames.lines().collect();
         assert_eq!(rows.len(), n_frames + 1);
         assert_eq!(rows[0].split(',').count(), 15 + 3 * STEREO_KEYPOINTS);
-        let labelled = rows[1..]
-            .iter()
-            .filter(|r| !r.split(',').nth(7).unwrap().is_empty())
-            .count();
+        let labelled = rows[1..].iter().filter(|r| !r.split(',').nth(7).unwrap().is_empty()).count();
         assert_eq!(labelled, labels::contact_label_frames(n_frames).count());
         let manifest: serde_json::Value =
             serde_json::from_str(&fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
@@ -516,10 +418,7 @@ mod tests {
         // Nothing left behind but the dataset.
         assert_eq!(fs::read_dir(&root).unwrap().count(), 1);
         // A second export refuses to overwrite unless asked.
-        assert!(matches!(
-            export_dataset(&scenario, &out, &opts, &mut |_, _| {}),
-            Err(ExportError::Exists(_))
-        ));
+        assert!(matches!(export_dataset(&scenario, &out, &opts, &mut |_, _| {}), Err(ExportError::Exists(_))));
         fs::remove_dir_all(&root).unwrap();
     }
 
@@ -529,37 +428,18 @@ mod tests {
         let root = tmpdir("fail");
         let out = root.join("ds");
         // An unknown demonstration is caught before anything is written.
-        let opts = ExportOptions {
-            demos: Some(vec![1, 999]),
-            ..Default::default()
-        };
-        assert!(matches!(
-            export_dataset(&scenario, &out, &opts, &mut |_, _| {}),
-            Err(ExportError::Options(_))
-        ));
-        let bad = ExportOptions {
-            image_every_nth_frame: Some(1),
-            ..Default::default()
-        };
-        assert!(matches!(
-            export_dataset(&scenario, &out, &bad, &mut |_, _| {}),
-            Err(ExportError::Options(_))
-        ));
+        let opts = ExportOptions { demos: Some(vec![1, 999]), ..Default::default() };
+        assert!(matches!(export_dataset(&scenario, &out, &opts, &mut |_, _| {}), Err(ExportError::Options(_))));
+        let bad = ExportOptions { image_every_nth_frame: Some(1), ..Default::default() };
+        assert!(matches!(export_dataset(&scenario, &out, &bad, &mut |_, _| {}), Err(ExportError::Options(_))));
         // A destination whose parent is a file cannot be written: an error, and nothing created.
-        let opts = ExportOptions {
-            demos: Some(vec![2]),
-            ..Default::default()
-        };
+        let opts = ExportOptions { demos: Some(vec![2]), ..Default::default() };
         let blocked = root.join("file");
         fs::write(&blocked, b"x").unwrap();
         let r = export_dataset(&scenario, &blocked.join("ds"), &opts, &mut |_, _| {});
         assert!(matches!(r, Err(ExportError::Io { .. })), "{r:?}");
         assert!(!out.exists());
-        assert_eq!(
-            fs::read_dir(&root).unwrap().count(),
-            1,
-            "only the blocking file remains"
-        );
+        assert_eq!(fs::read_dir(&root).unwrap().count(), 1, "only the blocking file remains");
         fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -63,23 +63,19 @@ pub fn error_probability(distance_s: f64) -> f64 {
 /// Each image's votes depend only on `(seed, frame)`, so the labels do not change with which
 /// other frames are labelled.
 pub fn crowd_labels(visible_contact: &[bool], frames: &[usize], seed: u64) -> Vec<CrowdLabel> {
-    let transitions: Vec<usize> = (1..visible_contact.len())
-        .filter(|&i| visible_contact[i] != visible_contact[i - 1])
-        .collect();
+    let transitions: Vec<usize> =
+        (1..visible_contact.len()).filter(|&i| visible_contact[i] != visible_contact[i - 1]).collect();
     let period_s = 1.0 / FRAME_RATE_HZ as f64;
     frames
         .iter()
         .filter_map(|&f| {
             let truth = *visible_contact.get(f)?;
             // Distance to the nearest transition (a transition at i sits between frames i−1 and i).
-            let nearest = transitions
-                .iter()
-                .map(|&t| (f as f64 - (t as f64 - 0.5)).abs())
-                .fold(f64::INFINITY, f64::min);
+            let nearest =
+                transitions.iter().map(|&t| (f as f64 - (t as f64 - 0.5)).abs()).fold(f64::INFINITY, f64::min);
             let p = error_probability(nearest * period_s);
             let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(seed, f as u64 + 0xC0));
-            let votes: [bool; LABELERS] =
-                std::array::from_fn(|_| truth ^ rng.random_bool(p.clamp(0.0, 1.0)));
+            let votes: [bool; LABELERS] = std::array::from_fn(|_| truth ^ rng.random_bool(p.clamp(0.0, 1.0)));
             let mean = votes.iter().filter(|v| **v).count() as f64 / LABELERS as f64;
             Some(CrowdLabel { votes, mean })
         })
@@ -127,10 +123,7 @@ mod tests {
             }
         }
         let (near, far) = (near as f64 / near_n as f64, far as f64 / far_n as f64);
-        assert!(
-            near > 0.25 && far < 0.06 && near > 5.0 * far,
-            "error rate near {near:.3}, far {far:.3}"
-        );
+        assert!(near > 0.25 && far < 0.06 && near > 5.0 * far, "error rate near {near:.3}, far {far:.3}");
     }
 
     #[test]

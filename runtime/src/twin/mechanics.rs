@@ -73,10 +73,7 @@ pub enum SimulationError {
     UnknownDemo { id: u32, count: u32 },
     /// The start of a demonstration's path is out of the PSM's reach.
     #[error("demonstration {id}: the start pose is out of reach: {source}")]
-    Unreachable {
-        id: u32,
-        source: crate::kinematics::IkError,
-    },
+    Unreachable { id: u32, source: crate::kinematics::IkError },
 }
 
 /// One 1 kHz sample of the twin: the robot state a dVRK would report plus the ground truth.
@@ -147,11 +144,7 @@ impl Path {
         let s = min_jerk((t_s - a.t_s) / (b.t_s - a.t_s).max(1e-9));
         let lerp = |x: f64, y: f64| x + (y - x) * s;
         (
-            [
-                lerp(a.pos_m[0], b.pos_m[0]),
-                lerp(a.pos_m[1], b.pos_m[1]),
-                lerp(a.pos_m[2], b.pos_m[2]),
-            ],
+            [lerp(a.pos_m[0], b.pos_m[0]), lerp(a.pos_m[1], b.pos_m[1]), lerp(a.pos_m[2], b.pos_m[2])],
             lerp(a.jaw_rad, b.jaw_rad),
             b.grasp,
         )
@@ -164,11 +157,7 @@ impl Path {
 fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
     let m = &s.motion;
     let u = |rng: &mut ChaCha8Rng, r: [f64; 2]| {
-        if r[1] > r[0] {
-            rng.random_range(r[0]..=r[1])
-        } else {
-            r[0]
-        }
+        if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] }
     };
     let [cx, cy] = s.arms[demo.arm].tissue_center_m;
     let z0 = s.surface_z_m;
@@ -182,19 +171,9 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
         DemoKind::Retraction => JAW_OPEN_RAD,
     };
     let start = [cx, cy, z0 + hover];
-    wps.push(Waypoint {
-        t_s: 0.0,
-        pos_m: start,
-        jaw_rad: jaw_idle,
-        grasp: false,
-    });
+    wps.push(Waypoint { t_s: 0.0, pos_m: start, jaw_rad: jaw_idle, grasp: false });
     let mut t = 0.5; // hold still briefly: the servo settles before the first motion
-    wps.push(Waypoint {
-        t_s: t,
-        pos_m: start,
-        jaw_rad: jaw_idle,
-        grasp: false,
-    });
+    wps.push(Waypoint { t_s: t, pos_m: start, jaw_rad: jaw_idle, grasp: false });
     let mut here = start;
     // Time kept free at the end for the return to the hover pose.
     let reserve_s = 1.5;
@@ -214,30 +193,10 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
                 let depth = u(rng, m.press_depth_m);
                 let depth2 = depth * rng.random_range(0.6..1.1);
                 cycle.push(([px, py, h], JAW_CLOSED_RAD, false, 0.2));
-                cycle.push((
-                    [px, py, z0 - depth],
-                    JAW_CLOSED_RAD,
-                    false,
-                    rng.random_range(0.1..0.6),
-                ));
-                cycle.push((
-                    [px + dx, py + dy, z0 - depth2],
-                    JAW_CLOSED_RAD,
-                    false,
-                    rng.random_range(0.0..0.4),
-                ));
-                cycle.push((
-                    [px - 0.5 * dx, py - 0.5 * dy, z0 - depth],
-                    JAW_CLOSED_RAD,
-                    false,
-                    0.1,
-                ));
-                cycle.push((
-                    [px - 0.5 * dx, py - 0.5 * dy, h],
-                    JAW_CLOSED_RAD,
-                    false,
-                    rng.random_range(0.3..1.0),
-                ));
+                cycle.push(([px, py, z0 - depth], JAW_CLOSED_RAD, false, rng.random_range(0.1..0.6)));
+                cycle.push(([px + dx, py + dy, z0 - depth2], JAW_CLOSED_RAD, false, rng.random_range(0.0..0.4)));
+                cycle.push(([px - 0.5 * dx, py - 0.5 * dy, z0 - depth], JAW_CLOSED_RAD, false, 0.1));
+                cycle.push(([px - 0.5 * dx, py - 0.5 * dy, h], JAW_CLOSED_RAD, false, rng.random_range(0.3..1.0)));
             }
             DemoKind::Retraction => {
                 let pull = u(rng, m.pull_height_m);
@@ -252,12 +211,7 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
                     true,
                     rng.random_range(0.3..1.5),
                 ));
-                cycle.push((
-                    [px + dx, py + dy, z0 + pull * rng.random_range(0.6..1.0)],
-                    JAW_CLOSED_RAD,
-                    true,
-                    0.3,
-                ));
+                cycle.push(([px + dx, py + dy, z0 + pull * rng.random_range(0.6..1.0)], JAW_CLOSED_RAD, true, 0.3));
                 cycle.push(([px, py, z0 + 0.0005], JAW_CLOSED_RAD, true, 0.2));
                 // Open the jaw: the tissue is released.
                 cycle.push(([px, py, z0 + 0.0005], JAW_OPEN_RAD, false, 0.1));
@@ -270,26 +224,13 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
         let mut from = here;
         let mut jaw_from = wps.last().map_or(jaw_idle, |w| w.jaw_rad);
         for (pos, jaw, grasp, dwell) in cycle {
-            let dist = ((pos[0] - from[0]).powi(2)
-                + (pos[1] - from[1]).powi(2)
-                + (pos[2] - from[2]).powi(2))
-            .sqrt();
+            let dist = ((pos[0] - from[0]).powi(2) + (pos[1] - from[1]).powi(2) + (pos[2] - from[2]).powi(2)).sqrt();
             let jaw_time = (jaw - jaw_from).abs() / 2.0; // jaw moves at ~2 rad/s
             tt += (dist / speed).max(jaw_time).max(0.25);
-            planned.push(Waypoint {
-                t_s: tt,
-                pos_m: pos,
-                jaw_rad: jaw,
-                grasp,
-            });
+            planned.push(Waypoint { t_s: tt, pos_m: pos, jaw_rad: jaw, grasp });
             if dwell > 0.0 {
                 tt += dwell;
-                planned.push(Waypoint {
-                    t_s: tt,
-                    pos_m: pos,
-                    jaw_rad: jaw,
-                    grasp,
-                });
+                planned.push(Waypoint { t_s: tt, pos_m: pos, jaw_rad: jaw, grasp });
             }
             from = pos;
             jaw_from = jaw;
@@ -303,36 +244,21 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
     }
     // Back to the hover start and hold until the end.
     let back = (t + 1.0).min(duration_s);
-    wps.push(Waypoint {
-        t_s: back,
-        pos_m: start,
-        jaw_rad: jaw_idle,
-        grasp: false,
-    });
+    wps.push(Waypoint { t_s: back, pos_m: start, jaw_rad: jaw_idle, grasp: false });
     Path { waypoints: wps }
 }
 
 /// Scenes at the corners of the box an arm's tool tip can reach, in the jaw and wrist poses it
 /// takes there: what a viewpoint must keep in frame (the scenario validator projects them).
-pub(crate) fn workspace_scenes(
-    s: &ScenarioSpec,
-    arm: &crate::twin::scenario::ArmSpec,
-) -> Vec<SceneState> {
+pub(crate) fn workspace_scenes(s: &ScenarioSpec, arm: &crate::twin::scenario::ArmSpec) -> Vec<SceneState> {
     let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
     let mut scenes = Vec::new();
     for p in workspace_corners(s, arm) {
         for wrist in [
             [WRIST_RANGE_RAD[0], WRIST_RANGE_RAD[1], WRIST_RANGE_RAD[2]],
-            [
-                -WRIST_RANGE_RAD[0],
-                -WRIST_RANGE_RAD[1],
-                -WRIST_RANGE_RAD[2],
-            ],
+            [-WRIST_RANGE_RAD[0], -WRIST_RANGE_RAD[1], -WRIST_RANGE_RAD[2]],
         ] {
-            let r = psm
-                .forward(&reference_joints(p, wrist))
-                .rotation
-                .to_rotation_matrix();
+            let r = psm.forward(&reference_joints(p, wrist)).rotation.to_rotation_matrix();
             let tip_rotation = std::array::from_fn(|i| r[(i / 3, i % 3)]);
             scenes.push(SceneState {
                 tip_pos_m: p,
@@ -408,23 +334,13 @@ fn reference_joints(p: [f64; 3], wrist: [f64; 3]) -> [f64; CHAIN_JOINTS] {
 
 /// The desired tip pose at `t_s` (path position, reference orientation), jaw angle, grasp intent
 /// and the reference joints (an IK seed).
-fn desired(
-    psm: &Psm,
-    path: &Path,
-    wrist: [f64; 3],
-    t_s: f64,
-) -> (Isometry3<f64>, f64, bool, [f64; CHAIN_JOINTS]) {
+fn desired(psm: &Psm, path: &Path, wrist: [f64; 3], t_s: f64) -> (Isometry3<f64>, f64, bool, [f64; CHAIN_JOINTS]) {
     let (p, jaw, grasp) = path.at(t_s);
     // Small slow wrist motion on top of the per-demonstration pose keeps the orientation lively.
     let wobble = 0.05 * (0.7 * t_s + wrist[0] * 10.0).sin();
     let q_ref = reference_joints(p, [wrist[0] + wobble, wrist[1] - wobble, wrist[2]]);
     let rotation: UnitQuaternion<f64> = psm.forward(&q_ref).rotation;
-    (
-        Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), rotation),
-        jaw,
-        grasp,
-        q_ref,
-    )
+    (Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), rotation), jaw, grasp, q_ref)
 }
 
 /// Per-joint effort gains of one demonstration: `1 + bias + spread·N(0, 1)`, the normal draw
@@ -434,8 +350,7 @@ fn draw_effort_gains(dy: &DynamicsSpec, demo_seed: u64) -> [f64; CHAIN_JOINTS] {
     let mut rng = ChaCha8Rng::seed_from_u64(demo_seed ^ GAIN_SEED_MIX);
     std::array::from_fn(|j| {
         let z: f64 = rng.sample(StandardNormal);
-        1.0 + dy.torque_gain_bias[j]
-            + dy.torque_gain_spread[j] * z.clamp(-GAIN_CLAMP_STD, GAIN_CLAMP_STD)
+        1.0 + dy.torque_gain_bias[j] + dy.torque_gain_spread[j] * z.clamp(-GAIN_CLAMP_STD, GAIN_CLAMP_STD)
     })
 }
 
@@ -443,11 +358,7 @@ impl DemoRun {
     fn new(spec: &ScenarioSpec, psm: &Psm, demo: &DemoSpec) -> Result<Self, SimulationError> {
         let mut rng = ChaCha8Rng::seed_from_u64(demo.seed);
         let path = build_path(spec, demo, &mut rng);
-        let wrist_rad = [
-            rng.random_range(-0.3..0.3),
-            rng.random_range(-0.3..0.3),
-            rng.random_range(-0.2..0.2),
-        ];
+        let wrist_rad = [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-0.2..0.2)];
         let dynamics_scale = rng.random_range(0.7..1.3);
         let mut gravity_phase = [0.0; CHAIN_JOINTS];
         for g in &mut gravity_phase {
@@ -463,12 +374,7 @@ impl DemoRun {
         }
         let effort_gain = draw_effort_gains(&spec.dynamics, demo.seed);
         let (target, jaw0, _, q_ref) = desired(psm, &path, wrist_rad, 0.0);
-        let q0 = psm
-            .inverse(&target, &q_ref)
-            .map_err(|source| SimulationError::Unreachable {
-                id: demo.id,
-                source,
-            })?;
+        let q0 = psm.inverse(&target, &q_ref).map_err(|source| SimulationError::Unreachable { id: demo.id, source })?;
         Ok(Self {
             spec: demo.clone(),
             path,
@@ -506,11 +412,7 @@ impl DemoRun {
             None => {
                 if p[2] < surface_z_m {
                     let onset = [p[0], p[1], surface_z_m];
-                    self.contact = Some(Contact {
-                        anchor_m: onset,
-                        onset_m: onset,
-                        grasped: false,
-                    });
+                    self.contact = Some(Contact { anchor_m: onset, onset_m: onset, grasped: false });
                 } else {
                     return [0.0; 3];
                 }
@@ -526,11 +428,7 @@ impl DemoRun {
         if !c.grasped && want_grasp && jaw_closed {
             c.grasped = true;
         }
-        let s = [
-            p[0] - c.anchor_m[0],
-            p[1] - c.anchor_m[1],
-            p[2] - c.anchor_m[2],
-        ];
+        let s = [p[0] - c.anchor_m[0], p[1] - c.anchor_m[1], p[2] - c.anchor_m[2]];
         if !c.grasped && s[2] >= 0.0 {
             // Lifted off the surface: no tension without a grasp.
             self.contact = None;
@@ -543,16 +441,8 @@ impl DemoRun {
                 *a += (pi - *a) * rate;
             }
         }
-        let kz = if s[2] < 0.0 {
-            stiffness.z_compression_n_per_m
-        } else {
-            stiffness.z_tension_n_per_m
-        };
-        [
-            stiffness.x_n_per_m * s[0],
-            stiffness.y_n_per_m * s[1],
-            kz * s[2],
-        ]
+        let kz = if s[2] < 0.0 { stiffness.z_compression_n_per_m } else { stiffness.z_tension_n_per_m };
+        [stiffness.x_n_per_m * s[0], stiffness.y_n_per_m * s[1], kz * s[2]]
     }
 }
 
@@ -563,25 +453,13 @@ impl Simulation {
         let count = all.len() as u32;
         let schedule: Vec<DemoSpec> = schedule
             .iter()
-            .map(|&id| {
-                all.get(id as usize)
-                    .cloned()
-                    .ok_or(SimulationError::UnknownDemo { id, count })
-            })
+            .map(|&id| all.get(id as usize).cloned().ok_or(SimulationError::UnknownDemo { id, count }))
             .collect::<Result<_, _>>()?;
         let first = schedule.first().ok_or(SimulationError::EmptySchedule)?;
         let spec = scenario.spec().clone();
         let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
         let run = DemoRun::new(&spec, &psm, first)?;
-        let mut sim = Self {
-            spec,
-            psm,
-            schedule,
-            index: 0,
-            run,
-            t_ns: 0,
-            sample: zero_sample(),
-        };
+        let mut sim = Self { spec, psm, schedule, index: 0, run, t_ns: 0, sample: zero_sample() };
         sim.sample = sim.observe([0.0; 3], [0.0; CHAIN_JOINTS]);
         Ok(sim)
     }
@@ -664,8 +542,7 @@ impl Simulation {
     /// One 1 ms step of servo, contact and jaw; returns the contact force and joint accelerations.
     fn advance(&mut self) -> ([f64; 3], [f64; CHAIN_JOINTS]) {
         let t_s = self.run.t_ns as f64 * 1e-9;
-        let (target, jaw_des, want_grasp, _) =
-            desired(&self.psm, &self.run.path, self.run.wrist_rad, t_s);
+        let (target, jaw_des, want_grasp, _) = desired(&self.psm, &self.run.path, self.run.wrist_rad, t_s);
         // A failed solve keeps the previous setpoint, as a real arm holds on a rejected command.
         if let Ok(q) = self.psm.inverse(&target, &self.run.q_des) {
             self.run.q_des = q;
@@ -676,9 +553,7 @@ impl Simulation {
         let p = self.psm.forward(&self.run.q);
         let p_m: [f64; 3] = p.translation.vector.into();
         let stiffness = self.run.spec.stiffness;
-        let force = self
-            .run
-            .contact_force(&stiffness, self.spec.surface_z_m, p_m, want_grasp);
+        let force = self.run.contact_force(&stiffness, self.spec.surface_z_m, p_m, want_grasp);
         let tau_c = self.contact_torque(&self.run.q, &p, force);
 
         let c = &self.spec.controller;
@@ -686,8 +561,7 @@ impl Simulation {
         let mut qdd = [0.0; CHAIN_JOINTS];
         for j in 0..CHAIN_JOINTS {
             let target = self.run.q_des[j] - tau_c[j] / c.joint_stiffness[j];
-            qdd[j] = omega * omega * (target - self.run.q[j])
-                - 2.0 * c.damping_ratio * omega * self.run.qd[j];
+            qdd[j] = omega * omega * (target - self.run.q[j]) - 2.0 * c.damping_ratio * omega * self.run.qd[j];
             // Semi-implicit Euler: stable at this bandwidth and step.
             self.run.qd[j] += qdd[j] * DT_S;
             self.run.q[j] += self.run.qd[j] * DT_S;
@@ -698,12 +572,7 @@ impl Simulation {
     }
 
     /// Joint torques that hold a tip force `force_n` (base axes) at configuration `q` with pose `tip`.
-    fn contact_torque(
-        &self,
-        q: &[f64; CHAIN_JOINTS],
-        tip: &Isometry3<f64>,
-        force_n: [f64; 3],
-    ) -> [f64; CHAIN_JOINTS] {
+    fn contact_torque(&self, q: &[f64; CHAIN_JOINTS], tip: &Isometry3<f64>, force_n: [f64; 3]) -> [f64; CHAIN_JOINTS] {
         if force_n == [0.0; 3] {
             return [0.0; CHAIN_JOINTS];
         }
@@ -727,16 +596,13 @@ impl Simulation {
             // Transmission friction that grows with the load the joint carries.
             let load_friction = dy.load_friction[j] * tau_c[j].abs() * direction;
             // Imperfect gravity compensation: a residual that varies with the arm's configuration.
-            let gravity = dy.gravity_residual[j]
-                * (self.run.q[1] + self.run.q[0] * 0.5 + self.run.gravity_phase[j]).sin();
+            let gravity =
+                dy.gravity_residual[j] * (self.run.q[1] + self.run.q[0] * 0.5 + self.run.gravity_phase[j]).sin();
             let inertia = dy.inertia_residual[j] * qdd[j];
             let g = self.run.gauss();
-            self.run.drift[j] =
-                drift_keep * self.run.drift[j] + drift_kick * dy.effort_drift[j] * g;
+            self.run.drift[j] = drift_keep * self.run.drift[j] + drift_kick * dy.effort_drift[j] * g;
             let noise = dy.effort_noise[j] * self.run.gauss();
-            let true_effort = tau_c[j]
-                + load_friction
-                + k * (friction + gravity + inertia + self.run.drift[j]);
+            let true_effort = tau_c[j] + load_friction + k * (friction + gravity + inertia + self.run.drift[j]);
             effort[j] = self.run.effort_gain[j] * true_effort + noise;
         }
         let grasped = self.run.contact.is_some_and(|c| c.grasped);
@@ -745,9 +611,7 @@ impl Simulation {
 
         let mut sensor = [0.0; 3];
         for (i, s) in sensor.iter_mut().enumerate() {
-            *s = force_n[i]
-                + self.run.sensor_bias_n[i]
-                + self.spec.sensor.noise_n * self.run.gauss();
+            *s = force_n[i] + self.run.sensor_bias_n[i] + self.spec.sensor.noise_n * self.run.gauss();
         }
         let r = tip.rotation.to_rotation_matrix();
         let mut tip_rotation = [0.0; 9];
@@ -808,12 +672,8 @@ mod tests {
         DemoRun::new(s.spec(), &psm, &s.demonstrations()[demo as usize]).expect("reachable")
     }
 
-    const K: Stiffness = Stiffness {
-        x_n_per_m: 150.0,
-        y_n_per_m: 170.0,
-        z_tension_n_per_m: 100.0,
-        z_compression_n_per_m: 300.0,
-    };
+    const K: Stiffness =
+        Stiffness { x_n_per_m: 150.0, y_n_per_m: 170.0, z_tension_n_per_m: 100.0, z_compression_n_per_m: 300.0 };
 
     #[test]
     fn two_simulations_from_the_same_seed_are_equal_at_the_same_step() {
@@ -829,11 +689,7 @@ mod tests {
         assert_eq!(a.scene(), b.scene());
         let mut c = Simulation::new(&s, &[5]).unwrap();
         c.advance_to(5_000 * STEP_NS);
-        assert_ne!(
-            a.sample().q,
-            c.sample().q,
-            "a different demonstration differs"
-        );
+        assert_ne!(a.sample().q, c.sample().q, "a different demonstration differs");
     }
 
     #[test]
@@ -847,11 +703,8 @@ mod tests {
                 assert!((g - mid).abs() <= GAIN_CLAMP_STD * dy.torque_gain_spread[j] + 1e-12);
             }
         }
-        let none = DynamicsSpec {
-            torque_gain_bias: [0.0; CHAIN_JOINTS],
-            torque_gain_spread: [0.0; CHAIN_JOINTS],
-            ..dy
-        };
+        let none =
+            DynamicsSpec { torque_gain_bias: [0.0; CHAIN_JOINTS], torque_gain_spread: [0.0; CHAIN_JOINTS], ..dy };
         assert_eq!(draw_effort_gains(&none, 7), [1.0; CHAIN_JOINTS]);
     }
 
@@ -875,29 +728,19 @@ mod tests {
                     "torque_gain_spread",
                     "load_friction",
                 ];
-                if zeroed.contains(&key) {
-                    format!("{key} = {zero}\n")
-                } else {
-                    format!("{l}\n")
-                }
+                if zeroed.contains(&key) { format!("{key} = {zero}\n") } else { format!("{l}\n") }
             })
             .collect();
         let ratio_z = |text: &str| {
             let s = Scenario::from_toml_str(text, "t").unwrap();
-            let demo = s
-                .demonstrations()
-                .into_iter()
-                .find(|d| d.kind == DemoKind::Palpation)
-                .unwrap();
+            let demo = s.demonstrations().into_iter().find(|d| d.kind == DemoKind::Palpation).unwrap();
             let mut sim = Simulation::new(&s, &[demo.id]).unwrap();
             for _ in 0..demo.duration_ns / STEP_NS {
                 let x = *sim.step();
                 if x.true_force_n[2] < -1.0 {
                     let q: [f64; 6] = std::array::from_fn(|j| x.q[j]);
                     let e: [f64; 6] = std::array::from_fn(|j| x.effort[j]);
-                    let w = sim
-                        .psm()
-                        .wrench_from_efforts(&q, &e, crate::kinematics::WrenchFrame::Base);
+                    let w = sim.psm().wrench_from_efforts(&q, &e, crate::kinematics::WrenchFrame::Base);
                     return w.force_n.z / x.true_force_n[2];
                 }
             }
@@ -924,27 +767,16 @@ mod tests {
         assert_eq!(sim.demo().side, demos[2].side);
         sim.advance_to(demos[1].duration_ns + demos[2].duration_ns + 10 * STEP_NS);
         assert_eq!(sim.sample().demo_id, 1);
-        assert!(matches!(
-            Simulation::new(&s, &[99]),
-            Err(SimulationError::UnknownDemo { id: 99, .. })
-        ));
-        assert!(matches!(
-            Simulation::new(&s, &[]),
-            Err(SimulationError::EmptySchedule)
-        ));
+        assert!(matches!(Simulation::new(&s, &[99]), Err(SimulationError::UnknownDemo { id: 99, .. })));
+        assert!(matches!(Simulation::new(&s, &[]), Err(SimulationError::EmptySchedule)));
     }
 
     #[test]
     fn stiffness_draws_centre_on_the_preset() {
-        for (name, preset) in [
-            ("silicone", [168.0, 182.0, 108.0, 332.0]),
-            ("realistic", [126.0, 131.0, 96.0, 245.0]),
-        ] {
+        for (name, preset) in [("silicone", [168.0, 182.0, 108.0, 332.0]), ("realistic", [126.0, 131.0, 96.0, 245.0])] {
             let demos = suite(name).demonstrations();
             let n = demos.len() as f64;
-            let mean = |f: &dyn Fn(&Stiffness) -> f64| {
-                demos.iter().map(|d| f(&d.stiffness)).sum::<f64>() / n
-            };
+            let mean = |f: &dyn Fn(&Stiffness) -> f64| demos.iter().map(|d| f(&d.stiffness)).sum::<f64>() / n;
             let got = [
                 mean(&|k| k.x_n_per_m),
                 mean(&|k| k.y_n_per_m),
@@ -953,15 +785,9 @@ mod tests {
             ];
             for (g, p) in got.iter().zip(preset) {
                 // 40 draws with the paper's spreads: the mean lands well within 20 % of the preset.
-                assert!(
-                    (g / p - 1.0).abs() < 0.2,
-                    "{name}: mean stiffness {got:?} vs preset {preset:?}"
-                );
+                assert!((g / p - 1.0).abs() < 0.2, "{name}: mean stiffness {got:?} vs preset {preset:?}");
             }
-            let distinct = demos
-                .windows(2)
-                .filter(|w| w[0].stiffness != w[1].stiffness)
-                .count();
+            let distinct = demos.windows(2).filter(|w| w[0].stiffness != w[1].stiffness).count();
             assert_eq!(distinct, demos.len() - 1, "{name}: drawn per demonstration");
         }
     }
@@ -971,29 +797,17 @@ mod tests {
         let mut run = run_for("silicone", 0);
         run.spec.plastic_time_constant_s = None;
         let z0 = -0.125;
-        assert_eq!(
-            run.contact_force(&K, z0, [0.0, 0.0, z0 + 1e-6], false),
-            [0.0; 3]
-        );
+        assert_eq!(run.contact_force(&K, z0, [0.0, 0.0, z0 + 1e-6], false), [0.0; 3]);
         assert!(run.contact.is_none(), "above the surface is no contact");
         // Onset exactly where the tip crosses: the anchor sits on the surface.
         let f = run.contact_force(&K, z0, [0.001, 0.0, z0 - 1e-6], false);
         assert!(run.contact.is_some());
         assert!((f[2] + 300.0 * 1e-6).abs() < 1e-9, "{f:?}");
         let f = run.contact_force(&K, z0, [0.003, 0.0, z0 - 0.004], false);
-        assert!(
-            (f[2] + 300.0 * 0.004).abs() < 1e-9,
-            "compression uses k_z−: {f:?}"
-        );
-        assert!(
-            (f[0] - 150.0 * 0.002).abs() < 1e-9,
-            "lateral drag from the onset point: {f:?}"
-        );
+        assert!((f[2] + 300.0 * 0.004).abs() < 1e-9, "compression uses k_z−: {f:?}");
+        assert!((f[0] - 150.0 * 0.002).abs() < 1e-9, "lateral drag from the onset point: {f:?}");
         // Without a grasp, lifting off ends the contact: no tension.
-        assert_eq!(
-            run.contact_force(&K, z0, [0.003, 0.0, z0 + 0.001], false),
-            [0.0; 3]
-        );
+        assert_eq!(run.contact_force(&K, z0, [0.003, 0.0, z0 + 0.001], false), [0.0; 3]);
         assert!(run.contact.is_none());
     }
 
@@ -1006,16 +820,10 @@ mod tests {
         run.contact_force(&K, z0, [0.0, 0.0, z0 - 0.001], true);
         assert!(run.contact.is_some_and(|c| c.grasped));
         let f = run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], true);
-        assert!(
-            (f[2] - 100.0 * 0.010).abs() < 1e-9,
-            "tension uses k_z+ and points up: {f:?}"
-        );
+        assert!((f[2] - 100.0 * 0.010).abs() < 1e-9, "tension uses k_z+ and points up: {f:?}");
         // Opening the jaw releases the tissue.
         run.jaw_rad = JAW_OPEN_RAD;
-        assert_eq!(
-            run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], false),
-            [0.0; 3]
-        );
+        assert_eq!(run.contact_force(&K, z0, [0.0, 0.0, z0 + 0.010], false), [0.0; 3]);
     }
 
     #[test]
@@ -1035,10 +843,7 @@ mod tests {
         let (elastic, _) = hold(None);
         let (plastic, still_grasped) = hold(Some(1.0));
         assert!(elastic > 0.9, "elastic tissue keeps pulling: {elastic}");
-        assert!(
-            plastic < 0.1 * elastic && still_grasped,
-            "plastic: {plastic} N while grasped"
-        );
+        assert!(plastic < 0.1 * elastic && still_grasped, "plastic: {plastic} N while grasped");
     }
 
     #[test]
@@ -1063,19 +868,14 @@ mod tests {
         let pick = |plastic: bool| {
             demos
                 .iter()
-                .filter(|d| {
-                    d.split == Split::Test && d.plastic_time_constant_s.is_some() == plastic
-                })
+                .filter(|d| d.split == Split::Test && d.plastic_time_constant_s.is_some() == plastic)
                 .take(3)
                 .map(share_low)
                 .sum::<f64>()
                 / 3.0
         };
         let (plastic, elastic) = (pick(true), pick(false));
-        assert!(
-            plastic > elastic + 0.05,
-            "low-force share of contact: plastic {plastic:.2}, elastic {elastic:.2}"
-        );
+        assert!(plastic > elastic + 0.05, "low-force share of contact: plastic {plastic:.2}, elastic {elastic:.2}");
     }
 
     #[test]
@@ -1087,10 +887,7 @@ mod tests {
         let mut any_contact = false;
         for _ in 0..demo.duration_ns / STEP_NS {
             let x = *sim.step();
-            let e = (0..3)
-                .map(|i| (x.desired_pos_m[i] - x.tip_pos_m[i]).powi(2))
-                .sum::<f64>()
-                .sqrt();
+            let e = (0..3).map(|i| (x.desired_pos_m[i] - x.tip_pos_m[i]).powi(2)).sum::<f64>().sqrt();
             max_err = max_err.max(e);
             any_contact |= x.in_contact;
             // Tip z axis (third column) points down-ish: the shaft enters the tissue from above.

@@ -88,14 +88,8 @@ pub const CHAIN_JOINTS: usize = 6;
 
 /// The shipped suites, embedded so they load from any working directory.
 const SUITES: [(&str, &str); 2] = [
-    (
-        "silicone",
-        include_str!("../../../config/suites/silicone.toml"),
-    ),
-    (
-        "realistic",
-        include_str!("../../../config/suites/realistic.toml"),
-    ),
+    ("silicone", include_str!("../../../config/suites/silicone.toml")),
+    ("realistic", include_str!("../../../config/suites/realistic.toml")),
 ];
 
 /// Errors loading a scenario.
@@ -103,19 +97,13 @@ const SUITES: [(&str, &str); 2] = [
 pub enum ScenarioError {
     /// The file could not be read.
     #[error("cannot read scenario {path}: {source}")]
-    Read {
-        path: String,
-        source: std::io::Error,
-    },
+    Read { path: String, source: std::io::Error },
     /// The text is not valid TOML for the scenario format (unknown key, wrong type, ...).
     #[error("{origin}: {message}")]
     Parse { origin: String, message: String },
     /// The file parsed but its values are inconsistent; every problem names its key.
     #[error("{origin}: invalid scenario: {}", join_problems(.problems))]
-    Invalid {
-        origin: String,
-        problems: Vec<Problem>,
-    },
+    Invalid { origin: String, problems: Vec<Problem> },
     /// `Scenario::suite` got a name it does not ship.
     #[error("unknown suite {0:?} (shipped: silicone, realistic)")]
     UnknownSuite(String),
@@ -140,9 +128,7 @@ pub struct NormalRange {
 impl NormalRange {
     fn draw(&self, rng: &mut ChaCha8Rng) -> f64 {
         // Validated: std >= 0 and finite, so Normal::new cannot fail; fall back to the mean anyway.
-        let v = Normal::new(self.mean, self.std)
-            .map(|n| n.sample(rng))
-            .unwrap_or(self.mean);
+        let v = Normal::new(self.mean, self.std).map(|n| n.sample(rng)).unwrap_or(self.mean);
         v.clamp(self.min, self.max)
     }
 
@@ -151,16 +137,10 @@ impl NormalRange {
         p.non_negative(&key(at, "std"), self.std);
         p.ordered(&key(at, "min..max"), self.min, self.max);
         if self.min.is_finite() && self.min <= 0.0 {
-            p.push(
-                key(at, "min"),
-                format!("must be > 0 (a stiffness), got {}", self.min),
-            );
+            p.push(key(at, "min"), format!("must be > 0 (a stiffness), got {}", self.min));
         }
         if !(self.min <= self.mean && self.mean <= self.max) {
-            p.push(
-                key(at, "mean"),
-                format!("must lie in [min, max] = [{}, {}]", self.min, self.max),
-            );
+            p.push(key(at, "mean"), format!("must lie in [min, max] = [{}, {}]", self.min, self.max));
         }
     }
 }
@@ -169,22 +149,12 @@ impl NormalRange {
 pub type Range = [f64; 2];
 
 fn draw_range(r: Range, rng: &mut ChaCha8Rng) -> f64 {
-    if r[1] > r[0] {
-        rng.random_range(r[0]..=r[1])
-    } else {
-        r[0]
-    }
+    if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] }
 }
 
 fn check_range(p: &mut Problems, at: &str, r: Range, positive: bool) {
     if !(r[0].is_finite() && r[1].is_finite() && r[0] <= r[1]) {
-        p.push(
-            at,
-            format!(
-                "must be a non-decreasing pair of finite numbers, got [{}, {}]",
-                r[0], r[1]
-            ),
-        );
+        p.push(at, format!("must be a non-decreasing pair of finite numbers, got [{}, {}]", r[0], r[1]));
     } else if positive && r[0] <= 0.0 {
         p.push(at, format!("must be > 0, got [{}, {}]", r[0], r[1]));
     }
@@ -444,19 +414,15 @@ pub(crate) fn mix_seed(seed: u64, salt: u64) -> u64 {
 impl Scenario {
     /// Reads, parses and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
     /// Parses and validates scenario text; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
-        let spec: ScenarioSpec = toml::from_str(text).map_err(|e| ScenarioError::Parse {
-            origin: origin.to_owned(),
-            message: e.to_string(),
-        })?;
+        let spec: ScenarioSpec = toml::from_str(text)
+            .map_err(|e| ScenarioError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
         Self::from_spec(spec, origin)
     }
 
@@ -464,24 +430,14 @@ impl Scenario {
     pub fn from_spec(spec: ScenarioSpec, origin: &str) -> Result<Self, ScenarioError> {
         let mut problems = Problems::new();
         validate(&spec, &mut problems);
-        problems
-            .into_result()
-            .map_err(|problems| ScenarioError::Invalid {
-                origin: origin.to_owned(),
-                problems,
-            })?;
-        Ok(Self {
-            spec,
-            origin: origin.to_owned(),
-        })
+        problems.into_result().map_err(|problems| ScenarioError::Invalid { origin: origin.to_owned(), problems })?;
+        Ok(Self { spec, origin: origin.to_owned() })
     }
 
     /// A shipped suite: `"silicone"` or `"realistic"` (`config/suites/NAME.toml`, embedded).
     pub fn suite(name: &str) -> Result<Self, ScenarioError> {
-        let (_, text) = SUITES
-            .iter()
-            .find(|(n, _)| *n == name)
-            .ok_or_else(|| ScenarioError::UnknownSuite(name.to_owned()))?;
+        let (_, text) =
+            SUITES.iter().find(|(n, _)| *n == name).ok_or_else(|| ScenarioError::UnknownSuite(name.to_owned()))?;
         Self::from_toml_str(text, &format!("config/suites/{name}.toml"))
     }
 
@@ -537,11 +493,7 @@ impl Scenario {
                             .filter(|v| !s.split.seen_viewpoints.contains(v))
                             .collect();
                         order.extend(
-                            arm_spec
-                                .viewpoints
-                                .iter()
-                                .copied()
-                                .filter(|v| s.split.seen_viewpoints.contains(v)),
+                            arm_spec.viewpoints.iter().copied().filter(|v| s.split.seen_viewpoints.contains(v)),
                         );
                         let v = order[(test_cursor / s.arms.len()) % order.len()];
                         test_cursor += 1;
@@ -553,8 +505,7 @@ impl Scenario {
                 } else {
                     DemoKind::Retraction
                 };
-                let duration_ms =
-                    (draw_range(s.demonstrations.duration_s, &mut rng) * 1000.0).round() as u64;
+                let duration_ms = (draw_range(s.demonstrations.duration_s, &mut rng) * 1000.0).round() as u64;
                 let t = &s.tissue;
                 let stiffness = Stiffness {
                     x_n_per_m: t.k_x_n_per_m.draw(&mut rng),
@@ -589,17 +540,9 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.count("demonstrations.count", u64::from(d.count), 1, 10_000);
     check_range(p, "demonstrations.duration_s", d.duration_s, true);
     if d.duration_s[1].is_finite() && d.duration_s[1] > 600.0 {
-        p.push(
-            "demonstrations.duration_s",
-            "must be at most 600 s per demonstration",
-        );
+        p.push("demonstrations.duration_s", "must be at most 600 s per demonstration");
     }
-    p.range(
-        "demonstrations.palpation_fraction",
-        d.palpation_fraction,
-        0.0,
-        1.0,
-    );
+    p.range("demonstrations.palpation_fraction", d.palpation_fraction, 0.0, 1.0);
 
     let sp = &s.split;
     let total = u64::from(sp.train) + u64::from(sp.validation) + u64::from(sp.test);
@@ -616,10 +559,7 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         if *v >= s.viewpoints.len() {
             p.push(
                 format!("split.seen_viewpoints[{i}]"),
-                format!(
-                    "viewpoint {v} does not exist ({} defined)",
-                    s.viewpoints.len()
-                ),
+                format!("viewpoint {v} does not exist ({} defined)", s.viewpoints.len()),
             );
         }
     }
@@ -639,19 +579,16 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
             if *v >= s.viewpoints.len() {
                 p.push(
                     format!("{at}.viewpoints[{i}]"),
-                    format!(
-                        "viewpoint {v} does not exist ({} defined)",
-                        s.viewpoints.len()
-                    ),
+                    format!("viewpoint {v} does not exist ({} defined)", s.viewpoints.len()),
                 );
             }
         }
-        let has_seen = arm
-            .viewpoints
-            .iter()
-            .any(|v| sp.seen_viewpoints.contains(v));
+        let has_seen = arm.viewpoints.iter().any(|v| sp.seen_viewpoints.contains(v));
         if !has_seen && sp.train + sp.validation > 0 {
-            p.push(key(&at, "viewpoints"), "none is in split.seen_viewpoints, so train/validation demonstrations have no camera");
+            p.push(
+                key(&at, "viewpoints"),
+                "none is in split.seen_viewpoints, so train/validation demonstrations have no camera",
+            );
         }
     }
 
@@ -659,15 +596,9 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     t.k_x_n_per_m.check(p, "tissue.k_x_n_per_m");
     t.k_y_n_per_m.check(p, "tissue.k_y_n_per_m");
     t.k_z_tension_n_per_m.check(p, "tissue.k_z_tension_n_per_m");
-    t.k_z_compression_n_per_m
-        .check(p, "tissue.k_z_compression_n_per_m");
+    t.k_z_compression_n_per_m.check(p, "tissue.k_z_compression_n_per_m");
     p.range("tissue.plastic_fraction", t.plastic_fraction, 0.0, 1.0);
-    check_range(
-        p,
-        "tissue.plastic_time_constant_s",
-        t.plastic_time_constant_s,
-        true,
-    );
+    check_range(p, "tissue.plastic_time_constant_s", t.plastic_time_constant_s, true);
 
     let m = &s.motion;
     p.range("motion.workspace_radius_m", m.workspace_radius_m, 0.0, 0.05);
@@ -680,10 +611,7 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         p.push("motion", "heights must stay within the benchtop: hover <= 0.05 m, press <= 0.02 m, pull <= 0.03 m");
     }
     if m.lateral_m[1] > m.workspace_radius_m && m.workspace_radius_m.is_finite() {
-        p.push(
-            "motion.lateral_m",
-            "lateral travel must not exceed motion.workspace_radius_m",
-        );
+        p.push("motion.lateral_m", "lateral travel must not exceed motion.workspace_radius_m");
     }
 
     let c = &s.controller;
@@ -730,10 +658,7 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.range("sensor.bias_n", s.sensor.bias_n, 0.0, 1.0);
 
     if s.viewpoints.is_empty() {
-        p.push(
-            "viewpoints",
-            "at least one [[viewpoints]] entry is required",
-        );
+        p.push("viewpoints", "at least one [[viewpoints]] entry is required");
     }
     for (i, v) in s.viewpoints.iter().enumerate() {
         let at = format!("viewpoints[{i}]");
@@ -747,18 +672,10 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         p.range(&key(&at, "focal_px"), v.focal_px, 100.0, 10_000.0);
         if p.0.len() == before {
             // Only a well-formed camera can be checked against the workspace.
-            for (a, arm) in s
-                .arms
-                .iter()
-                .enumerate()
-                .filter(|(_, arm)| arm.viewpoints.contains(&i))
-            {
+            for (a, arm) in s.arms.iter().enumerate().filter(|(_, arm)| arm.viewpoints.contains(&i)) {
                 let scenes = crate::twin::mechanics::workspace_scenes(s, arm);
                 if let Err(msg) = crate::twin::render::frames_tool(v, scenes) {
-                    p.push(
-                        at.clone(),
-                        format!("puts the tool out of frame for arms[{a}]: {msg}"),
-                    );
+                    p.push(at.clone(), format!("puts the tool out of frame for arms[{a}]: {msg}"));
                 }
             }
         }
@@ -767,16 +684,9 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
 
 /// Corners of the box the tool tip can reach in one arm's demonstrations.
 pub(crate) fn workspace_corners(s: &ScenarioSpec, arm: &ArmSpec) -> Vec<[f64; 3]> {
-    let r = if s.motion.workspace_radius_m.is_finite() {
-        s.motion.workspace_radius_m
-    } else {
-        0.0
-    };
+    let r = if s.motion.workspace_radius_m.is_finite() { s.motion.workspace_radius_m } else { 0.0 };
     let low = s.surface_z_m - s.motion.press_depth_m[1].max(0.0);
-    let high = s.surface_z_m
-        + s.motion.hover_height_m[1]
-            .max(s.motion.pull_height_m[1])
-            .max(0.0);
+    let high = s.surface_z_m + s.motion.hover_height_m[1].max(s.motion.pull_height_m[1]).max(0.0);
     let [cx, cy] = arm.tissue_center_m;
     let mut corners = Vec::with_capacity(8);
     for x in [cx - r, cx + r] {
@@ -795,18 +705,12 @@ mod tests {
 
     #[test]
     fn shipped_suites_parse_and_split_like_the_paper() {
-        for (name, count, train, val, test) in
-            [("silicone", 46, 16, 8, 22), ("realistic", 40, 12, 0, 28)]
-        {
+        for (name, count, train, val, test) in [("silicone", 46, 16, 8, 22), ("realistic", 40, 12, 0, 28)] {
             let s = Scenario::suite(name).unwrap_or_else(|e| panic!("{e}"));
             let demos = s.demonstrations();
             assert_eq!(demos.len(), count);
             let n = |sp: Split| demos.iter().filter(|d| d.split == sp).count();
-            assert_eq!(
-                (n(Split::Train), n(Split::Validation), n(Split::Test)),
-                (train, val, test),
-                "{name}"
-            );
+            assert_eq!((n(Split::Train), n(Split::Validation), n(Split::Test)), (train, val, test), "{name}");
         }
     }
 
@@ -817,9 +721,7 @@ mod tests {
     /// The keys of an invalid scenario's problems (panics if it is valid or fails to parse).
     fn problem_keys(text: &str) -> Vec<String> {
         match Scenario::from_toml_str(text, "test.toml") {
-            Err(ScenarioError::Invalid { problems, .. }) => {
-                problems.into_iter().map(|p| p.key).collect()
-            }
+            Err(ScenarioError::Invalid { problems, .. }) => problems.into_iter().map(|p| p.key).collect(),
             other => panic!("expected Invalid, got {other:?}"),
         }
     }
@@ -829,10 +731,7 @@ mod tests {
         let text = silicone_text().replace("[sensor]\n", "[sensor]\nnoise_level = 3\n");
         let err = Scenario::from_toml_str(&text, "test.toml").unwrap_err();
         assert!(matches!(err, ScenarioError::Parse { .. }), "{err}");
-        assert!(
-            err.to_string().contains("noise_level") && err.to_string().contains("test.toml"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("noise_level") && err.to_string().contains("test.toml"), "{err}");
     }
 
     #[test]
@@ -845,11 +744,7 @@ mod tests {
                 "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 320.0, max = 60.0 }",
             );
         let keys = problem_keys(&text);
-        for k in [
-            "sensor.noise_n",
-            "demonstrations.duration_s",
-            "tissue.k_x_n_per_m.min..max",
-        ] {
+        for k in ["sensor.noise_n", "demonstrations.duration_s", "tissue.k_x_n_per_m.min..max"] {
             assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
         }
     }
@@ -876,11 +771,7 @@ mod tests {
              load_friction = [0.0, 0.0, -0.1, 0.0, 0.0, 0.0]\neffort_drift = ",
         );
         let keys = problem_keys(&bad);
-        for k in [
-            "dynamics.torque_gain_bias[0]",
-            "dynamics.torque_gain_spread[1]",
-            "dynamics.load_friction[2]",
-        ] {
+        for k in ["dynamics.torque_gain_bias[0]", "dynamics.torque_gain_spread[1]", "dynamics.load_friction[2]"] {
             assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
         }
         let negative = plain.replace(
@@ -895,13 +786,8 @@ mod tests {
     fn split_counts_must_sum_to_the_total() {
         let keys = problem_keys(&silicone_text().replace("test = 22", "test = 21"));
         assert_eq!(keys, ["split"]);
-        let err = Scenario::from_toml_str(&silicone_text().replace("test = 22", "test = 21"), "t")
-            .unwrap_err();
-        assert!(
-            err.to_string()
-                .contains("must equal demonstrations.count = 46"),
-            "{err}"
-        );
+        let err = Scenario::from_toml_str(&silicone_text().replace("test = 22", "test = 21"), "t").unwrap_err();
+        assert!(err.to_string().contains("must equal demonstrations.count = 46"), "{err}");
     }
 
     #[test]
@@ -926,39 +812,18 @@ mod tests {
     #[test]
     fn demonstrations_are_deterministic_and_test_covers_unseen_viewpoints() {
         let s = Scenario::suite("silicone").unwrap();
-        assert_eq!(
-            s.demonstrations(),
-            Scenario::suite("silicone").unwrap().demonstrations()
-        );
+        assert_eq!(s.demonstrations(), Scenario::suite("silicone").unwrap().demonstrations());
         let demos = s.demonstrations();
         let seen = &s.spec().split.seen_viewpoints;
-        assert!(
-            demos
-                .iter()
-                .filter(|d| d.split != Split::Test)
-                .all(|d| seen.contains(&d.viewpoint))
-        );
-        let mut test_views: Vec<usize> = demos
-            .iter()
-            .filter(|d| d.split == Split::Test)
-            .map(|d| d.viewpoint)
-            .collect();
+        assert!(demos.iter().filter(|d| d.split != Split::Test).all(|d| seen.contains(&d.viewpoint)));
+        let mut test_views: Vec<usize> = demos.iter().filter(|d| d.split == Split::Test).map(|d| d.viewpoint).collect();
         test_views.sort_unstable();
         test_views.dedup();
-        assert_eq!(
-            test_views,
-            (0..9).collect::<Vec<_>>(),
-            "test uses all nine viewpoints"
-        );
+        assert_eq!(test_views, (0..9).collect::<Vec<_>>(), "test uses all nine viewpoints");
         let r = Scenario::suite("realistic").unwrap().demonstrations();
-        assert!(
-            r.iter().any(|d| d.side == ArmSide::Left) && r.iter().any(|d| d.side == ArmSide::Right)
-        );
+        assert!(r.iter().any(|d| d.side == ArmSide::Left) && r.iter().any(|d| d.side == ArmSide::Right));
         let kinds = |k: DemoKind| demos.iter().filter(|d| d.kind == k).count();
         assert!(kinds(DemoKind::Palpation) > 10 && kinds(DemoKind::Retraction) > 10);
-        assert!(matches!(
-            Scenario::suite("nope"),
-            Err(ScenarioError::UnknownSuite(_))
-        ));
+        assert!(matches!(Scenario::suite("nope"), Err(ScenarioError::UnknownSuite(_))));
     }
 }

@@ -33,7 +33,14 @@ pub enum DecodeError {
 /// sigmoid; first on ties) gives `x = ix·stride + stride/2 + locref_x·locref_stdev` (y likewise),
 /// scaled to the frame; score = sigmoid at that cell. A keypoint whose map holds no finite
 /// value, or whose offsets are not finite, gets score 0 at (0, 0): never a made-up position.
-pub fn decode_heatmaps(heatmaps: &[f32], locref: &[f32], height: usize, width: usize, p: &HeatmapDecoding, out: &mut [Keypoint]) -> Result<(), DecodeError> {
+pub fn decode_heatmaps(
+    heatmaps: &[f32],
+    locref: &[f32],
+    height: usize,
+    width: usize,
+    p: &HeatmapDecoding,
+    out: &mut [Keypoint],
+) -> Result<(), DecodeError> {
     let k = out.len();
     let cells = height * width;
     if heatmaps.len() != k * cells {
@@ -79,7 +86,12 @@ pub fn contact_probability(logits: &[f32], two_class: bool) -> Option<f32> {
 
 /// The position model's input: for keypoints 0..16 (left view 0..8, then right 0..8),
 /// `u / frame_width, v / frame_height`, interleaved.
-pub fn position_features(keypoints: &[Keypoint; STEREO_KEYPOINTS], frame_width: f32, frame_height: f32, out: &mut [f32; 2 * STEREO_KEYPOINTS]) {
+pub fn position_features(
+    keypoints: &[Keypoint; STEREO_KEYPOINTS],
+    frame_width: f32,
+    frame_height: f32,
+    out: &mut [f32; 2 * STEREO_KEYPOINTS],
+) {
     for (kp, pair) in keypoints.iter().zip(out.chunks_exact_mut(2)) {
         pair[0] = kp.u_px / frame_width;
         pair[1] = kp.v_px / frame_height;
@@ -139,7 +151,10 @@ mod tests {
     #[test]
     fn wrong_sizes_are_errors() {
         let mut out = [Keypoint::default(); 2];
-        assert!(matches!(decode_heatmaps(&[0.0; 7], &[0.0; 16], 2, 2, &P, &mut out), Err(DecodeError::Heatmaps { .. })));
+        assert!(matches!(
+            decode_heatmaps(&[0.0; 7], &[0.0; 16], 2, 2, &P, &mut out),
+            Err(DecodeError::Heatmaps { .. })
+        ));
         assert!(matches!(decode_heatmaps(&[0.0; 8], &[0.0; 8], 2, 2, &P, &mut out), Err(DecodeError::Locref { .. })));
     }
 
@@ -164,6 +179,9 @@ mod tests {
         let mut out = [0.0; 32];
         position_features(&kps, 960.0, 540.0, &mut out);
         assert_eq!(&out[..4], &[0.0, 0.0, 0.1, 0.1]);
-        assert!((out[16] - 0.8).abs() < 1e-6 && (out[17] - 0.8).abs() < 1e-6, "right keypoint 0 is feature 16: {out:?}");
+        assert!(
+            (out[16] - 0.8).abs() < 1e-6 && (out[17] - 0.8).abs() < 1e-6,
+            "right keypoint 0 is feature 16: {out:?}"
+        );
     }
 }

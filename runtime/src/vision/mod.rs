@@ -53,8 +53,14 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
             file: k.file.clone(),
             inputs: vec![TensorDesc::fixed(k.input.clone(), &[2, 3, h, w])],
             outputs: vec![
-                TensorDesc::new(k.outputs.heatmaps.clone(), &[Dim::Fixed(2), Dim::Fixed(KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any]),
-                TensorDesc::new(k.outputs.locref.clone(), &[Dim::Fixed(2), Dim::Fixed(2 * KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any]),
+                TensorDesc::new(
+                    k.outputs.heatmaps.clone(),
+                    &[Dim::Fixed(2), Dim::Fixed(KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any],
+                ),
+                TensorDesc::new(
+                    k.outputs.locref.clone(),
+                    &[Dim::Fixed(2), Dim::Fixed(2 * KEYPOINTS_PER_VIEW), Dim::Any, Dim::Any],
+                ),
             ],
         },
         threads: k.threads,

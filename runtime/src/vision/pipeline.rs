@@ -86,7 +86,12 @@ pub struct Pipeline<M: Model> {
 impl<M: Model> Pipeline<M> {
     /// Builds the pipeline; `contact_model` must be given exactly when `params.contact` is, and
     /// `position_model` exactly when `params.position` is.
-    pub fn new(params: PipelineParams, keypoint_model: M, contact_model: Option<M>, position_model: Option<M>) -> Result<Self, String> {
+    pub fn new(
+        params: PipelineParams,
+        keypoint_model: M,
+        contact_model: Option<M>,
+        position_model: Option<M>,
+    ) -> Result<Self, String> {
         if params.contact.is_some() != contact_model.is_some() {
             return Err("contact parameters and contact model must come together".into());
         }
@@ -123,7 +128,13 @@ impl<M: Model> Pipeline<M> {
     /// Processes one stereo frame into `est`: keypoints, contact probability, normalised position,
     /// their validity flags and `stage_ns` (every sub-stage and TOTAL). Values that are not
     /// estimated keep their flag cleared. `now` is the monotonic clock in ns.
-    pub fn process(&mut self, left: &View<'_>, right: &View<'_>, now: &dyn Fn() -> u64, est: &mut VisionEstimate) -> Result<FrameOutcome, PipelineError> {
+    pub fn process(
+        &mut self,
+        left: &View<'_>,
+        right: &View<'_>,
+        now: &dyn Fn() -> u64,
+        est: &mut VisionEstimate,
+    ) -> Result<FrameOutcome, PipelineError> {
         let mut outcome = FrameOutcome::default();
         let t0 = now();
         self.preprocess(left, right)?;
@@ -137,11 +148,27 @@ impl<M: Model> Pipeline<M> {
         let (hshape, heat) = self.keypoint_model.output(0);
         let (lshape, locref) = self.keypoint_model.output(1);
         let (map_h, map_w) = match (hshape, lshape) {
-            ([2, k, h, w], [2, k2, h2, w2]) if *k == KEYPOINTS_PER_VIEW && *k2 == 2 * KEYPOINTS_PER_VIEW && (h, w) == (h2, w2) => (*h, *w),
-            ([2, k, _, _], _) if *k == KEYPOINTS_PER_VIEW => {
-                return Err(PipelineError::OutputShape { stage: "keypoints", what: "locref", shape: lshape.to_vec(), expected: "[2, 16, H, W] like the heatmaps" });
+            ([2, k, h, w], [2, k2, h2, w2])
+                if *k == KEYPOINTS_PER_VIEW && *k2 == 2 * KEYPOINTS_PER_VIEW && (h, w) == (h2, w2) =>
+            {
+                (*h, *w)
             }
-            _ => return Err(PipelineError::OutputShape { stage: "keypoints", what: "heatmaps", shape: hshape.to_vec(), expected: "[2, 8, H, W]" }),
+            ([2, k, _, _], _) if *k == KEYPOINTS_PER_VIEW => {
+                return Err(PipelineError::OutputShape {
+                    stage: "keypoints",
+                    what: "locref",
+                    shape: lshape.to_vec(),
+                    expected: "[2, 16, H, W] like the heatmaps",
+                });
+            }
+            _ => {
+                return Err(PipelineError::OutputShape {
+                    stage: "keypoints",
+                    what: "heatmaps",
+                    shape: hshape.to_vec(),
+                    expected: "[2, 8, H, W]",
+                });
+            }
         };
         let per_view = KEYPOINTS_PER_VIEW * map_h * map_w;
         for (view, w) in [(0, left.width), (1, right.width)] {
@@ -172,11 +199,14 @@ impl<M: Model> Pipeline<M> {
         if let (Some(c), Some(model)) = (self.params.contact, self.contact_model.as_mut()) {
             let anchor = est.keypoints[CROP_KEYPOINT];
             if anchor.score >= floor {
-                let rect = preprocess::crop_rect(anchor.u_px, anchor.v_px, c.size[1], c.size[0], left.width, left.height);
+                let rect =
+                    preprocess::crop_rect(anchor.u_px, anchor.v_px, c.size[1], c.size[0], left.width, left.height);
                 preprocess::crop_into(left, rect, &c.normalisation, &mut self.crop_input)?;
                 let t3 = now();
                 est.stage_ns[vision_stage::CROP] = t3 - t;
-                model.run(&[&self.crop_input]).map_err(|e| PipelineError::Inference { stage: "contact", message: e.to_string() })?;
+                model
+                    .run(&[&self.crop_input])
+                    .map_err(|e| PipelineError::Inference { stage: "contact", message: e.to_string() })?;
                 let (_, logits) = model.output(0);
                 match decode::contact_probability(logits, c.two_class) {
                     Some(p) => {
@@ -203,10 +233,17 @@ impl<M: Model> Pipeline<M> {
         if let Some(model) = self.position_model.as_mut() {
             if mean_score >= floor {
                 decode::position_features(&est.keypoints, left.width as f32, left.height as f32, &mut self.features);
-                model.run(&[&self.features]).map_err(|e| PipelineError::Inference { stage: "position", message: e.to_string() })?;
+                model
+                    .run(&[&self.features])
+                    .map_err(|e| PipelineError::Inference { stage: "position", message: e.to_string() })?;
                 let (shape, p) = model.output(0);
                 let [x, y, z] = p else {
-                    return Err(PipelineError::OutputShape { stage: "position", what: "position", shape: shape.to_vec(), expected: "[1, 3]" });
+                    return Err(PipelineError::OutputShape {
+                        stage: "position",
+                        what: "position",
+                        shape: shape.to_vec(),
+                        expected: "[1, 3]",
+                    });
                 };
                 if x.is_finite() && y.is_finite() && z.is_finite() {
                     est.normalised_position = [*x, *y, *z];
@@ -263,7 +300,11 @@ mod tests {
                 heat[(v * 8 + k) * cells + v * W + k % W] = if k == CROP_KEYPOINT { crop_logit } else { logit };
             }
         }
-        Scripted { outputs: vec![(vec![2, 8, H, W], heat), (vec![2, 16, H, W], vec![0.0; 2 * 16 * cells])], last_input: vec![], runs: 0 }
+        Scripted {
+            outputs: vec![(vec![2, 8, H, W], heat), (vec![2, 16, H, W], vec![0.0; 2 * 16 * cells])],
+            last_input: vec![],
+            runs: 0,
+        }
     }
 
     fn scripted(shape: &[usize], values: &[f32]) -> Scripted {
@@ -272,7 +313,12 @@ mod tests {
 
     fn params(min: f32) -> PipelineParams {
         PipelineParams {
-            keypoints: KeypointStage { size: [2, 3], normalisation: Normalisation::UNIT, stride: 8.0, locref_stdev: 7.2801 },
+            keypoints: KeypointStage {
+                size: [2, 3],
+                normalisation: Normalisation::UNIT,
+                stride: 8.0,
+                locref_stdev: 7.2801,
+            },
             contact: Some(ContactStage { size: [2, 2], normalisation: Normalisation::UNIT, two_class: true }),
             position: true,
             min_keypoint_score: min,
@@ -296,7 +342,13 @@ mod tests {
 
     #[test]
     fn a_confident_frame_gets_every_value_and_stage_time() {
-        let mut p = Pipeline::new(params(0.5), keypoint_model(4.0, 4.0), Some(scripted(&[1, 2], &[0.0, 1.0])), Some(scripted(&[1, 3], &[0.1, 0.2, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(4.0, 4.0),
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
         let (est, outcome) = run(&mut p);
         assert_eq!(outcome, FrameOutcome::default());
         assert!(est.has(vision_flags::KEYPOINTS_VALID | vision_flags::CONTACT_VALID | vision_flags::POSITION_VALID));
@@ -317,7 +369,13 @@ mod tests {
 
     #[test]
     fn a_low_crop_keypoint_score_leaves_contact_invalid() {
-        let mut p = Pipeline::new(params(0.5), keypoint_model(4.0, -3.0), Some(scripted(&[1, 2], &[0.0, 1.0])), Some(scripted(&[1, 3], &[0.1, 0.2, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(4.0, -3.0),
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
         let (est, outcome) = run(&mut p);
         assert!(outcome.contact_low_confidence && !outcome.position_low_confidence);
         assert!(!est.has(vision_flags::CONTACT_VALID) && est.has(vision_flags::POSITION_VALID));
@@ -327,7 +385,13 @@ mod tests {
 
     #[test]
     fn a_low_mean_score_leaves_position_and_keypoints_invalid() {
-        let mut p = Pipeline::new(params(0.5), keypoint_model(-3.0, 4.0), Some(scripted(&[1, 2], &[0.0, 1.0])), Some(scripted(&[1, 3], &[0.1, 0.2, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(-3.0, 4.0),
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
         let (est, outcome) = run(&mut p);
         assert!(outcome.position_low_confidence);
         assert!(est.has(vision_flags::CONTACT_VALID));
@@ -337,7 +401,13 @@ mod tests {
 
     #[test]
     fn non_finite_model_outputs_are_not_published() {
-        let mut p = Pipeline::new(params(0.5), keypoint_model(4.0, 4.0), Some(scripted(&[1, 2], &[f32::NAN, 1.0])), Some(scripted(&[1, 3], &[0.1, f32::INFINITY, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(4.0, 4.0),
+            Some(scripted(&[1, 2], &[f32::NAN, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, f32::INFINITY, 0.3])),
+        )
+        .unwrap();
         let (est, outcome) = run(&mut p);
         assert!(outcome.non_finite);
         assert!(!est.has(vision_flags::CONTACT_VALID) && !est.has(vision_flags::POSITION_VALID));
@@ -347,12 +417,24 @@ mod tests {
     fn wrong_output_shapes_are_errors() {
         let mut bad = keypoint_model(4.0, 4.0);
         bad.outputs[1].0 = vec![2, 8, H, W];
-        let mut p = Pipeline::new(params(0.5), bad, Some(scripted(&[1, 2], &[0.0, 1.0])), Some(scripted(&[1, 3], &[0.1, 0.2, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            bad,
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
         let left = vec![0u8; 72];
         let v = View { pixels: &left, width: 6, height: 4, row_stride: 18 };
         let err = p.process(&v, &v, &|| 0, &mut VisionEstimate::default()).unwrap_err();
         assert!(matches!(err, PipelineError::OutputShape { what: "locref", .. }), "{err}");
-        let mut p = Pipeline::new(params(0.5), keypoint_model(4.0, 4.0), Some(scripted(&[1, 3], &[0.0, 1.0, 2.0])), Some(scripted(&[1, 3], &[0.1, 0.2, 0.3]))).unwrap();
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(4.0, 4.0),
+            Some(scripted(&[1, 3], &[0.0, 1.0, 2.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
         let err = p.process(&v, &v, &|| 0, &mut VisionEstimate::default()).unwrap_err();
         assert!(matches!(err, PipelineError::OutputShape { what: "logits", .. }), "{err}");
     }

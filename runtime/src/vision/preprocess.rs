@@ -51,9 +51,17 @@ pub enum PreprocessError {
 impl View<'_> {
     fn check(&self) -> Result<(), PreprocessError> {
         let fits = self.row_stride >= self.width * 3
-            && self.height.checked_mul(self.row_stride).is_some_and(|n| n <= self.pixels.len() + self.row_stride - self.width * 3);
+            && self
+                .height
+                .checked_mul(self.row_stride)
+                .is_some_and(|n| n <= self.pixels.len() + self.row_stride - self.width * 3);
         if self.width == 0 || self.height == 0 || !fits {
-            return Err(PreprocessError::ViewBytes { width: self.width, height: self.height, row_stride: self.row_stride, len: self.pixels.len() });
+            return Err(PreprocessError::ViewBytes {
+                width: self.width,
+                height: self.height,
+                row_stride: self.row_stride,
+                len: self.pixels.len(),
+            });
         }
         Ok(())
     }
@@ -61,10 +69,21 @@ impl View<'_> {
 
 /// Area-downscales `view` to `out_w × out_h` (each output pixel the mean of an `fx × fy` block,
 /// integer factors) and normalises it into `out` (3 planes of `out_h × out_w`).
-pub fn downscale_into(view: &View<'_>, out_w: usize, out_h: usize, norm: &Normalisation, out: &mut [f32]) -> Result<(), PreprocessError> {
+pub fn downscale_into(
+    view: &View<'_>,
+    out_w: usize,
+    out_h: usize,
+    norm: &Normalisation,
+    out: &mut [f32],
+) -> Result<(), PreprocessError> {
     view.check()?;
     if out_w == 0 || out_h == 0 || !view.width.is_multiple_of(out_w) || !view.height.is_multiple_of(out_h) {
-        return Err(PreprocessError::Factor { width: view.width, height: view.height, out_width: out_w, out_height: out_h });
+        return Err(PreprocessError::Factor {
+            width: view.width,
+            height: view.height,
+            out_width: out_w,
+            out_height: out_h,
+        });
     }
     let plane = out_w * out_h;
     if out.len() != 3 * plane {
@@ -80,7 +99,8 @@ pub fn downscale_into(view: &View<'_>, out_w: usize, out_h: usize, norm: &Normal
             let top = &view.pixels[2 * oy * view.row_stride..][..out_w * 6];
             let bottom = &view.pixels[(2 * oy + 1) * view.row_stride..][..out_w * 6];
             let o = oy * out_w;
-            let (r_row, g_row, b_row) = (&mut r_plane[o..o + out_w], &mut g_plane[o..o + out_w], &mut b_plane[o..o + out_w]);
+            let (r_row, g_row, b_row) =
+                (&mut r_plane[o..o + out_w], &mut g_plane[o..o + out_w], &mut b_plane[o..o + out_w]);
             for (ox, (t, b)) in top.chunks_exact(6).zip(bottom.chunks_exact(6)).enumerate() {
                 let sum = |c: usize| (t[c] as u32 + t[c + 3] as u32 + b[c] as u32 + b[c + 3] as u32) as f32;
                 r_row[ox] = sum(0) * affine[0].0 + affine[0].1;
@@ -92,7 +112,11 @@ pub fn downscale_into(view: &View<'_>, out_w: usize, out_h: usize, norm: &Normal
     }
     for oy in 0..out_h {
         let rows = &view.pixels[oy * fy * view.row_stride..];
-        let (r_row, g_row, b_row) = (&mut r_plane[oy * out_w..][..out_w], &mut g_plane[oy * out_w..][..out_w], &mut b_plane[oy * out_w..][..out_w]);
+        let (r_row, g_row, b_row) = (
+            &mut r_plane[oy * out_w..][..out_w],
+            &mut g_plane[oy * out_w..][..out_w],
+            &mut b_plane[oy * out_w..][..out_w],
+        );
         for ox in 0..out_w {
             let (mut r, mut g, mut b) = (0u32, 0u32, 0u32);
             for dy in 0..fy {
@@ -138,10 +162,20 @@ pub fn crop_rect(u: f32, v: f32, width: usize, height: usize, view_w: usize, vie
 }
 
 /// Copies `rect` of `view` normalised into `out` (3 planes of `rect.height × rect.width`).
-pub fn crop_into(view: &View<'_>, rect: CropRect, norm: &Normalisation, out: &mut [f32]) -> Result<(), PreprocessError> {
+pub fn crop_into(
+    view: &View<'_>,
+    rect: CropRect,
+    norm: &Normalisation,
+    out: &mut [f32],
+) -> Result<(), PreprocessError> {
     view.check()?;
     if rect.x + rect.width > view.width || rect.y + rect.height > view.height {
-        return Err(PreprocessError::CropSize { crop_width: rect.width, crop_height: rect.height, width: view.width, height: view.height });
+        return Err(PreprocessError::CropSize {
+            crop_width: rect.width,
+            crop_height: rect.height,
+            width: view.width,
+            height: view.height,
+        });
     }
     let plane = rect.width * rect.height;
     if out.len() != 3 * plane {
@@ -207,8 +241,12 @@ mod tests {
         for c in 0..3 {
             for oy in 0..2 {
                 for ox in 0..4 {
-                    let sum: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)].iter().map(|(dx, dy)| px[((2 * oy + dy) * 8 + 2 * ox + dx) * 3 + c] as u32).sum();
-                    let want = (sum as f32 / 4.0 / 255.0 - Normalisation::IMAGENET.mean[c]) / Normalisation::IMAGENET.std[c];
+                    let sum: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                        .iter()
+                        .map(|(dx, dy)| px[((2 * oy + dy) * 8 + 2 * ox + dx) * 3 + c] as u32)
+                        .sum();
+                    let want =
+                        (sum as f32 / 4.0 / 255.0 - Normalisation::IMAGENET.mean[c]) / Normalisation::IMAGENET.std[c];
                     assert!((out[c * 8 + oy * 4 + ox] - want).abs() < 1e-5);
                 }
             }
@@ -234,10 +272,19 @@ mod tests {
     fn downscale_rejects_bad_sizes() {
         let px = image(4, 2, |_, _, _| 0);
         let view = View { pixels: &px, width: 4, height: 2, row_stride: 12 };
-        assert!(matches!(downscale_into(&view, 3, 1, &Normalisation::UNIT, &mut [0.0; 9]), Err(PreprocessError::Factor { .. })));
-        assert!(matches!(downscale_into(&view, 2, 1, &Normalisation::UNIT, &mut [0.0; 5]), Err(PreprocessError::Output { .. })));
+        assert!(matches!(
+            downscale_into(&view, 3, 1, &Normalisation::UNIT, &mut [0.0; 9]),
+            Err(PreprocessError::Factor { .. })
+        ));
+        assert!(matches!(
+            downscale_into(&view, 2, 1, &Normalisation::UNIT, &mut [0.0; 5]),
+            Err(PreprocessError::Output { .. })
+        ));
         let short = View { pixels: &px[..20], width: 4, height: 2, row_stride: 12 };
-        assert!(matches!(downscale_into(&short, 2, 1, &Normalisation::UNIT, &mut [0.0; 6]), Err(PreprocessError::ViewBytes { .. })));
+        assert!(matches!(
+            downscale_into(&short, 2, 1, &Normalisation::UNIT, &mut [0.0; 6]),
+            Err(PreprocessError::ViewBytes { .. })
+        ));
     }
 
     #[test]

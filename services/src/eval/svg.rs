@@ -34,9 +34,7 @@ pub struct Panel {
 }
 
 /// A colour per method / source, readable on white.
-pub const PALETTE: [&str; 8] = [
-    "#000000", "#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf",
-];
+pub const PALETTE: [&str; 8] = ["#000000", "#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf"];
 
 const PANEL_W: f64 = 620.0;
 const PANEL_H: f64 = 320.0;
@@ -57,11 +55,7 @@ pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
     }
     let raw = (hi - lo) / target.max(1) as f64;
     let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .into_iter()
-        .map(|m| m * mag)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * mag);
+    let step = [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
     let first = (lo / step).ceil() as i64;
     let last = (hi / step).floor() as i64;
     (first..=last).map(|i| i as f64 * step).collect()
@@ -105,10 +99,7 @@ fn bounds(series: &[Series]) -> ((f64, f64), (f64, f64)) {
 
 fn panel(out: &mut String, p: &Panel, ox: f64, oy: f64) {
     let (xr, yr) = bounds(&p.series);
-    let (pw, ph) = (
-        PANEL_W - MARGIN_L - MARGIN_R,
-        PANEL_H - MARGIN_T - MARGIN_B,
-    );
+    let (pw, ph) = (PANEL_W - MARGIN_L - MARGIN_R, PANEL_H - MARGIN_T - MARGIN_B);
     let (x0, y0) = (ox + MARGIN_L, oy + MARGIN_T);
     let sx = |x: f64| x0 + (x - xr.0) / (xr.1 - xr.0) * pw;
     let sy = |y: f64| y0 + ph - (y - yr.0) / (yr.1 - yr.0) * ph;
@@ -158,23 +149,15 @@ fn panel(out: &mut String, p: &Panel, ox: f64, oy: f64) {
         escape(&p.y_label)
     );
     for s in &p.series {
-        let pts: Vec<(f64, f64)> = s
-            .points
-            .iter()
-            .filter(|p| p.0.is_finite() && p.1.is_finite())
-            .map(|&(x, y)| (sx(x), sy(y)))
-            .collect();
+        let pts: Vec<(f64, f64)> =
+            s.points.iter().filter(|p| p.0.is_finite() && p.1.is_finite()).map(|&(x, y)| (sx(x), sy(y))).collect();
         match s.style {
             Style::Line | Style::Dashed => {
                 let mut d = String::with_capacity(pts.len() * 14);
                 for (x, y) in &pts {
                     let _ = write!(d, "{x:.1},{y:.1} ");
                 }
-                let dash = if s.style == Style::Dashed {
-                    r#" stroke-dasharray="5,3""#
-                } else {
-                    ""
-                };
+                let dash = if s.style == Style::Dashed { r#" stroke-dasharray="5,3""# } else { "" };
                 let _ = writeln!(
                     out,
                     r#"<polyline fill="none" stroke="{}" stroke-width="1.2"{dash} points="{}"/>"#,
@@ -196,31 +179,18 @@ fn panel(out: &mut String, p: &Panel, ox: f64, oy: f64) {
     for (i, s) in p.series.iter().enumerate() {
         let y = y0 + 10.0 + 16.0 * i as f64;
         let mark = match s.style {
-            Style::Dots => format!(
-                r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{}"/>"#,
-                lx + 9.0,
-                y - 3.5,
-                s.color
-            ),
+            Style::Dots => format!(r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{}"/>"#, lx + 9.0, y - 3.5, s.color),
             Style::Line | Style::Dashed => format!(
                 r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"{}/>"#,
                 y - 3.5,
                 lx + 18.0,
                 y - 3.5,
                 s.color,
-                if s.style == Style::Dashed {
-                    r#" stroke-dasharray="5,3""#
-                } else {
-                    ""
-                }
+                if s.style == Style::Dashed { r#" stroke-dasharray="5,3""# } else { "" }
             ),
         };
-        let _ = writeln!(
-            out,
-            r#"{mark}<text x="{:.1}" y="{y:.1}" font-size="10">{}</text>"#,
-            lx + 22.0,
-            escape(&s.label)
-        );
+        let _ =
+            writeln!(out, r#"{mark}<text x="{:.1}" y="{y:.1}" font-size="10">{}</text>"#, lx + 22.0, escape(&s.label));
     }
 }
 
@@ -228,10 +198,7 @@ fn panel(out: &mut String, p: &Panel, ox: f64, oy: f64) {
 pub fn figure(title: &str, panels: &[Panel], columns: usize) -> String {
     let columns = columns.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(columns);
-    let (w, h) = (
-        PANEL_W * columns as f64,
-        TITLE_H + PANEL_H * rows as f64,
-    );
+    let (w, h) = (PANEL_W * columns as f64, TITLE_H + PANEL_H * rows as f64);
     let mut out = String::new();
     let _ = writeln!(
         out,
@@ -278,12 +245,7 @@ mod tests {
                     style: Style::Line,
                     points: vec![(0.0, 0.0), (1.0, 2.0), (f64::NAN, 1.0)],
                 },
-                Series {
-                    label: "dots".into(),
-                    color: PALETTE[1],
-                    style: Style::Dots,
-                    points: vec![(0.5, 1.0)],
-                },
+                Series { label: "dots".into(), color: PALETTE[1], style: Style::Dots, points: vec![(0.5, 1.0)] },
             ],
         };
         let svg = figure("fig", &[p.clone(), p], 2);

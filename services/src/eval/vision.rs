@@ -6,7 +6,9 @@
 
 use anyhow::Context;
 use haptics_runtime::config::{Config, VisionConfig};
-use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_flags};
+use haptics_runtime::contract::{
+    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_flags,
+};
 use haptics_runtime::estimation::metrics::{MeanStd, contact_scores, mean_std, position_rmse};
 use haptics_runtime::inference::{self, OnnxModel};
 use haptics_runtime::twin::mechanics::Simulation;
@@ -30,12 +32,25 @@ pub fn load_config(path: &Path) -> anyhow::Result<VisionConfig> {
     let Some(setup) = vision::setup(&v) else {
         anyhow::bail!("--contact vision: {} has no [vision.models.keypoints]", path.display());
     };
-    anyhow::ensure!(setup.contact.is_some(), "--contact vision: {} has no [vision.models.contact] (the contact classifier)", path.display());
-    anyhow::ensure!(setup.position.is_some(), "--contact vision: {} has no [vision.models.position] (the normalised position model)", path.display());
+    anyhow::ensure!(
+        setup.contact.is_some(),
+        "--contact vision: {} has no [vision.models.contact] (the contact classifier)",
+        path.display()
+    );
+    anyhow::ensure!(
+        setup.position.is_some(),
+        "--contact vision: {} has no [vision.models.position] (the normalised position model)",
+        path.display()
+    );
     let rt = inference::init_runtime(v.onnxruntime_library.as_deref())?;
     eprintln!("eval: ONNX Runtime {} ({})", rt.library().display(), rt.origin());
     for m in [Some(&setup.keypoints), setup.contact.as_ref(), setup.position.as_ref()].into_iter().flatten() {
-        eprintln!("eval: {} model {} ({} intra-op thread(s) per worker)", m.desc.role, m.desc.file.display(), m.threads);
+        eprintln!(
+            "eval: {} model {} ({} intra-op thread(s) per worker)",
+            m.desc.role,
+            m.desc.file.display(),
+            m.threads
+        );
     }
     Ok(v)
 }
@@ -72,7 +87,12 @@ impl VisionWorker {
 
     /// Renders the simulation's current scene (the camera service's renderer and seed for the
     /// viewpoint) and runs the pipeline on it; adds the render and pipeline times.
-    pub fn process(&mut self, scenario: &Scenario, sim: &Simulation, times: &mut Timing) -> anyhow::Result<FrameVision> {
+    pub fn process(
+        &mut self,
+        scenario: &Scenario,
+        sim: &Simulation,
+        times: &mut Timing,
+    ) -> anyhow::Result<FrameVision> {
         let t0 = haptics_runtime::clock::now_ns();
         let vp = sim.demo().viewpoint;
         let renderer = match self.renderers.entry(vp) {
@@ -208,17 +228,34 @@ fn paper_pick<T: Copy>(silicone: T, realistic: T, dataset: &str) -> T {
 }
 
 pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, config: &Path) {
-    println!("\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, frame stride {stride})", s.frames);
+    println!(
+        "\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, frame stride {stride})",
+        s.frames
+    );
     println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "accuracy", "precision", "recall", "F1");
     let f = |v: f64| format!("{v:.3}");
     if let Some(r) = s.contact_pooled {
         println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run, all frames", f(r[0]), f(r[1]), f(r[2]), f(r[3]));
     }
     let c = &s.contact_per_demo;
-    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run, per-demo mean ± std", pm(c[0]), pm(c[1]), pm(c[2]), pm(c[3]));
+    println!(
+        "{:<38} {:>15} {:>15} {:>15} {:>15}",
+        "this run, per-demo mean ± std",
+        pm(c[0]),
+        pm(c[1]),
+        pm(c[2]),
+        pm(c[3])
+    );
     for (model, sil, real) in PAPER_TABLE1 {
         let p = paper_pick(sil, real, dataset);
-        println!("{:<38} {:>15} {:>15} {:>15} {:>15}", format!("paper {model} (MTurk), {dataset}"), f(p[0]), f(p[1]), f(p[2]), f(p[3]));
+        println!(
+            "{:<38} {:>15} {:>15} {:>15} {:>15}",
+            format!("paper {model} (MTurk), {dataset}"),
+            f(p[0]),
+            f(p[1]),
+            f(p[2]),
+            f(p[3])
+        );
     }
     println!("  Truth: ‖F_sensor‖ > 0.2 N at the frame's capture time; predicted: probability > 0.5.");
     println!(
@@ -233,12 +270,27 @@ pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, confi
     println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run (position model)", pm(p[0]), pm(p[1]), pm(p[2]), pm(p[3]));
     let with_position = p[0].map_or(0, |m| m.n);
     if with_position < s.demos {
-        println!("  Only {with_position} of {} demonstrations have a valid position estimate; the mean is over those.", s.demos);
+        println!(
+            "  Only {with_position} of {} demonstrations have a valid position estimate; the mean is over those.",
+            s.demos
+        );
     }
     let fcn = paper_pick(PAPER_TABLE2_FCN.0, PAPER_TABLE2_FCN.1, dataset);
-    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", format!("paper FCN, {dataset}"), f(fcn[0]), f(fcn[1]), f(fcn[2]), f(fcn[3]));
-    println!("  Truth: the true tip min–max normalised per demonstration (paper Eq. 4); overall = mean of the three axes (as the paper's table).");
-    println!("  Frames without a valid position (mean keypoint score below the floor, non-finite, failed): {} of {}, left out.", s.position_invalid, s.frames);
+    println!(
+        "{:<38} {:>15} {:>15} {:>15} {:>15}",
+        format!("paper FCN, {dataset}"),
+        f(fcn[0]),
+        f(fcn[1]),
+        f(fcn[2]),
+        f(fcn[3])
+    );
+    println!(
+        "  Truth: the true tip min–max normalised per demonstration (paper Eq. 4); overall = mean of the three axes (as the paper's table)."
+    );
+    println!(
+        "  Frames without a valid position (mean keypoint score below the floor, non-finite, failed): {} of {}, left out.",
+        s.position_invalid, s.frames
+    );
     println!(
         "  Models and parameters: [vision] of {}; per frame {:.1} ms render + {:.1} ms pipeline; {} frames failed in the pipeline.",
         config.display(),

@@ -9,9 +9,7 @@ use tiny_skia::Transform;
 
 use super::RenderError;
 use super::instrument::{self, KEYPOINT_NAMES, Keypoints3};
-use crate::contract::{
-    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS,
-};
+use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
 use crate::twin::scene::{SceneState, Viewpoint};
 
 /// Points closer to a camera centre than this (along its optical axis) are not projected.
@@ -40,22 +38,13 @@ impl View {
     /// Pixel coordinates and depth of a base-frame point, or `None` behind the near plane.
     pub(crate) fn project(&self, p: &Point3<f64>) -> Option<(f64, f64, f64)> {
         let c = self.to_camera(p);
-        (c.z > NEAR_M && c.iter().all(|v| v.is_finite())).then(|| {
-            (
-                self.cx_px + self.focal_px * c.x / c.z,
-                self.cy_px + self.focal_px * c.y / c.z,
-                c.z,
-            )
-        })
+        (c.z > NEAR_M && c.iter().all(|v| v.is_finite()))
+            .then(|| (self.cx_px + self.focal_px * c.x / c.z, self.cy_px + self.focal_px * c.y / c.z, c.z))
     }
 
     /// Unit ray direction (base frame) through pixel `(u, v)`.
     pub(crate) fn ray(&self, u: f64, v: f64) -> Vector3<f64> {
-        let d = Vector3::new(
-            (u - self.cx_px) / self.focal_px,
-            (v - self.cy_px) / self.focal_px,
-            1.0,
-        );
+        let d = Vector3::new((u - self.cx_px) / self.focal_px, (v - self.cy_px) / self.focal_px, 1.0);
         (self.rot.transpose() * d).normalize()
     }
 
@@ -68,12 +57,7 @@ impl View {
 
     /// The affine map from local plane coordinates `(a, b)` (the point `origin + a·ex + b·ey`) to
     /// pixels, linearised at `origin`: how a small patch of tissue around `origin` appears.
-    pub(crate) fn local_affine(
-        &self,
-        origin: &Point3<f64>,
-        ex: &Vector3<f64>,
-        ey: &Vector3<f64>,
-    ) -> Option<Transform> {
+    pub(crate) fn local_affine(&self, origin: &Point3<f64>, ex: &Vector3<f64>, ey: &Vector3<f64>) -> Option<Transform> {
         let (u0, v0, _) = self.project(origin)?;
         let c = self.to_camera(origin);
         let f = self.focal_px;
@@ -82,9 +66,7 @@ impl View {
         let dv = |d: Vector3<f64>| f * (d.y * c.z - c.y * d.z) / (c.z * c.z);
         let (dx, dy) = (self.rot * ex, self.rot * ey);
         let m = [du(dx), dv(dx), du(dy), dv(dy), u0, v0].map(|v| v as f32);
-        m.iter()
-            .all(|v| v.is_finite())
-            .then(|| Transform::from_row(m[0], m[1], m[2], m[3], m[4], m[5]))
+        m.iter().all(|v| v.is_finite()).then(|| Transform::from_row(m[0], m[1], m[2], m[3], m[4], m[5]))
     }
 
     /// The camera's forward axis in the base frame.
@@ -110,10 +92,7 @@ impl StereoCamera {
     pub fn new(vp: &Viewpoint) -> Result<Self, RenderError> {
         let bad = |why: &'static str| Err(RenderError::InvalidViewpoint(why));
         let all = vp.eye_m.iter().chain(&vp.look_at_m).chain(&vp.up);
-        if !all
-            .chain([&vp.baseline_m, &vp.focal_px])
-            .all(|v| v.is_finite())
-        {
+        if !all.chain([&vp.baseline_m, &vp.focal_px]).all(|v| v.is_finite()) {
             return bad("non-finite value");
         }
         if !(vp.baseline_m > 0.0 && vp.focal_px > 0.0) {
@@ -139,9 +118,7 @@ impl StereoCamera {
             cx_px: FRAME_WIDTH_PX as f64 / 2.0,
             cy_px: FRAME_HEIGHT_PX as f64 / 2.0,
         };
-        Ok(Self {
-            views: [view(-1.0), view(1.0)],
-        })
+        Ok(Self { views: [view(-1.0), view(1.0)] })
     }
 
     /// The 16 keypoints (left 0..8, right 8..16) of the instrument; score 1.0 when visible inside
@@ -154,11 +131,7 @@ impl StereoCamera {
                 let slot = &mut out[vi * KEYPOINTS_PER_VIEW + ki];
                 if let Some((u, v, _)) = view.project(p) {
                     let visible = View::in_image(u, v) && !hidden(view, &k3, ki, scene);
-                    *slot = Keypoint {
-                        u_px: u as f32,
-                        v_px: v as f32,
-                        score: f32::from(u8::from(visible)),
-                    };
+                    *slot = Keypoint { u_px: u as f32, v_px: v as f32, score: f32::from(u8::from(visible)) };
                 }
             }
         }
@@ -209,24 +182,12 @@ fn hidden(view: &View, k3: &Keypoints3, ki: usize, scene: &SceneState) -> bool {
     let len = ray.norm();
     // Ignore hits within a sliver of the point itself: keypoints 1 and 2 lie on the cylinder.
     let t_max = 1.0 - 3e-4 / len.max(1e-9);
-    ray_hits_cylinder(
-        &view.centre_m,
-        &ray,
-        &k3.cylinder_bottom_m,
-        &k3.cylinder_top_m,
-        k3.cylinder_radius_m,
-    )
-    .is_some_and(|t| t < t_max)
+    ray_hits_cylinder(&view.centre_m, &ray, &k3.cylinder_bottom_m, &k3.cylinder_top_m, k3.cylinder_radius_m)
+        .is_some_and(|t| t < t_max)
 }
 
 /// Smallest `t ≥ 0` where `o + t·d` enters the finite cylinder (axis a→b, radius r), if any.
-fn ray_hits_cylinder(
-    o: &Point3<f64>,
-    d: &Vector3<f64>,
-    a: &Point3<f64>,
-    b: &Point3<f64>,
-    r: f64,
-) -> Option<f64> {
+fn ray_hits_cylinder(o: &Point3<f64>, d: &Vector3<f64>, a: &Point3<f64>, b: &Point3<f64>, r: f64) -> Option<f64> {
     let axis = b - a;
     let h = axis.norm();
     let w = axis / h;
@@ -242,10 +203,8 @@ fn ray_hits_cylinder(
         return None;
     }
     let sq = disc.sqrt();
-    [(-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)]
-        .into_iter()
-        .find(|&t| {
-            let s = (oa + d * t).dot(&w);
-            t >= 0.0 && (0.0..=h).contains(&s)
-        })
+    [(-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)].into_iter().find(|&t| {
+        let s = (oa + d * t).dot(&w);
+        t >= 0.0 && (0.0..=h).contains(&s)
+    })
 }

@@ -3,8 +3,8 @@
 
 use nalgebra::{Point3, Vector2, Vector3};
 use tiny_skia::{
-    BlendMode, FillRule, GradientStop, LinearGradient, Paint, Path, PathBuilder, Pixmap, Point,
-    Shader, SpreadMode, Stroke, Transform,
+    BlendMode, FillRule, GradientStop, LinearGradient, Paint, Path, PathBuilder, Pixmap, Point, Shader, SpreadMode,
+    Stroke, Transform,
 };
 
 use super::camera::View;
@@ -32,29 +32,11 @@ struct Finish {
 }
 
 /// Black plastic shaft with a sheen.
-const SHAFT: Finish = Finish {
-    albedo: [0.10, 0.10, 0.11],
-    ambient: 0.45,
-    diffuse: 0.7,
-    specular: 0.45,
-    shininess: 24,
-};
+const SHAFT: Finish = Finish { albedo: [0.10, 0.10, 0.11], ambient: 0.45, diffuse: 0.7, specular: 0.45, shininess: 24 };
 /// Stainless wrist body.
-const WRIST: Finish = Finish {
-    albedo: [0.68, 0.68, 0.70],
-    ambient: 0.4,
-    diffuse: 0.6,
-    specular: 0.8,
-    shininess: 30,
-};
+const WRIST: Finish = Finish { albedo: [0.68, 0.68, 0.70], ambient: 0.4, diffuse: 0.6, specular: 0.8, shininess: 30 };
 /// Stainless jaws, a little darker (serrated).
-const JAW: Finish = Finish {
-    albedo: [0.58, 0.58, 0.61],
-    ambient: 0.4,
-    diffuse: 0.6,
-    specular: 0.7,
-    shininess: 20,
-};
+const JAW: Finish = Finish { albedo: [0.58, 0.58, 0.61], ambient: 0.4, diffuse: 0.6, specular: 0.7, shininess: 20 };
 
 /// A convex piece of the instrument: surface sample points, its axis and radius for shading.
 #[derive(Debug, Clone, Copy)]
@@ -83,15 +65,7 @@ impl Part {
             pts[i] = a + off;
             pts[RING + i] = b + off;
         }
-        Self {
-            pts,
-            n: MAX_PTS,
-            a,
-            b,
-            depth_ref: a,
-            radius_m: r,
-            finish,
-        }
+        Self { pts, n: MAX_PTS, a, b, depth_ref: a, radius_m: r, finish }
     }
 
     /// Jaw `side` (+1 or −1): a tapered box from the pivot to the tip.
@@ -101,10 +75,7 @@ impl Part {
         let tip = base + dir * geo::JAW_LENGTH_M;
         let mut pts = [base; MAX_PTS];
         let mut k = 0;
-        for (end, half_w) in [
-            (base, geo::JAW_WIDTH_M[0] / 2.0),
-            (tip, geo::JAW_WIDTH_M[1] / 2.0),
-        ] {
+        for (end, half_w) in [(base, geo::JAW_WIDTH_M[0] / 2.0), (tip, geo::JAW_WIDTH_M[1] / 2.0)] {
             for thick in [0.0, geo::JAW_THICKNESS_M] {
                 for w in [-half_w, half_w] {
                     pts[k] = end + out * thick + t.y * w;
@@ -136,13 +107,7 @@ fn parts(t: &ToolFrame, view: &View) -> ([Part; 4], usize) {
     if depth_end + depth_rate * len < MIN_DRAW_DEPTH_M {
         len = (MIN_DRAW_DEPTH_M - depth_end) / depth_rate;
     }
-    let wrist = Part::cylinder(
-        t.pivot() + t.z * 0.0008,
-        end,
-        geo::WRIST_DIAMETER_M / 2.0,
-        t,
-        WRIST,
-    );
+    let wrist = Part::cylinder(t.pivot() + t.z * 0.0008, end, geo::WRIST_DIAMETER_M / 2.0, t, WRIST);
     let jaws = [Part::jaw(t, 1.0), Part::jaw(t, -1.0)];
     let mut all = [wrist, jaws[0], jaws[1], wrist];
     let mut n = 3;
@@ -173,9 +138,7 @@ const HULL_CAP: usize = MAX_PTS * GROW_DIRS.len();
 /// so several hulls in one path fill as their union under [`FillRule::Winding`].
 fn push_hull(pb: &mut PathBuilder, pts: &mut [[f32; 2]]) -> bool {
     pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    let cross = |o: [f32; 2], a: [f32; 2], b: [f32; 2]| {
-        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-    };
+    let cross = |o: [f32; 2], a: [f32; 2], b: [f32; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
     let mut h = [[0.0f32; 2]; 2 * HULL_CAP + 1];
     let mut k = 0;
     for &p in pts.iter() {
@@ -235,9 +198,7 @@ fn push_projected_hull(
 /// The hull of a part's projected points as a path.
 fn projected_hull(view: &View, points: impl Iterator<Item = Point3<f64>>) -> Option<Path> {
     let mut pb = PathBuilder::new();
-    push_projected_hull(&mut pb, view, points, 0.0)
-        .then(|| pb.finish())
-        .flatten()
+    push_projected_hull(&mut pb, view, points, 0.0).then(|| pb.finish()).flatten()
 }
 
 /// A cylinder-shading gradient across a part: Phong-lit normals sweeping from one silhouette
@@ -280,11 +241,7 @@ pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, ligh
     draw_dent(dst, view, scene, light);
     draw_shadow(dst, view, scene, &tool, parts, light);
     // Painter's order: farthest part first.
-    parts.sort_by(|a, b| {
-        view.to_camera(&b.depth_ref)
-            .z
-            .total_cmp(&view.to_camera(&a.depth_ref).z)
-    });
+    parts.sort_by(|a, b| view.to_camera(&b.depth_ref).z.total_cmp(&view.to_camera(&a.depth_ref).z));
     for part in parts.iter() {
         let Some(path) = projected_hull(view, part.points().iter().copied()) else {
             continue;
@@ -295,18 +252,8 @@ pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, ligh
             part.finish.albedo[2],
             1.0,
         )));
-        let paint = Paint {
-            shader,
-            anti_alias: true,
-            ..Paint::default()
-        };
-        dst.fill_path(
-            &path,
-            &paint,
-            FillRule::Winding,
-            Transform::identity(),
-            None,
-        );
+        let paint = Paint { shader, anti_alias: true, ..Paint::default() };
+        dst.fill_path(&path, &paint, FillRule::Winding, Transform::identity(), None);
         if part.radius_m < geo::WRIST_DIAMETER_M / 2.0 {
             draw_jaw_groove(dst, view, part);
         }
@@ -315,30 +262,16 @@ pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, ligh
 
 /// A dark line along a jaw's grasping face (its serration), visible when the jaws open.
 fn draw_jaw_groove(dst: &mut Pixmap, view: &View, jaw: &Part) {
-    let (Some((u0, v0, _)), Some((u1, v1, _))) =
-        (view.project(&jaw.pts[0]), view.project(&jaw.pts[4]))
-    else {
+    let (Some((u0, v0, _)), Some((u1, v1, _))) = (view.project(&jaw.pts[0]), view.project(&jaw.pts[4])) else {
         return;
     };
     let mut pb = PathBuilder::new();
     pb.move_to(u0 as f32, v0 as f32);
     pb.line_to(u1 as f32, v1 as f32);
     let Some(path) = pb.finish() else { return };
-    let mut paint = Paint {
-        anti_alias: true,
-        ..Paint::default()
-    };
+    let mut paint = Paint { anti_alias: true, ..Paint::default() };
     paint.set_color(rgba(0.15, 0.15, 0.16, 0.6));
-    dst.stroke_path(
-        &path,
-        &paint,
-        &Stroke {
-            width: 1.0,
-            ..Stroke::default()
-        },
-        Transform::identity(),
-        None,
-    );
+    dst.stroke_path(&path, &paint, &Stroke { width: 1.0, ..Stroke::default() }, Transform::identity(), None);
 }
 
 /// The tissue deformation: a dimple with a lit far rim under compression, a lit tent with
@@ -349,22 +282,12 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         return;
     }
     let sigma = geo::dent_sigma_m(d);
-    let c = Point3::new(
-        scene.dent_center_m[0],
-        scene.dent_center_m[1],
-        scene.surface_z_m,
-    );
-    let Some(t) = view.local_affine(
-        &c,
-        &Vector3::new(sigma, 0.0, 0.0),
-        &Vector3::new(0.0, sigma, 0.0),
-    ) else {
+    let c = Point3::new(scene.dent_center_m[0], scene.dent_center_m[1], scene.surface_z_m);
+    let Some(t) = view.local_affine(&c, &Vector3::new(sigma, 0.0, 0.0), &Vector3::new(0.0, sigma, 0.0)) else {
         return;
     };
     // Horizontal direction towards the lamp, in the plane.
-    let l2 = Vector2::new(light.to_light.x, light.to_light.y)
-        .try_normalize(1e-6)
-        .unwrap_or(Vector2::new(1.0, 0.0));
+    let l2 = Vector2::new(light.to_light.x, light.to_light.y).try_normalize(1e-6).unwrap_or(Vector2::new(1.0, 0.0));
     let at = |k: f64| Point::from_xy((l2.x * k) as f32, (l2.y * k) as f32);
     let k = ((d.abs() / 0.003).min(1.5) as f32).powf(0.7);
     let black = |a: f32| rgba(0.05, 0.0, 0.0, a);
@@ -385,10 +308,7 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         ];
         fill_radial(dst, t, at(0.35), 1.8, dimple, BlendMode::SourceOver);
     } else {
-        let lit = vec![
-            GradientStop::new(0.0, white(0.45 * k)),
-            GradientStop::new(1.0, white(0.0)),
-        ];
+        let lit = vec![GradientStop::new(0.0, white(0.45 * k)), GradientStop::new(1.0, white(0.0))];
         fill_radial(dst, t, at(0.45), 1.6, lit, BlendMode::Screen);
         let dark = vec![
             GradientStop::new(0.0, black(0.0)),
@@ -404,42 +324,20 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
             pb.line_to(1.6 * c, 1.6 * s);
         }
         if let Some(path) = pb.finish() {
-            let mut paint = Paint {
-                anti_alias: true,
-                ..Paint::default()
-            };
+            let mut paint = Paint { anti_alias: true, ..Paint::default() };
             paint.set_color(black(0.05 * k));
-            dst.stroke_path(
-                &path,
-                &paint,
-                &Stroke {
-                    width: 0.12,
-                    ..Stroke::default()
-                },
-                t,
-                None,
-            );
+            dst.stroke_path(&path, &paint, &Stroke { width: 0.12, ..Stroke::default() }, t, None);
         }
     }
 }
 
 /// The tool's shadow cast by the lamp on the tissue plane (offset grows with height above it;
 /// the penumbra too), plus contact darkening under the tip that deepens as it nears the surface.
-fn draw_shadow(
-    dst: &mut Pixmap,
-    view: &View,
-    scene: &SceneState,
-    tool: &ToolFrame,
-    parts: &[Part],
-    light: &Lighting,
-) {
+fn draw_shadow(dst: &mut Pixmap, view: &View, scene: &SceneState, tool: &ToolFrame, parts: &[Part], light: &Lighting) {
     let s = scene.surface_z_m;
     let penumbra_px = |part: &Part| {
         let height = (part.depth_ref.z - s).max(0.0);
-        let depth = view
-            .to_camera(&light.shadow_on_plane(&part.depth_ref, s))
-            .z
-            .max(MIN_DRAW_DEPTH_M);
+        let depth = view.to_camera(&light.shadow_on_plane(&part.depth_ref, s)).z.max(MIN_DRAW_DEPTH_M);
         (1.5 + height * PENUMBRA_PER_M * view.focal_px / depth).min(60.0) as f32
     };
     // A soft edge from nested passes: each pass fills the union of the parts' shadow hulls, grown
@@ -452,35 +350,20 @@ fn draw_shadow(
             push_projected_hull(&mut pb, view, shadow, grow * pen);
         }
         if let Some(path) = pb.finish() {
-            let mut paint = Paint {
-                anti_alias: true,
-                ..Paint::default()
-            };
+            let mut paint = Paint { anti_alias: true, ..Paint::default() };
             paint.set_color(rgba(0.08, 0.02, 0.02, alpha));
-            dst.fill_path(
-                &path,
-                &paint,
-                FillRule::Winding,
-                Transform::identity(),
-                None,
-            );
+            dst.fill_path(&path, &paint, FillRule::Winding, Transform::identity(), None);
         }
     }
     // Contact shading right under the tip.
     let h = (tool.tip.z - s).max(0.0);
     let foot = Point3::new(tool.tip.x, tool.tip.y, s);
     let r = 0.004;
-    if let Some(t) = view.local_affine(
-        &foot,
-        &Vector3::new(r, 0.0, 0.0),
-        &Vector3::new(0.0, r, 0.0),
-    ) {
+    if let Some(t) = view.local_affine(&foot, &Vector3::new(r, 0.0, 0.0), &Vector3::new(0.0, r, 0.0)) {
         let a = 0.45 * (-h / 0.003).exp() as f32;
         if a > 0.01 {
-            let stops = vec![
-                GradientStop::new(0.0, rgba(0.1, 0.0, 0.0, a)),
-                GradientStop::new(1.0, rgba(0.1, 0.0, 0.0, 0.0)),
-            ];
+            let stops =
+                vec![GradientStop::new(0.0, rgba(0.1, 0.0, 0.0, a)), GradientStop::new(1.0, rgba(0.1, 0.0, 0.0, 0.0))];
             fill_radial(dst, t, Point::zero(), 1.0, stops, BlendMode::SourceOver);
         }
     }

@@ -30,8 +30,7 @@ pub use instrument::{CROP_KEYPOINT, KEYPOINT_NAMES};
 use tiny_skia::Pixmap;
 
 use crate::contract::{
-    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES,
-    STEREO_KEYPOINTS, VIEW_BYTES,
+    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES,
 };
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 
@@ -40,10 +39,7 @@ use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 pub enum RenderError {
     /// The output buffer is not one stereo frame.
     #[error("output buffer holds {actual_bytes} bytes, a stereo frame needs {expected_bytes}")]
-    BufferSize {
-        expected_bytes: usize,
-        actual_bytes: usize,
-    },
+    BufferSize { expected_bytes: usize, actual_bytes: usize },
     /// The viewpoint cannot define a camera.
     #[error("invalid viewpoint: {0}")]
     InvalidViewpoint(&'static str),
@@ -99,10 +95,7 @@ impl StereoRenderer {
         out: &mut [u8],
     ) -> Result<[Keypoint; STEREO_KEYPOINTS], RenderError> {
         if out.len() != STEREO_FRAME_BYTES {
-            return Err(RenderError::BufferSize {
-                expected_bytes: STEREO_FRAME_BYTES,
-                actual_bytes: out.len(),
-            });
+            return Err(RenderError::BufferSize { expected_bytes: STEREO_FRAME_BYTES, actual_bytes: out.len() });
         }
         check_scene(scene)?;
         self.ensure_backgrounds(scene.surface_z_m)?;
@@ -133,11 +126,7 @@ impl StereoRenderer {
     }
 
     fn ensure_backgrounds(&mut self, surface_z_m: f64) -> Result<(), RenderError> {
-        if self
-            .backgrounds
-            .as_ref()
-            .is_some_and(|b| b.surface_z_m.to_bits() == surface_z_m.to_bits())
-        {
+        if self.backgrounds.as_ref().is_some_and(|b| b.surface_z_m.to_bits() == surface_z_m.to_bits()) {
             return Ok(());
         }
         let mut views = [
@@ -170,26 +159,15 @@ fn pack_rgb(rgba: &[u8], rgb: &mut [u8]) {
             d[px * 3..px * 3 + 3].copy_from_slice(&s[px * 4..px * 4 + 3]);
         }
     }
-    for (d, s) in dst
-        .into_remainder()
-        .chunks_exact_mut(3)
-        .zip(src.remainder().chunks_exact(4))
-    {
+    for (d, s) in dst.into_remainder().chunks_exact_mut(3).zip(src.remainder().chunks_exact(4)) {
         d.copy_from_slice(&s[..3]);
     }
 }
 
 /// Rejects scenes with non-finite values or a degenerate tip rotation.
 fn check_scene(scene: &SceneState) -> Result<(), RenderError> {
-    let values = scene
-        .tip_pos_m
-        .iter()
-        .chain(&scene.tip_rotation)
-        .chain(&scene.dent_center_m);
-    if !values
-        .chain([&scene.jaw_rad, &scene.surface_z_m, &scene.dent_depth_m])
-        .all(|v| v.is_finite())
-    {
+    let values = scene.tip_pos_m.iter().chain(&scene.tip_rotation).chain(&scene.dent_center_m);
+    if !values.chain([&scene.jaw_rad, &scene.surface_z_m, &scene.dent_depth_m]).all(|v| v.is_finite()) {
         return Err(RenderError::InvalidScene("non-finite value"));
     }
     let r = &scene.tip_rotation;
@@ -208,10 +186,7 @@ pub fn instrument_keypoints_m(scene: &SceneState) -> [[f64; 3]; KEYPOINTS_PER_VI
 
 /// Checks that the instrument stays inside both images of a viewpoint for every scene (for the
 /// scenario validator); the error names the first scene (by index) and keypoint that leaves.
-pub fn frames_tool(
-    viewpoint: &Viewpoint,
-    scenes: impl IntoIterator<Item = SceneState>,
-) -> Result<(), String> {
+pub fn frames_tool(viewpoint: &Viewpoint, scenes: impl IntoIterator<Item = SceneState>) -> Result<(), String> {
     let camera = StereoCamera::new(viewpoint).map_err(|e| e.to_string())?;
     for (i, scene) in scenes.into_iter().enumerate() {
         if let Some(why) = camera.out_of_frame(&scene) {

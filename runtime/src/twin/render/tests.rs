@@ -38,12 +38,7 @@ fn scene(height_m: f64, dent_depth_m: f64, jaw_rad: f64) -> SceneState {
 
 /// The same scene with the tool moved far out of view (background, nothing else).
 fn without_tool(s: &SceneState) -> SceneState {
-    SceneState {
-        tip_pos_m: [5.0, 5.0, SURFACE_Z_M + 0.05],
-        dent_depth_m: 0.0,
-        in_contact: false,
-        ..*s
-    }
+    SceneState { tip_pos_m: [5.0, 5.0, SURFACE_Z_M + 0.05], dent_depth_m: 0.0, in_contact: false, ..*s }
 }
 
 fn render(r: &mut StereoRenderer, s: &SceneState) -> Vec<u8> {
@@ -66,17 +61,10 @@ fn diff(a: [u8; 3], b: [u8; 3]) -> u32 {
 /// Writes the left view over the right view as one PNG.
 fn save_png(path: &std::path::Path, frame: &[u8]) {
     let file = std::fs::File::create(path).expect("create png");
-    let mut enc = png::Encoder::new(
-        std::io::BufWriter::new(file),
-        FRAME_WIDTH_PX,
-        2 * FRAME_HEIGHT_PX,
-    );
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), FRAME_WIDTH_PX, 2 * FRAME_HEIGHT_PX);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()
-        .expect("header")
-        .write_image_data(frame)
-        .expect("png data");
+    enc.write_header().expect("header").write_image_data(frame).expect("png data");
 }
 
 /// Writes `render_check_{look}_{free,press,pull}.png` (left view above right view) to the temp
@@ -84,20 +72,12 @@ fn save_png(path: &std::path::Path, frame: &[u8]) {
 #[test]
 fn writes_pngs_to_look_at() {
     let dir = std::env::temp_dir();
-    for (look, name) in [
-        (TissueLook::Silicone, "silicone"),
-        (TissueLook::ChickenSkin, "chicken"),
-    ] {
+    for (look, name) in [(TissueLook::Silicone, "silicone"), (TissueLook::ChickenSkin, "chicken")] {
         let mut r = StereoRenderer::new(&viewpoint(), look, 7).expect("renderer");
-        for (s, what) in [
-            (scene(0.012, 0.0, 0.5), "free"),
-            (scene(0.0, 0.004, 0.0), "press"),
-            (scene(0.0, -0.003, 0.2), "pull"),
-        ] {
-            save_png(
-                &dir.join(format!("render_check_{name}_{what}.png")),
-                &render(&mut r, &s),
-            );
+        for (s, what) in
+            [(scene(0.012, 0.0, 0.5), "free"), (scene(0.0, 0.004, 0.0), "press"), (scene(0.0, -0.003, 0.2), "pull")]
+        {
+            save_png(&dir.join(format!("render_check_{name}_{what}.png")), &render(&mut r, &s));
         }
     }
 }
@@ -106,16 +86,8 @@ fn writes_pngs_to_look_at() {
 fn keypoints_land_on_the_instrument() {
     for look in [TissueLook::Silicone, TissueLook::ChickenSkin] {
         let mut r = StereoRenderer::new(&viewpoint(), look, 3).expect("renderer");
-        for s in [
-            scene(0.012, 0.0, 0.6),
-            scene(0.0, 0.003, 0.0),
-            scene(0.004, 0.0, 1.0),
-        ] {
-            assert!(
-                r.in_frame(&s),
-                "test scene is in frame: {:?}",
-                r.camera().out_of_frame(&s)
-            );
+        for s in [scene(0.012, 0.0, 0.6), scene(0.0, 0.003, 0.0), scene(0.004, 0.0, 1.0)] {
+            assert!(r.in_frame(&s), "test scene is in frame: {:?}", r.camera().out_of_frame(&s));
             let frame = render(&mut r, &s);
             let background = render(&mut r, &without_tool(&s));
             let kps = r.project(&s);
@@ -124,10 +96,7 @@ fn keypoints_land_on_the_instrument() {
             for (i, k) in kps.iter().enumerate().filter(|(_, k)| k.score == 1.0) {
                 let (u, v) = (k.u_px as usize, k.v_px as usize);
                 let d = diff(pixel(&frame, i / 8, u, v), pixel(&background, i / 8, u, v));
-                assert!(
-                    d > 30,
-                    "{look:?} keypoint {i} at ({u}, {v}) is not on the tool (diff {d})"
-                );
+                assert!(d > 30, "{look:?} keypoint {i} at ({u}, {v}) is not on the tool (diff {d})");
             }
         }
     }
@@ -144,18 +113,9 @@ fn stereo_disparity_matches_baseline_over_depth() {
             let depth = r.camera().views[0].to_camera(&Point3::from(*p)).z;
             let expected = vp.focal_px * vp.baseline_m / depth;
             let disparity = f64::from(l.u_px - rt.u_px);
-            assert!(
-                disparity > 0.0,
-                "keypoint {i}: disparity {disparity} must be positive"
-            );
-            assert!(
-                (disparity - expected).abs() < 0.01,
-                "keypoint {i}: disparity {disparity} vs f·b/z {expected}"
-            );
-            assert!(
-                (l.v_px - rt.v_px).abs() < 1e-3,
-                "keypoint {i}: rectified views share rows"
-            );
+            assert!(disparity > 0.0, "keypoint {i}: disparity {disparity} must be positive");
+            assert!((disparity - expected).abs() < 0.01, "keypoint {i}: disparity {disparity} vs f·b/z {expected}");
+            assert!((l.v_px - rt.v_px).abs() < 1e-3, "keypoint {i}: rectified views share rows");
         }
     }
 }
@@ -167,27 +127,18 @@ fn projection_of_the_look_at_point_is_the_image_centre() {
     let (ul, vl, z) = r.camera().views[0].project(&c).expect("in front");
     let (ur, vr, _) = r.camera().views[1].project(&c).expect("in front");
     let half = 1000.0 * 0.0025 / z;
-    assert!(
-        (ul - (480.0 + half)).abs() < 1e-6 && (ur - (480.0 - half)).abs() < 1e-6,
-        "{ul} {ur}"
-    );
+    assert!((ul - (480.0 + half)).abs() < 1e-6 && (ur - (480.0 - half)).abs() < 1e-6, "{ul} {ur}");
     assert!((vl - 270.0).abs() < 1e-6 && (vr - 270.0).abs() < 1e-6);
 }
 
 #[test]
 fn contact_dent_changes_the_tissue_around_the_tip() {
-    for (look, depth) in [
-        (TissueLook::Silicone, 0.004),
-        (TissueLook::ChickenSkin, 0.004),
-        (TissueLook::Silicone, -0.003),
-    ] {
+    for (look, depth) in
+        [(TissueLook::Silicone, 0.004), (TissueLook::ChickenSkin, 0.004), (TissueLook::Silicone, -0.003)]
+    {
         let mut r = StereoRenderer::new(&viewpoint(), look, 5).expect("renderer");
         let touching = scene(0.0, depth, 0.0);
-        let flat = SceneState {
-            dent_depth_m: 0.0,
-            in_contact: false,
-            ..touching
-        };
+        let flat = SceneState { dent_depth_m: 0.0, in_contact: false, ..touching };
         let (a, b) = (render(&mut r, &touching), render(&mut r, &flat));
         let c = Point3::new(0.0, 0.0, SURFACE_Z_M);
         let (u0, v0, _) = r.camera().views[0].project(&c).expect("visible");
@@ -199,10 +150,7 @@ fn contact_dent_changes_the_tissue_around_the_tip() {
             }
         }
         let mean = sum as f64 / n as f64;
-        assert!(
-            mean > 6.0,
-            "{look:?} depth {depth}: mean change near the dent {mean:.2}"
-        );
+        assert!(mean > 6.0, "{look:?} depth {depth}: mean change near the dent {mean:.2}");
         // Far from the dent nothing changes.
         assert_eq!(pixel(&a, 0, 20, 520), pixel(&b, 0, 20, 520));
     }
@@ -226,10 +174,7 @@ fn wrong_buffer_size_is_an_error() {
         let mut out = vec![0u8; len];
         assert_eq!(
             r.render_into(&scene(0.01, 0.0, 0.0), &mut out),
-            Err(RenderError::BufferSize {
-                expected_bytes: STEREO_FRAME_BYTES,
-                actual_bytes: len
-            })
+            Err(RenderError::BufferSize { expected_bytes: STEREO_FRAME_BYTES, actual_bytes: len })
         );
     }
 }
@@ -238,62 +183,29 @@ fn wrong_buffer_size_is_an_error() {
 fn bad_viewpoints_and_scenes_are_errors_not_panics() {
     let vp = viewpoint();
     for bad in [
-        Viewpoint {
-            baseline_m: 0.0,
-            ..vp.clone()
-        },
-        Viewpoint {
-            focal_px: f64::NAN,
-            ..vp.clone()
-        },
-        Viewpoint {
-            look_at_m: vp.eye_m,
-            ..vp.clone()
-        },
-        Viewpoint {
-            up: [0.0, -0.0996 - 0.0, -0.0414 - SURFACE_Z_M],
-            ..vp.clone()
-        },
+        Viewpoint { baseline_m: 0.0, ..vp.clone() },
+        Viewpoint { focal_px: f64::NAN, ..vp.clone() },
+        Viewpoint { look_at_m: vp.eye_m, ..vp.clone() },
+        Viewpoint { up: [0.0, -0.0996 - 0.0, -0.0414 - SURFACE_Z_M], ..vp.clone() },
     ] {
-        assert!(matches!(
-            StereoRenderer::new(&bad, TissueLook::Silicone, 1),
-            Err(RenderError::InvalidViewpoint(_))
-        ));
+        assert!(matches!(StereoRenderer::new(&bad, TissueLook::Silicone, 1), Err(RenderError::InvalidViewpoint(_))));
         assert!(frames_tool(&bad, [scene(0.01, 0.0, 0.0)]).is_err());
     }
     let mut r = StereoRenderer::new(&vp, TissueLook::Silicone, 1).expect("renderer");
     let mut out = vec![0u8; STEREO_FRAME_BYTES];
     let mut nan = scene(0.01, 0.0, 0.0);
     nan.tip_pos_m[1] = f64::NAN;
-    assert!(matches!(
-        r.render_into(&nan, &mut out),
-        Err(RenderError::InvalidScene(_))
-    ));
-    let zero = SceneState {
-        tip_rotation: [0.0; 9],
-        ..scene(0.01, 0.0, 0.0)
-    };
-    assert!(matches!(
-        r.render_into(&zero, &mut out),
-        Err(RenderError::InvalidScene(_))
-    ));
+    assert!(matches!(r.render_into(&nan, &mut out), Err(RenderError::InvalidScene(_))));
+    let zero = SceneState { tip_rotation: [0.0; 9], ..scene(0.01, 0.0, 0.0) };
+    assert!(matches!(r.render_into(&zero, &mut out), Err(RenderError::InvalidScene(_))));
     // Projection alone never panics either; non-finite keypoints score 0.
-    assert!(
-        r.project(&nan)
-            .iter()
-            .all(|k| k.score == 0.0 || k.u_px.is_finite())
-    );
+    assert!(r.project(&nan).iter().all(|k| k.score == 0.0 || k.u_px.is_finite()));
 }
 
 #[test]
 fn same_seed_same_bytes_other_seed_other_texture() {
     let s = scene(0.006, 0.0, 0.4);
-    let frame = |seed| {
-        render(
-            &mut StereoRenderer::new(&viewpoint(), TissueLook::ChickenSkin, seed).expect("r"),
-            &s,
-        )
-    };
+    let frame = |seed| render(&mut StereoRenderer::new(&viewpoint(), TissueLook::ChickenSkin, seed).expect("r"), &s);
     let a = frame(11);
     assert_eq!(a, frame(11));
     assert_ne!(a, frame(12));
@@ -303,10 +215,7 @@ fn same_seed_same_bytes_other_seed_other_texture() {
 fn hidden_and_out_of_image_keypoints_score_zero() {
     let r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 1).expect("renderer");
     // Tip 6 mm under an undeformed surface: the jaw tips and middles are buried.
-    let buried = SceneState {
-        tip_pos_m: [0.0, 0.0, SURFACE_Z_M - 0.006],
-        ..scene(0.0, 0.0, 0.0)
-    };
+    let buried = SceneState { tip_pos_m: [0.0, 0.0, SURFACE_Z_M - 0.006], ..scene(0.0, 0.0, 0.0) };
     let kps = r.project(&buried);
     for i in [6, 7, 14, 15] {
         assert_eq!(kps[i].score, 0.0, "keypoint {i} is under the tissue");
@@ -315,12 +224,7 @@ fn hidden_and_out_of_image_keypoints_score_zero() {
     // Looking down the shaft from just beside it: the shaft hides the jaws.
     let tip = Vector3::new(0.0, 0.0, SURFACE_Z_M + 0.01);
     let eye = Vector3::new(0.01, 0.0, -0.02);
-    let down = Viewpoint {
-        eye_m: eye.into(),
-        look_at_m: tip.into(),
-        up: [0.0, 1.0, 0.0],
-        ..viewpoint()
-    };
+    let down = Viewpoint { eye_m: eye.into(), look_at_m: tip.into(), up: [0.0, 1.0, 0.0], ..viewpoint() };
     let top = StereoRenderer::new(&down, TissueLook::Silicone, 1).expect("renderer");
     let shaft_up = eye + Vector3::new(0.0, 0.007, 0.0) - tip;
     let along = SceneState {
@@ -329,27 +233,14 @@ fn hidden_and_out_of_image_keypoints_score_zero() {
         ..scene(0.01, 0.0, 0.0)
     };
     let kps = top.project(&along);
-    assert!(
-        kps[0].score == 1.0 && kps[4].score == 0.0 && kps[6].score == 0.0,
-        "{kps:?}"
-    );
+    assert!(kps[0].score == 1.0 && kps[4].score == 0.0 && kps[6].score == 0.0, "{kps:?}");
     // Moved far sideways: out of the image.
-    let away = SceneState {
-        tip_pos_m: [0.2, 0.0, SURFACE_Z_M + 0.01],
-        ..scene(0.0, 0.0, 0.0)
-    };
+    let away = SceneState { tip_pos_m: [0.2, 0.0, SURFACE_Z_M + 0.01], ..scene(0.0, 0.0, 0.0) };
     assert!(r.project(&away).iter().all(|k| k.score == 0.0));
     assert!(!r.in_frame(&away));
-    let err =
-        frames_tool(&viewpoint(), [scene(0.01, 0.0, 0.0), away]).expect_err("leaves the image");
+    let err = frames_tool(&viewpoint(), [scene(0.01, 0.0, 0.0), away]).expect_err("leaves the image");
     assert!(err.starts_with("scene 1:"), "{err}");
-    assert_eq!(
-        frames_tool(
-            &viewpoint(),
-            [scene(0.01, 0.0, 0.0), scene(0.0, 0.003, 0.5)]
-        ),
-        Ok(())
-    );
+    assert_eq!(frames_tool(&viewpoint(), [scene(0.01, 0.0, 0.0), scene(0.0, 0.003, 0.5)]), Ok(()));
 }
 
 #[test]
@@ -357,24 +248,13 @@ fn keypoint_geometry_matches_the_documented_dimensions() {
     let closed = instrument_keypoints_m(&scene(0.01, 0.0, 0.0)).map(Point3::from);
     let tip = Point3::from(scene(0.01, 0.0, 0.0).tip_pos_m);
     let mid_tips = Point3::from((closed[6].coords + closed[7].coords) / 2.0);
-    assert!(
-        (mid_tips - tip).norm() < 1e-9,
-        "closed jaw tips straddle tip_pos_m"
-    );
+    assert!((mid_tips - tip).norm() < 1e-9, "closed jaw tips straddle tip_pos_m");
     assert!(((closed[3] - tip).norm() - instrument::JAW_LENGTH_M).abs() < 1e-9);
-    assert!(
-        ((closed[0] - closed[3]).norm() - instrument::SHAFT_KEYPOINT_ABOVE_WRIST_M).abs() < 1e-9
-    );
+    assert!(((closed[0] - closed[3]).norm() - instrument::SHAFT_KEYPOINT_ABOVE_WRIST_M).abs() < 1e-9);
     let joint = Point3::from((closed[1].coords + closed[2].coords) / 2.0);
     assert!(((joint - closed[3]).norm() - instrument::WRIST_LENGTH_M).abs() < 1e-9);
     assert!(((closed[1] - closed[2]).norm() - instrument::SHAFT_DIAMETER_M).abs() < 1e-9);
     let open = instrument_keypoints_m(&scene(0.01, 0.0, 1.0)).map(Point3::from);
-    assert!(
-        (open[6] - open[7]).norm() > (closed[6] - closed[7]).norm() + 0.005,
-        "jaws open"
-    );
-    assert!(
-        ((open[4] - open[3]).norm() - (closed[4] - closed[3]).norm()).abs() < 1e-9,
-        "rigid jaws"
-    );
+    assert!((open[6] - open[7]).norm() > (closed[6] - closed[7]).norm() + 0.005, "jaws open");
+    assert!(((open[4] - open[3]).norm() - (closed[4] - closed[3]).norm()).abs() < 1e-9, "rigid jaws");
 }

@@ -6,8 +6,8 @@ use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tiny_skia::{
-    BlendMode, Color, FilterQuality, GradientStop, Paint, Pattern, Pixmap, Point, RadialGradient,
-    Rect, Shader, SpreadMode, Transform,
+    BlendMode, Color, FilterQuality, GradientStop, Paint, Pattern, Pixmap, Point, RadialGradient, Rect, Shader,
+    SpreadMode, Transform,
 };
 
 use super::RenderError;
@@ -25,11 +25,7 @@ const TILE_PX: u32 = 30;
 /// An opaque colour from components in [0, 1] (clamped; never fails).
 pub(crate) fn rgba(r: f32, g: f32, b: f32, a: f32) -> Color {
     let c = |v: f32| {
-        if v.is_finite() {
-            v.clamp(0.0, 1.0)
-        } else {
-            0.0
-        }
+        if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 }
     };
     Color::from_rgba(c(r), c(g), c(b), c(a)).unwrap_or(Color::BLACK)
 }
@@ -50,18 +46,12 @@ impl Material {
     /// The material of a look.
     pub(crate) fn of(look: TissueLook) -> Self {
         match look {
-            TissueLook::Silicone => Self {
-                base: [0.89, 0.58, 0.58],
-                mottle: [0.86, 0.52, 0.56],
-                sheen_radius_m: 0.012,
-                sheen_alpha: 0.45,
-            },
-            TissueLook::ChickenSkin => Self {
-                base: [0.93, 0.79, 0.60],
-                mottle: [0.90, 0.66, 0.62],
-                sheen_radius_m: 0.02,
-                sheen_alpha: 0.16,
-            },
+            TissueLook::Silicone => {
+                Self { base: [0.89, 0.58, 0.58], mottle: [0.86, 0.52, 0.56], sheen_radius_m: 0.012, sheen_alpha: 0.45 }
+            }
+            TissueLook::ChickenSkin => {
+                Self { base: [0.93, 0.79, 0.60], mottle: [0.90, 0.66, 0.62], sheen_radius_m: 0.02, sheen_alpha: 0.16 }
+            }
         }
     }
 }
@@ -83,9 +73,7 @@ impl Lighting {
     pub(crate) fn of(vp: &Viewpoint, seed: u64) -> Self {
         let mut h = seed ^ 0x9e37_79b9_7f4a_7c15;
         for v in vp.eye_m.iter().chain(&vp.look_at_m) {
-            h = (h ^ v.to_bits())
-                .wrapping_mul(0x0100_0000_01b3)
-                .rotate_left(17);
+            h = (h ^ v.to_bits()).wrapping_mul(0x0100_0000_01b3).rotate_left(17);
         }
         let mut rng = ChaCha8Rng::seed_from_u64(h);
         let azimuth: f64 = rng.random_range(0.0..std::f64::consts::TAU);
@@ -114,10 +102,7 @@ struct ValueNoise {
 
 impl ValueNoise {
     fn new(size: usize, rng: &mut ChaCha8Rng) -> Self {
-        Self {
-            size,
-            values: (0..size * size).map(|_| rng.random::<f32>()).collect(),
-        }
+        Self { size, values: (0..size * size).map(|_| rng.random::<f32>()).collect() }
     }
 
     /// Noise in [0, 1] at texture coordinates `(u, v)` in [0, 1) (wraps).
@@ -141,17 +126,11 @@ struct Fbm(Vec<(ValueNoise, f32)>);
 
 impl Fbm {
     fn new(base: usize, octaves: usize, rng: &mut ChaCha8Rng) -> Self {
-        Self(
-            (0..octaves)
-                .map(|o| (ValueNoise::new(base << o, rng), 0.5f32.powi(o as i32)))
-                .collect(),
-        )
+        Self((0..octaves).map(|o| (ValueNoise::new(base << o, rng), 0.5f32.powi(o as i32))).collect())
     }
 
     fn at(&self, u: f32, v: f32) -> f32 {
-        let (sum, norm) = self.0.iter().fold((0.0, 0.0), |(s, n), (noise, w)| {
-            (s + noise.at(u, v) * w, n + w)
-        });
+        let (sum, norm) = self.0.iter().fold((0.0, 0.0), |(s, n), (noise, w)| (s + noise.at(u, v) * w, n + w));
         sum / norm
     }
 }
@@ -165,9 +144,7 @@ struct Follicles {
 
 impl Follicles {
     fn new(cells: usize, rng: &mut ChaCha8Rng) -> Self {
-        let jitter = (0..cells * cells)
-            .map(|_| [rng.random_range(0.05..0.95), rng.random_range(0.05..0.95)])
-            .collect();
+        let jitter = (0..cells * cells).map(|_| [rng.random_range(0.05..0.95), rng.random_range(0.05..0.95)]).collect();
         Self { cells, jitter }
     }
 
@@ -262,10 +239,7 @@ pub(crate) fn draw_background(
     let ey = Vector3::new(0.0, texel_m(), 0.0);
     for ty in (0..FRAME_HEIGHT_PX).step_by(TILE_PX as usize) {
         for tx in (0..FRAME_WIDTH_PX).step_by(TILE_PX as usize) {
-            let (uc, vc) = (
-                tx as f64 + TILE_PX as f64 / 2.0,
-                ty as f64 + TILE_PX as f64 / 2.0,
-            );
+            let (uc, vc) = (tx as f64 + TILE_PX as f64 / 2.0, ty as f64 + TILE_PX as f64 / 2.0);
             let Some(q) = view.hit_plane(uc, vc, surface_z) else {
                 continue;
             };
@@ -277,31 +251,16 @@ pub(crate) fn draw_background(
             let t0x = ((q.x - texture_origin_m[0]) / texel_m()) as f32;
             let t0y = ((q.y - texture_origin_m[1]) / texel_m()) as f32;
             let transform = local.pre_translate(-t0x, -t0y);
-            let shader = Pattern::new(
-                texture.as_ref(),
-                SpreadMode::Repeat,
-                FilterQuality::Bilinear,
-                1.0,
-                transform,
-            );
-            let paint = Paint {
-                shader,
-                anti_alias: false,
-                ..Paint::default()
-            };
-            if let Some(rect) =
-                Rect::from_xywh(tx as f32, ty as f32, TILE_PX as f32, TILE_PX as f32)
-            {
+            let shader = Pattern::new(texture.as_ref(), SpreadMode::Repeat, FilterQuality::Bilinear, 1.0, transform);
+            let paint = Paint { shader, anti_alias: false, ..Paint::default() };
+            if let Some(rect) = Rect::from_xywh(tx as f32, ty as f32, TILE_PX as f32, TILE_PX as f32) {
                 dst.fill_rect(rect, &paint, Transform::identity(), None);
             }
         }
     }
     let full = Rect::from_xywh(0.0, 0.0, FRAME_WIDTH_PX as f32, FRAME_HEIGHT_PX as f32);
     let (w, h) = (FRAME_WIDTH_PX as f32, FRAME_HEIGHT_PX as f32);
-    let centre = Point::from_xy(
-        w / 2.0 + light.spot_offset_px[0] as f32,
-        h / 2.0 + light.spot_offset_px[1] as f32,
-    );
+    let centre = Point::from_xy(w / 2.0 + light.spot_offset_px[0] as f32, h / 2.0 + light.spot_offset_px[1] as f32);
     let g = light.gain;
     let falloff = RadialGradient::new(
         centre,
@@ -317,11 +276,7 @@ pub(crate) fn draw_background(
         Transform::identity(),
     );
     if let (Some(shader), Some(rect)) = (falloff, full) {
-        let paint = Paint {
-            shader,
-            blend_mode: BlendMode::Multiply,
-            ..Paint::default()
-        };
+        let paint = Paint { shader, blend_mode: BlendMode::Multiply, ..Paint::default() };
         dst.fill_rect(rect, &paint, Transform::identity(), None);
     }
     // Specular sheen where the lamp's mirror image lies on the plane (differs between the views).
@@ -351,15 +306,8 @@ pub(crate) fn fill_radial(
     stops: Vec<GradientStop>,
     blend_mode: BlendMode,
 ) {
-    let Some(shader) = RadialGradient::new(
-        centre,
-        0.0,
-        centre,
-        radius,
-        stops,
-        SpreadMode::Pad,
-        Transform::identity(),
-    ) else {
+    let Some(shader) = RadialGradient::new(centre, 0.0, centre, radius, stops, SpreadMode::Pad, Transform::identity())
+    else {
         return;
     };
     fill_circle(dst, t, centre, radius, shader, blend_mode);
@@ -377,11 +325,6 @@ pub(crate) fn fill_circle(
     let Some(path) = tiny_skia::PathBuilder::from_circle(centre.x, centre.y, radius) else {
         return;
     };
-    let paint = Paint {
-        shader,
-        blend_mode,
-        anti_alias: true,
-        ..Paint::default()
-    };
+    let paint = Paint { shader, blend_mode, anti_alias: true, ..Paint::default() };
     dst.fill_path(&path, &paint, tiny_skia::FillRule::Winding, t, None);
 }
