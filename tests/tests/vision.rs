@@ -588,16 +588,14 @@ fn trained_models_on_freshly_rendered_test_demonstrations() {
     }
 }
 
-// Measured with the committed models (train branch a0c354c/735246f) through this Rust pipeline on
-// 1112 frames of the 22 silicone test demonstrations (every 15th frame): keypoint median error
-// 9.0 px (the training pipeline's validation median: 8.1 px); normalised position RMSE 0.52 from
-// predicted keypoints (0.29 from the true keypoints; models/results/position.json: 0.27 on all
-// frames). Thresholds leave a margin for float differences, not for a worse model.
-const KEYPOINT_MEDIAN_PX_MAX: f32 = 11.0;
-const POSITION_RMSE_MAX: f64 = 0.6;
-// contact_small_cnn.onnx of train d12220e (no models/results/contact.json yet): on 1105 frames the
-// probability never reaches 0.5, even with the crop at the true keypoint 4, so F1 = 0.000; mean p
-// 0.389 in contact vs 0.312 out of contact. Until a final contact model lands only that separation
-// is checked; raise CONTACT_F1_MIN to the measured F1 minus a margin then.
-const CONTACT_SEPARATION_MIN: f64 = 0.04;
-const CONTACT_F1_MIN: f64 = 0.0;
+// Measured with the committed models (train branch 7b4320e: keypoints.onnx, contact_small_cnn.onnx,
+// position_fcn.onnx) through this Rust pipeline on 1112 frames of the 22 silicone test
+// demonstrations (every 15th frame): keypoint median error 5.7 px (p90 174 px: a minority of
+// frames where a keypoint lands on the wrong structure); normalised position RMSE 0.602 from
+// predicted keypoints (0.276 from the true keypoints, so the detector's outliers dominate);
+// contact F1 0.832 (0.836 with the crop at the true keypoint 4), mean p 0.667 in contact vs 0.128
+// out. Thresholds leave a margin for float and scheduling differences, not for a worse model.
+const KEYPOINT_MEDIAN_PX_MAX: f32 = 8.0;
+const POSITION_RMSE_MAX: f64 = 0.7;
+const CONTACT_SEPARATION_MIN: f64 = 0.4;
+const CONTACT_F1_MIN: f64 = 0.78;
