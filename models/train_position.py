@@ -4,6 +4,7 @@ Input  keypoints [N,32] = left 0..7 then right 0..7, each (u/960, v/540)
 Output position  [N,3]  tip position min-max normalised per demonstration (paper Eq. 4)
 """
 import argparse
+import json
 import os
 import sys
 
@@ -103,6 +104,8 @@ def arrays(frames, only_position_label=False):
     x = np.stack([C.keypoint_vector(f) for f in fs])
     y = np.stack([f["pos_norm"] for f in fs])
     demo = np.array([f["demo"] for f in fs])
+    vis = np.stack([np.concatenate([f["kl"][:, 2], f["kr"][:, 2]]) for f in fs]) > 0.5
+    arrays.vis = vis  # [N,16] visibility of the last call (used by training)
     return x, y, demo
 
 
@@ -127,10 +130,14 @@ def predict(model, x):
     return model(torch.from_numpy(x)).numpy()
 
 
-def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise_px, ckpt, tag):
+def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise_px, ckpt, tag, vis=None):
+    """vis [N,16]: keypoints marked invisible are replaced by uniform random image positions in every batch
+    (a heatmap detector returns an arbitrary location for a keypoint it cannot see, e.g. 0 and 1 are never
+    visible in the silicone suite), so the estimator learns not to rely on them."""
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=wd)
     g = torch.Generator().manual_seed(C.SEED)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    vt = torch.from_numpy(vis) if vis is not None else None
     scale = torch.tensor([noise_px / C.W, noise_px / C.H] * 16)
     t = C.Timer(); best = None; log = []
     for ep in range(epochs):
@@ -140,6 +147,10 @@ def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise_px, ckpt, tag)
         for s in range(0, len(perm), bs):
             i = perm[s:s + bs]
             xb = xt[i] + torch.randn(len(i), 32, generator=g) * scale
+            if vis is not None:
+                inv = ~vt[i]
+                inv = torch.stack([inv, inv], 2).reshape(len(i), 32)
+                xb = torch.where(inv, torch.rand(len(i), 32, generator=g), xb)
             loss = ((model(xb) - yt[i]) ** 2).mean()
             opt.zero_grad(); loss.backward(); opt.step()
             tl.append(loss.item())
@@ -172,22 +183,19 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", default="fcn,gnn")
     ap.add_argument("--minutes", type=float, default=4, help="wall-time cap per training run")
-    ap.add_argument("--noise-px", type=float, default=2.0)
+    ap.add_argument("--noise-px", type=float, default=4.0, help="Gaussian noise on visible keypoints (detector error)")
+    ap.add_argument("--no-invisible-corruption", action="store_true")
     args = ap.parse_args()
     os.makedirs(C.CKPT_DIR, exist_ok=True); os.makedirs(C.ONNX_DIR, exist_ok=True)
     sil = C.load_suite("silicone")
     real = C.load_suite("realistic")
-    x, y, _ = arrays([f for f in sil if f["split"] == "train"])
+    x, y, _ = arrays([f for f in sil if f["split"] == "train"]); vis = arrays.vis
     xv, yv, _ = arrays([f for f in sil if f["split"] == "validation"])
     xs, ys, ds = arrays([f for f in sil if f["split"] == "test"])
-    xr, yr, _ = arrays([f for f in real if f["split"] == "train"], only_position_label=True)  # paper: /10 downsampling
+    xr, yr, _ = arrays([f for f in real if f["split"] == "train"], only_position_label=True); visr = arrays.vis  # paper: /10
     xrt, yrt, drt = arrays([f for f in real if f["split"] == "test"])
     print(f"[pos] silicone train {len(x)} val {len(xv)} test {len(xs)}; realistic ft-train {len(xr)} test {len(xrt)}", flush=True)
     out_path = os.path.join(C.MODELS_DIR, "results", "position.json")
-    res = {}
-    if os.path.exists(out_path):
-        import json
-        res = json.load(open(out_path))
     for name in args.models.split(","):
         cfg = CFG[name]
         C.seed_all()
@@ -195,7 +203,8 @@ def main():
         model = cfg["cls"]()
         model.norm.set(x)
         model, log = train(model, x, y, xv, yv, cfg["epochs"], cfg["lr"], cfg["wd"], cfg["bs"], args.minutes,
-                           args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}.pt"), name)
+                           args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}.pt"), name,
+                           vis=None if args.no_invisible_corruption else vis)
         t_sil = t()
         export(model, os.path.join(C.ONNX_DIR, f"position_{name}.onnx"))
         r = dict(params=sum(p.numel() for p in model.parameters()), train_s_silicone=t_sil,
@@ -204,10 +213,12 @@ def main():
         # fine-tune on realistic training data with the same hyper-parameters; model chosen on training loss
         t = C.Timer()
         model, log2 = train(model, xr, yr, xr, yr, cfg["epochs"], cfg["lr"], cfg["wd"], cfg["bs"], args.minutes,
-                            args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}_realistic.pt"), name + "-ft")
+                            args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}_realistic.pt"), name + "-ft",
+                            vis=None if args.no_invisible_corruption else visr)
         export(model, os.path.join(C.ONNX_DIR, f"position_{name}_realistic.onnx"))
         r.update(train_s_realistic_ft=t(), epochs_realistic_ft=len(log2),
                  realistic_test=rmse_table(predict(model, xrt), yrt, drt), log=log[-3:], ft_log=log2[-3:])
+        res = json.load(open(out_path)) if os.path.exists(out_path) else {}  # re-read: runs may go in parallel
         res[name] = r
         print(f"[pos] {name}: silicone {r['silicone_test']['overall']:.4f} realistic zero-shot "
               f"{r['realistic_test_zero_shot']['overall']:.4f} fine-tuned {r['realistic_test']['overall']:.4f}", flush=True)
