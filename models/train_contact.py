@@ -253,7 +253,7 @@ def main():
             out = args.onnx_out
         if label == "crowd" or args.model == "small_cnn":
             export(model, out); r["onnx"] = out
-        r["silicone_test"] = metrics(predict(model, st[0]), st[1], st[2])
+        r["silicone_test"] = metrics(predict(model, st[0]), st[1], st[3])
         r["realistic_test_zero_shot"] = metrics(predict(model, rt[0]), rt[1], rt[3])
         print(f"[contact] {tag} silicone test {r['silicone_test']['pooled']}", flush=True)
         if not args.no_finetune:
