@@ -27,8 +27,8 @@ struct Args {
     /// exist, else the test fixtures).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// EfficientNet-B3 contact export (default: models/onnx/contact_efficientnet_b3.onnx, then
-    /// /work/data/contact_efficientnet_b3.onnx).
+    /// EfficientNet-B3 contact export (default: models/onnx/contact_efficientnet_b3.onnx; it is
+    /// produced by models/train_all.sh and not committed, 43 MB).
     #[arg(long)]
     efficientnet: Option<PathBuf>,
     /// Timed frames per configuration.
@@ -187,14 +187,10 @@ fn main() -> anyhow::Result<()> {
         let mut p = build(&with_threads(&vision_config, threads))?;
         rows.extend(measure(&format!("default, {threads} thr"), &mut p, &frames, args.frames, budget)?);
     }
-    let effnet = args.efficientnet.clone().or_else(|| {
-        [
-            root.join("models/onnx/contact_efficientnet_b3.onnx"),
-            PathBuf::from("/work/data/contact_efficientnet_b3.onnx"),
-        ]
-        .into_iter()
-        .find(|p| p.is_file())
-    });
+    let effnet = args
+        .efficientnet
+        .clone()
+        .or_else(|| [root.join("models/onnx/contact_efficientnet_b3.onnx")].into_iter().find(|p| p.is_file()));
     match effnet {
         Some(path) if path.is_file() => {
             for threads in [1, 2] {
@@ -206,7 +202,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         _ => println!(
-            "skipped EfficientNet-B3: no contact_efficientnet_b3.onnx in models/onnx/ or /work/data/ (pass --efficientnet FILE)"
+            "skipped EfficientNet-B3: no models/onnx/contact_efficientnet_b3.onnx (produce it with models/train_all.sh, or pass --efficientnet FILE)"
         ),
     }
     let refs: Vec<&Series> = rows.iter().filter(|s| !s.hist.is_empty()).collect();
