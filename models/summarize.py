@@ -36,7 +36,8 @@ def main():
             if label not in r:
                 print(f"| {model} | {label} | not run | {pap_s} | not run | {pap_r} |"); continue
             x = r[label]
-            s = fmt(x["silicone_test"]["pooled"]).replace(" | ", " / ") + f" ({x['silicone_test']['per_demo_mean']['f1']:.3f})"
+            pdm = x["silicone_test"].get("per_demo_mean")
+            s = fmt(x["silicone_test"]["pooled"]).replace(" | ", " / ") + (f" ({pdm['f1']:.3f})" if pdm else "")
             if "realistic_test" in x:
                 q = fmt(x["realistic_test"]["pooled"]).replace(" | ", " / ") + f" ({x['realistic_test']['per_demo_mean']['f1']:.3f})"
             else:
