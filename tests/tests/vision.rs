@@ -588,14 +588,15 @@ fn trained_models_on_freshly_rendered_test_demonstrations() {
     }
 }
 
-// Measured with the committed models (train branch 7b4320e: keypoints.onnx, contact_small_cnn.onnx,
+// Measured with the committed models (train branch 656c4dd: keypoints.onnx, contact_small_cnn.onnx,
 // position_fcn.onnx) through this Rust pipeline on 1112 frames of the 22 silicone test
-// demonstrations (every 15th frame): keypoint median error 5.7 px (p90 174 px: a minority of
-// frames where a keypoint lands on the wrong structure); normalised position RMSE 0.602 from
-// predicted keypoints (0.276 from the true keypoints, so the detector's outliers dominate);
-// contact F1 0.832 (0.836 with the crop at the true keypoint 4), mean p 0.667 in contact vs 0.128
-// out. Thresholds leave a margin for float and scheduling differences, not for a worse model.
+// demonstrations (every 15th frame): keypoint median error 5.7 px (p90 174 px: keypoints 0/1 are
+// never visible in silicone, so the detector's output for them is arbitrary; the position model
+// is trained to ignore them); normalised position RMSE 0.277 from predicted keypoints (0.274 from
+// the true keypoints; the training pipeline's own figure: 0.273); contact F1 0.832 (0.836 with the
+// crop at the true keypoint 4), mean p 0.667 in contact vs 0.128 out. Thresholds leave a margin for
+// float and scheduling differences, not for a worse model.
 const KEYPOINT_MEDIAN_PX_MAX: f32 = 8.0;
-const POSITION_RMSE_MAX: f64 = 0.7;
+const POSITION_RMSE_MAX: f64 = 0.32;
 const CONTACT_SEPARATION_MIN: f64 = 0.4;
 const CONTACT_F1_MIN: f64 = 0.78;
