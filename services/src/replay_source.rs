@@ -7,8 +7,9 @@ use anyhow::Context;
 use haptics_runtime::config::{Config, ReplayFormat};
 use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::Tick;
+use haptics_runtime::estimation::contact::sensor_in_contact;
 use haptics_runtime::kinematics::psm::Psm;
-use haptics_runtime::robot_io::replay::{self, CONTACT_FORCE_THRESHOLD_N, Recording};
+use haptics_runtime::robot_io::replay::{self, Recording};
 
 /// A recording played back on the shared clock.
 pub struct ReplaySource {
@@ -60,12 +61,11 @@ impl StateSource for ReplaySource {
         state.sample_ns = tick.deadline_ns;
         self.played += 1;
         let Some(force) = sample.sensor_force_n else { return Produced { state: true, truth: false } };
-        let norm = (force[0] * force[0] + force[1] * force[1] + force[2] * force[2]).sqrt();
         *truth = GroundTruth {
             sample_ns: tick.deadline_ns,
             sensor_force_n: force,
             true_tip_pos_m: state.tip_pos_m,
-            in_contact: u32::from(sample.contact.unwrap_or(norm > CONTACT_FORCE_THRESHOLD_N)),
+            in_contact: u32::from(sample.contact.unwrap_or_else(|| sensor_in_contact(&force))),
             demo_id: state.demo_id,
             ..GroundTruth::default()
         };

@@ -125,12 +125,11 @@ impl StateSource for TwinKinematics {
         let sample_ns = epoch_ns + s.t_ns;
         state.sample_ns = sample_ns;
         state.demo_id = s.demo_id;
-        let norm = s.sensor_force_n.iter().map(|f| f * f).sum::<f64>().sqrt();
         *truth = GroundTruth {
             sample_ns,
             sensor_force_n: s.sensor_force_n,
             true_tip_pos_m: s.tip_pos_m,
-            in_contact: u32::from(norm > haptics_runtime::robot_io::replay::CONTACT_FORCE_THRESHOLD_N),
+            in_contact: u32::from(haptics_runtime::estimation::contact::sensor_in_contact(&s.sensor_force_n)),
             demo_id: s.demo_id,
             ..GroundTruth::default()
         };

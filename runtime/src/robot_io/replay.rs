@@ -58,7 +58,7 @@ pub const SAMPLE_PERIOD_S: f64 = 0.001;
 pub const LABELS_30HZ_COLUMNS: usize = 104;
 
 /// ‖F_sensor‖ above this is contact (the paper's ground truth), for `labels_30hz` files.
-pub const CONTACT_FORCE_THRESHOLD_N: f64 = 0.2;
+pub const CONTACT_FORCE_THRESHOLD_N: f64 = crate::estimation::contact::SENSOR_CONTACT_THRESHOLD_N;
 
 /// One 1 kHz sample of a recorded demonstration.
 #[derive(Debug, Clone, Copy, PartialEq)]
