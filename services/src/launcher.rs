@@ -92,8 +92,19 @@ fn stop_child(run: &mut Running, timeout: Duration) -> Option<std::process::Exit
     }
 }
 
-/// Runs the pipeline; returns the process exit code.
+/// Runs the pipeline; returns the process exit code. Whatever happened, once every service is
+/// gone the shared memory of any that did not exit cleanly is removed, so a failed start or a
+/// killed service leaves nothing in /dev/shm.
 pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
+    let result = run_pipeline(args);
+    let instance = args.instance.clone().or_else(|| Config::load(&args.config).ok().map(|c| c.run.instance));
+    if let Some(instance) = instance.filter(|i| transport::is_valid_instance(i)) {
+        let _ = transport::remove_stale_resources(&instance);
+    }
+    result
+}
+
+fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
     let config = match Config::load(&args.config) {
         Ok(c) => c,
         Err(e) => {
