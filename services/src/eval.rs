@@ -37,7 +37,7 @@ use haptics_runtime::estimation::metrics::{
     ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness,
 };
 use haptics_runtime::estimation::offline::{
-    DemoRecording, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
+    DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
 };
 use haptics_runtime::estimation::stiffness::{DIRECTIONS, DirectionalFit, TissuePreset};
 use haptics_runtime::estimation::{EstimatorParams, Method};
@@ -120,29 +120,6 @@ pub struct EvalArgs {
     pub jobs: Option<usize>,
 }
 
-/// One simulated demonstration, as the runtime would have recorded it.
-struct Recorded {
-    sample_ns: Vec<u64>,
-    tip_pos_m: Vec<[f64; 3]>,
-    desired_pos_m: Vec<[f64; 3]>,
-    f_psm_n: Vec<[f64; 3]>,
-    sensor_force_n: Vec<[f64; 3]>,
-    frames: Vec<FrameRecord>,
-}
-
-impl Recorded {
-    fn recording(&self) -> DemoRecording<'_> {
-        DemoRecording {
-            sample_ns: &self.sample_ns,
-            tip_pos_m: &self.tip_pos_m,
-            desired_pos_m: &self.desired_pos_m,
-            f_psm_n: &self.f_psm_n,
-            sensor_force_n: &self.sensor_force_n,
-            frames: &self.frames,
-        }
-    }
-}
-
 /// Runs one demonstration through the twin. Samples are the simulation's steps 1..=duration (as
 /// the kinematics service sees them); F_PSM, p and p_des come from `Psm::fill_state` exactly as
 /// the kinematics service computes them. A frame captured at `t` shows the first sample at or
@@ -157,17 +134,10 @@ fn record(
     mut vision: Option<&mut vision::VisionWorker>,
     stride: usize,
     progress: &indicatif::ProgressBar,
-) -> anyhow::Result<(Recorded, Option<vision::DemoVision>)> {
+) -> anyhow::Result<(DemoSeries, Option<vision::DemoVision>)> {
     let mut sim = Simulation::new(scenario, &[demo.id])?;
     let n = (demo.duration_ns / STEP_NS) as usize;
-    let mut r = Recorded {
-        sample_ns: Vec::with_capacity(n),
-        tip_pos_m: Vec::with_capacity(n),
-        desired_pos_m: Vec::with_capacity(n),
-        f_psm_n: Vec::with_capacity(n),
-        sensor_force_n: Vec::with_capacity(n),
-        frames: Vec::new(),
-    };
+    let mut r = DemoSeries::with_capacity(n);
     let mut state = KinematicState::default();
     // (capture time, sample index, vision output) of every recorded frame.
     let mut frames: Vec<(u64, usize, Option<vision::FrameVision>)> = Vec::new();

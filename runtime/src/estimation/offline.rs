@@ -45,6 +45,50 @@ pub struct DemoRecording<'a> {
     pub frames: &'a [FrameRecord],
 }
 
+/// The owned arrays behind a [`DemoRecording`], for code that records a demonstration sample by
+/// sample (the evaluation driver, tests).
+#[derive(Debug, Clone, Default)]
+pub struct DemoSeries {
+    /// Sample times, strictly increasing (1 kHz).
+    pub sample_ns: Vec<u64>,
+    /// Measured tip position p.
+    pub tip_pos_m: Vec<[f64; 3]>,
+    /// Setpoint position p_des.
+    pub desired_pos_m: Vec<[f64; 3]>,
+    /// The robot's force estimate F_PSM.
+    pub f_psm_n: Vec<[f64; 3]>,
+    /// Ground-truth sensor force.
+    pub sensor_force_n: Vec<[f64; 3]>,
+    /// Frames in increasing capture time.
+    pub frames: Vec<FrameRecord>,
+}
+
+impl DemoSeries {
+    /// Empty series with room for `samples` samples.
+    pub fn with_capacity(samples: usize) -> Self {
+        Self {
+            sample_ns: Vec::with_capacity(samples),
+            tip_pos_m: Vec::with_capacity(samples),
+            desired_pos_m: Vec::with_capacity(samples),
+            f_psm_n: Vec::with_capacity(samples),
+            sensor_force_n: Vec::with_capacity(samples),
+            frames: Vec::new(),
+        }
+    }
+
+    /// The borrowed view the evaluation functions take.
+    pub fn recording(&self) -> DemoRecording<'_> {
+        DemoRecording {
+            sample_ns: &self.sample_ns,
+            tip_pos_m: &self.tip_pos_m,
+            desired_pos_m: &self.desired_pos_m,
+            f_psm_n: &self.f_psm_n,
+            sensor_force_n: &self.sensor_force_n,
+            frames: &self.frames,
+        }
+    }
+}
+
 /// Why a recording could not be evaluated.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum OfflineError {

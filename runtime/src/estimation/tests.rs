@@ -1,7 +1,7 @@
 //! Estimator-level tests on a simulated palpation (analytic ground truth).
 
 use super::methods::{Estimator, EstimatorParams, Method};
-use super::offline::{DemoRecording, FrameRecord};
+use super::offline::{DemoSeries, FrameRecord};
 use super::stiffness::{OnlineStiffnessParams, apply_stiffness};
 use crate::contract::{
     ContactCode, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
@@ -17,29 +17,6 @@ pub(super) const K_TRUE: [f64; 4] = [168.0, 182.0, 108.0, 332.0];
 pub(super) const ONSET_NS: u64 = 500 * MS;
 pub(super) const RELEASE_NS: u64 = 2500 * MS;
 
-/// A simulated demonstration: approach, indent to −10 mm, pull up into tension, release.
-pub(super) struct SimDemo {
-    pub sample_ns: Vec<u64>,
-    pub tip_pos_m: Vec<[f64; 3]>,
-    pub desired_pos_m: Vec<[f64; 3]>,
-    pub f_psm_n: Vec<[f64; 3]>,
-    pub sensor_force_n: Vec<[f64; 3]>,
-    pub frames: Vec<FrameRecord>,
-}
-
-impl SimDemo {
-    pub fn recording(&self) -> DemoRecording<'_> {
-        DemoRecording {
-            sample_ns: &self.sample_ns,
-            tip_pos_m: &self.tip_pos_m,
-            desired_pos_m: &self.desired_pos_m,
-            f_psm_n: &self.f_psm_n,
-            sensor_force_n: &self.sensor_force_n,
-            frames: &self.frames,
-        }
-    }
-}
-
 pub(super) fn pos_at(t_ns: u64) -> [f64; 3] {
     let t = t_ns as f64 * 1e-9;
     let z = if t < 1.5 { 0.005 - 0.01 * t } else { -0.01 + 0.015 * (t - 1.5) };
@@ -53,18 +30,11 @@ pub(super) fn probability_at(t_ns: u64) -> f64 {
     (0.6 + 3.0 * (t - 0.5)).min(0.5 + 3.0 * (2.5 - t)).clamp(0.0, 1.0)
 }
 
-pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> SimDemo {
+pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let noise = Normal::new(0.0, psm_noise_n.max(1e-12)).unwrap();
     let p_on = pos_at(ONSET_NS);
-    let mut d = SimDemo {
-        sample_ns: vec![],
-        tip_pos_m: vec![],
-        desired_pos_m: vec![],
-        f_psm_n: vec![],
-        sensor_force_n: vec![],
-        frames: vec![],
-    };
+    let mut d = DemoSeries::default();
     for i in 0..3000u64 {
         let t = (i + 1) * MS;
         let p = pos_at(t);
@@ -125,7 +95,7 @@ pub(super) fn vision(seq: u64, capture_ns: u64, probability: f64, position: Opti
 /// frame's probability; stops delivering vision after `vision_until_ns`.
 fn run(
     params: &EstimatorParams,
-    demo: &SimDemo,
+    demo: &DemoSeries,
     latency_ns: u64,
     frame_override: impl Fn(usize, f64) -> f64,
     vision_until_ns: u64,
