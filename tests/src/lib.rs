@@ -151,3 +151,20 @@ pub fn small_scenario(dir: &Path) -> PathBuf {
     std::fs::write(&path, toml::to_string(&spec).unwrap()).unwrap();
     path
 }
+
+/// Runs `haptics <args>` to its end from a background thread while this thread calls `observe`
+/// every `poll` (iceoryx2 ports are not Send, so the observer stays here), once more after the
+/// exit; returns the exit code and output.
+pub fn run_observed(args: &[&str], timeout: Duration, poll: Duration, mut observe: impl FnMut()) -> (i32, String) {
+    let args: Vec<String> = args.iter().map(|a| (*a).to_owned()).collect();
+    let driver = std::thread::spawn(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        Launched::start(&args).finish(timeout)
+    });
+    while !driver.is_finished() {
+        observe();
+        std::thread::sleep(poll);
+    }
+    observe();
+    driver.join().expect("launcher thread")
+}

@@ -4,7 +4,7 @@
 
 use haptics_runtime::contract::{KinematicState, VisionEstimate};
 use haptics_runtime::transport::Endpoint;
-use haptics_tests::{Launched, bin_dir, scratch_dir, small_scenario, unique_instance, write_config};
+use haptics_tests::{bin_dir, run_observed, scratch_dir, small_scenario, unique_instance, write_config};
 use std::process::Command;
 use std::time::Duration;
 
@@ -49,18 +49,16 @@ fn exported_video_and_kinematics_replay_together_on_one_clock() {
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
     let estimates = endpoint.subscriber::<VisionEstimate>().unwrap();
     let states = endpoint.subscriber::<KinematicState>().unwrap();
-    let args = ["run".to_owned(), "--config".into(), config.to_str().unwrap().into(), "--duration".into(), "4".into()];
-    let driver = std::thread::spawn(move || {
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        Launched::start(&args).finish(Duration::from_secs(90))
-    });
     let (mut seen_estimates, mut seen_states) = (Vec::new(), Vec::new());
-    while !driver.is_finished() {
-        estimates.drain(|e| seen_estimates.push(*e)).unwrap();
-        states.drain(|s| seen_states.push(*s)).unwrap();
-        std::thread::sleep(Duration::from_micros(500));
-    }
-    let (code, output) = driver.join().unwrap();
+    let (code, output) = run_observed(
+        &["run", "--config", config.to_str().unwrap(), "--duration", "4"],
+        Duration::from_secs(90),
+        Duration::from_micros(500),
+        || {
+            estimates.drain(|e| seen_estimates.push(*e)).unwrap();
+            states.drain(|s| seen_states.push(*s)).unwrap();
+        },
+    );
     assert_eq!(code, 0, "{output}");
     assert!(
         seen_estimates.len() > 20 && seen_states.len() > 1000,

@@ -9,7 +9,7 @@ use haptics_runtime::inference::{
 };
 use haptics_runtime::transport::Endpoint;
 use haptics_runtime::vision::{self, Pipeline, View};
-use haptics_tests::{Launched, scratch_dir, unique_instance, write_config};
+use haptics_tests::{Launched, run_observed, scratch_dir, unique_instance, write_config};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -320,27 +320,15 @@ fn the_vision_service_runs_the_models_and_publishes_estimates_with_stage_timings
     let report = dir.join("report");
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
     let estimates = endpoint.subscriber::<VisionEstimate>().unwrap();
-    let args = [
-        "run".to_owned(),
-        "--config".into(),
-        config.to_str().unwrap().into(),
-        "--report".into(),
-        report.to_str().unwrap().into(),
-        "--duration".into(),
-        "4".into(),
-    ];
-    let driver = std::thread::spawn(move || {
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let run = Launched::start(&args);
-        run.finish(Duration::from_secs(90))
-    });
     let mut seen = Vec::new();
-    while !driver.is_finished() {
-        estimates.drain(|e| seen.push(*e)).unwrap();
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    estimates.drain(|e| seen.push(*e)).unwrap();
-    let (code, output) = driver.join().unwrap();
+    let (code, output) = run_observed(
+        &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap(), "--duration", "4"],
+        Duration::from_secs(90),
+        Duration::from_millis(2),
+        || {
+            estimates.drain(|e| seen.push(*e)).unwrap();
+        },
+    );
     assert_eq!(code, 0, "launcher output:\n{output}");
     assert!(output.contains("keypoints model") && output.contains("ONNX Runtime"), "{output}");
     assert!(seen.len() > 10, "{} estimates\n{output}", seen.len());
