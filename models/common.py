@@ -91,8 +91,7 @@ def normalise_chw(x01_hwc):
 def crop_origin(cu, cv, size=CROP, w=W, h=H):
     """Top-left of a size x size crop centred on (cu, cv), clamped inside the image.
 
-    The runtime does: x0 = clamp(floor(cu + 0.5) - size/2, 0, w - size) (same for y). The caches behind the
-    committed models used Python's round() (half to even); the two differ only at exact .5 by one pixel."""
+    The runtime does the same: x0 = clamp(floor(cu + 0.5) - size/2, 0, w - size) (same for y)."""
     x0 = int(np.floor(cu + 0.5)) - size // 2
     y0 = int(np.floor(cv + 0.5)) - size // 2
     x0 = min(max(x0, 0), w - size)

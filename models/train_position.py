@@ -106,6 +106,7 @@ def arrays(frames, only_position_label=False):
     demo = np.array([f["demo"] for f in fs])
     vis = np.stack([np.concatenate([f["kl"][:, 2], f["kr"][:, 2]]) for f in fs]) > 0.5
     arrays.vis = vis  # [N,16] visibility of the last call (used by training)
+    arrays.viewpoint = np.array([int(f["viewpoint"]) for f in fs])  # [N] of the last call
     return x, y, demo
 
 
@@ -130,15 +131,20 @@ def predict(model, x):
     return model(torch.from_numpy(x)).numpy()
 
 
-def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise_px, ckpt, tag, vis=None):
-    """vis [N,16]: keypoints marked invisible are replaced by uniform random image positions in every batch
+def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise, ckpt, tag, vis=None):
+    """noise = (common_px, own_px): Gaussian detector error on every keypoint, one part shared by the keypoint's
+    left and right detections and one per view. The detector's errors are strongly correlated between the views
+    (measured: L/R correlation 0.8 in u and v, median |error| 2.4 px per coordinate, median |disparity error|
+    1.6 px), and independent noise of the same size would drown the disparity that carries the depth.
+    vis [N,16]: keypoints marked invisible are replaced by uniform random image positions in every batch
     (a heatmap detector returns an arbitrary location for a keypoint it cannot see, e.g. 0 and 1 are never
     visible in the silicone suite), so the estimator learns not to rely on them."""
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=wd)
     g = torch.Generator().manual_seed(C.SEED)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     vt = torch.from_numpy(vis) if vis is not None else None
-    scale = torch.tensor([noise_px / C.W, noise_px / C.H] * 16)
+    common_px, own_px = noise
+    to_unit = torch.tensor([1 / C.W, 1 / C.H] * 16)
     t = C.Timer(); best = None; log = []
     for ep in range(epochs):
         model.train()
@@ -146,7 +152,8 @@ def train(model, x, y, xv, yv, epochs, lr, wd, bs, minutes, noise_px, ckpt, tag,
         tl = []
         for s in range(0, len(perm), bs):
             i = perm[s:s + bs]
-            xb = xt[i] + torch.randn(len(i), 32, generator=g) * scale
+            shared = torch.randn(len(i), 16, generator=g).repeat(1, 2) * common_px  # same for left and right
+            xb = xt[i] + (shared + torch.randn(len(i), 32, generator=g) * own_px) * to_unit
             if vis is not None:
                 inv = ~vt[i]
                 inv = torch.stack([inv, inv], 2).reshape(len(i), 32)
@@ -183,7 +190,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", default="fcn,gnn")
     ap.add_argument("--minutes", type=float, default=4, help="wall-time cap per training run")
-    ap.add_argument("--noise-px", type=float, default=4.0, help="Gaussian noise on visible keypoints (detector error)")
+    ap.add_argument("--noise-common-px", type=float, default=3.0,
+                    help="Gaussian detector error shared by a keypoint's left and right detections (px)")
+    ap.add_argument("--noise-px", type=float, default=1.2, help="Gaussian detector error of each view on its own (px)")
     ap.add_argument("--no-invisible-corruption", action="store_true")
     args = ap.parse_args()
     os.makedirs(C.CKPT_DIR, exist_ok=True); os.makedirs(C.ONNX_DIR, exist_ok=True)
@@ -192,6 +201,8 @@ def main():
     x, y, _ = arrays([f for f in sil if f["split"] == "train"]); vis = arrays.vis
     xv, yv, _ = arrays([f for f in sil if f["split"] == "validation"])
     xs, ys, ds = arrays([f for f in sil if f["split"] == "test"])
+    # The silicone test set mixes the training viewpoints with unseen ones (paper protocol): reported apart too.
+    seen = np.isin(arrays.viewpoint, sorted({int(f["viewpoint"]) for f in sil if f["split"] == "train"}))
     xr, yr, _ = arrays([f for f in real if f["split"] == "train"], only_position_label=True); visr = arrays.vis  # paper: /10
     xrt, yrt, drt = arrays([f for f in real if f["split"] == "test"])
     print(f"[pos] silicone train {len(x)} val {len(xv)} test {len(xs)}; realistic ft-train {len(xr)} test {len(xrt)}", flush=True)
@@ -203,17 +214,19 @@ def main():
         model = cfg["cls"]()
         model.norm.set(x)
         model, log = train(model, x, y, xv, yv, cfg["epochs"], cfg["lr"], cfg["wd"], cfg["bs"], args.minutes,
-                           args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}.pt"), name,
+                           (args.noise_common_px, args.noise_px), os.path.join(C.CKPT_DIR, f"position_{name}.pt"), name,
                            vis=None if args.no_invisible_corruption else vis)
         t_sil = t()
         export(model, os.path.join(C.ONNX_DIR, f"position_{name}.onnx"))
         r = dict(params=sum(p.numel() for p in model.parameters()), train_s_silicone=t_sil,
                  epochs_silicone=len(log), silicone_test=rmse_table(predict(model, xs), ys, ds),
+                 silicone_test_seen_viewpoints=rmse_table(predict(model, xs[seen]), ys[seen], ds[seen]),
+                 silicone_test_unseen_viewpoints=rmse_table(predict(model, xs[~seen]), ys[~seen], ds[~seen]),
                  realistic_test_zero_shot=rmse_table(predict(model, xrt), yrt, drt))
         # fine-tune on realistic training data with the same hyper-parameters; model chosen on training loss
         t = C.Timer()
         model, log2 = train(model, xr, yr, xr, yr, cfg["epochs"], cfg["lr"], cfg["wd"], cfg["bs"], args.minutes,
-                            args.noise_px, os.path.join(C.CKPT_DIR, f"position_{name}_realistic.pt"), name + "-ft",
+                            (args.noise_common_px, args.noise_px), os.path.join(C.CKPT_DIR, f"position_{name}_realistic.pt"), name + "-ft",
                             vis=None if args.no_invisible_corruption else visr)
         export(model, os.path.join(C.ONNX_DIR, f"position_{name}_realistic.onnx"))
         r.update(train_s_realistic_ft=t(), epochs_realistic_ft=len(log2),

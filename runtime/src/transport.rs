@@ -3,12 +3,16 @@
 //! - Frames: a `[u8]` slice service with a [`StereoFrameHeader`] user header, statically sized for
 //!   one 960×540×2 RGB frame; the producer writes pixels straight into a loaned sample and the
 //!   consumer reads them in place (zero-copy). The newest frame wins (buffer 1, safe overflow).
+//!   Each send also fires an iceoryx2 event (`FRAME_ARRIVAL_SERVICE`), so a consumer sleeps until
+//!   a frame is there instead of polling ([`FrameSubscriber::wait_for_frame`]).
 //! - Fixed-size messages ([`Message`]): small `Copy` structs; subscribers keep a bounded buffer
 //!   with safe overflow, so a slow reader loses the oldest, never blocks the writer.
 //! - Every run lives under an *instance*: the iceoryx2 file prefix `hx_<instance>_`, so parallel
 //!   runs and tests never see each other's services.
 
 use crate::contract::{self, STEREO_FRAME_BYTES, StereoFrameHeader};
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
@@ -16,6 +20,7 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use std::fmt::Debug;
 use std::mem::MaybeUninit;
+use std::time::Duration;
 
 /// Subscribers a frame service admits (vision plus one observer, e.g. a recorder or a test).
 pub const FRAME_MAX_SUBSCRIBERS: usize = 2;
@@ -89,6 +94,8 @@ impl Message for contract::GroundTruth {
 
 /// The frame service's name.
 pub const FRAME_SERVICE: &str = "haptics/camera/stereo";
+/// The event service fired after each frame is sent.
+pub const FRAME_ARRIVAL_SERVICE: &str = "haptics/camera/stereo/arrival";
 
 /// Shared memory the pipeline's services take at most, for the launcher's `/dev/shm` check:
 /// the frame publisher's segment (each subscriber's buffer + borrowed sample, one loan) dominates;
@@ -205,6 +212,18 @@ impl Endpoint {
             .map_err(|e| PortCreateError::Service { service: FRAME_SERVICE.to_owned(), message: e.to_string() })
     }
 
+    fn frame_arrival_service(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortCreateError> {
+        self.node
+            .service_builder(&Self::service_name(FRAME_ARRIVAL_SERVICE)?)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(FRAME_MAX_SUBSCRIBERS)
+            .open_or_create()
+            .map_err(|e| PortCreateError::Service { service: FRAME_ARRIVAL_SERVICE.to_owned(), message: e.to_string() })
+    }
+
     /// The frame publisher: statically allocated for one stereo frame of `STEREO_FRAME_BYTES`.
     pub fn frame_publisher(&self) -> Result<FramePublisher, PortCreateError> {
         let port_err =
@@ -218,7 +237,12 @@ impl Endpoint {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| port_err(e.to_string()))?;
-        Ok(FramePublisher { inner })
+        let arrival = self.frame_arrival_service()?.notifier_builder().create().map_err(|e| PortCreateError::Port {
+            service: FRAME_ARRIVAL_SERVICE.to_owned(),
+            port: "notifier",
+            message: e.to_string(),
+        })?;
+        Ok(FramePublisher { inner, arrival })
     }
 
     /// The frame subscriber: holds at most the newest frame.
@@ -226,7 +250,12 @@ impl Endpoint {
         let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| {
             PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "subscriber", message: e.to_string() }
         })?;
-        Ok(FrameSubscriber { inner })
+        let arrival = self.frame_arrival_service()?.listener_builder().create().map_err(|e| PortCreateError::Port {
+            service: FRAME_ARRIVAL_SERVICE.to_owned(),
+            port: "listener",
+            message: e.to_string(),
+        })?;
+        Ok(FrameSubscriber { inner, arrival })
     }
 }
 
@@ -271,25 +300,27 @@ impl<T: Message> Subscriber<T> {
 /// Publisher of stereo frames.
 pub struct FramePublisher {
     inner: IoxPublisher<ipc::Service, [u8], StereoFrameHeader>,
+    arrival: Notifier<ipc::Service>,
 }
 
 /// A loaned frame sample: the producer writes pixels into it in place, then sends it.
-pub struct FrameLoan {
+pub struct FrameLoan<'a> {
     inner: SampleMutUninit<ipc::Service, [MaybeUninit<u8>], StereoFrameHeader>,
+    arrival: &'a Notifier<ipc::Service>,
 }
 
 impl FramePublisher {
     /// Loans the shared-memory sample the next frame is produced into.
-    pub fn loan(&self) -> Result<FrameLoan, SendError> {
+    pub fn loan(&self) -> Result<FrameLoan<'_>, SendError> {
         let inner = self
             .inner
             .loan_slice_uninit(STEREO_FRAME_BYTES)
             .map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
-        Ok(FrameLoan { inner })
+        Ok(FrameLoan { inner, arrival: &self.arrival })
     }
 }
 
-impl FrameLoan {
+impl FrameLoan<'_> {
     /// The frame header, to fill before sending.
     pub fn header_mut(&mut self) -> &mut StereoFrameHeader {
         self.inner.user_header_mut()
@@ -304,18 +335,24 @@ impl FrameLoan {
         unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), payload.len()) }
     }
 
-    /// Sends the frame to every subscriber; `published_ns` is stamped into the header first.
+    /// Sends the frame to every subscriber, then wakes them; `published_ns` is stamped into the
+    /// header first.
     pub fn send(mut self, published_ns: u64) -> Result<(), SendError> {
         self.inner.user_header_mut().published_ns = published_ns;
         // SAFETY: see `pixels_mut`: the payload bytes are initialised memory.
         let sample = unsafe { self.inner.assume_init() };
-        sample.send().map(|_| ()).map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })
+        sample.send().map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
+        self.arrival
+            .notify()
+            .map(|_| ())
+            .map_err(|e| SendError { service: FRAME_ARRIVAL_SERVICE, message: e.to_string() })
     }
 }
 
 /// Subscriber of stereo frames.
 pub struct FrameSubscriber {
     inner: IoxSubscriber<ipc::Service, [u8], StereoFrameHeader>,
+    arrival: Listener<ipc::Service>,
 }
 
 /// A received frame, read in place in shared memory until dropped.
@@ -333,6 +370,30 @@ impl FrameSubscriber {
             newest = Some(FrameSample { inner: s });
         }
         Ok(newest)
+    }
+
+    /// The newest frame, waiting up to `timeout` for one to arrive. Sleeps on the arrival event,
+    /// so the wake-up is microseconds after the send, with no polling. A frame sent between the
+    /// check and the wait is not missed: its notification stays pending in the listener. A signal
+    /// ends the wait early (no frame), so the caller can look at its stop flag.
+    pub fn wait_for_frame(&self, timeout: Duration) -> Result<Option<FrameSample>, ReceiveError> {
+        if let Some(frame) = self.receive()? {
+            self.drain_arrivals()?;
+            return Ok(Some(frame));
+        }
+        match self.arrival.timed_wait(|_| {}, timeout) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => return Err(ReceiveError { service: FRAME_ARRIVAL_SERVICE, message: e.to_string() }),
+        }
+        self.receive()
+    }
+
+    /// Forgets notifications of frames already taken, so the next wait sleeps.
+    fn drain_arrivals(&self) -> Result<(), ReceiveError> {
+        match self.arrival.try_wait(|_| {}) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ReceiveError { service: FRAME_ARRIVAL_SERVICE, message: e.to_string() }),
+        }
     }
 }
 

@@ -1,8 +1,8 @@
 //! vision-inference: takes the newest stereo frame in place in shared memory and publishes one
 //! VisionEstimate per processed frame. Older frames are dropped and counted (by sequence gaps).
 //!
-//! Lifecycle: create (ports, ONNX Runtime and models, contact source) → tick (poll for the newest
-//! frame, estimate, publish) → stop (report). Contact sources: `ground-truth-benchmark` (the
+//! Lifecycle: create (ports, ONNX Runtime and models, contact source) → tick (sleep on the
+//! frame-arrival event, take the newest frame, estimate, publish) → stop (report). Contact sources: `ground-truth-benchmark` (the
 //! paper's C_FS condition: contact read from the twin's ground truth at the frame's capture time)
 //! and `model` (keypoints → crop at keypoint 4 → contact classifier).
 //!
@@ -27,8 +27,9 @@ use std::collections::VecDeque;
 /// Service name (node name, report file name).
 pub const SERVICE: &str = "vision-inference";
 
-/// How often the loop looks for a new frame: bounds the added hand-off latency.
-const POLL_PERIOD_NS: u64 = 250_000;
+/// Longest sleep waiting for a frame (the frame-arrival event wakes the loop at once): bounds how
+/// late a stop request is seen when no frames come.
+const WAIT_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(20);
 /// Ground-truth history kept for dating contact at capture time.
 const GROUND_TRUTH_HISTORY: usize = 4096;
 
@@ -118,10 +119,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let (mut failed, mut contact_low, mut position_low, mut non_finite) = (0u64, 0u64, 0u64, 0u64);
     let mut last_seq: Option<u64> = None;
-    let mut next_poll = clock::now_ns();
     while !lifecycle::stop_requested() {
         ground_truth.drain(|g| history.push(g))?;
-        if let Some(frame) = frames.receive()? {
+        if let Some(frame) = frames.wait_for_frame(WAIT_TIMEOUT)? {
             let received_ns = clock::now_ns();
             let header = *frame.header();
             stages.record_between(transport_frame, header.published_ns, received_ns);
@@ -204,10 +204,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             estimate.published_ns = clock::now_ns();
             estimates.send(estimate)?;
             processed += 1;
-            continue;
         }
-        next_poll = next_poll.max(clock::now_ns().saturating_sub(POLL_PERIOD_NS)) + POLL_PERIOD_NS;
-        clock::sleep_until_ns(next_poll);
     }
     common::finish(
         args,

@@ -18,13 +18,13 @@
 //!
 //! | suite | F_PSM (paper) | PosDiff (paper) |
 //! |---|---|---|
-//! | silicone, 22 test demos | 0.094 (0.079) | 0.102 (0.088) |
-//! | realistic, 28 test demos | 0.183 (0.198) | 0.145 (0.132) |
+//! | silicone, 22 test demos | 0.089 (0.079) | 0.103 (0.088) |
+//! | realistic, 28 test demos | 0.180 (0.198) | 0.139 (0.132) |
 //!
 //! With these, `haptics eval` (ground-truth contact, paper protocol) gives C_V-K_FS < C_V-K_PSM <
-//! F_PSM, PosDiff on both suites: silicone 0.074 < 0.084 < 0.094, 0.102; realistic 0.115 < 0.129 <
-//! 0.183, 0.145; mean K_PSM − K_FS (C_V-K_PSM vs C_FS-K_FS, X Y) −45 +38 N/m silicone (paper −44
-//! +37), −32 −16 N/m realistic (paper −32 −12).
+//! F_PSM, PosDiff on both suites: silicone 0.074 < 0.082 < 0.089, 0.103; realistic 0.113 < 0.131 <
+//! 0.180, 0.139; mean K_PSM − K_FS (C_V-K_PSM vs C_FS-K_FS, X Y) −46 +37 N/m silicone (paper −44
+//! +37), −38 −15 N/m realistic (paper −32 −12).
 
 use crate::estimation::metrics::force_nrmse;
 use crate::estimation::stiffness::fit_line;

@@ -10,7 +10,8 @@
 //!   label and votes on contact-labelled frames, ground-truth and visible contact, tip position,
 //!   split, viewpoint, and the image file names when rendered;
 //! - `demo_NNN/images/FFFFFF_{left,right}.png`: 960×540 RGB views of the labelled frames only
-//!   (contact frames every 45th of the first 3000, position frames every 10th), or of every Nth
+//!   (the scenario's `[labels]`; by default contact frames every 45th of the first 3000 and
+//!   position frames every 10th, as in the paper), or of every Nth
 //!   frame on request; never all frames.
 //!
 //! Everything is written into a sibling temporary directory that is renamed into place at the
@@ -204,9 +205,9 @@ fn write_all(
         image_width_px: crate::contract::FRAME_WIDTH_PX,
         image_height_px: crate::contract::FRAME_HEIGHT_PX,
         kinematics_rate_hz: 1_000_000_000 / STEP_NS,
-        contact_label_stride: labels::CONTACT_LABEL_STRIDE,
-        contact_label_prefix_frames: labels::CONTACT_LABEL_PREFIX_FRAMES,
-        position_label_stride: labels::POSITION_LABEL_STRIDE,
+        contact_label_stride: spec.labels.contact_stride_frames,
+        contact_label_prefix_frames: spec.labels.contact_prefix_frames,
+        position_label_stride: spec.labels.position_stride_frames,
         labelers: labels::LABELERS,
         image_every_nth_frame: options.image_every_nth_frame,
         split_counts: counts,
@@ -240,10 +241,10 @@ fn write_demo<'a>(
 
     let n_steps = (demo.duration_ns / STEP_NS) as usize;
     let n_frames = (0..).take_while(|&k| labels::frame_time_ns(k) < demo.duration_ns).count();
-    let contact_frames: Vec<usize> = labels::contact_label_frames(n_frames).collect();
+    let contact_frames: Vec<usize> = labels::contact_label_frames(&spec.labels, n_frames).collect();
     let image_frames: BTreeSet<usize> = match options.image_every_nth_frame {
         Some(n) => (0..n_frames).step_by(n).collect(),
-        None => contact_frames.iter().copied().chain(labels::position_label_frames(n_frames)).collect(),
+        None => contact_frames.iter().copied().chain(labels::position_label_frames(&spec.labels, n_frames)).collect(),
     };
 
     let mut sim = Simulation::new(scenario, &[demo.id])?;
@@ -300,7 +301,7 @@ fn write_demo<'a>(
         crowd_at[*f] = Some(l);
     }
     let frames_path = demo_dir.join("frames.csv");
-    write_frames_csv(&frames_path, demo, &records, &crowd_at)?;
+    write_frames_csv(&frames_path, demo, &records, &crowd_at, spec.labels.position_stride_frames)?;
 
     Ok(ManifestDemo {
         spec: demo,
@@ -316,6 +317,7 @@ fn write_frames_csv(
     demo: &DemoSpec,
     records: &[FrameRecord],
     crowd: &[Option<CrowdLabel>],
+    position_stride_frames: usize,
 ) -> Result<(), ExportError> {
     let file = File::create(path).map_err(io_err(path))?;
     let mut w = BufWriter::new(file);
@@ -346,7 +348,7 @@ fn write_frames_csv(
             demo.viewpoint,
             u8::from(sensor_in_contact(&s.sensor_force_n)),
             u8::from(s.in_contact),
-            u8::from(f % labels::POSITION_LABEL_STRIDE == 0),
+            u8::from(f % position_stride_frames.max(1) == 0),
             s.tip_pos_m[0],
             s.tip_pos_m[1],
             s.tip_pos_m[2],
@@ -396,9 +398,10 @@ mod tests {
         let demos = scenario.demonstrations();
         let d0 = &demos[0];
         let n_frames = (0..).take_while(|&k| labels::frame_time_ns(k) < d0.duration_ns).count();
-        // Images: the union of contact (every 45th) and position (every 10th) frames only.
+        // Images: the union of the contact- and position-labelled frames only.
+        let l = &scenario.spec().labels;
         let expected: BTreeSet<usize> =
-            labels::contact_label_frames(n_frames).chain(labels::position_label_frames(n_frames)).collect();
+            labels::contact_label_frames(l, n_frames).chain(labels::position_label_frames(l, n_frames)).collect();
         let pngs = fs::read_dir(out.join("demo_000/images")).unwrap().count();
         assert_eq!(pngs, 2 * expected.len());
         assert!(pngs < 2 * n_frames);
@@ -410,7 +413,7 @@ mod tests {
         assert_eq!(rows.len(), n_frames + 1);
         assert_eq!(rows[0].split(',').count(), 15 + 3 * STEREO_KEYPOINTS);
         let labelled = rows[1..].iter().filter(|r| !r.split(',').nth(7).unwrap().is_empty()).count();
-        assert_eq!(labelled, labels::contact_label_frames(n_frames).count());
+        assert_eq!(labelled, labels::contact_label_frames(l, n_frames).count());
         let manifest: serde_json::Value =
             serde_json::from_str(&fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
         assert_eq!(manifest["split_counts"]["test"], 1);

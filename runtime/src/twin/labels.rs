@@ -5,21 +5,16 @@
 //! tissue), not the sensor, so on plastic tissue (grasped, nearly no force) they say "contact"
 //! where the sensor does not, as the paper observed.
 //!
-//! Downsampling as in the paper: contact labels on every 45th frame of the first 3000 frames of a
-//! demonstration; position labels on every 10th frame. Deterministic from a seed.
+//! Which frames carry labels is the scenario's `[labels]` (`LabelSpec`); its defaults are the
+//! paper's downsampling: contact labels on every 45th frame of the first 3000 frames of a
+//! demonstration, position labels on every 10th frame. Deterministic from a seed.
 
-use crate::twin::scenario::mix_seed;
+use crate::twin::scenario::{LabelSpec, mix_seed};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// Camera frame rate of the twin.
 pub const FRAME_RATE_HZ: u64 = 30;
-/// Contact labels on every this-many-th frame.
-pub const CONTACT_LABEL_STRIDE: usize = 45;
-/// Contact labels only within this many first frames of a demonstration.
-pub const CONTACT_LABEL_PREFIX_FRAMES: usize = 3000;
-/// Position labels on every this-many-th frame.
-pub const POSITION_LABEL_STRIDE: usize = 10;
 /// Labelers per labelled image.
 pub const LABELERS: usize = 5;
 /// A labeler's error probability far from any contact transition.
@@ -35,13 +30,13 @@ pub fn frame_time_ns(index: usize) -> u64 {
 }
 
 /// Frames of a demonstration (`n_frames` long) that get contact labels.
-pub fn contact_label_frames(n_frames: usize) -> impl Iterator<Item = usize> {
-    (0..n_frames.min(CONTACT_LABEL_PREFIX_FRAMES)).step_by(CONTACT_LABEL_STRIDE)
+pub fn contact_label_frames(spec: &LabelSpec, n_frames: usize) -> impl Iterator<Item = usize> {
+    (0..n_frames.min(spec.contact_prefix_frames)).step_by(spec.contact_stride_frames.max(1))
 }
 
 /// Frames that get position labels.
-pub fn position_label_frames(n_frames: usize) -> impl Iterator<Item = usize> {
-    (0..n_frames).step_by(POSITION_LABEL_STRIDE)
+pub fn position_label_frames(spec: &LabelSpec, n_frames: usize) -> impl Iterator<Item = usize> {
+    (0..n_frames).step_by(spec.position_stride_frames.max(1))
 }
 
 /// The five votes on one image and their mean (the training label).
@@ -128,10 +123,10 @@ mod tests {
 
     #[test]
     fn downsampling_follows_the_paper() {
-        let c: Vec<usize> = contact_label_frames(5000).collect();
+        let c: Vec<usize> = contact_label_frames(&LabelSpec::default(), 5000).collect();
         assert_eq!(c.len(), 3000 / 45 + 1);
         assert!(c.iter().all(|f| f % 45 == 0 && *f < 3000));
-        assert_eq!(position_label_frames(95).count(), 10);
+        assert_eq!(position_label_frames(&LabelSpec::default(), 95).count(), 10);
         assert_eq!(frame_time_ns(30), 1_000_000_000);
     }
 }

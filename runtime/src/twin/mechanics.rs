@@ -33,7 +33,7 @@
 use crate::contract::PSM_JOINTS;
 use crate::kinematics::{Arm, Psm, Tool};
 use crate::twin::scenario::{
-    CHAIN_JOINTS, DemoKind, DemoSpec, DynamicsSpec, Scenario, ScenarioSpec, workspace_corners,
+    CHAIN_JOINTS, DemoKind, DemoSpec, DynamicsSpec, Scenario, ScenarioSpec, SitePattern, workspace_corners,
 };
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -181,10 +181,16 @@ fn build_path(s: &ScenarioSpec, demo: &DemoSpec, rng: &mut ChaCha8Rng) -> Path {
         let speed = u(rng, m.speed_m_per_s);
         let mut cycle: Vec<([f64; 3], f64, bool, f64)> = Vec::new(); // pos, jaw, grasp, dwell after
         // A contact point that leaves room for the lateral motion inside the workspace.
-        let r = (radius - lateral_max).max(0.0) * rng.random::<f64>().sqrt();
+        let rim = (radius - lateral_max).max(0.0);
+        let radial = rng.random::<f64>();
         let a = rng.random_range(0.0..std::f64::consts::TAU);
+        let random_dir = rng.random_range(0.0..std::f64::consts::TAU);
+        let (r, dir) = match m.site_pattern {
+            SitePattern::Disk => (rim * radial.sqrt(), random_dir),
+            // Along the rim (tangential), so the lateral travel stays inside the workspace box.
+            SitePattern::Ring => (rim, a + std::f64::consts::FRAC_PI_2),
+        };
         let (px, py) = (cx + r * a.cos(), cy + r * a.sin());
-        let dir = rng.random_range(0.0..std::f64::consts::TAU);
         let lat = u(rng, m.lateral_m);
         let (dx, dy) = (lat * dir.cos(), lat * dir.sin());
         let h = z0 + hover;

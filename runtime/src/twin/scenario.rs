@@ -45,6 +45,12 @@
 //! pull_height_m = [0.008, 0.016]   # retraction lift above the surface
 //! lateral_m = [0.002, 0.006]       # lateral motion while in contact
 //! speed_m_per_s = [0.006, 0.015]
+//! site_pattern = "disk"            # "disk" (uniform) | "ring" (on the rim, lateral along it)
+//!
+//! [labels]                         # optional; the defaults are the paper's downsampling
+//! contact_stride_frames = 45       # crowd contact labels on every Nth frame ...
+//! contact_prefix_frames = 3000     # ... of the first this-many frames
+//! position_stride_frames = 10
 //!
 //! [controller]                     # joint servo: second-order tracking, deflected by contact
 //! bandwidth_hz = 30.0
@@ -270,6 +276,42 @@ pub struct MotionSpec {
     pub lateral_m: Range,
     /// Path speed.
     pub speed_m_per_s: Range,
+    /// Where the contact sites lie (default `disk`).
+    #[serde(default)]
+    pub site_pattern: SitePattern,
+}
+
+/// `motion.site_pattern`: where a demonstration's contact sites lie around the tissue centre.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SitePattern {
+    /// Uniform over the disk that leaves room for the lateral travel; lateral travel in a random
+    /// direction.
+    #[default]
+    Disk,
+    /// On the rim of that disk, lateral travel along the rim. Every demonstration then spans
+    /// nearly the same box, so a per-demonstration min–max normalised position (paper Eq. 4) is
+    /// predictable from one frame, as with the paper's long demonstrations.
+    Ring,
+}
+
+/// `[labels]`: which video frames carry labels. The defaults are the paper's downsampling (crowd
+/// contact labels on every 45th of the first 3000 frames; position labels on every 10th).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LabelSpec {
+    /// Crowd contact labels on every this-many-th frame.
+    pub contact_stride_frames: usize,
+    /// Crowd contact labels only within this many first frames of a demonstration.
+    pub contact_prefix_frames: usize,
+    /// Position labels on every this-many-th frame.
+    pub position_stride_frames: usize,
+}
+
+impl Default for LabelSpec {
+    fn default() -> Self {
+        Self { contact_stride_frames: 45, contact_prefix_frames: 3000, position_stride_frames: 10 }
+    }
 }
 
 /// `[controller]`: the joint servo.
@@ -353,6 +395,9 @@ pub struct ScenarioSpec {
     pub dynamics: DynamicsSpec,
     /// `[sensor]`.
     pub sensor: SensorSpec,
+    /// `[labels]` (optional: the paper's downsampling).
+    #[serde(default)]
+    pub labels: LabelSpec,
     /// `[[viewpoints]]`.
     pub viewpoints: Vec<Viewpoint>,
 }
@@ -614,6 +659,17 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         p.push("motion.lateral_m", "lateral travel must not exceed motion.workspace_radius_m");
     }
 
+    let l = &s.labels;
+    for (name, v) in [
+        ("labels.contact_stride_frames", l.contact_stride_frames),
+        ("labels.contact_prefix_frames", l.contact_prefix_frames),
+        ("labels.position_stride_frames", l.position_stride_frames),
+    ] {
+        if v == 0 {
+            p.push(name, "must be at least 1");
+        }
+    }
+
     let c = &s.controller;
     p.range("controller.bandwidth_hz", c.bandwidth_hz, 0.5, 100.0);
     p.range("controller.damping_ratio", c.damping_ratio, 0.3, 3.0);
@@ -738,13 +794,19 @@ mod tests {
     fn nan_and_inverted_ranges_name_their_keys() {
         let text = silicone_text()
             .replace("noise_n = 0.02", "noise_n = nan")
-            .replace("duration_s = [20.0, 30.0]", "duration_s = [30.0, 20.0]")
+            .replace("duration_s = [40.0, 50.0]", "duration_s = [50.0, 40.0]")
+            .replace("contact_stride_frames = 20", "contact_stride_frames = 0")
             .replace(
                 "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 60.0, max = 320.0 }",
                 "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 320.0, max = 60.0 }",
             );
         let keys = problem_keys(&text);
-        for k in ["sensor.noise_n", "demonstrations.duration_s", "tissue.k_x_n_per_m.min..max"] {
+        for k in [
+            "sensor.noise_n",
+            "demonstrations.duration_s",
+            "tissue.k_x_n_per_m.min..max",
+            "labels.contact_stride_frames",
+        ] {
             assert!(keys.iter().any(|x| x == k), "{k} missing from {keys:?}");
         }
     }

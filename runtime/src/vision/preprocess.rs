@@ -153,9 +153,9 @@ pub fn crop_rect(u: f32, v: f32, width: usize, height: usize, view_w: usize, vie
         if !centre.is_finite() {
             return max / 2;
         }
-        // round(centre) − size / 2 (integer half, ties to even like numpy/Python, which the
-        // training pipeline uses), clamped.
-        let start = centre.round_ties_even() as i64 - (size / 2) as i64;
+        // floor(centre + 0.5) − size / 2 (integer half), clamped: the training pipeline's rule
+        // (`models/common.py::crop_origin`), so a crop matches its training crops to the pixel.
+        let start = (centre + 0.5).floor() as i64 - (size / 2) as i64;
         start.clamp(0, max as i64) as usize
     };
     CropRect { x: place(u, width, view_w), y: place(v, height, view_h), width, height }
@@ -298,8 +298,8 @@ mod tests {
         assert_eq!((r(117.0, 117.0).x, r(117.0, 117.0).y), (0, 0), "exactly touching");
         assert_eq!((r(843.0, 423.0).x, r(843.0, 423.0).y), (726, 306), "exactly touching");
         assert_eq!(r(f32::NAN, 270.0).x, 363);
-        // Ties round to even, as in the training pipeline: round(480.5) = 480, round(481.5) = 482.
-        assert_eq!((r(480.5, 270.0).x, r(481.5, 270.0).x), (363, 365));
+        // Halves round up, as in the training pipeline: floor(480.5 + 0.5) = 481, 481.5 → 482.
+        assert_eq!((r(480.5, 270.0).x, r(481.5, 270.0).x), (364, 365));
     }
 
     #[test]
