@@ -62,6 +62,11 @@ def main():
                 print(f"| {suite} | {model} | not run | | | | {pp} |"); continue
             t = r[model][key]
             print(f"| {suite} | {model} | {t['overall']:.3f} ± {t['overall_std']:.3f} | {t['x']:.3f} | {t['y']:.3f} | {t['z']:.3f} | {pp} |")
+    for model in ("gnn", "fcn"):
+        for key, what in (("silicone_test_seen_viewpoints", "training viewpoints"), ("silicone_test_unseen_viewpoints", "unseen viewpoints")):
+            if model in r and key in r[model]:
+                t = r[model][key]
+                print(f"| silicone, {what} only ({t['n_demos']} demos) | {model} | {t['overall']:.3f} ± {t['overall_std']:.3f} | {t['x']:.3f} | {t['y']:.3f} | {t['z']:.3f} | - |")
     kp = load("keypoints.json")
     if kp:
         print("\n## Keypoint detector (full-res pixel error on visible keypoints)\n")

@@ -23,14 +23,17 @@ python3 train_keypoints.py --minutes 14 --ft-minutes 3                   2>&1 | 
 cp "$CK/keypoints.pt" "$CK/keypoints_run1.pt"
 python3 train_keypoints.py --init "$CK/keypoints_run1.pt" --lr 1e-3 --minutes 11 --ft-minutes 3 \
                                                                           2>&1 | tee "$DATA/logs/keypoints2.log"
-# 2. position estimators (FCN, GNN), silicone then fine-tuned on realistic (4 px noise, invisible keypoints randomised)
+# 2. position estimators (FCN, GNN), silicone then fine-tuned on realistic (detector-like keypoint noise: 3 px shared
+#    by both views + 1.2 px per view; invisible keypoints randomised)
 python3 train_position.py --models fcn --minutes 4                        2>&1 | tee "$DATA/logs/position_fcn.log"
 python3 train_position.py --models gnn --minutes 4                        2>&1 | tee "$DATA/logs/position_gnn.log"
 # 3. contact classifiers: small CNN on crowd labels (default) and on contact_gt (comparison)
-python3 train_contact.py --model small_cnn --labels crowd,gt --minutes 7 --ft-minutes 2.5 --lr 1e-3 \
+python3 train_contact.py --model small_cnn --labels crowd,gt --minutes 10 --ft-minutes 3 --lr 1e-3 \
                                                                           2>&1 | tee "$DATA/logs/contact_small_cnn.log"
-# 4. EfficientNet-B3 (crowd labels only; 43 MB, written outside the repository)
-python3 train_contact.py --model efficientnet_b3 --labels crowd --minutes 12 --ft-minutes 4 --bs 16 --lr 1e-3 \
+# 4. EfficientNet-B3 (crowd labels only; 43 MB, written outside the repository). Lighter augmentation than the
+#    paper's (jitter 20 px, no rotation / erasing): under the full set it stayed at the label prior for 400 steps.
+python3 train_contact.py --model efficientnet_b3 --labels crowd --minutes 45 --ft-minutes 8 --bs 16 --lr 1e-3 \
+    --jitter-px 20 --no-geometric \
     --onnx-out "$DATA/contact_efficientnet_b3.onnx"                       2>&1 | tee "$DATA/logs/contact_efficientnet_b3.log"
 # 5. parity (PyTorch vs ONNX Runtime) + latency, end-to-end check, summary tables
 python3 check_onnx.py --effnet "$DATA/contact_efficientnet_b3.onnx"       2>&1 | tee "$DATA/logs/check_onnx.log"

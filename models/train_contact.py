@@ -100,12 +100,14 @@ def norm(u8_nhwc):
     return (x - MEAN) / STD
 
 
-def augment_batch(imgs, centre, idx, rng):
+def augment_batch(imgs, centre, idx, rng, jitter=JITTER, geometric=True):
     """Paper augmentations, vectorised over the batch: crop-centre jitter +-75 px, flips, random rotation
-    (+-15 deg), colour jitter (brightness / contrast / saturation), random erasing."""
+    (+-15 deg), colour jitter (brightness / contrast / saturation), random erasing. `jitter` and `geometric`
+    (rotation and erasing) can be lightened: EfficientNet-B3 from scratch did not leave the label prior within
+    the CPU budget under the full set (train loss 0.688 after 400 steps)."""
     out = []
     for i in idx:
-        cu, cv = centre[i] + rng.uniform(-JITTER, JITTER, 2)
+        cu, cv = centre[i] + rng.uniform(-jitter, jitter, 2)
         x0, y0 = C.crop_origin(cu, cv)
         out.append(imgs[i, y0:y0 + C.CROP, x0:x0 + C.CROP])
     x = torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255.0
@@ -114,7 +116,7 @@ def augment_batch(imgs, centre, idx, rng):
     x[hf] = x[hf].flip(-1)
     vf = torch.from_numpy(rng.rand(b) < 0.2)
     x[vf] = x[vf].flip(-2)
-    ang = torch.from_numpy(np.where(rng.rand(b) < 0.3, rng.uniform(-15, 15, b), 0.0) * np.pi / 180).float()
+    ang = torch.from_numpy(np.where(rng.rand(b) < (0.3 if geometric else 0.0), rng.uniform(-15, 15, b), 0.0) * np.pi / 180).float()
     theta = torch.zeros(b, 2, 3)
     theta[:, 0, 0] = torch.cos(ang); theta[:, 0, 1] = -torch.sin(ang)
     theta[:, 1, 0] = torch.sin(ang); theta[:, 1, 1] = torch.cos(ang)
@@ -129,7 +131,7 @@ def augment_batch(imgs, centre, idx, rng):
     x = (x - g) * u(0.7, 1.3) + g                                    # saturation
     x = x * (1 + torch.from_numpy(rng.uniform(-0.05, 0.05, (b, 3, 1, 1))).float())  # mild colour cast
     for j in range(b):                                               # random erasing
-        if rng.rand() < 0.3:
+        if geometric and rng.rand() < 0.3:
             eh, ew = rng.randint(15, 50, 2)
             ey, ex = rng.randint(0, C.CROP - eh), rng.randint(0, C.CROP - ew)
             x[j, :, ey:ey + eh, ex:ex + ew] = torch.from_numpy(rng.rand(3, 1, 1)).float()
@@ -163,7 +165,7 @@ def metrics(p, gt, demo=None):
     return r
 
 
-def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, select_on_train=False):
+def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, select_on_train=False, aug=None):
     imgs, centre, crowd, gt, _ = data
     target = crowd if label == "crowd" else gt.astype(np.float32)
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=wd)
@@ -177,7 +179,7 @@ def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, selec
             idx = perm[s:s + bs]
             if len(idx) < 2:
                 continue
-            x = augment_batch(imgs, centre, idx, rng)
+            x = augment_batch(imgs, centre, idx, rng, **(aug or {}))
             y = torch.from_numpy(target[idx])
             loss = F.cross_entropy(model(x), torch.stack([1 - y, y], 1))  # soft targets
             opt.zero_grad(); loss.backward(); opt.step()
@@ -196,13 +198,47 @@ def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, selec
         log.append(dict(epoch=ep + 1, t=t(), train_loss=float(np.mean(tl)), sel=score, val_vs_gt=vm))
         if best is None or score > best:
             best = score; torch.save(model.state_dict(), ckpt)
-        if ep % 5 == 0 or t() > minutes * 60:
+        if ep % 5 == 0 or t() > minutes * 60 or args_verbose():
             print(f"[{tag}] ep {ep + 1} t={t():.0f}s train={np.mean(tl):.4f} sel={score:.4f} val={vm}", flush=True)
         if t() > minutes * 60:
             print(f"[{tag}] time budget reached after {ep + 1} epochs", flush=True)
             break
     model.load_state_dict(torch.load(ckpt))
     return model, log
+
+
+def calibrate(model, crops_u8, labels):
+    """Moves the decision point p = 0.5 to the threshold that maximises F1 against `labels` >= 0.5 (the crowd
+    majority for crowd-trained models, contact_gt for the _gt variants) on `crops_u8`, by adding -logit(t) to the contact logit (the last Linear's bias), so every
+    consumer keeps reading p >= 0.5 (the runtime's hysteresis sits around it). Soft crowd targets make the raw
+    model conservative near transitions. A crowd model is calibrated with crowd labels only, so it needs no force
+    sensor. Returns t."""
+    p = predict(model, crops_u8)
+    target = np.asarray(labels) >= 0.5
+    best_t, best_f1 = 0.5, -1.0
+    for t in np.arange(0.05, 0.951, 0.025):
+        pr = p >= t
+        tp = (pr & target).sum(); fp = (pr & ~target).sum(); fn = (~pr & target).sum()
+        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+        if f1 > best_f1 + 1e-9:
+            best_t, best_f1 = float(t), float(f1)
+    head = [m for m in model.modules() if isinstance(m, nn.Linear)][-1]
+    with torch.no_grad():
+        head.bias[1] -= float(np.log(best_t / (1 - best_t)))
+    return best_t
+
+
+def exact_crops(full):
+    """Un-jittered crops of cached full images (imgs, centre, ...)."""
+    out = []
+    for i in range(len(full[0])):
+        x0, y0 = C.crop_origin(*full[1][i])
+        out.append(full[0][i, y0:y0 + C.CROP, x0:x0 + C.CROP])
+    return np.stack(out)
+
+
+def args_verbose():
+    return os.environ.get("CONTACT_LOG_EVERY_EPOCH") == "1"
 
 
 def export(model, path):
@@ -223,15 +259,15 @@ def main():
     ap.add_argument("--bs", type=int, default=32)
     ap.add_argument("--onnx-out", default=None, help="where the silicone crowd-label model goes (default models/onnx)")
     ap.add_argument("--no-finetune", action="store_true")
+    ap.add_argument("--jitter-px", type=float, default=JITTER, help="crop-centre jitter (paper: 75)")
+    ap.add_argument("--no-geometric", action="store_true", help="no random rotation or erasing (paper: both)")
+    ap.add_argument("--calibrate-only", action="store_true",
+                    help="load the trained checkpoints instead of training; calibrate, export and score them")
     args = ap.parse_args()
     os.makedirs(C.CKPT_DIR, exist_ok=True); os.makedirs(C.ONNX_DIR, exist_ok=True)
     tr = cache_full("silicone", "train", True)
     va_full = cache_full("silicone", "validation", True)
-    vcrops = []
-    for i in range(len(va_full[0])):
-        x0, y0 = C.crop_origin(*va_full[1][i])
-        vcrops.append(va_full[0][i, y0:y0 + C.CROP, x0:x0 + C.CROP])
-    val = (np.stack(vcrops), va_full[3], va_full[2])
+    val = (exact_crops(va_full), va_full[3], va_full[2])
     rtr = cache_full("realistic", "train", True)
     st = cache_crops("silicone", "test")
     rt = cache_crops("realistic", "test")
@@ -239,14 +275,23 @@ def main():
           f"realistic ft {len(rtr[0])}, test silicone {len(st[0])} realistic {len(rt[0])}", flush=True)
     out_path = os.path.join(C.MODELS_DIR, "results", f"contact_{args.model}.json")
     res = json.load(open(out_path)) if os.path.exists(out_path) else {}
+    aug = dict(jitter=args.jitter_px, geometric=not args.no_geometric)
     for label in args.labels.split(","):
         C.seed_all()
         tag = f"{args.model}-{label}"
         t = C.Timer()
         model = MODELS[args.model]()
-        model, log = train(model, tr, val, label, args.epochs, args.lr, args.wd, args.bs, args.minutes,
-                           os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}.pt"), tag)
-        r = dict(train_s=t(), epochs=len(log), params=sum(p.numel() for p in model.parameters()))
+        ckpt = os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}.pt")
+        if args.calibrate_only:
+            model.load_state_dict(torch.load(ckpt)); log = res.get(label, {}).get("log_tail", [])
+            r = {k: v for k, v in res.get(label, {}).items() if k in ("train_s", "epochs", "params", "augmentation", "log_tail")}
+        else:
+            model, log = train(model, tr, val, label, args.epochs, args.lr, args.wd, args.bs, args.minutes, ckpt, tag, aug=aug)
+            r = dict(train_s=t(), epochs=len(log), params=sum(p.numel() for p in model.parameters()), augmentation=aug)
+        r["silicone_test_uncalibrated"] = metrics(predict(model, st[0]), st[1], st[3])
+        # decision threshold from the validation split's crowd labels, folded into the model
+        r["threshold_silicone"] = calibrate(model, val[0], val[2] if label == "crowd" else val[1])
+        print(f"[contact] {tag} threshold {r['threshold_silicone']:.3f} (validation split) folded in", flush=True)
         suffix = "" if label == "crowd" else "_gt"
         out = os.path.join(C.ONNX_DIR, f"contact_{args.model}{suffix}.onnx")
         if args.onnx_out and label == "crowd":
@@ -257,11 +302,18 @@ def main():
         r["realistic_test_zero_shot"] = metrics(predict(model, rt[0]), rt[1], rt[3])
         print(f"[contact] {tag} silicone test {r['silicone_test']['pooled']}", flush=True)
         if not args.no_finetune:
+            model.load_state_dict(torch.load(ckpt))  # fine-tune from the trained weights, not the calibrated ones
             t = C.Timer()
-            model, log2 = train(model, rtr, None, label, args.epochs, args.lr, args.wd, args.bs, args.ft_minutes,
-                                os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}_realistic.pt"), tag + "-ft",
-                                select_on_train=True)
-            r.update(ft_s=t(), ft_epochs=len(log2))
+            ckpt_ft = os.path.join(C.CKPT_DIR, f"contact_{args.model}_{label}_realistic.pt")
+            if args.calibrate_only:
+                model.load_state_dict(torch.load(ckpt_ft))
+                r.update({k: v for k, v in res.get(label, {}).items() if k in ("ft_s", "ft_epochs")})
+            else:
+                model, log2 = train(model, rtr, None, label, args.epochs, args.lr, args.wd, args.bs, args.ft_minutes,
+                                    ckpt_ft, tag + "-ft", select_on_train=True, aug=aug)
+                r.update(ft_s=t(), ft_epochs=len(log2))
+            # no realistic validation split (paper): the threshold comes from the training frames' crowd labels
+            r["threshold_realistic"] = calibrate(model, exact_crops(rtr), rtr[2] if label == "crowd" else rtr[3])
             if label == "crowd" or args.model == "small_cnn":
                 out = out.replace(".onnx", "_realistic.onnx")
                 export(model, out); r["onnx_realistic"] = out

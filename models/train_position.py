@@ -194,6 +194,7 @@ def main():
                     help="Gaussian detector error shared by a keypoint's left and right detections (px)")
     ap.add_argument("--noise-px", type=float, default=1.2, help="Gaussian detector error of each view on its own (px)")
     ap.add_argument("--no-invisible-corruption", action="store_true")
+    ap.add_argument("--wd", type=float, default=None, help="L2 (Adam weight decay); default: the paper's 1e-4")
     args = ap.parse_args()
     os.makedirs(C.CKPT_DIR, exist_ok=True); os.makedirs(C.ONNX_DIR, exist_ok=True)
     sil = C.load_suite("silicone")
@@ -208,7 +209,9 @@ def main():
     print(f"[pos] silicone train {len(x)} val {len(xv)} test {len(xs)}; realistic ft-train {len(xr)} test {len(xrt)}", flush=True)
     out_path = os.path.join(C.MODELS_DIR, "results", "position.json")
     for name in args.models.split(","):
-        cfg = CFG[name]
+        cfg = dict(CFG[name])
+        if args.wd is not None:
+            cfg["wd"] = args.wd
         C.seed_all()
         t = C.Timer()
         model = cfg["cls"]()

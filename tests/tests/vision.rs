@@ -537,7 +537,7 @@ fn f1(pairs: &[(bool, bool)]) -> f64 {
 
 #[test]
 fn trained_models_on_freshly_rendered_test_demonstrations() {
-    let Some(acc) = measure_trained(15) else { return };
+    let Some(acc) = measure_trained(25) else { return };
     let mut errs = acc.keypoint_errors_px.clone();
     errs.sort_by(f32::total_cmp);
     let median = errs[errs.len() / 2];
@@ -576,15 +576,14 @@ fn trained_models_on_freshly_rendered_test_demonstrations() {
     }
 }
 
-// Measured with the committed models (train branch 656c4dd: keypoints.onnx, contact_small_cnn.onnx,
-// position_fcn.onnx) through this Rust pipeline on 1112 frames of the 22 silicone test
-// demonstrations (every 15th frame): keypoint median error 5.7 px (p90 174 px: keypoints 0/1 are
-// never visible in silicone, so the detector's output for them is arbitrary; the position model
-// is trained to ignore them); normalised position RMSE 0.277 from predicted keypoints (0.274 from
-// the true keypoints; the training pipeline's own figure: 0.273); contact F1 0.832 (0.836 with the
-// crop at the true keypoint 4), mean p 0.667 in contact vs 0.128 out. Thresholds leave a margin for
-// float and scheduling differences, not for a worse model.
-const KEYPOINT_MEDIAN_PX_MAX: f32 = 8.0;
-const POSITION_RMSE_MAX: f64 = 0.32;
-const CONTACT_SEPARATION_MIN: f64 = 0.4;
-const CONTACT_F1_MIN: f64 = 0.78;
+// Measured with the committed models (keypoints.onnx, contact_small_cnn.onnx with its calibrated
+// threshold, position_fcn.onnx) through this Rust pipeline on 1199 frames of the 22 silicone test
+// demonstrations (every 25th frame of the 40-50 s demonstrations): keypoint median error 3.5 px
+// (p90 9.0 px); normalised position RMSE 0.233 from predicted keypoints (0.232 from the true
+// keypoints; the training pipeline's own figure: 0.232); contact F1 0.936 (0.939 with the crop at
+// the true keypoint 4), mean p 0.870 in contact vs 0.211 out. Thresholds leave a margin for float
+// and scheduling differences, not for a worse model.
+const KEYPOINT_MEDIAN_PX_MAX: f32 = 5.0;
+const POSITION_RMSE_MAX: f64 = 0.27;
+const CONTACT_SEPARATION_MIN: f64 = 0.5;
+const CONTACT_F1_MIN: f64 = 0.90;
