@@ -237,11 +237,8 @@ impl Endpoint {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| port_err(e.to_string()))?;
-        let arrival = self.frame_arrival_service()?.notifier_builder().create().map_err(|e| PortCreateError::Port {
-            service: FRAME_ARRIVAL_SERVICE.to_owned(),
-            port: "notifier",
-            message: e.to_string(),
-        })?;
+        let arrival =
+            self.frame_arrival_service()?.notifier_builder().create().map_err(arrival_port_err("notifier"))?;
         Ok(FramePublisher { inner, arrival })
     }
 
@@ -250,13 +247,15 @@ impl Endpoint {
         let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| {
             PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "subscriber", message: e.to_string() }
         })?;
-        let arrival = self.frame_arrival_service()?.listener_builder().create().map_err(|e| PortCreateError::Port {
-            service: FRAME_ARRIVAL_SERVICE.to_owned(),
-            port: "listener",
-            message: e.to_string(),
-        })?;
+        let arrival =
+            self.frame_arrival_service()?.listener_builder().create().map_err(arrival_port_err("listener"))?;
         Ok(FrameSubscriber { inner, arrival })
     }
+}
+
+/// The error of creating a port of the frame-arrival event service.
+fn arrival_port_err<E: std::fmt::Display>(port: &'static str) -> impl FnOnce(E) -> PortCreateError {
+    move |e| PortCreateError::Port { service: FRAME_ARRIVAL_SERVICE.to_owned(), port, message: e.to_string() }
 }
 
 /// Publisher of fixed-size messages.
