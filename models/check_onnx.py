@@ -85,6 +85,13 @@ def main():
         if not (os.path.exists(path) and os.path.exists(ckpt)):
             print("skip (missing)", path); continue
         model = cls(); model.load_state_dict(torch.load(ckpt)); model.eval()
+        key = os.path.basename(path)
+        if key.startswith("contact_"):
+            # the export carries the calibrated decision threshold; fold the same into the reference
+            name = "efficientnet_b3" if "efficientnet_b3" in key else "small_cnn"
+            t = TC.folded_threshold(name, "gt" if "_gt" in key else "crowd", "realistic" if "realistic" in key else "silicone")
+            if t is not None:
+                TC.fold_threshold(model, t)
         sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
         onames = [o.name for o in sess.get_outputs()]
         diffs = {o: 0.0 for o in onames}
@@ -100,7 +107,6 @@ def main():
                 diffs[o] = max(diffs[o], d)
                 rel[o] = max(rel[o], d / (float(np.abs(r.numpy()).max()) + 1e-12))
         io = dict(inputs={i.name: i.shape for i in sess.get_inputs()}, outputs={o.name: o.shape for o in sess.get_outputs()})
-        key = os.path.basename(path)
         parity[key] = dict(max_abs_diff=diffs, max_rel_diff=rel, io=io, size_bytes=os.path.getsize(path),
                            ok=all(v < 1e-3 for v in rel.values()))
         print(key, parity[key], flush=True)

@@ -222,10 +222,22 @@ def calibrate(model, crops_u8, labels):
         f1 = 2 * tp / max(2 * tp + fp + fn, 1)
         if f1 > best_f1 + 1e-9:
             best_t, best_f1 = float(t), float(f1)
+    fold_threshold(model, best_t)
+    return best_t
+
+
+def fold_threshold(model, t):
+    """Adds -logit(t) to the contact logit, so softmax p >= 0.5 of the result equals p >= t of `model`."""
     head = [m for m in model.modules() if isinstance(m, nn.Linear)][-1]
     with torch.no_grad():
-        head.bias[1] -= float(np.log(best_t / (1 - best_t)))
-    return best_t
+        head.bias[1] -= float(np.log(t / (1 - t)))
+
+
+def folded_threshold(model_name, label, suite):
+    """The threshold folded into an export, from results/contact_<model>.json (None: not calibrated)."""
+    path = os.path.join(C.MODELS_DIR, "results", f"contact_{model_name}.json")
+    res = json.load(open(path)) if os.path.exists(path) else {}
+    return res.get(label, {}).get(f"threshold_{suite}")
 
 
 def exact_crops(full):
