@@ -198,8 +198,8 @@ def train(model, data, val, label, epochs, lr, wd, bs, minutes, ckpt, tag, selec
         log.append(dict(epoch=ep + 1, t=t(), train_loss=float(np.mean(tl)), sel=score, val_vs_gt=vm))
         if best is None or score > best:
             best = score; torch.save(model.state_dict(), ckpt)
-        if ep % 5 == 0 or t() > minutes * 60 or args_verbose():
-            print(f"[{tag}] ep {ep + 1} t={t():.0f}s train={np.mean(tl):.4f} sel={score:.4f} val={vm}", flush=True)
+        # every epoch: an epoch takes minutes on this CPU, and the log is how a run is watched
+        print(f"[{tag}] ep {ep + 1} t={t():.0f}s train={np.mean(tl):.4f} sel={score:.4f} val={vm}", flush=True)
         if t() > minutes * 60:
             print(f"[{tag}] time budget reached after {ep + 1} epochs", flush=True)
             break
@@ -247,10 +247,6 @@ def exact_crops(full):
         x0, y0 = C.crop_origin(*full[1][i])
         out.append(full[0][i, y0:y0 + C.CROP, x0:x0 + C.CROP])
     return np.stack(out)
-
-
-def args_verbose():
-    return os.environ.get("CONTACT_LOG_EVERY_EPOCH") == "1"
 
 
 def export(model, path):
