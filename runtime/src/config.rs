@@ -3,6 +3,7 @@
 //! problems are reported at once with their key paths before anything starts.
 
 use crate::estimation::{EstimatorParams, ShapingParams};
+use crate::kinematics::psm::{Arm, Tool};
 use crate::validate::{Problem, Problems};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -62,13 +63,35 @@ impl Default for RunConfig {
 pub struct TwinConfig {
     /// A suite name (`silicone`, `realistic`) or the path of a scenario TOML file.
     pub scenario: String,
-    /// Which demonstrations play, looping: `train`, `validation`, `test` or `all`.
-    pub split: String,
+    /// Which demonstrations play, looping.
+    pub split: DemoSplit,
 }
 
 impl Default for TwinConfig {
     fn default() -> Self {
-        Self { scenario: "silicone".into(), split: "test".into() }
+        Self { scenario: "silicone".into(), split: DemoSplit::Test }
+    }
+}
+
+/// A scenario's demonstrations by split (`twin.split`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DemoSplit {
+    Train,
+    Validation,
+    Test,
+    All,
+}
+
+impl DemoSplit {
+    /// The name as written in config.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Train => "train",
+            Self::Validation => "validation",
+            Self::Test => "test",
+            Self::All => "all",
+        }
     }
 }
 
@@ -481,9 +504,9 @@ pub enum ReplayFormat {
 pub struct KinematicsConfig {
     pub source: KinematicsSource,
     /// `psm` or `psm-si`.
-    pub arm: String,
+    pub arm: Arm,
     /// Tool name, e.g. `large-needle-driver`.
-    pub tool: String,
+    pub tool: Tool,
     /// Publishing period.
     pub period_us: u64,
     pub cpu: Option<usize>,
@@ -495,8 +518,8 @@ impl Default for KinematicsConfig {
     fn default() -> Self {
         Self {
             source: KinematicsSource::Twin,
-            arm: "psm".into(),
-            tool: "large-needle-driver".into(),
+            arm: Arm::Psm,
+            tool: Tool::LargeNeedleDriver,
             period_us: 1000,
             cpu: None,
             replay: ReplayConfig::default(),
@@ -624,9 +647,6 @@ impl Config {
         }
         p.range("run.ready_timeout_s", self.run.ready_timeout_s, 0.1, 600.0);
         p.range("run.stop_timeout_s", self.run.stop_timeout_s, 0.1, 60.0);
-        if !["train", "validation", "test", "all"].contains(&self.twin.split.as_str()) {
-            p.push("twin.split", format!("`{}` is not one of train, validation, test, all", self.twin.split));
-        }
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;
@@ -699,12 +719,6 @@ impl Config {
             }
         }
         self.force.estimator.validate("force.estimator", &mut p);
-        if let Err(e) = self.kinematics.arm.parse::<crate::kinematics::psm::Arm>() {
-            p.push("kinematics.arm", e.to_string());
-        }
-        if let Err(e) = self.kinematics.tool.parse::<crate::kinematics::psm::Tool>() {
-            p.push("kinematics.tool", e.to_string());
-        }
         p.into_result()
     }
 }
@@ -735,10 +749,23 @@ mod tests {
 
     #[test]
     fn every_bad_value_is_reported_with_its_key() {
-        let errs = problems(
-            "[run]\ninstance = \"Bad Name\"\n[camera]\nfps = nan\n[force]\nspin_us = 5000\n[twin]\nsplit = \"tests\"\n",
-        );
-        assert_eq!(errs, ["run.instance", "twin.split", "camera.fps", "force.spin_us"]);
+        let errs = problems("[run]\ninstance = \"Bad Name\"\n[camera]\nfps = nan\n[force]\nspin_us = 5000\n");
+        assert_eq!(errs, ["run.instance", "camera.fps", "force.spin_us"]);
+    }
+
+    #[test]
+    fn names_that_stand_for_enums_are_parsed_once_and_named_when_wrong() {
+        for (text, key, valid) in [
+            ("[twin]\nsplit = \"tests\"\n", "split", "train"),
+            ("[kinematics]\narm = \"ecm\"\n", "arm", "psm-si"),
+            ("[kinematics]\ntool = \"scalpel\"\n", "tool", "large-needle-driver"),
+        ] {
+            let errs = problems(text);
+            assert_eq!(errs.len(), 1, "{errs:?}");
+            assert!(errs[0].contains(key) && errs[0].contains(valid), "{errs:?}");
+        }
+        let c = Config::from_toml_str("[kinematics]\narm = \"psm-si\"\n", Path::new("t.toml")).unwrap();
+        assert_eq!(c.kinematics.arm, Arm::PsmSi);
     }
 
     #[test]

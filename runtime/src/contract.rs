@@ -22,6 +22,21 @@ pub const KEYPOINTS_PER_VIEW: usize = 8;
 /// Keypoints per stereo pair: left view 0..8, right view 8..16 (twin of i is i + 8).
 pub const STEREO_KEYPOINTS: usize = 2 * KEYPOINTS_PER_VIEW;
 
+/// Index (within a view) of the jaw-middle keypoint (jaw 1) that the contact crop centres on:
+/// the models are trained on crops around it, so it is part of the contract, not of a model.
+pub const CROP_KEYPOINT: usize = 4;
+/// Keypoint names by index within a view: the order every keypoint model emits (edges 0-1, 0-2, 1-3, 2-3, 3-4, 3-5, 4-6, 5-7).
+pub const KEYPOINT_NAMES: [&str; KEYPOINTS_PER_VIEW] = [
+    "shaft",
+    "shaft-wrist joint, jaw-1 side",
+    "shaft-wrist joint, jaw-2 side",
+    "wrist (jaw pivot)",
+    "jaw-1 middle",
+    "jaw-2 middle",
+    "jaw-1 tip",
+    "jaw-2 tip",
+];
+
 /// Pixel layout of a frame's payload.
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -21,6 +21,9 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
+pub use crate::vision::model::{Dim, ModelDesc, TensorDesc};
+use crate::vision::{ModelSetup, Pipeline, VisionSetup};
+
 /// The ONNX Runtime release this build is made for (and fetches).
 pub const ORT_VERSION: &str = env!("HAPTICS_ORT_VERSION");
 /// Where `runtime/build.rs` put the library it fetched (empty when it could not locate a cache).
@@ -141,59 +144,6 @@ pub fn init_runtime(configured: Option<&Path>) -> Result<&'static OrtRuntime, Ru
 /// The runtime if [`init_runtime`] succeeded before.
 pub fn runtime() -> Option<&'static OrtRuntime> {
     RUNTIME.get()
-}
-
-/// One dimension of a described tensor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Dim {
-    /// Exactly this size. The model may declare it dynamic; then the value is checked at run time.
-    Fixed(usize),
-    /// Any size (outputs only): the caller reads the size from the result.
-    Any,
-}
-
-impl fmt::Display for Dim {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Fixed(n) => write!(f, "{n}"),
-            Self::Any => f.write_str("?"),
-        }
-    }
-}
-
-/// A float32 tensor a model takes or gives.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorDesc {
-    pub name: String,
-    pub dims: Vec<Dim>,
-}
-
-impl TensorDesc {
-    pub fn new(name: impl Into<String>, dims: &[Dim]) -> Self {
-        Self { name: name.into(), dims: dims.to_vec() }
-    }
-
-    /// A tensor whose dims are all fixed.
-    pub fn fixed(name: impl Into<String>, dims: &[usize]) -> Self {
-        Self { name: name.into(), dims: dims.iter().map(|&d| Dim::Fixed(d)).collect() }
-    }
-
-    fn fixed_dims(&self) -> Option<Vec<usize>> {
-        self.dims.iter().map(|d| if let Dim::Fixed(n) = d { Some(*n) } else { None }).collect()
-    }
-}
-
-/// What a model file must look like. `role` names it in errors (e.g. `keypoints`, which is also
-/// its config table `vision.models.keypoints`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ModelDesc {
-    pub role: String,
-    pub file: PathBuf,
-    /// Every input the model takes, in the order [`OnnxModel::run`] receives them.
-    pub inputs: Vec<TensorDesc>,
-    /// The outputs that are read, in the order [`OnnxModel::output`] indexes them. The model may
-    /// have more; they are not computed.
-    pub outputs: Vec<TensorDesc>,
 }
 
 /// How a model file differs from its description.
@@ -537,4 +487,32 @@ impl crate::vision::Model for OnnxModel {
     fn output(&self, i: usize) -> (&[usize], &[f32]) {
         OnnxModel::output(self, i)
     }
+}
+
+/// The pipeline could not be built from its models.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PipelineLoadError {
+    #[error(transparent)]
+    Model(#[from] ModelLoadError),
+    #[error("vision pipeline: {0}")]
+    Pipeline(String),
+}
+
+/// Loads every model of `setup` (initialising ONNX Runtime from `library` or the default
+/// resolution) into a pipeline; `on_loaded` hears of each model as it loads, for the log.
+pub fn load_pipeline(
+    setup: VisionSetup,
+    library: Option<&Path>,
+    on_loaded: &mut dyn FnMut(&ModelSetup),
+) -> Result<Pipeline<OnnxModel>, PipelineLoadError> {
+    init_runtime(library).map_err(ModelLoadError::from)?;
+    let mut load = |m: &ModelSetup| -> Result<OnnxModel, ModelLoadError> {
+        let model = OnnxModel::load(&m.desc, m.threads)?;
+        on_loaded(m);
+        Ok(model)
+    };
+    let keypoints = load(&setup.keypoints)?;
+    let contact = setup.contact.as_ref().map(&mut load).transpose()?;
+    let position = setup.position.as_ref().map(&mut load).transpose()?;
+    Pipeline::new(setup.params, keypoints, contact, position).map_err(PipelineLoadError::Pipeline)
 }

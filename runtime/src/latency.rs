@@ -85,6 +85,7 @@ impl StageSet {
     }
 
     /// Allocates the histogram of a stage (at set-up, never on the hot path).
+    #[allow(clippy::expect_used, reason = "the bounds are constants that hdrhistogram accepts (tested)")]
     pub fn add(&mut self, name: &'static str) -> StageId {
         let hist = Histogram::new_with_bounds(1, HIGHEST_TRACKABLE_NS, SIGNIFICANT_DIGITS)
             .expect("constant histogram bounds are valid");
@@ -156,7 +157,9 @@ impl StageSet {
             counters: counters.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
         };
         let json_path = dir.join(format!("{}.json", self.service));
-        let json = serde_json::to_vec_pretty(&report).expect("report serialises");
+        let json = serde_json::to_vec_pretty(&report)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))
+            .map_err(io_err(&json_path))?;
         std::fs::write(&json_path, json).map_err(io_err(&json_path))?;
         Ok(report)
     }

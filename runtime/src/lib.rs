@@ -21,6 +21,5 @@ pub mod latency;
 pub mod lifecycle;
 pub mod robot_io;
 pub mod transport;
-pub mod twin;
 pub mod validate;
 pub mod vision;

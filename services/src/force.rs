@@ -161,7 +161,11 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let vision = started.endpoint.subscriber::<VisionEstimate>()?;
     let truth = started.endpoint.subscriber::<GroundTruth>()?;
     let commands = started.endpoint.publisher::<ForceCommand>()?;
-    let mut estimator = Estimator::new(&config.force.estimator).context("force.estimator")?;
+    let (params, prior_note) = crate::twin_source::estimator_params(config)?;
+    if let Some(note) = prior_note {
+        common::warn(SERVICE, note);
+    }
+    let mut estimator = Estimator::new(&params).context("force.estimator")?;
     let mut shaper = Shaper::new(&config.force.output).context("force.output")?;
     let recorder = args.record.as_deref().map(start_recorder).transpose()?;
 

@@ -10,7 +10,7 @@ use anyhow::Context;
 use haptics_runtime::config::{Config, KinematicsSource};
 use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::{Cycle, Tick};
-use haptics_runtime::kinematics::psm::{Arm, Psm, Tool};
+use haptics_runtime::kinematics::psm::Psm;
 use haptics_runtime::latency::StageSet;
 use haptics_runtime::robot_io::crtk_udp::UdpStateSource;
 use haptics_runtime::{clock, lifecycle};
@@ -111,8 +111,7 @@ pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn StateSource>> {
 
 /// The PSM model named by the config.
 pub fn psm_of(config: &Config) -> anyhow::Result<Psm> {
-    let arm: Arm = config.kinematics.arm.parse().context("kinematics.arm")?;
-    let tool: Tool = config.kinematics.tool.parse().context("kinematics.tool")?;
+    let (arm, tool) = (config.kinematics.arm, config.kinematics.tool);
     Ok(Psm::new(arm, tool))
 }
 

@@ -58,8 +58,9 @@ struct Running {
 
 fn free_shm_bytes() -> Option<u64> {
     let path = std::ffi::CString::new("/dev/shm").ok()?;
-    // SAFETY: statvfs writes into the struct we own; the path is a valid C string.
+    // SAFETY: an all-zero statvfs is a valid value of this plain C struct.
     let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: statvfs writes only into the struct we own; the path is a valid C string.
     (unsafe { libc::statvfs(path.as_ptr(), &mut s) } == 0).then(|| s.f_bavail as u64 * s.f_frsize as u64)
 }
 
@@ -92,6 +93,19 @@ fn stop_child(run: &mut Running, timeout: Duration) -> Option<std::process::Exit
     }
 }
 
+/// A step that ends the run early, with the line to print and the exit code (2: bad arguments
+/// or config, 3: not enough shared memory, 1: a service failed, 130: interrupted).
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+struct EarlyExit {
+    code: i32,
+    message: String,
+}
+
+fn early(code: i32, message: impl Into<String>) -> anyhow::Error {
+    EarlyExit { code, message: message.into() }.into()
+}
+
 /// Runs the pipeline; returns the process exit code. Whatever happened, once every service is
 /// gone the shared memory of any that did not exit cleanly is removed, so a failed start or a
 /// killed service leaves nothing in /dev/shm.
@@ -101,39 +115,98 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     if let Some(instance) = instance.filter(|i| transport::is_valid_instance(i)) {
         let _ = transport::remove_stale_resources(&instance);
     }
-    result
+    match result {
+        Err(e) => match e.downcast_ref::<EarlyExit>() {
+            Some(exit) => {
+                if !exit.message.is_empty() {
+                    eprintln!("[haptics] {}", exit.message);
+                }
+                Ok(exit.code)
+            }
+            None => Err(e),
+        },
+        ok => ok,
+    }
 }
 
+/// Everything checked before any service starts.
+struct Plan {
+    config: Config,
+    instance: String,
+    duration_s: Option<f64>,
+    report_dir: PathBuf,
+    bins: PathBuf,
+}
+
+/// The pipeline in its steps: plan → spawn → await ready → start on one epoch → supervise →
+/// stop in reverse order → collect the reports.
 fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
-    let config = match Config::load(&args.config) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("[haptics] {e}");
-            return Ok(2);
-        }
-    };
+    let plan = plan(args)?;
+    lifecycle::install_termination_handlers();
+    let (mut running, ready_rx) = spawn_services(args, &plan)?;
+    if let Err(e) = await_ready(&mut running, &ready_rx, plan.config.run.ready_timeout_s) {
+        stop_all(&mut running, Duration::from_secs(2));
+        return Err(e);
+    }
+    start_on_one_epoch(&mut running)?;
+    println!(
+        "[haptics] all services ready; running{}",
+        plan.duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
+    );
+    let started = Instant::now();
+    let failure = supervise(&mut running, started, plan.duration_s);
+    let elapsed_s = started.elapsed().as_secs_f64();
+    if let Some(f) = &failure {
+        eprintln!("[haptics] {f}; stopping the run");
+    }
+    let pids: BTreeMap<String, u32> = running.iter().map(|r| (r.name.to_owned(), r.child.id())).collect();
+    let mut unclean = stop_in_order(&mut running, Duration::from_secs_f64(plan.config.run.stop_timeout_s));
+    if failure.is_some() {
+        // The dead service is already named; the others' exit is a consequence.
+        unclean.clear();
+    }
+    let summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids)?;
+    print_table(&summary);
+    println!("[haptics] reports in {}", plan.report_dir.display());
+    if failure.is_some() {
+        return Ok(1);
+    }
+    if !unclean.is_empty() {
+        eprintln!("[haptics] services that did not stop cleanly: {}", unclean.join(", "));
+        return Ok(1);
+    }
+    Ok(0)
+}
+
+/// Loads and checks the config and arguments, checks /dev/shm, removes stale shared memory of
+/// the instance, prepares the report directory and finds the binaries.
+fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
+    let config = Config::load(&args.config).map_err(|e| early(2, e.to_string()))?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     if !transport::is_valid_instance(&instance) {
-        eprintln!("[haptics] --instance `{instance}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'");
-        return Ok(2);
+        return Err(early(
+            2,
+            format!("--instance `{instance}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"),
+        ));
     }
     let duration_s = args.duration.or(config.run.duration_s);
     if let Some(d) = duration_s
         && !(d.is_finite() && d > 0.0)
     {
-        eprintln!("[haptics] --duration must be a positive number of seconds, got {d}");
-        return Ok(2);
+        return Err(early(2, format!("--duration must be a positive number of seconds, got {d}")));
     }
     let needed = transport::shm_budget_bytes();
     match free_shm_bytes() {
         Some(free) if free < needed => {
-            eprintln!(
-                "[haptics] /dev/shm has {:.1} MB free but the pipeline needs {:.1} MB of shared memory. \
-                 Free space there, or give the container more (docker run --shm-size=128m).",
-                free as f64 / 1e6,
-                needed as f64 / 1e6
-            );
-            return Ok(3);
+            return Err(early(
+                3,
+                format!(
+                    "/dev/shm has {:.1} MB free but the pipeline needs {:.1} MB of shared memory. \
+                     Free space there, or give the container more (docker run --shm-size=128m).",
+                    free as f64 / 1e6,
+                    needed as f64 / 1e6
+                ),
+            ));
         }
         None => eprintln!("[haptics] warning: cannot read the free space of /dev/shm; continuing"),
         Some(_) => {}
@@ -164,13 +237,25 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
             );
         }
     }
-    lifecycle::install_termination_handlers();
+    Ok(Plan { config, instance, duration_s, report_dir, bins })
+}
 
+/// Starts every service; a thread per service forwards its stdout and reports READY (true) or
+/// an exit before READY (false) on the returned channel.
+fn spawn_services(
+    args: &RunArgs,
+    plan: &Plan,
+) -> anyhow::Result<(Vec<Running>, crossbeam_channel::Receiver<(usize, bool)>)> {
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<(usize, bool)>();
     let mut running: Vec<Running> = Vec::new();
     for (i, service) in SERVICES.iter().enumerate() {
-        let mut cmd = Command::new(bins.join(service));
-        cmd.arg("--config").arg(&args.config).arg("--instance").arg(&instance).arg("--report-dir").arg(&report_dir);
+        let mut cmd = Command::new(plan.bins.join(service));
+        cmd.arg("--config")
+            .arg(&args.config)
+            .arg("--instance")
+            .arg(&plan.instance)
+            .arg("--report-dir")
+            .arg(&plan.report_dir);
         if *service == "force-synthesis"
             && let Some(record) = &args.record
         {
@@ -181,32 +266,45 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
             Ok(c) => c,
             Err(e) => {
                 stop_all(&mut running, Duration::from_secs(2));
-                bail!("cannot start {service} ({}): {e}", bins.join(service).display());
+                bail!("cannot start {service} ({}): {e}", plan.bins.join(service).display());
             }
         };
         println!("[haptics] started {service:<17} pid {}", child.id());
-        let stdout = child.stdout.take().expect("stdout is piped");
-        let tx = ready_tx.clone();
-        std::thread::spawn(move || {
-            let mut saw_ready = false;
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if !saw_ready && line.trim() == lifecycle::READY_LINE {
-                    saw_ready = true;
-                    let _ = tx.send((i, true));
-                } else {
-                    println!("{line}");
-                }
-            }
-            if !saw_ready {
-                let _ = tx.send((i, false));
-            }
-        });
+        if let Some(stdout) = child.stdout.take() {
+            let tx = ready_tx.clone();
+            std::thread::spawn(move || forward_output(stdout, i, &tx));
+        }
         let stdin = child.stdin.take();
         running.push(Running { name: service, child, stdin });
     }
+    Ok((running, ready_rx))
+}
 
-    let ready_deadline = Instant::now() + Duration::from_secs_f64(config.run.ready_timeout_s);
+/// Prints a service's stdout, except its READY line, which goes to the channel instead.
+fn forward_output(stdout: std::process::ChildStdout, index: usize, ready: &crossbeam_channel::Sender<(usize, bool)>) {
+    let mut saw_ready = false;
+    for line in BufReader::new(stdout).lines() {
+        let Ok(line) = line else { break };
+        if !saw_ready && line.trim() == lifecycle::READY_LINE {
+            saw_ready = true;
+            let _ = ready.send((index, true));
+        } else {
+            println!("{line}");
+        }
+    }
+    if !saw_ready {
+        let _ = ready.send((index, false));
+    }
+}
+
+/// Waits until every service said READY; a service that exits first, the timeout or Ctrl-C end
+/// the run.
+fn await_ready(
+    running: &mut [Running],
+    ready_rx: &crossbeam_channel::Receiver<(usize, bool)>,
+    timeout_s: f64,
+) -> anyhow::Result<()> {
+    let ready_deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     let mut ready = [false; SERVICES.len()];
     while !ready.iter().all(|r| *r) {
         let remaining = ready_deadline.saturating_duration_since(Instant::now());
@@ -214,84 +312,66 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
             Ok((i, true)) => ready[i] = true,
             Ok((i, false)) => {
                 let status = running[i].child.wait().ok();
-                stop_all(&mut running, Duration::from_secs(2));
-                eprintln!("[haptics] {} exited before it was ready ({})", SERVICES[i], describe(status));
-                return Ok(1);
+                return Err(early(1, format!("{} exited before it was ready ({})", SERVICES[i], describe(status))));
             }
             Err(_) if Instant::now() >= ready_deadline => {
                 let late: Vec<_> = SERVICES.iter().zip(ready).filter(|(_, r)| !r).map(|(s, _)| *s).collect();
-                stop_all(&mut running, Duration::from_secs(2));
-                eprintln!("[haptics] not ready within {} s: {}", config.run.ready_timeout_s, late.join(", "));
-                return Ok(1);
+                return Err(early(1, format!("not ready within {timeout_s} s: {}", late.join(", "))));
             }
             Err(_) => {}
         }
         if lifecycle::stop_requested() {
-            stop_all(&mut running, Duration::from_secs(2));
-            return Ok(130);
+            return Err(early(130, ""));
         }
     }
-    // A short lead so every service is waiting on the same epoch before it passes.
+    Ok(())
+}
+
+/// Sends START with one epoch a short lead ahead, so every service is waiting on it before it
+/// passes.
+fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<()> {
     let epoch_ns = clock::now_ns() + 20_000_000;
-    for r in &mut running {
+    for r in running {
         if let Some(stdin) = r.stdin.as_mut() {
             writeln!(stdin, "{}{epoch_ns}", lifecycle::START_PREFIX)
                 .and_then(|_| stdin.flush())
                 .with_context(|| format!("cannot start {}", r.name))?;
         }
     }
-    println!(
-        "[haptics] all services ready; running{}",
-        duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
-    );
-    let started = Instant::now();
-    let mut failure: Option<String> = None;
+    Ok(())
+}
+
+/// Runs until the duration ends, Ctrl-C, or a service dies (returned as the reason).
+fn supervise(running: &mut [Running], started: Instant, duration_s: Option<f64>) -> Option<String> {
     loop {
         if lifecycle::stop_requested() {
-            break;
+            return None;
         }
         if let Some(d) = duration_s
             && started.elapsed().as_secs_f64() >= d
         {
-            break;
+            return None;
         }
-        if let Some(r) = running.iter_mut().find_map(|r| match r.child.try_wait() {
+        if let Some((name, status)) = running.iter_mut().find_map(|r| match r.child.try_wait() {
             Ok(Some(status)) => Some((r.name, status)),
             _ => None,
         }) {
-            failure = Some(format!("service {} (pid {}) died: {}", r.0, pid_of(&running, r.0), describe(Some(r.1))));
-            break;
+            return Some(format!("service {name} (pid {}) died: {}", pid_of(running, name), describe(Some(status))));
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    let elapsed_s = started.elapsed().as_secs_f64();
-    if let Some(f) = &failure {
-        eprintln!("[haptics] {f}; stopping the run");
-    }
-    let pids: BTreeMap<String, u32> = running.iter().map(|r| (r.name.to_owned(), r.child.id())).collect();
-    let stop_timeout = Duration::from_secs_f64(config.run.stop_timeout_s);
+}
+
+/// Stops the services in reverse start order; returns those that did not exit cleanly.
+fn stop_in_order(running: &mut [Running], timeout: Duration) -> Vec<String> {
     let mut unclean = Vec::new();
     for r in running.iter_mut().rev() {
-        match stop_child(r, stop_timeout) {
+        match stop_child(r, timeout) {
             Some(s) if s.success() => {}
-            other => {
-                if failure.is_none() {
-                    unclean.push(format!("{} ({})", r.name, describe(other)));
-                }
-            }
+            other => unclean.push(format!("{} ({})", r.name, describe(other))),
         }
     }
-    let summary = collect_reports(&report_dir, &instance, elapsed_s, pids)?;
-    print_table(&summary);
-    println!("[haptics] reports in {}", report_dir.display());
-    if failure.is_some() {
-        return Ok(1);
-    }
-    if !unclean.is_empty() {
-        eprintln!("[haptics] services that did not stop cleanly: {}", unclean.join(", "));
-        return Ok(1);
-    }
-    Ok(0)
+    unclean
 }
 
 fn pid_of(running: &[Running], name: &str) -> u32 {

@@ -5,7 +5,6 @@ pub mod alloc_count;
 pub mod camera;
 pub mod cli;
 pub mod common;
-pub mod eval;
 pub mod force;
 pub mod kinematics;
 pub mod launcher;

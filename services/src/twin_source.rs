@@ -7,46 +7,40 @@
 use crate::camera::{FrameProducer, ProduceError};
 use crate::kinematics::{Produced, StateSource};
 use anyhow::Context;
-use haptics_runtime::config::Config;
+use haptics_lab::twin::mechanics::Simulation;
+use haptics_lab::twin::render::StereoRenderer;
+use haptics_lab::twin::scenario::Scenario;
+use haptics_runtime::config::{Config, KinematicsSource};
 use haptics_runtime::contract::{FrameSource, GroundTruth, KinematicState};
 use haptics_runtime::cycle::Tick;
+use haptics_runtime::estimation::EstimatorParams;
 use haptics_runtime::kinematics::psm::Psm;
-use haptics_runtime::twin::mechanics::Simulation;
-use haptics_runtime::twin::render::StereoRenderer;
-use haptics_runtime::twin::scenario::Scenario;
 use std::collections::HashMap;
-use std::path::Path;
 
-/// A suite name (`silicone`, `realistic`) or the path of a scenario file.
-pub fn load_scenario(name_or_path: &str) -> anyhow::Result<Scenario> {
-    let as_path = Path::new(name_or_path);
-    if name_or_path.ends_with(".toml") || as_path.components().count() > 1 {
-        Ok(Scenario::from_file(as_path)?)
-    } else {
-        Ok(Scenario::suite(name_or_path)?)
+/// The estimator's parameters for this run: with the twin as the world, a config without
+/// `stiffness.prior_k_n_per_m` takes the scenario's tissue as its prior; a note says when an
+/// explicit prior lies outside that tissue.
+pub fn estimator_params(config: &Config) -> anyhow::Result<(EstimatorParams, Option<String>)> {
+    let mut params = config.force.estimator.clone();
+    if config.kinematics.source != KinematicsSource::Twin {
+        return Ok((params, None));
     }
+    let scenario = Scenario::load(&config.twin.scenario).context("twin.scenario")?;
+    let note = haptics_lab::twin::apply_tissue_prior(&mut params, &scenario);
+    Ok((params, note))
 }
 
-/// Ids of the scenario's demonstrations in `split` (`train`, `validation`, `test`, `all`).
-pub fn demos_in_split(scenario: &Scenario, split: &str) -> Vec<u32> {
-    scenario
-        .demonstrations()
-        .into_iter()
-        .filter(|d| split == "all" || d.split.as_str() == split)
-        .map(|d| d.id)
-        .collect()
-}
-
-fn live_simulation(config: &Config) -> anyhow::Result<Simulation> {
-    let scenario = load_scenario(&config.twin.scenario).context("twin.scenario")?;
-    let schedule = demos_in_split(&scenario, &config.twin.split);
+fn live_simulation(config: &Config) -> anyhow::Result<(Scenario, Simulation)> {
+    let scenario = Scenario::load(&config.twin.scenario).context("twin.scenario")?;
+    let schedule = scenario.demo_ids(config.twin.split);
     anyhow::ensure!(
         !schedule.is_empty(),
         "twin.split: scenario {} has no `{}` demonstrations",
         scenario.origin(),
-        config.twin.split
+        config.twin.split.as_str()
     );
-    Ok(Simulation::new(&scenario, &schedule)?)
+    let sim = Simulation::new(&scenario, &schedule)?;
+    Ok((scenario, sim))
 }
 
 /// Rendered stereo frames of the live twin.
@@ -59,14 +53,9 @@ impl TwinFrames {
     /// Builds the simulation and a renderer for every viewpoint the schedule visits (textures are
     /// generated up front, not at a demonstration change).
     pub fn open(config: &Config) -> anyhow::Result<Self> {
-        let sim = live_simulation(config)?;
-        let scenario = load_scenario(&config.twin.scenario)?;
+        let (scenario, sim) = live_simulation(config)?;
         let mut renderers = HashMap::new();
-        for demo in scenario
-            .demonstrations()
-            .iter()
-            .filter(|d| config.twin.split == "all" || d.split.as_str() == config.twin.split)
-        {
+        for demo in scenario.demos_in(config.twin.split) {
             if let std::collections::hash_map::Entry::Vacant(slot) = renderers.entry(demo.viewpoint) {
                 let vp = &scenario.spec().viewpoints[demo.viewpoint];
                 slot.insert(StereoRenderer::new(
@@ -106,7 +95,7 @@ pub struct TwinKinematics {
 
 impl TwinKinematics {
     pub fn open(config: &Config) -> anyhow::Result<Self> {
-        Ok(Self { sim: live_simulation(config)?, published: 0 })
+        Ok(Self { sim: live_simulation(config)?.1, published: 0 })
     }
 }
 

@@ -78,15 +78,9 @@ pub fn load_pipeline(v: &VisionConfig) -> anyhow::Result<Option<Pipeline<OnnxMod
     }
     let rt = inference::init_runtime(v.onnxruntime_library.as_deref())?;
     eprintln!("[{SERVICE}] ONNX Runtime {} ({})", rt.library().display(), rt.origin());
-    let load = |m: &vision::ModelSetup| -> anyhow::Result<OnnxModel> {
-        let model = OnnxModel::load(&m.desc, m.threads)?;
+    let pipeline = inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |m| {
         eprintln!("[{SERVICE}] {} model {} ({} intra-op thread(s))", m.desc.role, m.desc.file.display(), m.threads);
-        Ok(model)
-    };
-    let keypoints = load(&setup.keypoints)?;
-    let contact = setup.contact.as_ref().map(load).transpose()?;
-    let position = setup.position.as_ref().map(load).transpose()?;
-    let pipeline = Pipeline::new(setup.params, keypoints, contact, position).map_err(anyhow::Error::msg)?;
+    })?;
     Ok(Some(pipeline))
 }
 

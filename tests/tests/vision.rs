@@ -440,9 +440,9 @@ struct Accuracy {
 }
 
 fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
-    use haptics_runtime::twin::mechanics::Simulation;
-    use haptics_runtime::twin::render::StereoRenderer;
-    use haptics_runtime::twin::scenario::Scenario;
+    use haptics_lab::twin::mechanics::Simulation;
+    use haptics_lab::twin::render::StereoRenderer;
+    use haptics_lab::twin::scenario::Scenario;
     let v = trained_vision_config()?;
     let position_setup = vision::setup(&v).unwrap().position.unwrap();
     let mut contact_model = vision::setup(&v).unwrap().contact.map(|c| OnnxModel::load(&c.desc, 1).unwrap());
@@ -490,7 +490,7 @@ fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
                 slot.1 += 1;
             }
             if let Some(model) = contact_model.as_mut() {
-                let k = truth[haptics_runtime::twin::render::CROP_KEYPOINT];
+                let k = truth[haptics_runtime::contract::CROP_KEYPOINT];
                 let rect = vision::preprocess::crop_rect(k.u_px, k.v_px, 234, 234, 960, 540);
                 vision::preprocess::crop_into(
                     &full_view(l),

@@ -4,9 +4,9 @@
 //! `cargo run --release -p haptics-bench --bin render`
 
 use haptics_bench::{print_table, time_each};
+use haptics_lab::twin::render::StereoRenderer;
+use haptics_lab::twin::scene::{SceneState, TissueLook, Viewpoint};
 use haptics_runtime::contract::STEREO_FRAME_BYTES;
-use haptics_runtime::twin::render::StereoRenderer;
-use haptics_runtime::twin::scene::{SceneState, TissueLook, Viewpoint};
 use std::hint::black_box;
 
 const SURFACE_Z_M: f64 = -0.125;

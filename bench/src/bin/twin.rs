@@ -2,10 +2,10 @@
 //! against a same-run baseline (reading the latest sample, and copying one stereo frame buffer).
 
 use haptics_bench::{print_table, time_each};
+use haptics_lab::twin::mechanics::Simulation;
+use haptics_lab::twin::render::StereoRenderer;
+use haptics_lab::twin::scenario::Scenario;
 use haptics_runtime::contract::STEREO_FRAME_BYTES;
-use haptics_runtime::twin::mechanics::Simulation;
-use haptics_runtime::twin::render::StereoRenderer;
-use haptics_runtime::twin::scenario::Scenario;
 use std::hint::black_box;
 
 fn main() -> anyhow::Result<()> {

@@ -10,12 +10,12 @@
 
 use clap::Parser;
 use haptics_bench::{Series, print_table, time_each};
+use haptics_lab::twin::mechanics::Simulation;
+use haptics_lab::twin::render::StereoRenderer;
+use haptics_lab::twin::scenario::Scenario;
 use haptics_runtime::config::{Config, ContactModelConfig, VisionConfig};
 use haptics_runtime::contract::{STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_stage};
 use haptics_runtime::inference::{self, OnnxModel};
-use haptics_runtime::twin::mechanics::Simulation;
-use haptics_runtime::twin::render::StereoRenderer;
-use haptics_runtime::twin::scenario::Scenario;
 use haptics_runtime::vision::{self, Pipeline, View};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -8,21 +8,14 @@
 //! - [`stiffness`]: per-direction `F ≈ k·s + c`, offline least squares and live RLS;
 //! - [`methods`]: the paper's methods and the [`Estimator`] that runs them all every tick;
 //! - [`shaping`]: clamp, rate limit, smoothing and fades for displays (never on raw estimates);
-//! - [`metrics`]: NRMSE, contact scores, position RMSE, stiffness statistics;
-//! - [`offline`]: one demonstration through the paper's protocol and through the live path;
 //! - [`fade`]: the linear gain ramp shared by contact release and shaping.
 
 pub mod contact;
 pub mod fade;
 pub mod history;
 pub mod methods;
-pub mod metrics;
-pub mod offline;
 pub mod shaping;
 pub mod stiffness;
-
-#[cfg(test)]
-mod tests;
 
 pub use contact::{ContactParams, ContactTracker};
 pub use history::{KinSample, KinematicHistory};

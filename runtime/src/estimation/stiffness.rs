@@ -54,28 +54,10 @@ pub fn apply_stiffness(k: &[f64; DIRECTIONS], s: &[f64; 3]) -> [f64; 3] {
     std::array::from_fn(|axis| Direction::of(axis, s[axis]).map_or(0.0, |d| k[d as usize] * s[axis]))
 }
 
-/// Tissue presets for the live estimator's prior (the paper's Table 3, C_FS-K_FS means).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TissuePreset {
-    /// Silicone phantom: 168, 182, 108, 332 N/m.
-    Silicone,
-    /// Realistic (chicken skin) tissue: 126, 131, 96, 245 N/m.
-    Realistic,
-    /// Use `prior_k_n_per_m`.
-    Custom,
-}
-
-impl TissuePreset {
-    /// The preset's stiffness `[x, y, z+, z-]`, `None` for `Custom`.
-    pub fn k_n_per_m(self) -> Option<[f64; DIRECTIONS]> {
-        match self {
-            TissuePreset::Silicone => Some([168.0, 182.0, 108.0, 332.0]),
-            TissuePreset::Realistic => Some([126.0, 131.0, 96.0, 245.0]),
-            TissuePreset::Custom => None,
-        }
-    }
-}
+/// The prior `[x, y, z+, z-]` when neither `stiffness.prior_k_n_per_m` nor a twin scenario
+/// gives one: a soft-tissue middle ground, weak enough (`prior_k_std_n_per_m`) for data to take
+/// over within a press.
+pub const GENERIC_PRIOR_K_N_PER_M: [f64; DIRECTIONS] = [150.0, 150.0, 100.0, 300.0];
 
 /// One fitted line `y ≈ k·x + c`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -206,10 +188,9 @@ impl Rls2 {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnlineStiffnessParams {
-    /// Where the prior stiffness comes from.
-    pub prior: TissuePreset,
-    /// Prior `[x, y, z+, z-]` when `prior = "custom"`.
-    pub prior_k_n_per_m: [f64; DIRECTIONS],
+    /// Prior `[x, y, z+, z-]`. None: the twin scenario's tissue when the twin is the world (the
+    /// launcher, force-synthesis and eval fill it in), else [`GENERIC_PRIOR_K_N_PER_M`].
+    pub prior_k_n_per_m: Option<[f64; DIRECTIONS]>,
     /// Update k from data (false: use the prior as a fixed stiffness).
     pub adapt: bool,
     /// RLS forgetting factor per update (1 kHz, in contact only): 0.9999 remembers about 10 s of
@@ -233,8 +214,7 @@ pub struct OnlineStiffnessParams {
 impl Default for OnlineStiffnessParams {
     fn default() -> Self {
         Self {
-            prior: TissuePreset::Silicone,
-            prior_k_n_per_m: [150.0, 150.0, 100.0, 300.0],
+            prior_k_n_per_m: None,
             adapt: true,
             forgetting_factor: 0.9999,
             displacement_floor_m: 0.5e-3,
@@ -249,7 +229,7 @@ impl Default for OnlineStiffnessParams {
 impl OnlineStiffnessParams {
     /// The prior `[x, y, z+, z-]` in use.
     pub fn prior_k(&self) -> [f64; DIRECTIONS] {
-        self.prior.k_n_per_m().unwrap_or(self.prior_k_n_per_m)
+        self.prior_k_n_per_m.unwrap_or(GENERIC_PRIOR_K_N_PER_M)
     }
 
     /// Range checks, NaN-proof.
@@ -433,6 +413,6 @@ mod tests {
         // Non-adapting: fixed prior.
         let mut fixed = OnlineStiffness::new(&OnlineStiffnessParams { adapt: false, ..Default::default() });
         fixed.update(&[0.01, 0.01, 0.01], &[9.0, 9.0, 9.0]);
-        assert_eq!(fixed.k_n_per_m(), TissuePreset::Silicone.k_n_per_m().unwrap());
+        assert_eq!(fixed.k_n_per_m(), GENERIC_PRIOR_K_N_PER_M);
     }
 }

@@ -99,6 +99,21 @@ impl FromStr for Arm {
     }
 }
 
+/// Names in config files: parsed once, by [`FromStr`], so a bad name is a config error that
+/// lists the valid ones.
+macro_rules! deserialize_from_str {
+    ($t:ty) => {
+        impl<'de> serde::Deserialize<'de> for $t {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let name = String::deserialize(d)?;
+                name.parse().map_err(serde::de::Error::custom)
+            }
+        }
+    };
+}
+deserialize_from_str!(Arm);
+deserialize_from_str!(Tool);
+
 /// An EndoWrist instrument (rows 4–6 of the DH table).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Tool {

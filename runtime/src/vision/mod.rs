@@ -1,21 +1,23 @@
-//! Vision pre- and post-processing around the ONNX models (DESIGN.md §6). Pure: no I/O, no
+//! Vision pre- and post-processing around the ONNX models (docs/method.md, "Vision"). Pure: no I/O, no
 //! clock reads (time is passed in), no allocation per frame.
 //!
 //! - [`preprocess`]: a 960×540 RGB view → area-downscaled, normalised NCHW floats; the contact
 //!   crop centred on keypoint 4 (jaw-1 middle), clamped inside the image.
 //! - [`decode`]: DeepLabCut heatmap decoding, contact activations, position-model features.
+//! - [`model`]: what each model must look like (the descriptions model files are checked against);
 //! - [`pipeline`]: one stereo frame through keypoints → contact and position, with per-stage times.
 //!
 //! [`setup`] turns `[vision]` config into the model descriptions [`crate::inference`] checks
 //! files against and the [`pipeline::PipelineParams`].
 
 pub mod decode;
+pub mod model;
 pub mod pipeline;
 pub mod preprocess;
 
 use crate::config::{ContactActivation, NormalisationConfig, VisionConfig};
 use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
-use crate::inference::{Dim, ModelDesc, TensorDesc};
+use model::{Dim, ModelDesc, TensorDesc};
 use pipeline::{ContactStage, KeypointStage, PipelineParams};
 use preprocess::Normalisation;
 

@@ -7,8 +7,8 @@
 
 use super::decode::{self, DecodeError, HeatmapDecoding};
 use super::preprocess::{self, Normalisation, PreprocessError, View};
+use crate::contract::CROP_KEYPOINT;
 use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS, VisionEstimate, vision_flags, vision_stage};
-use crate::twin::render::CROP_KEYPOINT;
 
 /// An inference engine as the pipeline uses it.
 pub trait Model {

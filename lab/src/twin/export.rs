@@ -17,13 +17,13 @@
 //! Everything is written into a sibling temporary directory that is renamed into place at the
 //! end, so a failed export leaves nothing half-written at `out_dir`.
 
-use crate::contract::{KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES};
-use crate::estimation::contact::sensor_in_contact;
-use crate::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
 use crate::twin::labels::{self, CrowdLabel};
 use crate::twin::mechanics::{STEP_NS, Simulation, SimulationError, TwinSample};
 use crate::twin::render::{RenderError, StereoRenderer};
 use crate::twin::scenario::{DemoSpec, Scenario, Split, mix_seed};
+use haptics_runtime::contract::{KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES};
+use haptics_runtime::estimation::contact::sensor_in_contact;
+use haptics_runtime::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
 use serde::Serialize;
 use std::collections::BTreeSet;
 use std::fs::{self, File};
@@ -202,8 +202,8 @@ fn write_all(
         seed: spec.seed,
         look: spec.look,
         frame_rate_hz: labels::FRAME_RATE_HZ,
-        image_width_px: crate::contract::FRAME_WIDTH_PX,
-        image_height_px: crate::contract::FRAME_HEIGHT_PX,
+        image_width_px: haptics_runtime::contract::FRAME_WIDTH_PX,
+        image_height_px: haptics_runtime::contract::FRAME_HEIGHT_PX,
         kinematics_rate_hz: 1_000_000_000 / STEP_NS,
         contact_label_stride: spec.labels.contact_stride_frames,
         contact_label_prefix_frames: spec.labels.contact_prefix_frames,
@@ -363,8 +363,11 @@ fn write_frames_csv(
 
 fn write_png(path: &Path, rgb: &[u8]) -> Result<(), ExportError> {
     let file = File::create(path).map_err(io_err(path))?;
-    let mut enc =
-        png::Encoder::new(BufWriter::new(file), crate::contract::FRAME_WIDTH_PX, crate::contract::FRAME_HEIGHT_PX);
+    let mut enc = png::Encoder::new(
+        BufWriter::new(file),
+        haptics_runtime::contract::FRAME_WIDTH_PX,
+        haptics_runtime::contract::FRAME_HEIGHT_PX,
+    );
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     enc.set_compression(png::Compression::Fast);
@@ -406,7 +409,7 @@ mod tests {
         assert_eq!(pngs, 2 * expected.len());
         assert!(pngs < 2 * n_frames);
         // The kinematics table reads back through the replay parser.
-        let rec = crate::robot_io::replay::read_kinematics_csv(&out.join("demo_000/kinematics.csv")).unwrap();
+        let rec = haptics_runtime::robot_io::replay::read_kinematics_csv(&out.join("demo_000/kinematics.csv")).unwrap();
         assert_eq!(rec.len() as u64, d0.duration_ns / STEP_NS);
         let frames = fs::read_to_string(out.join("demo_000/frames.csv")).unwrap();
         let rows: Vec<&str> = frames.lines().collect();

@@ -4,16 +4,16 @@
 //! precision, recall, F1 against ‖F_sensor‖ > 0.2 N at capture) and Table 2 (normalised position
 //! RMSE per axis against the true tip min–max normalised per demonstration, paper Eq. 4).
 
+use crate::metrics::{MeanStd, contact_scores, mean_std, position_rmse};
+use crate::twin::mechanics::Simulation;
+use crate::twin::render::StereoRenderer;
+use crate::twin::scenario::Scenario;
 use anyhow::Context;
 use haptics_runtime::config::{Config, VisionConfig};
 use haptics_runtime::contract::{
     FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_flags,
 };
-use haptics_runtime::estimation::metrics::{MeanStd, contact_scores, mean_std, position_rmse};
 use haptics_runtime::inference::{self, OnnxModel};
-use haptics_runtime::twin::mechanics::Simulation;
-use haptics_runtime::twin::render::StereoRenderer;
-use haptics_runtime::twin::scenario::Scenario;
 use haptics_runtime::vision::{self, Pipeline, View};
 use serde_json::{Value, json};
 use std::collections::HashMap;
@@ -77,11 +77,7 @@ impl VisionWorker {
     /// model always runs: `contact_source` only selects what the live service publishes.
     pub fn new(v: &VisionConfig) -> anyhow::Result<Self> {
         let setup = vision::setup(v).context("no [vision.models.keypoints]")?;
-        let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads);
-        let keypoints = load(&setup.keypoints)?;
-        let contact = setup.contact.as_ref().map(load).transpose()?;
-        let position = setup.position.as_ref().map(load).transpose()?;
-        let pipeline = Pipeline::new(setup.params, keypoints, contact, position).map_err(anyhow::Error::msg)?;
+        let pipeline = inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |_| {})?;
         Ok(Self { pipeline, renderers: HashMap::new(), frame: vec![0; STEREO_FRAME_BYTES] })
     }
 

@@ -10,11 +10,11 @@
 //!
 //! Both return one force series per method, aligned with `sample_ns`.
 
-use super::EstimationError;
-use super::contact::sensor_in_contact;
-use super::methods::{Estimator, EstimatorParams, Method, TickOutput};
-use super::stiffness::{DirectionalFit, LineFit, apply_stiffness, fit_directional, fit_line};
-use crate::contract::{GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags};
+use haptics_runtime::contract::{GroundTruth, KinematicState, VisionEstimate, kinematic_flags, vision_flags};
+use haptics_runtime::estimation::EstimationError;
+use haptics_runtime::estimation::contact::sensor_in_contact;
+use haptics_runtime::estimation::methods::{Estimator, EstimatorParams, Method, TickOutput};
+use haptics_runtime::estimation::stiffness::{DirectionalFit, LineFit, apply_stiffness, fit_directional, fit_line};
 use thiserror::Error;
 
 /// One processed video frame of a recording.
@@ -355,8 +355,8 @@ pub fn replay_online(
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{K_TRUE, MS, sim_demo};
     use super::*;
+    use crate::offline_tests::{K_TRUE, MS, sim_demo};
 
     #[test]
     fn paper_protocol_recovers_stiffness_and_tracks_force() {

@@ -3,8 +3,8 @@
 //! statistics, and per-demonstration min–max normalisation of positions (paper Eq. 4).
 //! Offline only (allocates freely).
 
-use super::contact::{norm3, sensor_in_contact};
-use super::stiffness::DIRECTIONS;
+use haptics_runtime::estimation::contact::{norm3, sensor_in_contact};
+use haptics_runtime::estimation::stiffness::DIRECTIONS;
 use thiserror::Error;
 
 /// Why a metric could not be computed.

@@ -13,8 +13,8 @@
 
 use nalgebra::{Point3, Vector3};
 
-use crate::contract::KEYPOINTS_PER_VIEW;
 use crate::twin::scene::SceneState;
+use haptics_runtime::contract::KEYPOINTS_PER_VIEW;
 
 /// Shaft diameter (dVRK 8 mm instruments).
 pub const SHAFT_DIAMETER_M: f64 = 0.008;
@@ -32,19 +32,6 @@ pub const JAW_THICKNESS_M: f64 = 0.0016;
 pub const JAW_WIDTH_M: [f64; 2] = [0.0032, 0.0014];
 /// The shaft keypoint (0) lies on the shaft axis this far above the wrist (jaw pivot).
 pub const SHAFT_KEYPOINT_ABOVE_WRIST_M: f64 = 0.025;
-/// Index of the jaw-middle keypoint (jaw 1) that the contact crop centres on.
-pub const CROP_KEYPOINT: usize = 4;
-/// Keypoint names by index within a view (edges 0-1, 0-2, 1-3, 2-3, 3-4, 3-5, 4-6, 5-7).
-pub const KEYPOINT_NAMES: [&str; KEYPOINTS_PER_VIEW] = [
-    "shaft",
-    "shaft-wrist joint, jaw-1 side",
-    "shaft-wrist joint, jaw-2 side",
-    "wrist (jaw pivot)",
-    "jaw-1 middle",
-    "jaw-2 middle",
-    "jaw-1 tip",
-    "jaw-2 tip",
-];
 
 /// Dent width (Gaussian σ) at zero depth, and its growth per metre of depth.
 pub(crate) const DENT_SIGMA_M: f64 = 0.0045;

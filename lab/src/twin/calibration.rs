@@ -26,11 +26,11 @@
 //! 0.180, 0.139; mean K_PSM − K_FS (C_V-K_PSM vs C_FS-K_FS, X Y) −46 +37 N/m silicone (paper −44
 //! +37), −38 −15 N/m realistic (paper −32 −12).
 
-use crate::estimation::metrics::force_nrmse;
-use crate::estimation::stiffness::fit_line;
-use crate::kinematics::WrenchFrame;
+use crate::metrics::force_nrmse;
 use crate::twin::mechanics::{STEP_NS, Simulation};
 use crate::twin::scenario::{DemoSpec, Scenario, Split};
+use haptics_runtime::estimation::stiffness::fit_line;
+use haptics_runtime::kinematics::WrenchFrame;
 
 /// NRMSE of the force norm of one demonstration for F_PSM and PosDiff.
 pub(crate) fn baseline_nrmse(scenario: &Scenario, demo: &DemoSpec) -> (f64, f64) {

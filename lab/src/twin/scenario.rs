@@ -82,7 +82,9 @@
 //! ```
 
 use crate::twin::scene::{TissueLook, Viewpoint};
-use crate::validate::{Problem, Problems, key};
+use haptics_runtime::config::DemoSplit;
+use haptics_runtime::estimation::stiffness::DIRECTIONS;
+use haptics_runtime::validate::{Problem, Problems, key};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -115,7 +117,7 @@ pub enum ScenarioError {
     UnknownSuite(String),
 }
 
-use crate::validate::join_problems;
+use haptics_runtime::validate::join_problems;
 
 /// A normal distribution clamped to `[min, max]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -258,6 +260,18 @@ pub struct TissueSpec {
     pub plastic_fraction: f64,
     /// Time constant of the plastic flow, drawn per plastic demonstration.
     pub plastic_time_constant_s: Range,
+}
+
+impl TissueSpec {
+    /// The four stiffness draws `[x, y, z+, z-]`, in the estimator's direction order.
+    pub fn stiffness_draws(&self) -> [&NormalRange; DIRECTIONS] {
+        [&self.k_x_n_per_m, &self.k_y_n_per_m, &self.k_z_tension_n_per_m, &self.k_z_compression_n_per_m]
+    }
+
+    /// The mean stiffness `[x, y, z+, z-]`: the live estimator's prior on this tissue.
+    pub fn mean_k_n_per_m(&self) -> [f64; DIRECTIONS] {
+        self.stiffness_draws().map(|d| d.mean)
+    }
 }
 
 /// `[motion]`.
@@ -457,6 +471,30 @@ pub(crate) fn mix_seed(seed: u64, salt: u64) -> u64 {
 }
 
 impl Scenario {
+    /// `twin.scenario`: a shipped suite name (`silicone`, `realistic`) or the path of a scenario
+    /// TOML file (anything ending in `.toml` or holding a path separator).
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        let as_path = Path::new(name_or_path);
+        if name_or_path.ends_with(".toml") || as_path.components().count() > 1 {
+            Self::from_file(as_path)
+        } else {
+            Self::suite(name_or_path)
+        }
+    }
+
+    /// The demonstrations in `split`.
+    pub fn demos_in(&self, split: DemoSplit) -> Vec<DemoSpec> {
+        self.demonstrations()
+            .into_iter()
+            .filter(|d| split == DemoSplit::All || d.split.as_str() == split.as_str())
+            .collect()
+    }
+
+    /// Ids of the demonstrations in `split`.
+    pub fn demo_ids(&self, split: DemoSplit) -> Vec<u32> {
+        self.demos_in(split).into_iter().map(|d| d.id).collect()
+    }
+
     /// Reads, parses and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
         let text = std::fs::read_to_string(path)

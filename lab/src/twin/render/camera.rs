@@ -8,9 +8,10 @@ use nalgebra::{Matrix3, Point3, Vector3};
 use tiny_skia::Transform;
 
 use super::RenderError;
-use super::instrument::{self, KEYPOINT_NAMES, Keypoints3};
-use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
+use super::instrument::{self, Keypoints3};
 use crate::twin::scene::{SceneState, Viewpoint};
+use haptics_runtime::contract::KEYPOINT_NAMES;
+use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
 
 /// Points closer to a camera centre than this (along its optical axis) are not projected.
 pub(crate) const NEAR_M: f64 = 0.005;

@@ -30,12 +30,12 @@
 //! Calibration: `twin::calibration` (test) checks the baselines against the paper and lists the
 //! figures reached; `config/suites/README.md` repeats them.
 
-use crate::contract::PSM_JOINTS;
-use crate::kinematics::{Arm, Psm, Tool};
 use crate::twin::scenario::{
     CHAIN_JOINTS, DemoKind, DemoSpec, DynamicsSpec, Scenario, ScenarioSpec, SitePattern, workspace_corners,
 };
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
+use haptics_runtime::contract::PSM_JOINTS;
+use haptics_runtime::kinematics::{Arm, Psm, Tool};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -73,7 +73,7 @@ pub enum SimulationError {
     UnknownDemo { id: u32, count: u32 },
     /// The start of a demonstration's path is out of the PSM's reach.
     #[error("demonstration {id}: the start pose is out of reach: {source}")]
-    Unreachable { id: u32, source: crate::kinematics::IkError },
+    Unreachable { id: u32, source: haptics_runtime::kinematics::IkError },
 }
 
 /// One 1 kHz sample of the twin: the robot state a dVRK would report plus the ground truth.
@@ -414,23 +414,20 @@ impl DemoRun {
         want_grasp: bool,
     ) -> [f64; 3] {
         let jaw_closed = self.jaw_rad < JAW_GRASP_RAD;
-        match &mut self.contact {
-            None => {
-                if p[2] < surface_z_m {
-                    let onset = [p[0], p[1], surface_z_m];
-                    self.contact = Some(Contact { anchor_m: onset, onset_m: onset, grasped: false });
-                } else {
-                    return [0.0; 3];
-                }
+        let c = match &mut self.contact {
+            None if p[2] < surface_z_m => {
+                let onset = [p[0], p[1], surface_z_m];
+                self.contact.insert(Contact { anchor_m: onset, onset_m: onset, grasped: false })
             }
+            None => return [0.0; 3],
             Some(c) => {
                 if c.grasped && !(want_grasp && jaw_closed) {
                     // Released: the tissue springs back; the tool may still rest on it.
                     c.grasped = false;
                 }
+                c
             }
-        }
-        let c = self.contact.as_mut().expect("contact set above");
+        };
         if !c.grasped && want_grasp && jaw_closed {
             c.grasped = true;
         }
@@ -746,7 +743,7 @@ mod tests {
                 if x.true_force_n[2] < -1.0 {
                     let q: [f64; 6] = std::array::from_fn(|j| x.q[j]);
                     let e: [f64; 6] = std::array::from_fn(|j| x.effort[j]);
-                    let w = sim.psm().wrench_from_efforts(&q, &e, crate::kinematics::WrenchFrame::Base);
+                    let w = sim.psm().wrench_from_efforts(&q, &e, haptics_runtime::kinematics::WrenchFrame::Base);
                     return w.force_n.z / x.true_force_n[2];
                 }
             }

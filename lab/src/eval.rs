@@ -29,22 +29,18 @@
 mod svg;
 mod vision;
 
-use crate::twin_source::{demos_in_split, load_scenario};
+use crate::metrics::{ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness};
+use crate::offline::{DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online};
+use crate::twin::labels::frame_time_ns;
+use crate::twin::mechanics::{STEP_NS, Simulation};
+use crate::twin::scenario::{DemoKind, DemoSpec, Scenario};
+use crate::twin::scene::TissueLook;
 use anyhow::Context;
+use haptics_runtime::config::DemoSplit;
 use haptics_runtime::contract::KinematicState;
 use haptics_runtime::estimation::contact::sensor_in_contact;
-use haptics_runtime::estimation::metrics::{
-    ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness,
-};
-use haptics_runtime::estimation::offline::{
-    DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
-};
-use haptics_runtime::estimation::stiffness::{DIRECTIONS, DirectionalFit, TissuePreset};
+use haptics_runtime::estimation::stiffness::{DIRECTIONS, DirectionalFit};
 use haptics_runtime::estimation::{EstimatorParams, Method};
-use haptics_runtime::twin::labels::frame_time_ns;
-use haptics_runtime::twin::mechanics::{STEP_NS, Simulation};
-use haptics_runtime::twin::scenario::{DemoKind, DemoSpec, Scenario};
-use haptics_runtime::twin::scene::TissueLook;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -718,17 +714,6 @@ fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>>
     Ok(written)
 }
 
-/// The live estimator's parameters for the scenario: defaults, with the stiffness prior from
-/// the tissue preset matching the scenario's tissue.
-pub fn estimator_params(scenario: &Scenario) -> EstimatorParams {
-    let mut p = EstimatorParams::default();
-    p.stiffness.prior = match scenario.spec().look {
-        TissueLook::Silicone => TissuePreset::Silicone,
-        TissueLook::ChickenSkin => TissuePreset::Realistic,
-    };
-    p
-}
-
 /// Runs `haptics eval`; returns the exit code.
 pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     anyhow::ensure!(
@@ -742,15 +727,18 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     let source = source.context("give --suite NAME or --scenario FILE")?;
     let scenario = match (&args.suite, &args.scenario) {
         (_, Some(path)) => Scenario::from_file(path)?,
-        _ => load_scenario(&source)?,
+        _ => Scenario::load(&source)?,
     };
     let dataset = paper_dataset(&scenario);
-    let params = match &args.config {
+    let mut params = match &args.config {
         Some(path) => haptics_runtime::config::Config::load(path)?.force.estimator,
-        None => estimator_params(&scenario),
+        None => EstimatorParams::default(),
     };
+    if let Some(note) = crate::twin::apply_tissue_prior(&mut params, &scenario) {
+        eprintln!("eval: warning: {note}");
+    }
     let all = scenario.demonstrations();
-    let mut ids = demos_in_split(&scenario, "test");
+    let mut ids = scenario.demo_ids(DemoSplit::Test);
     if let Some(n) = args.demos {
         ids.truncate(n);
     }
@@ -863,9 +851,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());
     let mut online_notes = notes;
     online_notes.push(format!(
-        "Causal online: the live Estimator at 1 kHz, frames delivered {} ms after capture; RLS stiffness from the {} preset prior; FullVision with its configured gain (not fitted: not comparable to the paper's rescaled row).",
+        "Causal online: the live Estimator at 1 kHz, frames delivered {} ms after capture; RLS stiffness from the prior {:?} N/m; FullVision with its configured gain (not fitted: not comparable to the paper's rescaled row).",
         args.vision_latency_ms,
-        dataset
+        params.stiffness.prior_k()
     ));
     print_table4(
         &format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name),

@@ -1,23 +1,23 @@
 //! Estimator-level tests on a simulated palpation (analytic ground truth).
 
-use super::methods::{Estimator, EstimatorParams, Method};
-use super::offline::{DemoSeries, FrameRecord};
-use super::stiffness::{OnlineStiffnessParams, apply_stiffness};
-use crate::contract::{
+use crate::offline::{DemoSeries, FrameRecord};
+use haptics_runtime::contract::{
     ContactCode, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
 };
-use crate::validate::Problems;
+use haptics_runtime::estimation::methods::{Estimator, EstimatorParams, Method};
+use haptics_runtime::estimation::stiffness::{OnlineStiffnessParams, apply_stiffness};
+use haptics_runtime::validate::Problems;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-pub(super) const MS: u64 = 1_000_000;
-pub(super) const FRAME_NS: u64 = 33_333_333;
-pub(super) const K_TRUE: [f64; 4] = [168.0, 182.0, 108.0, 332.0];
-pub(super) const ONSET_NS: u64 = 500 * MS;
-pub(super) const RELEASE_NS: u64 = 2500 * MS;
+pub(crate) const MS: u64 = 1_000_000;
+pub(crate) const FRAME_NS: u64 = 33_333_333;
+pub(crate) const K_TRUE: [f64; 4] = [168.0, 182.0, 108.0, 332.0];
+pub(crate) const ONSET_NS: u64 = 500 * MS;
+pub(crate) const RELEASE_NS: u64 = 2500 * MS;
 
-pub(super) fn pos_at(t_ns: u64) -> [f64; 3] {
+pub(crate) fn pos_at(t_ns: u64) -> [f64; 3] {
     let t = t_ns as f64 * 1e-9;
     let z = if t < 1.5 { 0.005 - 0.01 * t } else { -0.01 + 0.015 * (t - 1.5) };
     [0.004 * (std::f64::consts::TAU * 0.5 * t).sin(), 0.003 * (std::f64::consts::TAU * 0.7 * t).sin(), z]
@@ -25,12 +25,12 @@ pub(super) fn pos_at(t_ns: u64) -> [f64; 3] {
 
 /// Vision probability: linear in time, crossing 0.6 exactly at the true onset and 0.5 exactly
 /// at the true release.
-pub(super) fn probability_at(t_ns: u64) -> f64 {
+pub(crate) fn probability_at(t_ns: u64) -> f64 {
     let t = t_ns as f64 * 1e-9;
     (0.6 + 3.0 * (t - 0.5)).min(0.5 + 3.0 * (2.5 - t)).clamp(0.0, 1.0)
 }
 
-pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
+pub(crate) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let noise = Normal::new(0.0, psm_noise_n.max(1e-12)).unwrap();
     let p_on = pos_at(ONSET_NS);
@@ -64,7 +64,7 @@ pub(super) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
     d
 }
 
-pub(super) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> KinematicState {
+pub(crate) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> KinematicState {
     KinematicState {
         seq: t_ns / MS,
         sample_ns: t_ns,
@@ -76,7 +76,7 @@ pub(super) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> K
     }
 }
 
-pub(super) fn vision(seq: u64, capture_ns: u64, probability: f64, position: Option<[f64; 3]>) -> VisionEstimate {
+pub(crate) fn vision(seq: u64, capture_ns: u64, probability: f64, position: Option<[f64; 3]>) -> VisionEstimate {
     let mut v = VisionEstimate {
         frame_seq: seq,
         frame_capture_ns: capture_ns,
@@ -99,7 +99,7 @@ fn run(
     latency_ns: u64,
     frame_override: impl Fn(usize, f64) -> f64,
     vision_until_ns: u64,
-    mut each_tick: impl FnMut(&super::TickOutput),
+    mut each_tick: impl FnMut(&haptics_runtime::estimation::TickOutput),
 ) -> Estimator {
     let mut est = Estimator::new(params).unwrap();
     let mut next_frame = 0;
@@ -281,7 +281,7 @@ fn method_names_ids_and_params() {
     }
     assert!("C_V-KPSM".parse::<Method>().is_err());
     let p: EstimatorParams = toml::from_str(
-        "method = \"PosDiff\"\n[vision_contact]\non_threshold = 0.7\n[stiffness]\nprior = \"realistic\"\n",
+        "method = \"PosDiff\"\n[vision_contact]\non_threshold = 0.7\n[stiffness]\nprior_k_n_per_m = [126.0, 131.0, 96.0, 245.0]\n",
     )
     .unwrap();
     assert_eq!(p.method, Method::PosDiff);
@@ -310,4 +310,19 @@ fn method_names_ids_and_params() {
         ]
     );
     assert!(Estimator::new(&bad).is_err());
+}
+
+#[test]
+fn the_scenario_tissue_is_the_prior_unless_the_config_sets_one() {
+    use crate::twin::{apply_tissue_prior, scenario::Scenario};
+    let realistic = Scenario::suite("realistic").unwrap();
+    let mut p = EstimatorParams::default();
+    assert_eq!(apply_tissue_prior(&mut p, &realistic), None);
+    assert_eq!(p.stiffness.prior_k(), [126.0, 131.0, 96.0, 245.0]);
+    // An explicit prior wins; one outside the scenario's tissue is reported.
+    let mut p = EstimatorParams::default();
+    p.stiffness.prior_k_n_per_m = Some([1000.0, 131.0, 96.0, 245.0]);
+    let note = apply_tissue_prior(&mut p, &realistic).unwrap();
+    assert!(note.contains("prior_k_n_per_m") && note.contains("x 1000"), "{note}");
+    assert_eq!(p.stiffness.prior_k()[0], 1000.0);
 }

@@ -25,14 +25,14 @@ mod tissue;
 mod tests;
 
 pub use camera::StereoCamera;
-pub use instrument::{CROP_KEYPOINT, KEYPOINT_NAMES};
+pub use haptics_runtime::contract::{CROP_KEYPOINT, KEYPOINT_NAMES};
 
 use tiny_skia::Pixmap;
 
-use crate::contract::{
+use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
+use haptics_runtime::contract::{
     FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_FRAME_BYTES, STEREO_KEYPOINTS, VIEW_BYTES,
 };
-use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 
 /// Why a frame could not be rendered.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

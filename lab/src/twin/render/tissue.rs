@@ -12,8 +12,8 @@ use tiny_skia::{
 
 use super::RenderError;
 use super::camera::View;
-use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX};
 use crate::twin::scene::{TissueLook, Viewpoint};
+use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX};
 
 /// Texels along each side of the (periodic, repeating) tissue texture.
 pub(crate) const TEXTURE_PX: u32 = 1024;
