@@ -14,6 +14,7 @@ pub mod clock;
 pub mod config;
 pub mod contract;
 pub mod cycle;
+pub mod display;
 pub mod estimation;
 pub mod inference;
 pub mod kinematics;
