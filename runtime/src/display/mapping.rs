@@ -367,8 +367,8 @@ impl Mapping {
 
     /// The level in [0, 1] of one channel force (N); NaN and forces within the deadband give 0.
     pub fn level(&self, channel_force_n: f64) -> f64 {
-        // `!(a > b)` is also true for NaN.
-        if !(channel_force_n > self.deadband_n) {
+        // Written so that NaN also takes the zero branch.
+        if channel_force_n.is_nan() || channel_force_n <= self.deadband_n {
             return 0.0;
         }
         let u = ((channel_force_n - self.deadband_n) / (self.saturation_n - self.deadband_n)).min(1.0);
