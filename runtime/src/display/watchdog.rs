@@ -1,5 +1,5 @@
-//! The zero-on-silence watchdog every hop downstream of force synthesis runs (DESIGN §9 of the
-//! project: "a display must never hold a stale force").
+//! The zero-on-silence watchdog every hop downstream of force synthesis runs: a display must
+//! never hold a stale force.
 //!
 //! Pure: arrivals and `now_ns` are passed in. Only a *new* sequence (greater than the last one)
 //! feeds the watchdog; duplicates and late, reordered datagrams are counted but do not, so a

@@ -915,18 +915,21 @@ mod tests {
             prop_assert_eq!(results, vec![Ok(f)]);
         }
 
-        /// Garbage with a valid header prefix gets past the magic/version checks too.
+        /// A single corrupted byte (a burst of at most 8 bits) is always caught by the CRC; any
+        /// number of flips never yields a frame that breaks a field check.
         #[test]
-        fn display_wire_prop_corrupted_frames_are_rejected_or_equal(
-            f in arb_frame(), flips in prop::collection::vec((0usize..FRAME_BYTES, 1u8..=255), 1..4),
+        fn display_wire_prop_corrupted_frames_are_rejected(
+            f in arb_frame(), at in 0usize..FRAME_BYTES, x in 1u8..=255,
+            flips in prop::collection::vec((0usize..FRAME_BYTES, 1u8..=255), 2..6),
         ) {
             let mut buf = [0u8; FRAME_BYTES];
             encode(&f, &mut buf);
+            let mut one = buf;
+            one[at] ^= x;
+            prop_assert!(decode(&one).is_err());
             for (i, x) in flips {
                 buf[i] ^= x;
             }
-            // CRC-32 detects every burst of up to 32 bits; multiple scattered flips are at least
-            // never accepted as a different frame with a broken field.
             if let Ok(g) = decode(&buf) {
                 prop_assert!(check_fields(&g).is_ok());
             }
