@@ -714,20 +714,51 @@ fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>>
     Ok(written)
 }
 
-/// Runs `haptics eval`; returns the exit code.
+/// What one `haptics eval` evaluates, resolved from its arguments.
+struct EvalPlan {
+    scenario: Scenario,
+    dataset: &'static str,
+    params: EstimatorParams,
+    specs: Vec<DemoSpec>,
+    /// Demonstrations whose series are kept for the figures.
+    plot_ids: Vec<u32>,
+    vision_path: PathBuf,
+    vision_config: Option<haptics_runtime::config::VisionConfig>,
+    stride: usize,
+}
+
+/// Runs `haptics eval` in its steps: plan → evaluate every demonstration → print the tables
+/// and checks → write the report; returns the exit code.
 pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
+    let started = Instant::now();
+    let plan = plan(args)?;
+    let (demos, jobs) = evaluate_all(&plan, args)?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let s = summarise(&demos);
+    let c = checks(&s);
+    let vs = plan
+        .vision_config
+        .as_ref()
+        .map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
+    print_report(&plan, args, &demos, &s, &c, vs.as_ref(), wall_s, jobs);
+    if let Some(dir) = &args.report {
+        write_report(dir, &plan, args, &demos, &s, &c, vs.as_ref(), wall_s)?;
+    }
+    Ok(0)
+}
+
+/// Checks the arguments, loads the scenario, the estimator's parameters (the scenario's tissue
+/// as the prior unless the config sets one) and, with `--contact vision`, the models' config.
+fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
     anyhow::ensure!(
         args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms),
         "--vision-latency-ms must be within 0..=10000, got {}",
         args.vision_latency_ms
     );
-    let started = Instant::now();
-    let source =
-        args.suite.as_deref().map(str::to_owned).or_else(|| args.scenario.as_ref().map(|p| p.display().to_string()));
-    let source = source.context("give --suite NAME or --scenario FILE")?;
     let scenario = match (&args.suite, &args.scenario) {
         (_, Some(path)) => Scenario::from_file(path)?,
-        _ => Scenario::load(&source)?,
+        (Some(name), None) => Scenario::load(name)?,
+        (None, None) => anyhow::bail!("give --suite NAME or --scenario FILE"),
     };
     let dataset = paper_dataset(&scenario);
     let mut params = match &args.config {
@@ -745,25 +776,36 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     anyhow::ensure!(!ids.is_empty(), "scenario {} has no test demonstrations to evaluate", scenario.origin());
     let specs: Vec<DemoSpec> = ids.iter().map(|&id| all[id as usize].clone()).collect();
     // Figures: the first palpation and the first retraction.
-    let mut plot_ids = Vec::new();
-    for kind in [DemoKind::Palpation, DemoKind::Retraction] {
-        if let Some(d) = specs.iter().find(|d| d.kind == kind) {
-            plot_ids.push(d.id);
-        }
-    }
-    let keep_plots = args.report.is_some();
-    let stride = args.frame_stride as usize;
+    let plot_ids = [DemoKind::Palpation, DemoKind::Retraction]
+        .iter()
+        .filter_map(|kind| specs.iter().find(|d| d.kind == *kind).map(|d| d.id))
+        .collect();
     let vision_path = args.config.clone().unwrap_or_else(vision::default_config_path);
     let vision_config = match args.contact {
         ContactMode::Vision => Some(vision::load_config(&vision_path)?),
         ContactMode::GroundTruth => None,
     };
+    Ok(EvalPlan {
+        scenario,
+        dataset,
+        params,
+        specs,
+        plot_ids,
+        vision_path,
+        vision_config,
+        stride: args.frame_stride as usize,
+    })
+}
 
+/// Evaluates every demonstration on `--jobs` worker threads (each with its own models) behind a
+/// progress bar; returns the results in demonstration order and the number of workers.
+fn evaluate_all(plan: &EvalPlan, args: &EvalArgs) -> anyhow::Result<(Vec<DemoEval>, usize)> {
+    let specs = &plan.specs;
     let jobs =
         args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, specs.len());
     // Vision: one tick per rendered frame; otherwise one per demonstration.
-    let (total, unit) = match vision_config {
-        Some(_) => (specs.iter().map(|d| vision_frames(d, stride)).sum(), "frames"),
+    let (total, unit) = match plan.vision_config {
+        Some(_) => (specs.iter().map(|d| vision_frames(d, plan.stride)).sum(), "frames"),
         None => (specs.len() as u64, "demos"),
     };
     let progress = indicatif::ProgressBar::new(total);
@@ -774,23 +816,25 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
+    let keep_plots = args.report.is_some();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<anyhow::Result<DemoEval>>>> = Mutex::new((0..specs.len()).map(|_| None).collect());
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
                 // Each worker loads its own models (they hold their run buffers).
-                let mut worker = vision_config.as_ref().map(vision::VisionWorker::new);
+                let mut worker = plan.vision_config.as_ref().map(vision::VisionWorker::new);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(spec) = specs.get(i) else { break };
-                    let keep_plot = keep_plots && plot_ids.contains(&spec.id);
+                    let keep_plot = keep_plots && plan.plot_ids.contains(&spec.id);
+                    let (scenario, params) = (&plan.scenario, &plan.params);
                     let r = match worker.as_mut() {
-                        None => evaluate_demo(&scenario, spec, args, &params, keep_plot, None, &progress),
-                        Some(Ok(w)) => evaluate_demo(&scenario, spec, args, &params, keep_plot, Some(w), &progress),
+                        None => evaluate_demo(scenario, spec, args, params, keep_plot, None, &progress),
+                        Some(Ok(w)) => evaluate_demo(scenario, spec, args, params, keep_plot, Some(w), &progress),
                         Some(Err(e)) => Err(anyhow::anyhow!("vision models: {e:#}")),
                     };
-                    if vision_config.is_none() {
+                    if plan.vision_config.is_none() {
                         progress.inc(1);
                     }
                     if let Ok(mut slots) = results.lock() {
@@ -801,33 +845,18 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         }
     });
     progress.finish_and_clear();
-    let demos: Vec<DemoEval> = results
+    let demos = results
         .into_inner()
         .map_err(|_| anyhow::anyhow!("a worker panicked"))?
         .into_iter()
         .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("a demonstration was not evaluated"))))
         .collect::<anyhow::Result<_>>()?;
-    let wall_s = started.elapsed().as_secs_f64();
-    let simulated_s: f64 = demos.iter().map(|d| d.spec.duration_ns as f64 * 1e-9).sum();
+    Ok((demos, jobs))
+}
 
-    let s = summarise(&demos);
-    let c = checks(&s);
-    let vs = vision_config
-        .as_ref()
-        .map(|_| vision::summarise(&demos.iter().filter_map(|d| d.vision.as_ref()).collect::<Vec<_>>()));
-    let mode = match args.contact {
-        ContactMode::GroundTruth => "contact: ground truth (benchmark mode)".to_owned(),
-        ContactMode::Vision => format!(
-            "contact: vision (frame stride {stride}: {:.0} Hz of rendered frames through the models)",
-            30.0 / stride as f64
-        ),
-    };
-    println!(
-        "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
-        scenario.spec().name,
-        scenario.origin(),
-        demos.len()
-    );
+/// The notes under both Table 4s: what the contact and FullVision columns mean in this mode.
+fn mode_notes(plan: &EvalPlan, args: &EvalArgs) -> (Vec<String>, Vec<String>) {
+    let stride = plan.stride;
     let mut notes = vec![
         "Values: NRMSE = RMSE / (F_max − F_min) of the sensor force, per demonstration; mean ± std over test demonstrations.".to_owned(),
     ];
@@ -853,8 +882,39 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
     online_notes.push(format!(
         "Causal online: the live Estimator at 1 kHz, frames delivered {} ms after capture; RLS stiffness from the prior {:?} N/m; FullVision with its configured gain (not fitted: not comparable to the paper's rescaled row).",
         args.vision_latency_ms,
-        params.stiffness.prior_k()
+        plan.params.stiffness.prior_k()
     ));
+    (offline_notes, online_notes)
+}
+
+/// Prints the headline, Tables 4 (offline and online), 3, with vision 1 and 2, and the checks.
+#[allow(clippy::too_many_arguments)]
+fn print_report(
+    plan: &EvalPlan,
+    args: &EvalArgs,
+    demos: &[DemoEval],
+    s: &Summary,
+    c: &Checks,
+    vs: Option<&vision::VisionSummary>,
+    wall_s: f64,
+    jobs: usize,
+) {
+    let (scenario, dataset, stride) = (&plan.scenario, plan.dataset, plan.stride);
+    let simulated_s: f64 = demos.iter().map(|d| d.spec.duration_ns as f64 * 1e-9).sum();
+    let mode = match args.contact {
+        ContactMode::GroundTruth => "contact: ground truth (benchmark mode)".to_owned(),
+        ContactMode::Vision => format!(
+            "contact: vision (frame stride {stride}: {:.0} Hz of rendered frames through the models)",
+            30.0 / stride as f64
+        ),
+    };
+    println!(
+        "haptics eval: {} ({}), {} test demonstrations, {simulated_s:.0} s simulated in {wall_s:.1} s wall ({jobs} threads); {mode}; paper anchors: {dataset}",
+        scenario.spec().name,
+        scenario.origin(),
+        demos.len()
+    );
+    let (offline_notes, online_notes) = mode_notes(plan, args);
     print_table4(
         &format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name),
         &s.offline,
@@ -867,9 +927,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
         dataset,
         &online_notes,
     );
-    print_table3(&s, dataset);
-    if let Some(vs) = &vs {
-        vision::print(vs, &scenario.spec().name, dataset, stride, &vision_path);
+    print_table3(s, dataset);
+    if let Some(vs) = vs {
+        vision::print(vs, &scenario.spec().name, dataset, stride, &plan.vision_path);
     }
     println!("\nChecks (Norm, paper protocol):");
     for (what, ok) in &c.ordering {
@@ -881,24 +941,34 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
             if (r - 1.0).abs() <= 0.2 { "ok" } else { "FAIL" }
         );
     }
+}
 
-    if let Some(dir) = &args.report {
-        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-        let mut value = report_json(args, &scenario, dataset, &params, &demos, &s, &c, wall_s);
-        if let (Some(vs), Some(obj)) = (&vs, value.as_object_mut()) {
-            let (contact, position) = vision::report_json(vs, stride, &vision_path);
-            obj.insert("contact".into(), contact);
-            obj.insert("position".into(), position);
-            obj.insert("full_vision_position".into(), "learned: the position model's normalised position".into());
-            obj.insert("frame_stride".into(), stride.into());
-        }
-        let path = dir.join("eval.json");
-        let tmp = dir.join("eval.json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&value)?)
-            .with_context(|| format!("write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))?;
-        let figures = write_figures(dir, &demos)?;
-        println!("\nwrote {} and {} figures in {}", path.display(), figures.len(), dir.display());
+/// Writes `eval.json` (atomically) and the figures into `dir`.
+#[allow(clippy::too_many_arguments)]
+fn write_report(
+    dir: &Path,
+    plan: &EvalPlan,
+    args: &EvalArgs,
+    demos: &[DemoEval],
+    s: &Summary,
+    c: &Checks,
+    vs: Option<&vision::VisionSummary>,
+    wall_s: f64,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    let mut value = report_json(args, &plan.scenario, plan.dataset, &plan.params, demos, s, c, wall_s);
+    if let (Some(vs), Some(obj)) = (vs, value.as_object_mut()) {
+        let (contact, position) = vision::report_json(vs, plan.stride, &plan.vision_path);
+        obj.insert("contact".into(), contact);
+        obj.insert("position".into(), position);
+        obj.insert("full_vision_position".into(), "learned: the position model's normalised position".into());
+        obj.insert("frame_stride".into(), plan.stride.into());
     }
-    Ok(0)
+    let path = dir.join("eval.json");
+    let tmp = dir.join("eval.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&value)?).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))?;
+    let figures = write_figures(dir, demos)?;
+    println!("\nwrote {} and {} figures in {}", path.display(), figures.len(), dir.display());
+    Ok(())
 }
