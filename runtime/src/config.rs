@@ -529,13 +529,14 @@ impl Default for ReplayConfig {
 pub struct UdpConfig {
     /// Address the sawSocketStreamer datagrams arrive at.
     pub bind: String,
-    /// A stream with no datagram for this long is flagged stale.
-    pub stale_after_ms: f64,
+    /// A stream with no datagram for this long is flagged stale; unset: 3 measured streamer
+    /// periods, at least 5 ms (`robot_io::upsample::StaleRule`).
+    pub stale_after_ms: Option<f64>,
 }
 
 impl Default for UdpConfig {
     fn default() -> Self {
-        Self { bind: "127.0.0.1:48051".into(), stale_after_ms: 50.0 }
+        Self { bind: "127.0.0.1:48051".into(), stale_after_ms: None }
     }
 }
 
@@ -678,7 +679,9 @@ impl Config {
         if self.kinematics.udp.bind.parse::<std::net::SocketAddr>().is_err() {
             p.push("kinematics.udp.bind", format!("`{}` is not an address:port", self.kinematics.udp.bind));
         }
-        p.range("kinematics.udp.stale_after_ms", self.kinematics.udp.stale_after_ms, 1.0, 10_000.0);
+        if let Some(ms) = self.kinematics.udp.stale_after_ms {
+            p.range("kinematics.udp.stale_after_ms", ms, 1.0, 10_000.0);
+        }
         p.count("force.period_us", self.force.period_us, 100, 100_000);
         p.count("force.spin_us", self.force.spin_us, 0, self.force.period_us);
         p.count("force.phase_offset_us", self.force.phase_offset_us, 0, self.force.period_us.saturating_sub(1));

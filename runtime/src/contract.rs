@@ -148,6 +148,10 @@ pub mod kinematic_flags {
     pub const WRENCH_DAMPED: u32 = 1 << 3;
     /// The source has not delivered a fresh sample in time; values are the last good state.
     pub const STALE: u32 = 1 << 4;
+    /// The source streams slower than the publishing rate and no new sample arrived for this
+    /// tick: joint positions were moved along the source's last two samples to `sample_ns`
+    /// (bounded to one source period ahead) and efforts held from the newest sample.
+    pub const INTERPOLATED: u32 = 1 << 5;
 }
 
 /// Joints in a PSM state: the 6 chain joints plus the jaw.

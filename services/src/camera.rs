@@ -274,18 +274,13 @@ pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn FrameProducer>> {
 /// speed, so frame `t` is captured when the kinematics replay publishes the sample at `t`
 /// (without a replay: time 0, real time).
 fn replay_clock(config: &Config) -> anyhow::Result<(f64, f64)> {
-    use haptics_runtime::config::{KinematicsSource, ReplayFormat};
-    use haptics_runtime::robot_io::replay;
+    use haptics_runtime::config::KinematicsSource;
     if config.kinematics.source != KinematicsSource::Replay {
         return Ok((0.0, 1.0));
     }
-    let r = &config.kinematics.replay;
-    let file = r.file.as_deref().context("kinematics.replay.file is required for a replay")?;
-    let recording = match r.format {
-        ReplayFormat::KinematicsCsv => replay::read_kinematics_csv(file)?,
-        ReplayFormat::Labels30hz => replay::read_labels_30hz(file)?,
-    };
-    Ok((recording.sample(0).time_s, r.speed))
+    // The same reader as the kinematics replay, so both agree on the recording's first time.
+    let (_, recording) = haptics_runtime::robot_io::replay::open_replay(&config.kinematics.replay)?;
+    Ok((recording.sample(0).time_s, config.kinematics.replay.speed))
 }
 
 /// The camera-ingest process.

@@ -3,7 +3,8 @@
 //!
 //! Lifecycle: create (config, ports, source) → tick (on absolute 1 ms deadlines: sample the
 //! source, FK + F_PSM, publish) → stop (report). Sources: the digital twin's joint states, a
-//! replayed recording, live dVRK state over UDP (sawSocketStreamer JSON).
+//! replayed recording, live dVRK state over UDP (sawSocketStreamer JSON, any streamer version
+//! and period: a slower stream is upsampled, see `robot_io::upsample`).
 
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
@@ -12,7 +13,8 @@ use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::{Cycle, Tick};
 use haptics_runtime::kinematics::psm::{Arm, Psm, Tool};
 use haptics_runtime::latency::StageSet;
-use haptics_runtime::robot_io::crtk_udp::UdpStateSource;
+use haptics_runtime::robot_io::crtk_udp::{DatagramCounters, Filled, PollReport, RESYNC_AFTER, Topic, UdpStateSource};
+use haptics_runtime::robot_io::upsample::StaleRule;
 use haptics_runtime::{clock, lifecycle};
 
 /// Service name (node name, report file name).
@@ -40,70 +42,215 @@ pub trait StateSource {
     ) -> Produced;
     /// Counters for the report.
     fn counters(&self) -> Vec<(&'static str, u64)>;
+    /// Why nothing was published, when a whole run produced no state (the service then fails).
+    fn no_input(&self) -> String {
+        "the source produced no state".to_owned()
+    }
 }
 
-/// Live state from sawSocketStreamer.
+/// Live state from sawSocketStreamer, upsampled to the publishing rate.
 pub struct UdpSource {
     inner: UdpStateSource,
-    published: u64,
-    rejected_logged: u64,
+    bind: String,
+    states: [u64; 3],
+    stream_stops: u64,
+    /// The stale state was published and nothing fresh came since: publish nothing more.
+    stopped_at_ns: Option<u64>,
+    first_input_warned: bool,
+    reason_logged: [bool; 9],
+    summary_at_ns: u64,
+    rejected_at_summary: u64,
+    period_logged_s: Option<f64>,
+}
+
+/// No usable `measured_js` this long after the start is worth a warning (the run goes on).
+pub const FIRST_INPUT_WARNING_NS: u64 = 2_000_000_000;
+/// Rejections after the first of each reason are summarised at most this often.
+pub const REJECTION_SUMMARY_NS: u64 = 5_000_000_000;
+
+impl UdpSource {
+    /// Binds `kinematics.udp.bind`.
+    pub fn open(config: &Config) -> anyhow::Result<Self> {
+        let udp = &config.kinematics.udp;
+        let rule = StaleRule::from_config_ms(udp.stale_after_ms);
+        let inner = UdpStateSource::bind(&udp.bind, rule).context("kinematics.udp.bind")?;
+        Ok(UdpSource {
+            inner,
+            bind: udp.bind.clone(),
+            states: [0; 3],
+            stream_stops: 0,
+            stopped_at_ns: None,
+            first_input_warned: false,
+            reason_logged: [false; 9],
+            summary_at_ns: 0,
+            rejected_at_summary: 0,
+            period_logged_s: None,
+        })
+    }
+
+    /// Logs what the input did this tick: the first rejection of each reason, a summary of later
+    /// ones every few seconds, every resync, and the measured period when it is first known or
+    /// changes.
+    fn log_input(&mut self, report: &PollReport, now_ns: u64) {
+        let counters = *self.inner.state().counters();
+        if let Some(e) = &report.first_error {
+            for (k, (reason, n)) in counters.reasons().iter().enumerate() {
+                if *n > 0 && !self.reason_logged[k] {
+                    self.reason_logged[k] = true;
+                    eprintln!("[{SERVICE}] first message rejected as {reason}: {e}; {}", counters.summary());
+                }
+            }
+        }
+        if counters.rejected() > self.rejected_at_summary && now_ns >= self.summary_at_ns + REJECTION_SUMMARY_NS {
+            if self.summary_at_ns > 0 {
+                eprintln!(
+                    "[{SERVICE}] {} messages rejected since the last summary; {}",
+                    counters.rejected() - self.rejected_at_summary,
+                    counters.summary()
+                );
+            }
+            self.summary_at_ns = now_ns;
+            self.rejected_at_summary = counters.rejected();
+        }
+        if report.resynced != 0 {
+            for topic in Topic::ALL.iter().filter(|t| report.resynced & (1 << t.index()) != 0) {
+                eprintln!(
+                    "[{SERVICE}] {} timeline resynchronised after {RESYNC_AFTER} messages that agreed with one another but not with the last accepted stamp (a restarted streamer, or a bad stamp accepted first); {}",
+                    topic.name(),
+                    counters.summary()
+                );
+            }
+        }
+        let period = self.inner.state().measured_period_s();
+        if let Some(p) = period
+            && self.period_logged_s.is_none_or(|l| (p - l).abs() > 0.2 * l)
+        {
+            self.period_logged_s = Some(p);
+            eprintln!(
+                "[{SERVICE}] streamer period {:.2} ms (measured_js, robot clock): publishing every tick, joints interpolated between samples, stale after {:.1} ms",
+                p * 1e3,
+                self.inner.state().stale_bound_ns() as f64 / 1e6
+            );
+        }
+    }
 }
 
 impl StateSource for UdpSource {
     fn sample(
         &mut self,
         tick: &Tick,
-        _epoch_ns: u64,
+        epoch_ns: u64,
         psm: &Psm,
         state: &mut KinematicState,
         _truth: &mut GroundTruth,
     ) -> Produced {
-        let report = self.inner.poll(tick.woke_ns);
-        if let Some(e) = &report.last_error {
-            // Logged at most once per 1000 rejections so a bad stream cannot flood the log.
-            let rejected = self.inner.state().counters().rejected();
-            if rejected >= self.rejected_logged + 1000 || self.rejected_logged == 0 {
-                eprintln!("[{SERVICE}] datagram rejected ({rejected} so far): {e}");
-                self.rejected_logged = rejected;
+        let now_ns = tick.woke_ns;
+        let report = self.inner.poll(now_ns);
+        self.log_input(&report, now_ns);
+        let nothing = Produced { state: false, truth: false };
+        match self.inner.fill_kinematic_state(psm, now_ns, state) {
+            Filled::Nothing => {
+                if !self.first_input_warned && now_ns.saturating_sub(epoch_ns) >= FIRST_INPUT_WARNING_NS {
+                    self.first_input_warned = true;
+                    common::warn(
+                        SERVICE,
+                        format!(
+                            "no usable measured_js on {} in the first {:.1} s; {}",
+                            self.bind,
+                            FIRST_INPUT_WARNING_NS as f64 / 1e9,
+                            self.inner.state().counters().summary()
+                        ),
+                    );
+                }
+                nothing
+            }
+            Filled::Stale => {
+                if self.stopped_at_ns.is_some() {
+                    // Already said once; republishing an unchanged state every tick would only
+                    // be rejected downstream as not newer.
+                    return nothing;
+                }
+                self.stopped_at_ns = Some(now_ns);
+                self.stream_stops += 1;
+                self.states[2] += 1;
+                let last = self.inner.state().last_recv_ns(Topic::MeasuredJs).unwrap_or(now_ns);
+                common::warn(
+                    SERVICE,
+                    format!(
+                        "measured_js on {} stopped: nothing usable for {:.1} ms (stale after {:.1} ms); {}",
+                        self.bind,
+                        now_ns.saturating_sub(last) as f64 / 1e6,
+                        self.inner.state().stale_bound_ns() as f64 / 1e6,
+                        self.inner.state().counters().summary()
+                    ),
+                );
+                Produced { state: true, truth: false }
+            }
+            filled => {
+                if let Some(at) = self.stopped_at_ns.take() {
+                    eprintln!(
+                        "[{SERVICE}] measured_js on {} resumed after {:.1} s",
+                        self.bind,
+                        now_ns.saturating_sub(at) as f64 / 1e9
+                    );
+                }
+                self.states[usize::from(filled == Filled::Interpolated)] += 1;
+                Produced { state: true, truth: false }
             }
         }
-        if self.inner.state().last_recv_ns(haptics_runtime::robot_io::crtk_udp::Topic::MeasuredJs).is_none() {
-            return Produced { state: false, truth: false };
-        }
-        self.inner.fill_kinematic_state(psm, tick.woke_ns, state);
-        self.published += 1;
-        Produced { state: true, truth: false }
     }
 
     fn counters(&self) -> Vec<(&'static str, u64)> {
         // Per reason as well as in total: a report that only says "rejected" cannot tell a
         // misconfigured streamer (wrong joint count) from a lossy link (truncated datagrams).
         let c = self.inner.state().counters();
-        vec![
-            ("datagrams_received", c.total()),
-            ("datagrams_rejected", c.rejected()),
-            ("datagrams_applied", c.applied),
-            ("datagrams_ignored", c.ignored),
-            ("datagrams_malformed", c.malformed),
-            ("datagrams_truncated", c.truncated),
-            ("datagrams_missing_field", c.missing_field),
-            ("datagrams_wrong_joint_count", c.wrong_joint_count),
-            ("datagrams_non_finite", c.non_finite),
-            ("datagrams_out_of_order", c.out_of_order),
-            ("datagrams_invalid", c.invalid),
-            ("datagrams_unknown_topic", c.unknown_topic),
-        ]
+        let mut out = vec![
+            ("udp_datagrams", c.datagrams),
+            ("udp_messages_applied", c.applied),
+            ("udp_messages_ignored", c.ignored),
+            ("udp_rejected", c.rejected()),
+        ];
+        for (reason, n) in c.reasons() {
+            out.push((REJECTED_COUNTER_NAMES[reason_index(reason)], n));
+        }
+        let period_us = self.inner.state().measured_period_s().map_or(0, |p| (p * 1e6).round() as u64);
+        out.extend([
+            ("udp_resyncs", c.resyncs),
+            ("udp_states_fresh", self.states[0]),
+            ("udp_states_interpolated", self.states[1]),
+            ("udp_states_stale", self.states[2]),
+            ("udp_stream_stops", self.stream_stops),
+            ("udp_period_us", period_us),
+        ]);
+        out
     }
+
+    fn no_input(&self) -> String {
+        format!("no usable measured_js arrived on {}; {}", self.bind, self.inner.state().counters().summary())
+    }
+}
+
+/// Report counter names of the rejection reasons, in [`DatagramCounters::reasons`] order.
+const REJECTED_COUNTER_NAMES: [&str; 9] = [
+    "udp_rejected_malformed",
+    "udp_rejected_truncated",
+    "udp_rejected_missing_field",
+    "udp_rejected_wrong_joint_count",
+    "udp_rejected_non_finite",
+    "udp_rejected_out_of_order",
+    "udp_rejected_timestamp_jump",
+    "udp_rejected_invalid",
+    "udp_rejected_unknown_topic",
+];
+
+fn reason_index(reason: &str) -> usize {
+    DatagramCounters::default().reasons().iter().position(|(r, _)| *r == reason).unwrap_or(0)
 }
 
 /// Builds the configured source.
 pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn StateSource>> {
     Ok(match config.kinematics.source {
-        KinematicsSource::Udp => {
-            let stale_ns = (config.kinematics.udp.stale_after_ms * 1e6) as u64;
-            let inner = UdpStateSource::bind(&config.kinematics.udp.bind, stale_ns).context("kinematics.udp.bind")?;
-            Box::new(UdpSource { inner, published: 0, rejected_logged: 0 })
-        }
+        KinematicsSource::Udp => Box::new(UdpSource::open(config)?),
         KinematicsSource::Replay => Box::new(crate::replay_source::ReplaySource::open(config)?),
         KinematicsSource::Twin => Box::new(crate::twin_source::TwinKinematics::open(config)?),
     })
@@ -168,5 +315,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         ("kinematics_overruns", counts.overruns),
     ];
     counters.extend(source.counters());
-    common::finish(args, &stages, SERVICE, &counters)
+    common::finish(args, &stages, SERVICE, &counters)?;
+    // A run without any kinematics is a failed run, whatever else worked: say why and exit
+    // non-zero so the launcher reports it.
+    anyhow::ensure!(published > 0, "no KinematicState was published in this run: {}", source.no_input());
+    Ok(())
 }

@@ -3,8 +3,7 @@
 //! recording with a force sensor also publishes GroundTruth.
 
 use crate::kinematics::{Produced, StateSource};
-use anyhow::Context;
-use haptics_runtime::config::{Config, ReplayFormat};
+use haptics_runtime::config::Config;
 use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::Tick;
 use haptics_runtime::estimation::contact::sensor_in_contact;
@@ -24,11 +23,7 @@ impl ReplaySource {
     /// Loads `kinematics.replay.file` in its configured format.
     pub fn open(config: &Config) -> anyhow::Result<Self> {
         let r = &config.kinematics.replay;
-        let file = r.file.as_deref().context("kinematics.replay.file is required for a replay")?;
-        let recording = match r.format {
-            ReplayFormat::KinematicsCsv => replay::read_kinematics_csv(file)?,
-            ReplayFormat::Labels30hz => replay::read_labels_30hz(file)?,
-        };
+        let (file, recording) = replay::open_replay(r)?;
         eprintln!(
             "[kinematics] replaying {} ({} samples, {:.1} s) at {}×",
             file.display(),
@@ -50,13 +45,11 @@ impl StateSource for ReplaySource {
         truth: &mut GroundTruth,
     ) -> Produced {
         let elapsed_ms = (tick.deadline_ns.saturating_sub(epoch_ns) as f64 / 1e6 * self.speed) as usize;
-        let n = self.recording.len();
-        if !self.repeat && elapsed_ms >= n {
+        let Some(sample) = self.recording.playback(elapsed_ms, self.repeat) else {
             // The end of a recording is not a crash: the last state goes stale.
             self.finished = true;
             return Produced { state: false, truth: false };
-        }
-        let sample = self.recording.sample(elapsed_ms % n);
+        };
         sample.fill_kinematic_state(psm, state);
         state.sample_ns = tick.deadline_ns;
         self.played += 1;

@@ -1,15 +1,29 @@
-//! Live dVRK state over UDP from sawSocketStreamer (`reference/dvrk.md` §4).
+//! Live dVRK state over UDP from sawSocketStreamer (jhu-saw/sawSocketStreamer,
+//! `components/code/mtsSocketStreamer.cpp`).
 //!
 //! Two layers: [`StreamerState`] is a pure datagram parser and accumulator (bytes in, time passed
 //! in, no I/O), and [`UdpStateSource`] is a thin non-blocking socket around it that the kinematics
 //! service polls once per 1 kHz tick.
 //!
-//! Each datagram is one JSON object with one key, the CRTK command name (or its dVRK 1.7 name),
-//! e.g. `{"measured_js":{"Position":[..6],"Effort":[..6],"Timestamp":19.69,"Valid":true,..}}`.
-//! A rejected datagram never changes the state: the last good value of every stream is kept.
-//! F_PSM is computed locally from `measured_js` efforts ([`Psm::fill_state`]): the streamer cannot
-//! serialise Cartesian wrenches.
+//! What the streamer sends (jsoncpp `FastWriter`: no spaces, keys sorted, `%.17g` numbers, `null`
+//! for an empty vector, a trailing newline):
+//! - 1.2.0: each period, one datagram per configured read command, `{"<command>":{...}}`, plus
+//!   one per event (`{"operating_state":{...}}`, or `{"<void event>":""}`);
+//! - 1.0.0 and 1.1.0: each period ONE datagram holding every read command that succeeded as a key,
+//!   `{"GetStateJaw":{...},"GetStateJoint":{...}}` (`null` when none did).
+//!
+//! Both are read: every key of a datagram is one message, parsed, counted and applied on its own,
+//! so one bad key does not discard its neighbours. Command names are CRTK (dVRK ≥ 2.0) or cisst
+//! (dVRK 1.x); see [`Topic`]. A rejected message never changes the state: the last good value of
+//! every stream is kept. F_PSM is computed locally from `measured_js` efforts
+//! ([`Psm::fill_state`]): the streamer cannot serialise Cartesian wrenches.
+//!
+//! Timestamps are the robot's. Each stream keeps its own timeline; a message that goes back in
+//! time, or jumps ahead of the time that passed here, is rejected — and after
+//! [`RESYNC_AFTER`] consecutive rejected messages that agree with one another the stream is
+//! resynchronised to them (a restarted streamer, or one absurd stamp that was accepted first).
 
+use super::upsample::{self, PeriodEstimator, StaleRule, TimedJoints};
 use crate::contract::{KinematicState, PSM_JOINTS, kinematic_flags};
 use crate::kinematics::psm::Psm;
 use serde_json::{Map, Value};
@@ -19,17 +33,17 @@ use std::net::{SocketAddr, UdpSocket};
 /// A state stream the streamer can send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Topic {
-    /// The 6 chain joints, measured (`state_joint_current` in dVRK 1.7).
+    /// The 6 chain joints, measured.
     MeasuredJs,
-    /// The 6 chain joints, controller setpoint (`state_joint_desired`).
+    /// The 6 chain joints, controller setpoint.
     SetpointJs,
-    /// The jaw, measured (`state_jaw_current`).
+    /// The jaw, measured.
     JawMeasuredJs,
-    /// The jaw, setpoint (`state_jaw_desired`).
+    /// The jaw, setpoint.
     JawSetpointJs,
-    /// Measured tip pose (`position_cartesian_current`).
+    /// Measured tip pose.
     MeasuredCp,
-    /// Setpoint tip pose (`position_cartesian_desired`).
+    /// Setpoint tip pose.
     SetpointCp,
     /// dVRK Cartesian state: pose, twist and base-aligned wrench.
     MeasuredCs,
@@ -50,7 +64,8 @@ impl Topic {
         Topic::MeasuredCs,
     ];
 
-    /// The CRTK name.
+    /// The CRTK name: the dVRK 2.x read command (sawIntuitiveResearchKit 2.1.0
+    /// `mtsIntuitiveResearchKitArm.cpp` / `…PSM.cpp`, `AddCommandReadState(…, "measured_js")`).
     pub fn name(self) -> &'static str {
         match self {
             Topic::MeasuredJs => "measured_js",
@@ -63,8 +78,27 @@ impl Topic {
         }
     }
 
-    /// The dVRK 1.7 name, where there is one.
-    pub fn legacy_name(self) -> Option<&'static str> {
+    /// The dVRK 1.x cisst read command, as a 1.x streamer config names it
+    /// (sawIntuitiveResearchKit 1.7.1 `components/code/mtsIntuitiveResearchKitArm.cpp`:
+    /// `AddCommandReadState(StateTable, JointsKinematics, "GetStateJoint")`,
+    /// `…JointsDesiredKinematics, "GetStateJointDesired"`, `…CartesianGetParam,
+    /// "GetPositionCartesian"`, `…CartesianGetDesiredParam, "GetPositionCartesianDesired"`;
+    /// `mtsIntuitiveResearchKitPSM.cpp`: `"GetStateJaw"`, `"GetStateJawDesired"`).
+    pub fn cisst_name(self) -> Option<&'static str> {
+        match self {
+            Topic::MeasuredJs => Some("GetStateJoint"),
+            Topic::SetpointJs => Some("GetStateJointDesired"),
+            Topic::JawMeasuredJs => Some("GetStateJaw"),
+            Topic::JawSetpointJs => Some("GetStateJawDesired"),
+            Topic::MeasuredCp => Some("GetPositionCartesian"),
+            Topic::SetpointCp => Some("GetPositionCartesianDesired"),
+            Topic::MeasuredCs => None,
+        }
+    }
+
+    /// The dVRK 1.7 ROS topic name (`/dvrk/PSM1/state_joint_current`), which bridges re-emitting
+    /// recorded 1.7 data use as keys.
+    pub fn ros_1_7_name(self) -> Option<&'static str> {
         match self {
             Topic::MeasuredJs => Some("state_joint_current"),
             Topic::SetpointJs => Some("state_joint_desired"),
@@ -81,37 +115,81 @@ impl Topic {
         self as usize
     }
 
-    /// The topic a datagram key names, CRTK or 1.7 spelling.
+    /// The topic a message key names, in any of the three spellings.
     pub fn from_key(key: &str) -> Option<Topic> {
-        Topic::ALL.into_iter().find(|t| t.name() == key || t.legacy_name() == Some(key))
+        Topic::ALL
+            .into_iter()
+            .find(|t| t.name() == key || t.cisst_name() == Some(key) || t.ros_1_7_name() == Some(key))
     }
 }
 
-/// Streamer messages that are legitimate but carry nothing we use (events, twists, the always
-/// empty wrenches): accepted and counted as ignored, not as errors.
-const IGNORED_KEYS: &[&str] = &[
+/// Streamer messages that are legitimate but carry nothing we use: other read commands of the
+/// same arm (twists, the always-empty wrenches, Jacobians, frames, statistics) and its events,
+/// in dVRK 2.x (CRTK) and 1.x (cisst) spelling, from the same upstream files as [`Topic`].
+/// Accepted and counted as ignored, not as errors.
+pub const IGNORED_KEYS: &[&str] = &[
+    // dVRK 2.x reads.
+    "configuration_js",
+    "local/measured_cp",
+    "local/setpoint_cp",
+    "base_frame",
+    "measured_cv",
+    "setpoint_cv",
+    "body/measured_cf",
+    "spatial/measured_cf",
+    "body/jacobian",
+    "spatial/jacobian",
+    "period_statistics",
+    // dVRK 2.x events.
     "operating_state",
+    "current_state",
+    "desired_state",
+    "goal_reached",
+    "trajectory_j/ratio",
+    "trajectory_j/ratio_v",
+    "trajectory_j/ratio_a",
     "error",
     "warning",
     "status",
-    "measured_cv",
-    "setpoint_cv",
+    // dVRK 1.x reads.
+    "GetPositionCartesianLocal",
+    "GetPositionCartesianLocalDesired",
+    "GetBaseFrame",
+    "GetVelocityCartesian",
+    "GetWrenchBody",
+    "GetJacobianBody",
+    "GetJacobianSpatial",
+    "GetCurrentState",
+    "GetDesiredState",
+    "GetPeriodStatistics",
+    // dVRK 1.x events.
+    "CurrentState",
+    "DesiredState",
+    "GoalReached",
+    "JointVelocityRatio",
+    "JointAccelerationRatio",
+    "Error",
+    "Warning",
+    "Status",
+    // dVRK 1.7 ROS names of the same.
     "twist_body_current",
-    "body/measured_cf",
-    "spatial/measured_cf",
     "wrench_body_current",
-    "body/jacobian",
-    "spatial/jacobian",
     "jacobian_body",
     "jacobian_spatial",
-    "local/measured_cp",
-    "local/setpoint_cp",
 ];
 
-/// Why a datagram was rejected.
+/// Consecutive messages, each rejected against a stream's timeline but consistent with one
+/// another, after which the stream adopts their timeline (counted, logged).
+pub const RESYNC_AFTER: u32 = 3;
+
+/// A timestamp may run ahead of the time that passed here by at most this much: datagrams
+/// delayed in the kernel or behind a stalled process arrive bunched, never early by seconds.
+pub const MAX_TIMESTAMP_LEAD_S: f64 = 1.0;
+
+/// Why a datagram, or one message of it, was rejected.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DatagramError {
-    /// Not JSON, or not shaped like a streamer message.
+    /// Not JSON, or not shaped like a streamer datagram.
     #[error("malformed datagram: {reason}")]
     Malformed {
         /// What was wrong.
@@ -128,7 +206,7 @@ pub enum DatagramError {
         /// The field.
         field: &'static str,
     },
-    /// A joint vector has the wrong length.
+    /// A fixed-size vector has the wrong length.
     #[error("{field}: expected {expected} values, got {got}")]
     WrongJointCount {
         /// `topic.Field`.
@@ -138,13 +216,14 @@ pub enum DatagramError {
         /// Values received.
         got: usize,
     },
-    /// A value is NaN, infinite, or `null` (how JSON writers spell NaN).
+    /// A value is NaN, infinite, or `null` (how jsoncpp writes NaN).
     #[error("{field}: value is not a finite number")]
     NonFinite {
         /// `topic.Field`.
         field: String,
     },
-    /// The timestamp does not increase: duplicated or reordered datagram.
+    /// The timestamp does not increase: duplicated or reordered datagram, or a restarted streamer
+    /// (until [`RESYNC_AFTER`] agreeing messages resynchronise the stream).
     #[error("{topic}: timestamp {timestamp_s} s is not after the previous {previous_s} s")]
     OutOfOrder {
         /// The topic.
@@ -153,6 +232,23 @@ pub enum DatagramError {
         timestamp_s: f64,
         /// The last accepted timestamp.
         previous_s: f64,
+    },
+    /// The timestamp runs further ahead of the last accepted one than the time that passed here
+    /// allows ([`MAX_TIMESTAMP_LEAD_S`]).
+    #[error(
+        "{topic}: timestamp {timestamp_s} s jumps {ahead_s} s past the previous {previous_s} s, but only {elapsed_s} s passed"
+    )]
+    TimestampJump {
+        /// The topic.
+        topic: &'static str,
+        /// The rejected timestamp.
+        timestamp_s: f64,
+        /// The last accepted timestamp.
+        previous_s: f64,
+        /// `timestamp_s - previous_s`.
+        ahead_s: f64,
+        /// Receive-time difference.
+        elapsed_s: f64,
     },
     /// The robot marked the value invalid (`"Valid":false`).
     #[error("{topic}: the robot marked the value invalid")]
@@ -168,12 +264,18 @@ pub enum DatagramError {
     },
 }
 
-/// Datagram counts, one per outcome; rejected datagrams per reason.
+/// Reasons a message is rejected, in report order: `(counter suffix, count)`.
+pub type ReasonCounts = [(&'static str, u64); 9];
+
+/// Counts: datagrams, and messages (keys) per outcome; a datagram rejected as a whole (not JSON,
+/// truncated, not an object) counts as one rejected message.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DatagramCounters {
-    /// Accepted and applied.
+    /// Datagrams seen.
+    pub datagrams: u64,
+    /// Messages accepted and applied.
     pub applied: u64,
-    /// Known but unused messages.
+    /// Known but unused messages (and empty 1.0/1.1 datagrams).
     pub ignored: u64,
     /// [`DatagramError::Malformed`].
     pub malformed: u64,
@@ -187,28 +289,55 @@ pub struct DatagramCounters {
     pub non_finite: u64,
     /// [`DatagramError::OutOfOrder`].
     pub out_of_order: u64,
+    /// [`DatagramError::TimestampJump`].
+    pub timestamp_jump: u64,
     /// [`DatagramError::Invalid`].
     pub invalid: u64,
     /// [`DatagramError::UnknownTopic`].
     pub unknown_topic: u64,
+    /// Streams resynchronised to a new timeline.
+    pub resyncs: u64,
 }
 
 impl DatagramCounters {
-    /// All rejected datagrams.
-    pub fn rejected(&self) -> u64 {
-        self.malformed
-            + self.truncated
-            + self.missing_field
-            + self.wrong_joint_count
-            + self.non_finite
-            + self.out_of_order
-            + self.invalid
-            + self.unknown_topic
+    /// Rejections per reason.
+    pub fn reasons(&self) -> ReasonCounts {
+        [
+            ("malformed", self.malformed),
+            ("truncated", self.truncated),
+            ("missing_field", self.missing_field),
+            ("wrong_joint_count", self.wrong_joint_count),
+            ("non_finite", self.non_finite),
+            ("out_of_order", self.out_of_order),
+            ("timestamp_jump", self.timestamp_jump),
+            ("invalid", self.invalid),
+            ("unknown_topic", self.unknown_topic),
+        ]
     }
 
-    /// Every datagram seen.
-    pub fn total(&self) -> u64 {
+    /// All rejected messages.
+    pub fn rejected(&self) -> u64 {
+        self.reasons().iter().map(|(_, n)| n).sum()
+    }
+
+    /// Every message seen.
+    pub fn messages(&self) -> u64 {
         self.applied + self.ignored + self.rejected()
+    }
+
+    /// One line for logs: totals, then each non-zero rejection reason.
+    pub fn summary(&self) -> String {
+        let reasons: Vec<String> =
+            self.reasons().iter().filter(|(_, n)| *n > 0).map(|(r, n)| format!("{r}={n}")).collect();
+        format!(
+            "datagrams={} messages_applied={} messages_ignored={} rejected={} ({}) resyncs={}",
+            self.datagrams,
+            self.applied,
+            self.ignored,
+            self.rejected(),
+            if reasons.is_empty() { "none".to_owned() } else { reasons.join(" ") },
+            self.resyncs
+        )
     }
 
     fn count(&mut self, err: &DatagramError) {
@@ -219,6 +348,7 @@ impl DatagramCounters {
             DatagramError::WrongJointCount { .. } => &mut self.wrong_joint_count,
             DatagramError::NonFinite { .. } => &mut self.non_finite,
             DatagramError::OutOfOrder { .. } => &mut self.out_of_order,
+            DatagramError::TimestampJump { .. } => &mut self.timestamp_jump,
             DatagramError::Invalid { .. } => &mut self.invalid,
             DatagramError::UnknownTopic { .. } => &mut self.unknown_topic,
         };
@@ -226,13 +356,35 @@ impl DatagramCounters {
     }
 }
 
-/// What an accepted datagram did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Applied {
-    /// Updated this stream.
-    Updated(Topic),
-    /// A known message we do not use.
-    Ignored,
+/// What one datagram did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Applied {
+    /// Streams updated, as a bit set over [`Topic::index`].
+    pub updated: u8,
+    /// Messages ignored.
+    pub ignored: u32,
+    /// Messages rejected.
+    pub rejected: u32,
+    /// Streams resynchronised to a new timeline by this datagram (bits over [`Topic::index`]).
+    pub resynced: u8,
+    /// The first rejection, for logging.
+    pub first_error: Option<DatagramError>,
+}
+
+impl Applied {
+    /// Whether `topic` was updated.
+    pub fn updated(&self, topic: Topic) -> bool {
+        self.updated & (1 << topic.index()) != 0
+    }
+
+    /// `Err(first rejection)` if any message was rejected, else the outcome (for tests and
+    /// callers that treat a datagram as one unit).
+    pub fn into_result(self) -> Result<Applied, DatagramError> {
+        match self.first_error.clone() {
+            Some(e) => Err(e),
+            None => Ok(self),
+        }
+    }
 }
 
 /// The last good joint state of one stream.
@@ -246,6 +398,12 @@ pub struct JointSample<const N: usize> {
     pub timestamp_s: f64,
     /// When we received it (monotonic ns, as passed to [`StreamerState::apply`]).
     pub recv_ns: u64,
+}
+
+impl<const N: usize> JointSample<N> {
+    fn timed(&self) -> TimedJoints<N> {
+        TimedJoints { position: self.position, timestamp_s: self.timestamp_s, recv_ns: self.recv_ns }
+    }
 }
 
 /// The last good pose of one stream.
@@ -275,41 +433,133 @@ pub struct CartesianStateSample {
     pub torque_nm: Option<[f64; 3]>,
 }
 
+/// The newest and the one before of a joint stream: the pair the upsampler extrapolates along.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointTrack<const N: usize> {
+    /// The newest good sample.
+    pub newest: Option<JointSample<N>>,
+    /// The good sample before it on the same timeline.
+    pub previous: Option<JointSample<N>>,
+}
+
+impl<const N: usize> Default for JointTrack<N> {
+    fn default() -> Self {
+        JointTrack { newest: None, previous: None }
+    }
+}
+
+impl<const N: usize> JointTrack<N> {
+    fn push(&mut self, s: JointSample<N>, resynced: bool) {
+        // Across a resync the two samples are on different clocks: no pair.
+        self.previous = if resynced { None } else { self.newest };
+        self.newest = Some(s);
+    }
+
+    /// Positions at `now_ns` ([`upsample::extrapolate`]) and whether they were extrapolated.
+    fn at(&self, period_s: Option<f64>, now_ns: u64) -> Option<([f64; N], bool)> {
+        let newest = self.newest?;
+        let previous = self.previous.map(|p| p.timed());
+        Some(upsample::extrapolate(previous.as_ref(), &newest.timed(), period_s, now_ns))
+    }
+}
+
+/// A stream's clock: the last accepted stamp and a candidate new timeline.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Timeline {
+    last: Option<Stamp>,
+    /// The latest rejected stamp and how many agreeing rejections led to it.
+    candidate: Option<(Stamp, u32)>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stamp {
+    t_s: f64,
+    recv_ns: u64,
+}
+
+/// What the timeline says of a new stamp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Verdict {
+    /// In order.
+    Accept,
+    /// Rejected, but the `RESYNC_AFTER`th agreeing one: adopt its timeline.
+    Resync,
+    /// Rejected; becomes (or extends) the candidate.
+    Reject { candidate: (Stamp, u32), jump: bool },
+}
+
+impl Timeline {
+    /// `b` follows `a`: later, and not further ahead than the time that passed here allows.
+    fn follows(a: Stamp, b: Stamp) -> bool {
+        let elapsed_s = b.recv_ns.saturating_sub(a.recv_ns) as f64 / 1e9;
+        b.t_s > a.t_s && b.t_s - a.t_s <= elapsed_s + MAX_TIMESTAMP_LEAD_S
+    }
+
+    fn judge(&self, s: Stamp) -> Verdict {
+        let Some(last) = self.last else { return Verdict::Accept };
+        if Timeline::follows(last, s) {
+            return Verdict::Accept;
+        }
+        let n = match self.candidate {
+            Some((c, n)) if Timeline::follows(c, s) => n + 1,
+            _ => 1,
+        };
+        if n >= RESYNC_AFTER { Verdict::Resync } else { Verdict::Reject { candidate: (s, n), jump: s.t_s > last.t_s } }
+    }
+}
+
 /// Accumulates streamer datagrams into the latest state of every stream.
 #[derive(Debug, Clone)]
 pub struct StreamerState {
-    stale_after_ns: u64,
-    /// Last good `measured_js`.
-    pub measured_js: Option<JointSample<6>>,
-    /// Last good `setpoint_js`.
-    pub setpoint_js: Option<JointSample<6>>,
-    /// Last good `jaw/measured_js`.
-    pub jaw_measured_js: Option<JointSample<1>>,
-    /// Last good `jaw/setpoint_js`.
-    pub jaw_setpoint_js: Option<JointSample<1>>,
+    stale_rule: StaleRule,
+    /// `measured_js`: newest and previous.
+    pub measured_js: JointTrack<6>,
+    /// `setpoint_js`.
+    pub setpoint_js: JointTrack<6>,
+    /// `jaw/measured_js`.
+    pub jaw_measured_js: JointTrack<1>,
+    /// `jaw/setpoint_js`.
+    pub jaw_setpoint_js: JointTrack<1>,
     /// Last good `measured_cp`.
     pub measured_cp: Option<PoseSample>,
     /// Last good `setpoint_cp`.
     pub setpoint_cp: Option<PoseSample>,
     /// Last good `measured_cs`.
     pub measured_cs: Option<CartesianStateSample>,
+    timelines: [Timeline; TOPIC_COUNT],
+    period: PeriodEstimator,
     measured_js_count: u64,
     counters: DatagramCounters,
 }
 
+/// What [`StreamerState::fill_kinematic_state`] produced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Filled {
+    /// No `measured_js` yet: `out` untouched.
+    Nothing,
+    /// The newest sample, received at this time.
+    Fresh,
+    /// Joints extrapolated to this time, efforts held (`INTERPOLATED` set).
+    Interpolated,
+    /// The stream is stale: the last good values, `STALE` set.
+    Stale,
+}
+
 impl StreamerState {
-    /// An empty state; a stream is stale when its last good datagram is older than
-    /// `stale_after_ns` (or it never arrived).
-    pub fn new(stale_after_ns: u64) -> Self {
+    /// An empty state; a stream is stale when its last good datagram is older than the bound
+    /// `stale_rule` gives (or it never arrived).
+    pub fn new(stale_rule: StaleRule) -> Self {
         StreamerState {
-            stale_after_ns,
-            measured_js: None,
-            setpoint_js: None,
-            jaw_measured_js: None,
-            jaw_setpoint_js: None,
+            stale_rule,
+            measured_js: JointTrack::default(),
+            setpoint_js: JointTrack::default(),
+            jaw_measured_js: JointTrack::default(),
+            jaw_setpoint_js: JointTrack::default(),
             measured_cp: None,
             setpoint_cp: None,
             measured_cs: None,
+            timelines: [Timeline::default(); TOPIC_COUNT],
+            period: PeriodEstimator::default(),
             measured_js_count: 0,
             counters: DatagramCounters::default(),
         }
@@ -320,66 +570,103 @@ impl StreamerState {
         &self.counters
     }
 
-    /// Parses one datagram received at `recv_ns` and, if it is good, updates its stream.
-    /// Every outcome is counted.
-    pub fn apply(&mut self, datagram: &[u8], recv_ns: u64) -> Result<Applied, DatagramError> {
-        let result = self.parse_and_store(datagram, recv_ns);
-        match &result {
-            Ok(Applied::Updated(_)) => self.counters.applied += 1,
-            Ok(Applied::Ignored) => self.counters.ignored += 1,
-            Err(e) => self.counters.count(e),
-        }
-        result
+    /// The measured `measured_js` period on the robot's clock (s), once known.
+    pub fn measured_period_s(&self) -> Option<f64> {
+        self.period.period_s()
     }
 
-    /// When `topic` last delivered a good datagram (monotonic ns).
+    /// The staleness bound in force now (ns).
+    pub fn stale_bound_ns(&self) -> u64 {
+        self.stale_rule.bound_ns(self.period.period_s())
+    }
+
+    /// Parses one datagram received at `recv_ns` and applies each good message to its stream.
+    /// Every message is counted, once.
+    pub fn apply(&mut self, datagram: &[u8], recv_ns: u64) -> Applied {
+        self.counters.datagrams += 1;
+        let mut out = Applied::default();
+        let value: Value = match serde_json::from_slice(datagram) {
+            Ok(v) => v,
+            Err(e) => {
+                let err = if e.is_eof() {
+                    DatagramError::Truncated
+                } else {
+                    DatagramError::Malformed { reason: e.to_string() }
+                };
+                self.reject(&mut out, err);
+                return out;
+            }
+        };
+        let outer = match value {
+            Value::Object(outer) => outer,
+            // 1.0/1.1 write `null` for a period in which every read command failed.
+            Value::Null => {
+                self.counters.ignored += 1;
+                out.ignored += 1;
+                return out;
+            }
+            _ => {
+                self.reject(&mut out, malformed("not a JSON object"));
+                return out;
+            }
+        };
+        if outer.is_empty() {
+            self.counters.ignored += 1;
+            out.ignored += 1;
+        }
+        for (key, body) in &outer {
+            match self.apply_message(key, body, recv_ns) {
+                Ok(MessageOutcome::Ignored) => {
+                    self.counters.ignored += 1;
+                    out.ignored += 1;
+                }
+                Ok(MessageOutcome::Updated { topic, resynced }) => {
+                    self.counters.applied += 1;
+                    out.updated |= 1 << topic.index();
+                    if resynced {
+                        self.counters.resyncs += 1;
+                        out.resynced |= 1 << topic.index();
+                    }
+                }
+                Err(e) => self.reject(&mut out, e),
+            }
+        }
+        out
+    }
+
+    fn reject(&mut self, out: &mut Applied, err: DatagramError) {
+        self.counters.count(&err);
+        out.rejected += 1;
+        if out.first_error.is_none() {
+            out.first_error = Some(err);
+        }
+    }
+
+    /// When `topic` last delivered a good message (monotonic ns).
     pub fn last_recv_ns(&self, topic: Topic) -> Option<u64> {
         match topic {
-            Topic::MeasuredJs => self.measured_js.map(|s| s.recv_ns),
-            Topic::SetpointJs => self.setpoint_js.map(|s| s.recv_ns),
-            Topic::JawMeasuredJs => self.jaw_measured_js.map(|s| s.recv_ns),
-            Topic::JawSetpointJs => self.jaw_setpoint_js.map(|s| s.recv_ns),
+            Topic::MeasuredJs => self.measured_js.newest.map(|s| s.recv_ns),
+            Topic::SetpointJs => self.setpoint_js.newest.map(|s| s.recv_ns),
+            Topic::JawMeasuredJs => self.jaw_measured_js.newest.map(|s| s.recv_ns),
+            Topic::JawSetpointJs => self.jaw_setpoint_js.newest.map(|s| s.recv_ns),
             Topic::MeasuredCp => self.measured_cp.map(|s| s.recv_ns),
             Topic::SetpointCp => self.setpoint_cp.map(|s| s.recv_ns),
             Topic::MeasuredCs => self.measured_cs.map(|s| s.pose.recv_ns),
         }
     }
 
-    fn last_timestamp_s(&self, topic: Topic) -> Option<f64> {
-        match topic {
-            Topic::MeasuredJs => self.measured_js.map(|s| s.timestamp_s),
-            Topic::SetpointJs => self.setpoint_js.map(|s| s.timestamp_s),
-            Topic::JawMeasuredJs => self.jaw_measured_js.map(|s| s.timestamp_s),
-            Topic::JawSetpointJs => self.jaw_setpoint_js.map(|s| s.timestamp_s),
-            Topic::MeasuredCp => self.measured_cp.map(|s| s.timestamp_s),
-            Topic::SetpointCp => self.setpoint_cp.map(|s| s.timestamp_s),
-            Topic::MeasuredCs => self.measured_cs.map(|s| s.pose.timestamp_s),
-        }
-    }
-
-    /// True when `topic` never arrived or its last good datagram is older than the bound.
+    /// True when `topic` never arrived or its last good message is older than the bound.
     pub fn is_stale(&self, topic: Topic, now_ns: u64) -> bool {
-        self.last_recv_ns(topic).is_none_or(|t| now_ns.saturating_sub(t) > self.stale_after_ns)
+        let bound = self.stale_bound_ns();
+        self.last_recv_ns(topic).is_none_or(|t| now_ns.saturating_sub(t) > bound)
     }
 
-    fn parse_and_store(&mut self, datagram: &[u8], recv_ns: u64) -> Result<Applied, DatagramError> {
-        let value: Value = serde_json::from_slice(datagram).map_err(|e| {
-            if e.is_eof() { DatagramError::Truncated } else { DatagramError::Malformed { reason: e.to_string() } }
-        })?;
-        let Value::Object(outer) = value else {
-            return Err(malformed("not a JSON object"));
-        };
-        if outer.len() != 1 {
-            return Err(malformed("expected exactly one topic key"));
-        }
-        let Some((key, body)) = outer.iter().next() else {
-            return Err(malformed("expected exactly one topic key"));
-        };
+    fn apply_message(&mut self, key: &str, body: &Value, recv_ns: u64) -> Result<MessageOutcome, DatagramError> {
         let Some(topic) = Topic::from_key(key) else {
-            if IGNORED_KEYS.contains(&key.as_str()) {
-                return Ok(Applied::Ignored);
+            if IGNORED_KEYS.contains(&key) {
+                return Ok(MessageOutcome::Ignored);
             }
-            return Err(DatagramError::UnknownTopic { name: key.clone() });
+            return Err(DatagramError::UnknownTopic { name: key.to_owned() });
         };
         let name = topic.name();
         let Value::Object(body) = body else {
@@ -401,76 +688,104 @@ impl StreamerState {
             }
         };
 
-        // Order first (reads the state only), then parse; each arm stores only a fully valid sample.
-        if let Some(previous_s) = self.last_timestamp_s(topic)
-            && timestamp_s <= previous_s
-        {
-            return Err(DatagramError::OutOfOrder { topic: name, timestamp_s, previous_s });
-        }
-        match topic {
-            Topic::MeasuredJs => {
-                self.measured_js = Some(joint_sample(body, name, timestamp_s, recv_ns)?);
-                self.measured_js_count += 1;
-            }
-            Topic::SetpointJs => {
-                self.setpoint_js = Some(joint_sample(body, name, timestamp_s, recv_ns)?);
-            }
-            Topic::JawMeasuredJs => {
-                self.jaw_measured_js = Some(joint_sample(body, name, timestamp_s, recv_ns)?);
-            }
-            Topic::JawSetpointJs => {
-                self.jaw_setpoint_js = Some(joint_sample(body, name, timestamp_s, recv_ns)?);
-            }
-            Topic::MeasuredCp => {
-                self.measured_cp = Some(pose_sample(body, name, timestamp_s, recv_ns)?);
-            }
-            Topic::SetpointCp => {
-                self.setpoint_cp = Some(pose_sample(body, name, timestamp_s, recv_ns)?);
-            }
-            Topic::MeasuredCs => {
-                let pose = pose_sample(body, name, timestamp_s, recv_ns)?;
-                let force_valid = body.get("ForceIsValid").and_then(Value::as_bool) != Some(false);
-                let wrench = match body.get("Force") {
-                    Some(v) if force_valid => Some(finite_array::<6>(v, name, "Force")?),
-                    _ => None,
-                };
-                self.measured_cs = Some(CartesianStateSample {
-                    pose,
-                    force_n: wrench.map(|w| [w[0], w[1], w[2]]),
-                    torque_nm: wrench.map(|w| [w[3], w[4], w[5]]),
+        // Parse first (a bad body neither updates nor votes for a new timeline), then order.
+        let parsed = parse_body(topic, body, timestamp_s, recv_ns)?;
+        let stamp = Stamp { t_s: timestamp_s, recv_ns };
+        let timeline = &mut self.timelines[topic.index()];
+        let resynced = match timeline.judge(stamp) {
+            Verdict::Accept => false,
+            Verdict::Resync => true,
+            Verdict::Reject { candidate, jump } => {
+                timeline.candidate = Some(candidate);
+                let previous_s = timeline.last.map_or(f64::NAN, |l| l.t_s);
+                return Err(if jump {
+                    DatagramError::TimestampJump {
+                        topic: name,
+                        timestamp_s,
+                        previous_s,
+                        ahead_s: timestamp_s - previous_s,
+                        elapsed_s: timeline.last.map_or(0.0, |l| recv_ns.saturating_sub(l.recv_ns) as f64 / 1e9),
+                    }
+                } else {
+                    DatagramError::OutOfOrder { topic: name, timestamp_s, previous_s }
                 });
             }
+        };
+        let previous = timeline.last.filter(|_| !resynced);
+        timeline.last = Some(stamp);
+        timeline.candidate = None;
+
+        match parsed {
+            Parsed::Joints6(s) => {
+                let track = if topic == Topic::MeasuredJs { &mut self.measured_js } else { &mut self.setpoint_js };
+                track.push(s, resynced);
+                if topic == Topic::MeasuredJs {
+                    self.measured_js_count += 1;
+                    if resynced {
+                        self.period.reset();
+                    } else if let Some(p) = previous {
+                        self.period.push(timestamp_s - p.t_s);
+                    }
+                }
+            }
+            Parsed::Joints1(s) => {
+                let track =
+                    if topic == Topic::JawMeasuredJs { &mut self.jaw_measured_js } else { &mut self.jaw_setpoint_js };
+                track.push(s, resynced);
+            }
+            Parsed::Pose(p) => {
+                if topic == Topic::MeasuredCp {
+                    self.measured_cp = Some(p);
+                } else {
+                    self.setpoint_cp = Some(p);
+                }
+            }
+            Parsed::CartesianState(cs) => self.measured_cs = Some(cs),
         }
-        Ok(Applied::Updated(topic))
+        Ok(MessageOutcome::Updated { topic, resynced })
     }
 
-    /// Fills `out` from the fresh streams at `now_ns`, computing tip pose, p_des and F_PSM with
-    /// `psm` ([`Psm::fill_state`]), so live data is processed exactly like the twin's.
+    /// Fills `out` for the tick at `now_ns`, computing tip pose, p_des and F_PSM with `psm`
+    /// ([`Psm::fill_state`]), so live data is processed exactly like the twin's.
     ///
-    /// - measured: `measured_js` (+ jaw); `STALE` is set when it is stale (values are the last
-    ///   good ones, as the contract says); `seq` counts accepted `measured_js` datagrams and
-    ///   `sample_ns` is its receive time.
+    /// - measured: `measured_js` (+ jaw) while fresh: the newest sample on the tick it arrived,
+    ///   on later ticks its joints moved along the last two samples to `now_ns` (at most one
+    ///   measured period ahead) with efforts held, flagged `INTERPOLATED`; setpoint joints
+    ///   likewise. Once stale (older than [`StreamerState::stale_bound_ns`]): the last good
+    ///   values as received, flagged `STALE`.
+    /// - `sample_ns` is `now_ns`: the time the published values stand for.
     /// - desired: FK of a fresh `setpoint_js`, else a fresh `setpoint_cp`'s position.
     /// - F_PSM: from `measured_js` efforts, else a fresh `measured_cs` wrench.
     /// - a missing or stale jaw reads as 0 (the contract has no jaw validity bit).
-    pub fn fill_kinematic_state(&self, psm: &Psm, now_ns: u64, out: &mut KinematicState) {
-        let nan = [f64::NAN; PSM_JOINTS];
-        let fresh_jaw = |topic: Topic, s: Option<JointSample<1>>| s.filter(|_| !self.is_stale(topic, now_ns));
-        let jaw_measured = fresh_jaw(Topic::JawMeasuredJs, self.jaw_measured_js);
-        let jaw_setpoint = fresh_jaw(Topic::JawSetpointJs, self.jaw_setpoint_js);
+    pub fn fill_kinematic_state(&self, psm: &Psm, now_ns: u64, out: &mut KinematicState) -> Filled {
+        let Some(measured) = self.measured_js.newest else { return Filled::Nothing };
+        let period_s = self.period.period_s();
+        let stale = self.is_stale(Topic::MeasuredJs, now_ns);
+        // Stale: the last good values themselves, not a guess extrapolated from them.
+        let at = |t_ns: u64| if stale { measured.recv_ns } else { t_ns };
+        let fresh_jaw = |topic: Topic, track: &JointTrack<1>| {
+            track.at(period_s, at(now_ns)).filter(|_| !self.is_stale(topic, now_ns)).map(|(q, _)| q[0])
+        };
+        let jaw_measured = fresh_jaw(Topic::JawMeasuredJs, &self.jaw_measured_js);
+        let jaw_setpoint = fresh_jaw(Topic::JawSetpointJs, &self.jaw_setpoint_js);
 
-        let (mut q, mut effort) = (nan, nan);
-        if let Some(m) = &self.measured_js {
-            q = with_jaw(&m.position, jaw_measured.map_or(0.0, |j| j.position[0]));
-            if let Some(e) = &m.effort {
-                let jaw_effort = jaw_measured.and_then(|j| j.effort).map_or(0.0, |e| e[0]);
-                effort = with_jaw(e, jaw_effort);
+        let nan = [f64::NAN; PSM_JOINTS];
+        let (chain, interpolated) = self.measured_js.at(period_s, at(now_ns)).unwrap_or((measured.position, false));
+        let q = with_jaw(&chain, jaw_measured.unwrap_or(0.0));
+        let effort = match &measured.effort {
+            Some(e) => {
+                let jaw_effort = self
+                    .jaw_measured_js
+                    .newest
+                    .filter(|_| jaw_measured.is_some())
+                    .and_then(|j| j.effort)
+                    .map_or(0.0, |e| e[0]);
+                with_jaw(e, jaw_effort)
             }
-        }
-        let q_des = match &self.setpoint_js {
-            Some(s) if !self.is_stale(Topic::SetpointJs, now_ns) => {
-                with_jaw(&s.position, jaw_setpoint.map_or(0.0, |j| j.position[0]))
-            }
+            None => nan,
+        };
+        let q_des = match self.setpoint_js.at(period_s, at(now_ns)) {
+            Some((s, _)) if !self.is_stale(Topic::SetpointJs, now_ns) => with_jaw(&s, jaw_setpoint.unwrap_or(0.0)),
             _ => nan,
         };
         psm.fill_state(&q, &q_des, &effort, out);
@@ -489,14 +804,61 @@ impl StreamerState {
             out.torque_psm_nm = m;
             out.flags |= kinematic_flags::EFFORT_VALID;
         }
-        if self.is_stale(Topic::MeasuredJs, now_ns) {
-            out.flags |= kinematic_flags::STALE;
-        } else {
-            out.flags &= !kinematic_flags::STALE;
-        }
+        out.flags &= !(kinematic_flags::STALE | kinematic_flags::INTERPOLATED);
         out.seq = self.measured_js_count;
-        out.sample_ns = self.measured_js.map_or(0, |m| m.recv_ns);
+        out.sample_ns = now_ns;
+        if stale {
+            out.flags |= kinematic_flags::STALE;
+            Filled::Stale
+        } else if interpolated {
+            out.flags |= kinematic_flags::INTERPOLATED;
+            Filled::Interpolated
+        } else {
+            Filled::Fresh
+        }
     }
+}
+
+enum MessageOutcome {
+    Updated { topic: Topic, resynced: bool },
+    Ignored,
+}
+
+/// A fully valid message body, not yet stored.
+enum Parsed {
+    Joints6(JointSample<6>),
+    Joints1(JointSample<1>),
+    Pose(PoseSample),
+    CartesianState(CartesianStateSample),
+}
+
+fn parse_body(
+    topic: Topic,
+    body: &Map<String, Value>,
+    timestamp_s: f64,
+    recv_ns: u64,
+) -> Result<Parsed, DatagramError> {
+    let name = topic.name();
+    Ok(match topic {
+        Topic::MeasuredJs | Topic::SetpointJs => Parsed::Joints6(joint_sample(body, name, timestamp_s, recv_ns)?),
+        Topic::JawMeasuredJs | Topic::JawSetpointJs => {
+            Parsed::Joints1(joint_sample(body, name, timestamp_s, recv_ns)?)
+        }
+        Topic::MeasuredCp | Topic::SetpointCp => Parsed::Pose(pose_sample(body, name, timestamp_s, recv_ns)?),
+        Topic::MeasuredCs => {
+            let pose = pose_sample(body, name, timestamp_s, recv_ns)?;
+            let force_valid = body.get("ForceIsValid").and_then(Value::as_bool) != Some(false);
+            let wrench = match body.get("Force") {
+                Some(v) if force_valid => Some(finite_array::<6>(v, name, "Force")?),
+                _ => None,
+            };
+            Parsed::CartesianState(CartesianStateSample {
+                pose,
+                force_n: wrench.map(|w| [w[0], w[1], w[2]]),
+                torque_nm: wrench.map(|w| [w[3], w[4], w[5]]),
+            })
+        }
+    })
 }
 
 fn with_jaw(chain: &[f64; 6], jaw: f64) -> [f64; PSM_JOINTS] {
@@ -542,7 +904,7 @@ fn joint_sample<const N: usize>(
 ) -> Result<JointSample<N>, DatagramError> {
     let position = body.get("Position").ok_or(DatagramError::MissingField { topic, field: "Position" })?;
     let position = finite_array::<N>(position, topic, "Position")?;
-    // Setpoints in position mode often stream an empty Effort: treat it as absent.
+    // Setpoints in position mode stream an empty Effort, which jsoncpp writes as `null`.
     let effort = match body.get("Effort") {
         None | Some(Value::Null) => None,
         Some(Value::Array(a)) if a.is_empty() => None,
@@ -607,15 +969,17 @@ pub enum UdpSourceError {
 pub struct PollReport {
     /// Datagrams read.
     pub received: usize,
-    /// Datagrams rejected.
+    /// Messages rejected.
     pub rejected: usize,
-    /// The last rejection, for logging.
-    pub last_error: Option<DatagramError>,
+    /// Streams resynchronised (bits over [`Topic::index`]).
+    pub resynced: u8,
+    /// The first rejection, for logging.
+    pub first_error: Option<DatagramError>,
     /// Socket errors other than "would block" (counted, not fatal).
     pub io_errors: usize,
 }
 
-/// Largest datagram we read; the streamer's are around 1 KiB.
+/// Largest datagram we read (the UDP maximum): a longer one would be cut and count as truncated.
 const RECV_BUFFER_BYTES: usize = 64 * 1024;
 /// Upper bound on datagrams drained per poll, so a flood cannot stall a tick.
 const MAX_DATAGRAMS_PER_POLL: usize = 4096;
@@ -630,7 +994,7 @@ pub struct UdpStateSource {
 
 impl UdpStateSource {
     /// Binds `bind_addr` (e.g. `"127.0.0.1:48051"`, port 0 for an ephemeral port) non-blocking.
-    pub fn bind(bind_addr: &str, stale_after_ns: u64) -> Result<Self, UdpSourceError> {
+    pub fn bind(bind_addr: &str, stale_rule: StaleRule) -> Result<Self, UdpSourceError> {
         let addr: SocketAddr =
             bind_addr.parse().map_err(|source| UdpSourceError::BadAddress { addr: bind_addr.to_owned(), source })?;
         let socket = UdpSocket::bind(addr)
@@ -638,7 +1002,7 @@ impl UdpStateSource {
             .map_err(|source| UdpSourceError::Bind { addr, source })?;
         Ok(UdpStateSource {
             socket,
-            state: StreamerState::new(stale_after_ns),
+            state: StreamerState::new(stale_rule),
             buffer: vec![0; RECV_BUFFER_BYTES].into_boxed_slice(),
         })
     }
@@ -656,9 +1020,11 @@ impl UdpStateSource {
             match self.socket.recv(&mut self.buffer) {
                 Ok(len) => {
                     report.received += 1;
-                    if let Err(e) = self.state.apply(&self.buffer[..len], now_ns) {
-                        report.rejected += 1;
-                        report.last_error = Some(e);
+                    let applied = self.state.apply(&self.buffer[..len], now_ns);
+                    report.rejected += applied.rejected as usize;
+                    report.resynced |= applied.resynced;
+                    if report.first_error.is_none() {
+                        report.first_error = applied.first_error;
                     }
                 }
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
@@ -679,160 +1045,10 @@ impl UdpStateSource {
     }
 
     /// [`StreamerState::fill_kinematic_state`] of the accumulated state.
-    pub fn fill_kinematic_state(&self, psm: &Psm, now_ns: u64, out: &mut KinematicState) {
-        self.state.fill_kinematic_state(psm, now_ns, out);
+    pub fn fill_kinematic_state(&self, psm: &Psm, now_ns: u64, out: &mut KinematicState) -> Filled {
+        self.state.fill_kinematic_state(psm, now_ns, out)
     }
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::kinematics::psm::{Arm, Tool, WrenchFrame};
-    use nalgebra::Vector3;
-    use std::time::{Duration, Instant};
-
-    const MS: u64 = 1_000_000;
-
-    fn js(topic: &str, position: &[f64], effort: &[f64], t: f64) -> String {
-        format!(
-            r#"{{"{topic}":{{"AutomaticTimestamp":false,"Effort":{effort:?},"Name":["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"],"Position":{position:?},"Timestamp":{t},"Valid":true,"Velocity":[0,0,0,0,0,0]}}}}"#
-        )
-    }
-
-    fn cp(topic: &str, pos: [f64; 3], t: f64) -> String {
-        format!(
-            r#"{{"{topic}":{{"AutomaticTimestamp":false,"MovingFrame":"PSM1","Position":{{"Rotation":[[1,0,0],[0,1,0],[0,0,1]],"Translation":{pos:?}}},"ReferenceFrame":"PSM1_base","Timestamp":{t},"Valid":true}}}}"#
-        )
-    }
-
-    #[test]
-    fn each_bad_datagram_gets_its_own_error_and_counter() {
-        let mut s = StreamerState::new(50 * MS);
-        let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
-        assert_eq!(
-            s.apply(js("measured_js", &q, &[0.0; 6], 1.0).as_bytes(), 1),
-            Ok(Applied::Updated(Topic::MeasuredJs))
-        );
-        type Case = (String, fn(&DatagramError) -> bool);
-        let cases: Vec<Case> = vec![
-            ("{\"measured_js\":{\"Position\":[1,2".into(), |e| *e == DatagramError::Truncated),
-            ("not json".into(), |e| matches!(e, DatagramError::Malformed { .. })),
-            ("[1,2]".into(), |e| matches!(e, DatagramError::Malformed { .. })),
-            (js("measured_js", &[0.0; 5], &[0.0; 6], 2.0), |e| {
-                *e == DatagramError::WrongJointCount { field: "measured_js.Position".into(), expected: 6, got: 5 }
-            }),
-            (js("measured_js", &q, &[0.0; 6], 2.0).replace("\"Effort\":[0.0,", "\"Effort\":[null,"), |e| {
-                *e == DatagramError::NonFinite { field: "measured_js.Effort".into() }
-            }),
-            (js("measured_js", &q, &[0.0; 6], 1.0), |e| {
-                matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
-            }),
-            (js("measured_js", &q, &[0.0; 6], 0.5), |e| {
-                matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
-            }),
-            (js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Valid\":true", "\"Valid\":false"), |e| {
-                *e == DatagramError::Invalid { topic: "measured_js" }
-            }),
-            (js("measured_jp", &q, &[0.0; 6], 3.0), |e| {
-                *e == DatagramError::UnknownTopic { name: "measured_jp".into() }
-            }),
-            (js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Timestamp\":3,", ""), |e| {
-                *e == DatagramError::MissingField { topic: "measured_js", field: "Timestamp" }
-            }),
-        ];
-        for (datagram, expected) in &cases {
-            let err = s.apply(datagram.as_bytes(), 2).expect_err(datagram);
-            assert!(expected(&err), "{datagram} gave {err:?}");
-        }
-        // None of them changed the last good state.
-        assert_eq!(s.measured_js.map(|m| (m.timestamp_s, m.recv_ns)), Some((1.0, 1)));
-        let c = s.counters();
-        assert_eq!((c.applied, c.truncated, c.malformed, c.wrong_joint_count), (1, 1, 2, 1));
-        assert_eq!((c.non_finite, c.out_of_order, c.invalid, c.unknown_topic), (1, 2, 1, 1));
-        assert_eq!(c.missing_field, 1);
-        assert_eq!(c.total(), 1 + cases.len() as u64);
-        assert_eq!(s.apply(br#"{"operating_state":{"State":"ENABLED"}}"#, 3), Ok(Applied::Ignored));
-    }
-
-    #[test]
-    fn legacy_names_poses_and_staleness() {
-        let mut s = StreamerState::new(10 * MS);
-        assert!(s.is_stale(Topic::MeasuredJs, 0));
-        s.apply(js("state_joint_current", &[0.0; 6], &[], 5.0).as_bytes(), 100 * MS).unwrap();
-        s.apply(cp("position_cartesian_desired", [0.01, 0.02, -0.1], 5.0).as_bytes(), 100 * MS).unwrap();
-        assert_eq!(s.measured_js.and_then(|m| m.effort), None);
-        assert_eq!(s.setpoint_cp.map(|p| p.pos_m), Some([0.01, 0.02, -0.1]));
-        assert!(!s.is_stale(Topic::MeasuredJs, 110 * MS));
-        assert!(s.is_stale(Topic::MeasuredJs, 111 * MS));
-
-        // No setpoint_js: p_des falls back to setpoint_cp; no efforts: no F_PSM.
-        let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
-        let mut out = KinematicState::default();
-        s.fill_kinematic_state(&psm, 105 * MS, &mut out);
-        assert!(out.has(kinematic_flags::MEASURED_VALID | kinematic_flags::SETPOINT_VALID));
-        assert!(!out.has(kinematic_flags::EFFORT_VALID) && !out.has(kinematic_flags::STALE));
-        assert_eq!(out.desired_pos_m, [0.01, 0.02, -0.1]);
-        s.fill_kinematic_state(&psm, 200 * MS, &mut out);
-        assert!(out.has(kinematic_flags::STALE) && !out.has(kinematic_flags::SETPOINT_VALID));
-    }
-
-    #[test]
-    fn loopback_datagrams_become_a_kinematic_state() {
-        let mut source = UdpStateSource::bind("127.0.0.1:0", 100 * MS).expect("bind loopback");
-        let target = source.local_addr().expect("local addr");
-        let sender = UdpSocket::bind("127.0.0.1:0").expect("bind sender");
-        let psm = Psm::new(Arm::Psm, Tool::LargeNeedleDriver);
-
-        let q = [0.1, -0.2, 0.12, 0.3, 0.2, -0.1];
-        let q_des = [0.1, -0.2, 0.125, 0.3, 0.2, -0.1];
-        let f_body = Vector3::new(0.3, -0.4, 1.5);
-        let effort = psm.efforts_from_wrench(&q, &f_body, &Vector3::zeros());
-        let datagrams = [
-            js("measured_js", &q, &[0.0; 6], 10.00),
-            js("measured_js", &q, &effort, 10.01),
-            js("setpoint_js", &q_des, &[], 10.01),
-            js("jaw/measured_js", &[0.4], &[0.02], 10.01),
-            "{\"measured_js\":{\"Position\":[0.1,".to_owned(),
-            js("measured_js", &q, &effort, 10.00),
-            js("measured_js", &[0.0; 7], &effort, 10.02),
-            cp("measured_cp", [0.0, 0.0, -0.1], 10.01),
-        ];
-        for d in &datagrams {
-            sender.send_to(d.as_bytes(), target).expect("send");
-        }
-
-        // Poll until every datagram has been seen; the deadline only turns a hang into a failure.
-        let deadline = Instant::now() + Duration::from_secs(10);
-        let mut now_ns = 1_000 * MS;
-        while source.state().counters().total() < datagrams.len() as u64 {
-            assert!(Instant::now() < deadline, "saw {:?}", source.state().counters());
-            source.poll(now_ns);
-            now_ns += MS;
-            std::thread::yield_now();
-        }
-        let c = *source.state().counters();
-        assert_eq!((c.applied, c.truncated, c.out_of_order, c.wrong_joint_count), (5, 1, 1, 1));
-
-        let mut out = KinematicState::default();
-        source.fill_kinematic_state(&psm, now_ns, &mut out);
-        use kinematic_flags::*;
-        assert!(out.has(MEASURED_VALID | SETPOINT_VALID | EFFORT_VALID), "flags {:#b}", out.flags);
-        assert!(!out.has(STALE) && !out.has(WRENCH_DAMPED));
-        assert_eq!(out.seq, 2);
-        assert_eq!(out.joint_pos[..6], q);
-        assert_eq!(out.joint_pos[6], 0.4);
-        assert_eq!(out.joint_effort[6], 0.02);
-        let tip = psm.forward(&q);
-        assert_eq!(out.tip_pos_m, <[f64; 3]>::from(tip.translation.vector));
-        assert_eq!(out.desired_pos_m, <[f64; 3]>::from(psm.forward(&q_des).translation.vector));
-        let expected_f = psm.wrench_from_efforts(&q, &effort, WrenchFrame::Base).force_n;
-        assert!((Vector3::from(out.f_psm_n) - expected_f).norm() < 1e-12);
-        assert!((expected_f - tip.rotation * f_body).norm() < 1e-6);
-
-        // Nothing new arrives: the measured stream goes stale, last good values are kept.
-        source.poll(now_ns + 200 * MS);
-        source.fill_kinematic_state(&psm, now_ns + 200 * MS, &mut out);
-        assert!(out.has(STALE | MEASURED_VALID));
-        assert_eq!(out.joint_pos[..6], q);
-    }
-}
+pub(crate) mod tests;

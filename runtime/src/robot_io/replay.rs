@@ -2,13 +2,17 @@
 //! datasets' `labels_30hz.txt` layout (`reference/dvrk.md` §5), both turned into a [`Recording`]
 //! on the 1 kHz grid.
 //!
-//! Every bad input is an error naming the file, the 1-based line and the column; nothing panics.
+//! Every bad input is an error naming the file, the 1-based line and the column; nothing panics,
+//! and nothing allocates more than the bounds below allow: a line is at most [`MAX_LINE_BYTES`],
+//! consecutive rows are at most [`MAX_ROW_GAP_S`] apart, and a recording spans at most
+//! [`MAX_RECORDING_S`] (so at most [`MAX_RECORDING_SAMPLES`] samples of the 1 kHz grid).
 
+use crate::config::{ReplayConfig, ReplayFormat};
 use crate::contract::{KinematicState, PSM_JOINTS};
 use crate::kinematics::psm::Psm;
 use std::fs::File;
-use std::io::{self, BufRead, BufReader, Write};
-use std::path::Path;
+use std::io::{self, BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
 
 /// Column names of the kinematics CSV, in the order the writer emits them. The reader finds
 /// columns by name, in any order; the last five ([`OPTIONAL_COLUMNS`]) may be absent.
@@ -56,6 +60,21 @@ pub const SAMPLE_PERIOD_S: f64 = 0.001;
 
 /// Cells per `labels_30hz.txt` row.
 pub const LABELS_30HZ_COLUMNS: usize = 104;
+
+/// Longest line read (bytes). A `labels_30hz.txt` row is ~2.5 KB, a kinematics CSV row ~0.7 KB:
+/// anything far longer is not one of them, and is not read into memory whole.
+pub const MAX_LINE_BYTES: usize = 64 * 1024;
+
+/// Longest gap between consecutive rows (s). The public 30 Hz tables have 33 ms, ours 1 ms; a
+/// longer pause is a time jump (a concatenation or a clock reset), which would otherwise be
+/// resampled into seconds of invented motion — split such a file at the jump instead.
+pub const MAX_ROW_GAP_S: f64 = 1.0;
+
+/// Longest recording (s): one hour of 1 kHz samples is ~1 GB in memory.
+pub const MAX_RECORDING_S: f64 = 3600.0;
+
+/// Most samples a [`Recording`] holds: [`MAX_RECORDING_S`] on the 1 kHz grid, plus its last.
+pub const MAX_RECORDING_SAMPLES: usize = 3_600_001;
 
 /// ‖F_sensor‖ above this is contact (the paper's ground truth), for `labels_30hz` files.
 pub const CONTACT_FORCE_THRESHOLD_N: f64 = crate::estimation::contact::SENSOR_CONTACT_THRESHOLD_N;
@@ -118,7 +137,17 @@ impl Recording {
 
     /// Sample `i`; past the end the last sample is held, as a replay at its end does.
     pub fn sample(&self, i: usize) -> RecordedSample {
-        self.samples[i.min(self.samples.len() - 1)]
+        self.samples[i.min(self.samples.len().saturating_sub(1))]
+    }
+
+    /// The sample a replay plays at grid index `i`: looping when `repeat`, else `None` past the end.
+    pub fn playback(&self, i: usize, repeat: bool) -> Option<RecordedSample> {
+        let n = self.samples.len();
+        match (n, repeat) {
+            (0, _) => None,
+            (_, true) => Some(self.samples[i % n]),
+            (_, false) => self.samples.get(i).copied(),
+        }
     }
 
     /// All samples in time order.
@@ -193,6 +222,59 @@ pub enum ReplayError {
         line: usize,
         /// Column name.
         column: String,
+    },
+    /// A line is not UTF-8 text.
+    #[error("{file}:{line}: not UTF-8 text")]
+    Encoding {
+        /// The file.
+        file: String,
+        /// 1-based line number.
+        line: usize,
+    },
+    /// A line is longer than [`MAX_LINE_BYTES`].
+    #[error("{file}:{line}: line longer than {max_bytes} bytes")]
+    LineTooLong {
+        /// The file.
+        file: String,
+        /// 1-based line number.
+        line: usize,
+        /// The bound.
+        max_bytes: usize,
+    },
+    /// Consecutive rows are further apart than [`MAX_ROW_GAP_S`].
+    #[error(
+        "{file}:{line}: column `{column}`: time jumps {gap_s} s after the previous row (at most {max_gap_s} s; split the recording at the jump)"
+    )]
+    TimeJump {
+        /// The file.
+        file: String,
+        /// 1-based line number.
+        line: usize,
+        /// The time column's name.
+        column: String,
+        /// The gap.
+        gap_s: f64,
+        /// The bound.
+        max_gap_s: f64,
+    },
+    /// The recording is longer than [`MAX_RECORDING_S`] (or has more than
+    /// [`MAX_RECORDING_SAMPLES`] rows).
+    #[error("{file}:{line}: the recording exceeds {max_s} s ({max_samples} samples at 1 kHz); split it")]
+    TooLong {
+        /// The file.
+        file: String,
+        /// 1-based line number of the first row past the bound.
+        line: usize,
+        /// The bound (s).
+        max_s: f64,
+        /// The bound (samples).
+        max_samples: usize,
+    },
+    /// No recording is configured.
+    #[error("{key} is required for a replay")]
+    NotConfigured {
+        /// The missing config key.
+        key: &'static str,
     },
     /// Time does not strictly increase.
     #[error("{file}:{line}: column `{column}`: time {time_s} s is not after {previous_s} s")]
@@ -340,7 +422,10 @@ pub fn parse_kinematics_csv(reader: impl BufRead, file: &str) -> Result<Recordin
                 text.parse::<u32>().map_err(|_| bad_cell(file, line, KINEMATICS_CSV_COLUMNS[32].to_owned(), text))?;
             s.demo_id = Some(id);
         }
-        check_increasing(samples.last(), s.time_s, file, line, || KINEMATICS_CSV_COLUMNS[0].to_owned())?;
+        let first = samples.first().map(|f: &RecordedSample| f.time_s);
+        check_time(first, samples.last().map(|p| p.time_s), s.time_s, samples.len(), file, line, || {
+            KINEMATICS_CSV_COLUMNS[0].to_owned()
+        })?;
         samples.push(s);
     }
     if samples.is_empty() {
@@ -433,25 +518,19 @@ pub fn parse_labels_30hz(reader: impl BufRead, file: &str) -> Result<Recording, 
         block(27, &mut row.joint_pos)?;
         block(41, &mut row.joint_effort)?;
         block(48, &mut row.joint_pos_desired)?;
-        if let Some(prev) = rows.last()
-            && row.time_s <= prev.time_s
-        {
-            return Err(ReplayError::TimeNotIncreasing {
-                file: file.to_owned(),
-                line,
-                column: labels_column_name(0),
-                time_s: row.time_s,
-                previous_s: prev.time_s,
-            });
-        }
+        // Rows are few (30 Hz); the bounds that matter are on the 1 kHz grid they span.
+        check_time(rows.first().map(|r| r.time_s), rows.last().map(|r| r.time_s), row.time_s, 0, file, line, || {
+            labels_column_name(0)
+        })?;
         rows.push(row);
     }
     let (Some(first), Some(last)) = (rows.first(), rows.last()) else {
         return Err(ReplayError::Empty { file: file.to_owned() });
     };
     let (t0, span_s) = (first.time_s, last.time_s - first.time_s);
-    // A tiny tolerance keeps the last row's own time on the grid despite rounding.
-    let count = (span_s / SAMPLE_PERIOD_S + 1e-6).floor() as usize + 1;
+    // A tiny tolerance keeps the last row's own time on the grid despite rounding; check_time
+    // bounded the span, so the count is bounded too (min: belt and braces for the allocation).
+    let count = ((span_s / SAMPLE_PERIOD_S + 1e-6).floor() as usize + 1).min(MAX_RECORDING_SAMPLES);
     let mut samples = Vec::with_capacity(count);
     let mut segment = 0;
     for k in 0..count {
@@ -487,22 +566,73 @@ fn lerp<const N: usize>(a: &[f64; N], b: &[f64; N], w: f64) -> [f64; N] {
     out
 }
 
+/// Reads a recording in `format`.
+pub fn read_recording(path: &Path, format: ReplayFormat) -> Result<Recording, ReplayError> {
+    match format {
+        ReplayFormat::KinematicsCsv => read_kinematics_csv(path),
+        ReplayFormat::Labels30hz => read_labels_30hz(path),
+    }
+}
+
+/// Reads the recording `[kinematics.replay]` names: what the kinematics replay plays and what
+/// camera-ingest aligns a frame table to. Returns the file with it.
+pub fn open_replay(replay: &ReplayConfig) -> Result<(PathBuf, Recording), ReplayError> {
+    let file = replay.file.clone().ok_or(ReplayError::NotConfigured { key: "kinematics.replay.file" })?;
+    let recording = read_recording(&file, replay.format)?;
+    Ok((file, recording))
+}
+
 fn open(path: &Path, file: &str) -> Result<BufReader<File>, ReplayError> {
     File::open(path).map(BufReader::new).map_err(|source| ReplayError::Io { file: file.to_owned(), source })
 }
 
-/// Non-blank lines with their 1-based line numbers; read errors name the file.
-fn numbered_lines<'a>(
-    reader: impl BufRead + 'a,
+/// Non-blank lines with their 1-based line numbers, each read with a bound
+/// ([`MAX_LINE_BYTES`]) and checked to be UTF-8; errors name the file and line.
+fn numbered_lines<'a, R: BufRead + 'a>(
+    reader: R,
     file: &'a str,
 ) -> impl Iterator<Item = Result<(usize, String), ReplayError>> + 'a {
-    reader
-        .lines()
-        .enumerate()
-        .map(move |(i, l)| {
-            l.map(|text| (i + 1, text)).map_err(|source| ReplayError::Io { file: file.to_owned(), source })
-        })
-        .filter(|r| r.as_ref().map_or(true, |(_, text)| !text.trim().is_empty()))
+    let mut reader = reader;
+    let mut line = 0usize;
+    let mut buf = Vec::new();
+    let mut done = false;
+    std::iter::from_fn(move || {
+        while !done {
+            line += 1;
+            buf.clear();
+            // One byte over the bound tells a too-long line from one exactly at it.
+            let limit = (MAX_LINE_BYTES + 1) as u64;
+            let n = match reader.by_ref().take(limit).read_until(b'\n', &mut buf) {
+                Ok(n) => n,
+                Err(source) => {
+                    done = true;
+                    return Some(Err(ReplayError::Io { file: file.to_owned(), source }));
+                }
+            };
+            if n == 0 {
+                done = true;
+                return None;
+            }
+            if buf.last() == Some(&b'\n') {
+                buf.pop();
+            } else if buf.len() > MAX_LINE_BYTES {
+                done = true;
+                return Some(Err(ReplayError::LineTooLong {
+                    file: file.to_owned(),
+                    line,
+                    max_bytes: MAX_LINE_BYTES,
+                }));
+            }
+            let Ok(text) = std::str::from_utf8(&buf) else {
+                done = true;
+                return Some(Err(ReplayError::Encoding { file: file.to_owned(), line }));
+            };
+            if !text.trim().is_empty() {
+                return Some(Ok((line, text.to_owned())));
+            }
+        }
+        None
+    })
 }
 
 fn bad_cell(file: &str, line: usize, column: String, text: &str) -> ReplayError {
@@ -514,23 +644,41 @@ fn parse_finite(text: &str, file: &str, line: usize, column: impl Fn() -> String
     if v.is_finite() { Ok(v) } else { Err(ReplayError::NonFinite { file: file.to_owned(), line, column: column() }) }
 }
 
-fn check_increasing(
-    previous: Option<&RecordedSample>,
+/// A row's time against the previous row's and the first row's: strictly increasing, no jump
+/// past [`MAX_ROW_GAP_S`], within [`MAX_RECORDING_S`] of the start; `rows` counts the rows read
+/// so far (0 when the caller does not bound rows).
+fn check_time(
+    first_s: Option<f64>,
+    previous_s: Option<f64>,
     time_s: f64,
+    rows: usize,
     file: &str,
     line: usize,
     column: impl Fn() -> String,
 ) -> Result<(), ReplayError> {
-    match previous {
-        Some(p) if time_s <= p.time_s => Err(ReplayError::TimeNotIncreasing {
+    if let Some(previous_s) = previous_s {
+        if time_s <= previous_s {
+            return Err(ReplayError::TimeNotIncreasing { file: file.to_owned(), line, column: column(), time_s, previous_s });
+        }
+        if time_s - previous_s > MAX_ROW_GAP_S {
+            return Err(ReplayError::TimeJump {
+                file: file.to_owned(),
+                line,
+                column: column(),
+                gap_s: time_s - previous_s,
+                max_gap_s: MAX_ROW_GAP_S,
+            });
+        }
+    }
+    if first_s.is_some_and(|t0| time_s - t0 > MAX_RECORDING_S) || rows >= MAX_RECORDING_SAMPLES {
+        return Err(ReplayError::TooLong {
             file: file.to_owned(),
             line,
-            column: column(),
-            time_s,
-            previous_s: p.time_s,
-        }),
-        _ => Ok(()),
+            max_s: MAX_RECORDING_S,
+            max_samples: MAX_RECORDING_SAMPLES,
+        });
     }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -718,6 +866,58 @@ mod tests {
     }
 
     #[test]
+    fn a_time_jump_is_an_error_naming_the_line_not_a_huge_resample() {
+        let dt = 1.0 / 30.0;
+        // One row an hour (or 1e300 s) later: before, this was resampled into 3.6 M (or usize::MAX
+        // + 1 = 0) samples — an abort on allocation, or an empty recording and a remainder by zero.
+        for jump_s in [3600.0, 1e6, 1e300] {
+            let rows = [labels_row(10.0, 0.0, 0.0), labels_row(10.0 + dt, 0.1, 0.0), labels_row(10.0 + dt + jump_s, 0.2, 0.0)];
+            let err = parse_labels_30hz(labels_file(&rows).as_bytes(), "labels_30hz.txt").unwrap_err();
+            assert!(
+                matches!(&err, ReplayError::TimeJump { line: 3, column, max_gap_s, .. } if column == "0 (time)" && *max_gap_s == MAX_ROW_GAP_S),
+                "{err:?}"
+            );
+            assert!(err.to_string().starts_with("labels_30hz.txt:3: column `0 (time)`: time jumps"), "{err}");
+        }
+        // Longer than MAX_RECORDING_S without any jump: named at the first row past the bound.
+        let rows: Vec<Vec<String>> = (0..=3602).map(|k| labels_row(k as f64, 0.0, 0.0)).collect();
+        let err = parse_labels_30hz(labels_file(&rows).as_bytes(), "long.txt").unwrap_err();
+        assert!(matches!(err, ReplayError::TooLong { line: 3602, .. }), "{err:?}");
+        // The same bound in our own CSV.
+        let mut text = written(&[sample(0), sample(1)]);
+        let mut late = sample(2);
+        late.time_s += 5.0;
+        text += written(&[late]).lines().nth(1).unwrap();
+        let err = parse_kinematics_csv(text.as_bytes(), "k.csv").unwrap_err();
+        assert!(matches!(&err, ReplayError::TimeJump { line: 4, column, .. } if column == "time_s"), "{err:?}");
+    }
+
+    #[test]
+    fn overlong_and_non_utf8_lines_are_errors_naming_the_line() {
+        let good = labels_file(&[labels_row(1.0, 0.0, 0.0)]);
+        let long = format!("{good}{}\n", "1".repeat(MAX_LINE_BYTES + 10));
+        let err = parse_labels_30hz(long.as_bytes(), "l.txt").unwrap_err();
+        assert!(matches!(err, ReplayError::LineTooLong { line: 2, .. }), "{err:?}");
+        let mut bytes = written(&[sample(0)]).into_bytes();
+        bytes.extend_from_slice(b"\xff\xfe,1\n");
+        let err = parse_kinematics_csv(&bytes[..], "k.csv").unwrap_err();
+        assert!(matches!(err, ReplayError::Encoding { line: 3, .. }), "{err:?}");
+        assert_eq!(err.to_string(), "k.csv:3: not UTF-8 text");
+        // Exactly at the bound is fine as far as length goes (and then a bad cell).
+        let at = format!("{}\n", "1".repeat(MAX_LINE_BYTES));
+        assert!(matches!(parse_labels_30hz(at.as_bytes(), "a.txt"), Err(ReplayError::WrongCellCount { line: 1, .. })));
+    }
+
+    #[test]
+    fn playback_loops_or_ends() {
+        let rec = parse_kinematics_csv(written(&[sample(0), sample(1), sample(2)]).as_bytes(), "p.csv").unwrap();
+        assert_eq!(rec.playback(4, true), Some(sample(1)));
+        assert_eq!(rec.playback(2, false), Some(sample(2)));
+        assert_eq!(rec.playback(3, false), None);
+        assert_eq!(rec.playback(usize::MAX, true), Some(rec.sample(usize::MAX % 3)));
+    }
+
+    #[test]
     fn files_are_read_from_disk_and_replayed_through_fill_state() {
         use crate::contract::kinematic_flags;
         use crate::kinematics::psm::{Arm, Tool};
@@ -726,6 +926,10 @@ mod tests {
         let path = dir.join("demo.csv");
         std::fs::write(&path, written(&[sample(0), sample(1)])).expect("write");
         let rec = read_kinematics_csv(&path).expect("read");
+        let config = ReplayConfig { file: Some(path.clone()), ..ReplayConfig::default() };
+        assert_eq!(open_replay(&config).expect("open_replay").1, rec);
+        let none = open_replay(&ReplayConfig::default()).unwrap_err();
+        assert_eq!(none.to_string(), "kinematics.replay.file is required for a replay");
         let missing = read_kinematics_csv(&dir.join("absent.csv")).unwrap_err();
         assert!(matches!(&missing, ReplayError::Io { file, .. } if file.ends_with("absent.csv")));
         std::fs::remove_dir_all(&dir).ok();
