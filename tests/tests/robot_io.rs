@@ -74,6 +74,22 @@ impl Service {
         Self { child, lines, seen: Vec::new() }
     }
 
+    /// Waits for a line containing `needle` (returns it); panics with all output after `timeout`.
+    fn wait_for_line(&mut self, needle: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            match self.lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(_) => panic!("no line with `{needle}` within {timeout:?}; output:\n{}", self.seen.join("\n")),
+            }
+        }
+    }
+
     fn collect_output(&mut self) {
         while let Ok(line) = self.lines.try_recv() {
             self.seen.push(line);
@@ -300,9 +316,11 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         ("invalid", Box::new(|t, _| good(t).replace(r#""Valid":true"#, r#""Valid":false"#))),
         ("missing_field", Box::new(|t, _| good(t).replace(r#""Position":"#, r#""Positions":"#))),
         ("unknown_topic", Box::new(|t, _| js("measured_jp", &BAD_Q, &[0.0; 6], t))),
+        // One absurd stamp: rejected, and the next good datagram is accepted (not out of order
+        // against it forever).
+        ("timestamp_jump", Box::new(|_, _| good(1e300))),
         ("ignored", Box::new(|_, _| r#"{"operating_state":{"State":"ENABLED","IsHomed":true}}"#.to_owned())),
     ];
-    let mut last_marker = q;
     let mut last_good_t = stamp;
     for (k, (reason, make)) in bad.iter().enumerate() {
         send(&make(next_t(), last_good_t));
@@ -311,7 +329,22 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         send(&js("measured_js", &marker, &effort, last_good_t));
         log.wait_for(Duration::from_secs(10), |s| close(&s.joint_pos[..6], &marker, TOL))
             .unwrap_or_else(|| panic!("marker {k} after the {reason} datagram never published"));
-        last_marker = marker;
+    }
+
+    // 2b. The streamer restarts: its stamps start again near 0. The first two are rejected as out
+    // of order, the third agreeing one resynchronises the stream, and it goes on from there.
+    t.set(0.0);
+    let restart: Vec<[f64; 6]> = (0..4).map(|k| marker_q(100 + k)).collect();
+    for (k, marker) in restart.iter().enumerate() {
+        send(&js("measured_js", marker, &effort, next_t()));
+        if k >= 2 {
+            log.wait_for(Duration::from_secs(10), |s| close(&s.joint_pos[..6], marker, TOL))
+                .unwrap_or_else(|| panic!("restart marker {k} never published"));
+        }
+    }
+    let last_marker = restart[3];
+    for rejected in &restart[..2] {
+        assert!(!log.all.iter().any(|s| close(&s.joint_pos[..6], rejected, TOL)), "a pre-resync datagram was published");
     }
     assert!(log.all.iter().all(|s| s.joint_pos[0] != 0.777), "a rejected datagram's joints were published");
     assert!(
@@ -339,34 +372,45 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     let (code, output) = service.stop(Duration::from_secs(30));
     assert_eq!(code, 0, "{output}");
     assert!(!output.contains("panicked"), "{output}");
-    assert!(output.contains("datagram rejected"), "the first rejection is logged:\n{output}");
+    for reason in ["wrong_joint_count", "timestamp_jump", "out_of_order"] {
+        assert!(output.contains(&format!("first message rejected as {reason}")), "{reason} not logged:\n{output}");
+    }
+    assert!(output.contains("measured_js timeline resynchronised"), "the resync is logged:\n{output}");
+    // The last stop is the final silence (a loaded machine may have paused the test for longer
+    // than the bound before).
+    let stopped = output.lines().rfind(|l| l.contains("stopped: nothing usable for")).unwrap_or_else(|| panic!("no stop warning:\n{output}"));
+    assert!(stopped.contains("warning") && stopped.contains("datagrams=") && stopped.contains("out_of_order=4"), "{stopped}");
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).expect("kinematics.json")).unwrap();
     let counters = &report["counters"];
-    let counter = |name: &str| {
-        counters[format!("datagrams_{name}")].as_u64().unwrap_or_else(|| panic!("no datagrams_{name} in {counters}"))
-    };
+    let counter =
+        |name: &str| counters[format!("udp_{name}")].as_u64().unwrap_or_else(|| panic!("no udp_{name} in {counters}"));
     for reason in [
         "truncated",
         "wrong_joint_count",
         "non_finite",
         "malformed",
         "out_of_order",
+        "timestamp_jump",
         "invalid",
         "missing_field",
         "unknown_topic",
-        "ignored",
     ] {
-        let expected = bad.iter().filter(|(r, _)| *r == reason).count() as u64;
-        assert_eq!(counter(reason), expected, "datagrams_{reason} in {counters}");
+        // The restart adds its two rejected stamps to the out-of-order ones.
+        let expected = bad.iter().filter(|(r, _)| *r == reason).count() as u64 + if reason == "out_of_order" { 2 } else { 0 };
+        assert_eq!(counter(&format!("rejected_{reason}")), expected, "udp_rejected_{reason} in {counters}");
     }
-    let rejected = bad.iter().filter(|(r, _)| *r != "ignored").count() as u64;
+    assert_eq!(counter("messages_ignored"), 1, "{counters}");
+    let rejected = bad.iter().filter(|(r, _)| *r != "ignored").count() as u64 + 2;
     assert_eq!(counter("rejected"), rejected, "{counters}");
-    // Good ones: 3 for the full state + one marker per bad datagram + however many priming
-    // datagrams the bound socket received (at least the one that was published).
-    let applied = counter("applied");
-    assert!(applied > 3 + bad.len() as u64, "{counters}");
-    assert_eq!(counter("received"), applied + counter("ignored") + rejected, "{counters}");
+    assert_eq!(counter("resyncs"), 1, "{counters}");
+    assert!(counter("stream_stops") >= 1 && counter("states_stale") == counter("stream_stops"), "{counters}");
+    // Good ones: 3 for the full state + one marker per bad datagram + 2 after the restart +
+    // however many priming datagrams the bound socket received (at least the published one).
+    let applied = counter("messages_applied");
+    assert!(applied > 3 + bad.len() as u64 + 2, "{counters}");
+    // One message per datagram here (1.2.0 layout).
+    assert_eq!(counter("datagrams"), applied + counter("messages_ignored") + rejected, "{counters}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -631,5 +675,318 @@ fn kinematics_csv_replay_publishes_each_recorded_sample_with_ground_truth() {
         let (q, _, _, _) = demo_joints(i as f64 / 1000.0);
         assert!(close(&s.joint_pos, &q, TOL), "sample {i}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Any streamer period: the same motion streamed at 1 ms and at 10 ms, the force commanded from
+// each, compared.
+
+/// The motion at motion time `tau_s`: joints, and the body force their efforts are made from.
+/// Slow enough for the output shaping (200 N/s) never to bind.
+fn period_motion(tau_s: f64) -> ([f64; 6], Vector3<f64>) {
+    let w = std::f64::consts::PI; // 0.5 Hz
+    let press = (w * tau_s).sin().max(0.0);
+    let q = [
+        0.1 + 0.2 * (w * tau_s).sin(),
+        -0.15 + 0.1 * (0.5 * w * tau_s).sin(),
+        0.12 + 0.01 * press,
+        0.2,
+        -0.1 + 0.2 * (1.5 * w * tau_s).sin(),
+        0.15,
+    ];
+    (q, Vector3::new(0.5 * (0.5 * w * tau_s).sin(), -0.3, 2.0 * press))
+}
+
+/// How a run's streamer lays out its datagrams.
+#[derive(Clone, Copy, Debug)]
+enum Layout {
+    /// sawSocketStreamer 1.2.0 with dVRK 2.x: one datagram per read command, CRTK names.
+    PerCommandCrtk,
+    /// sawSocketStreamer 1.0.0/1.1.0 with dVRK 1.x: one datagram per period, cisst names.
+    CombinedCisst,
+}
+
+/// One period's datagrams, keys sorted and no spaces like jsoncpp's FastWriter.
+fn streamer_datagrams(layout: Layout, q: &[f64; 6], effort: &[f64; 6], timestamp_s: f64) -> Vec<String> {
+    let body = |names: &str, position: &[f64], effort: &[f64]| {
+        format!(
+            r#"{{"AutomaticTimestamp":false,"Effort":{effort:?},"Name":{names},"Position":{position:?},"Timestamp":{timestamp_s:?},"Valid":true,"Velocity":{:?}}}"#,
+            vec![0.0; position.len()]
+        )
+    };
+    let chain = body(JOINT_NAMES, q, effort);
+    let jaw = body(r#"["jaw"]"#, &[0.3], &[0.02]);
+    match layout {
+        Layout::PerCommandCrtk => {
+            vec![format!("{{\"jaw/measured_js\":{jaw}}}\n"), format!("{{\"measured_js\":{chain}}}\n")]
+        }
+        Layout::CombinedCisst => vec![format!("{{\"GetStateJaw\":{jaw},\"GetStateJoint\":{chain}}}\n")],
+    }
+}
+
+struct PeriodRun {
+    /// Force ticks in the measurement window, and those with kinematics stale (or none yet).
+    window_ticks: usize,
+    stale_ticks: usize,
+    /// (motion time s, commanded force N) per tick in the window.
+    force: Vec<(f64, [f64; 3])>,
+    kinematics: serde_json::Value,
+    force_synthesis: serde_json::Value,
+    output: String,
+}
+
+/// Motion time window compared (s): after the period estimate settles, before the motion ends.
+const WINDOW_S: (f64, f64) = (0.5, 3.5);
+
+/// Runs the pipeline with F_PSM commanded while a thread streams `period_motion` every
+/// `period_ms` in `layout`, stamped with the send time like an arm's state table; the motion
+/// starts once the service has measured the period, so both runs are compared on motion time.
+fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
+    use haptics_runtime::clock;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let dir = scratch_dir(tag);
+    let instance = unique_instance(tag);
+    let (report, record) = (dir.join("report"), dir.join("ticks.csv"));
+    let port = free_udp_port();
+    let target: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let config = write_config(
+        &dir,
+        "udp.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\n[force.estimator]\nmethod = \"F_PSM\"\n"
+        ),
+    );
+    let mut service = Service::start(
+        "haptics",
+        &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap(), "--record", record.to_str().unwrap()],
+    );
+    let go_ns = Arc::new(AtomicU64::new(0));
+    let stop = Arc::new(AtomicBool::new(false));
+    let sender = {
+        let (go_ns, stop) = (go_ns.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let socket = UdpSocket::bind("127.0.0.1:0").expect("bind sender");
+            let psm = psm();
+            let start_ns = clock::now_ns();
+            let period_ns = period_ms * 1_000_000;
+            // Bounded: the test stops it long before, this only ends a forgotten sender.
+            for k in 0..(60_000 / period_ms) {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                clock::sleep_until_ns(start_ns + k * period_ns);
+                let now = clock::now_ns();
+                let go = go_ns.load(Ordering::Relaxed);
+                let tau_s = if go == 0 { 0.0 } else { now.saturating_sub(go) as f64 / 1e9 };
+                let (q, f_body) = period_motion(tau_s);
+                let effort: [f64; 6] = psm.efforts_from_wrench(&q, &f_body, &Vector3::zeros()).into();
+                for d in streamer_datagrams(layout, &q, &effort, 1000.0 + (now - start_ns) as f64 / 1e9) {
+                    let _ = socket.send_to(d.as_bytes(), target);
+                }
+            }
+        })
+    };
+    service.wait_for_line("streamer period", Duration::from_secs(60));
+    let go = clock::now_ns();
+    go_ns.store(go, Ordering::Relaxed);
+    // The motion runs to the end of the window and a little beyond; the record says what happened.
+    clock::sleep_until_ns(go + ((WINDOW_S.1 + 0.3) * 1e9) as u64);
+    stop.store(true, Ordering::Relaxed);
+    sender.join().expect("sender");
+    let (code, output) = service.stop(Duration::from_secs(30));
+    assert_eq!(code, 0, "{output}");
+    assert!(!output.contains("panicked"), "{output}");
+
+    let text = std::fs::read_to_string(&record).expect("tick record");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|c| *c == name).unwrap_or_else(|| panic!("no {name} column"));
+    let (deadline, faults, fx) = (col("deadline_ns"), col("faults"), col("force_x_n"));
+    use haptics_runtime::contract::fault_flags::{KINEMATICS_STALE, NO_KINEMATICS_YET};
+    let mut run = PeriodRun {
+        window_ticks: 0,
+        stale_ticks: 0,
+        force: Vec::new(),
+        kinematics: serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).unwrap()).unwrap(),
+        force_synthesis: serde_json::from_slice(&std::fs::read(report.join("force-synthesis.json")).unwrap()).unwrap(),
+        output,
+    };
+    for line in lines {
+        let cells: Vec<&str> = line.split(',').collect();
+        let tau_s = (cells[deadline].parse::<u64>().unwrap() as f64 - go as f64) / 1e9;
+        if !(WINDOW_S.0..=WINDOW_S.1).contains(&tau_s) {
+            continue;
+        }
+        run.window_ticks += 1;
+        if cells[faults].parse::<u32>().unwrap() & (KINEMATICS_STALE | NO_KINEMATICS_YET) != 0 {
+            run.stale_ticks += 1;
+        }
+        let f = [0, 1, 2].map(|a| cells[fx + a].parse::<f64>().unwrap());
+        run.force.push((tau_s, f));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    run
+}
+
+/// `series` (sorted by time) linearly interpolated at `t`.
+fn force_at(series: &[(f64, [f64; 3])], t: f64) -> Option<[f64; 3]> {
+    let i = series.partition_point(|(s, _)| *s < t);
+    let (a, b) = (series.get(i.checked_sub(1)?)?, series.get(i)?);
+    let w = (t - a.0) / (b.0 - a.0);
+    Some([0, 1, 2].map(|k| a.1[k] + (b.1[k] - a.1[k]) * w))
+}
+
+/// The acceptance figures of issue B: at a 10 ms streamer period a run has < 1 % stale ticks and
+/// commands F_PSM within 5 % (RMS, relative) of the 1 ms case on the same motion. Run with
+/// `--nocapture` to see the figures.
+#[test]
+fn a_10ms_streamer_is_upsampled_to_1khz_with_few_stale_ticks_and_the_force_of_a_1ms_one() {
+    let fast = streamer_period_run("p1ms", 1, Layout::PerCommandCrtk);
+    let slow = streamer_period_run("p10ms", 10, Layout::CombinedCisst);
+    let psm = psm();
+    for (name, run, period_us) in [("1 ms", &fast, 1000.0), ("10 ms", &slow, 10_000.0)] {
+        assert!(run.window_ticks > 2500, "{name}: only {} ticks in the window", run.window_ticks);
+        let k = &run.kinematics["counters"];
+        let measured = k["udp_period_us"].as_f64().unwrap();
+        assert!((measured - period_us).abs() < 0.15 * period_us, "{name}: measured period {measured} µs; {k}");
+        assert_eq!(k["udp_rejected"], 0, "{name}: {k}");
+        let logged = run.output.lines().find_map(|l| l.split("streamer period ").nth(1)).expect("period logged");
+        let logged_ms: f64 = logged.split(' ').next().unwrap().parse().unwrap();
+        assert!((logged_ms * 1000.0 - period_us).abs() < 0.15 * period_us, "{name}: logged {logged}");
+        // Every published state is new to force-synthesis: nothing is rejected as a repeat.
+        let f = &run.force_synthesis["counters"];
+        assert_eq!(f["inputs_rejected"], 0, "{name}: {f}");
+        let stale = run.stale_ticks as f64 / run.window_ticks as f64;
+        let truth_rms = rms(run.force.iter().map(|(t, c)| {
+            let (q, f_body) = period_motion(*t);
+            let truth = psm.forward(&q).rotation * f_body;
+            [c[0] - truth.x, c[1] - truth.y, c[2] - truth.z]
+        }));
+        eprintln!(
+            "{name} streamer: {} of {} ticks stale ({:.3} %), commanded F_PSM vs the motion's own force: RMS {truth_rms:.4} N; period measured {measured} µs, states fresh {} / interpolated {}",
+            run.stale_ticks,
+            run.window_ticks,
+            100.0 * stale,
+            k["udp_states_fresh"],
+            k["udp_states_interpolated"]
+        );
+        assert!(stale < 0.01, "{name}: {:.2} % stale ticks", 100.0 * stale);
+    }
+    let k = &slow.kinematics["counters"];
+    assert!(k["udp_states_interpolated"].as_u64().unwrap() > 5 * k["udp_states_fresh"].as_u64().unwrap(), "{k}");
+
+    let diffs: Vec<[f64; 3]> = slow
+        .force
+        .iter()
+        .filter_map(|(t, f10)| force_at(&fast.force, *t).map(|f1| [f10[0] - f1[0], f10[1] - f1[1], f10[2] - f1[2]]))
+        .collect();
+    assert!(diffs.len() > 2500, "only {} ticks to compare", diffs.len());
+    let reference = rms(fast.force.iter().map(|(_, f)| *f));
+    let difference = rms(diffs.iter().copied());
+    let relative = difference / reference;
+    eprintln!(
+        "commanded F_PSM, 10 ms vs 1 ms on the same motion: RMS difference {difference:.4} N = {:.2} % of the 1 ms RMS {reference:.4} N ({} ticks)",
+        100.0 * relative,
+        diffs.len()
+    );
+    assert!(relative < 0.05, "F_PSM at 10 ms differs from 1 ms by {:.2} %", 100.0 * relative);
+}
+
+fn rms(v: impl Iterator<Item = [f64; 3]>) -> f64 {
+    let (sum, n) = v.fold((0.0, 0usize), |(s, n), f| (s + f[0] * f[0] + f[1] * f[1] + f[2] * f[2], n + 1));
+    (sum / n.max(1) as f64).sqrt()
+}
+
+// ---------------------------------------------------------------------------------------------
+// A run that gets no usable input says so, and fails.
+
+#[test]
+fn a_run_without_usable_datagrams_warns_with_the_reasons_and_fails() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let dir = scratch_dir("noinput");
+    let instance = unique_instance("noinput");
+    let port = free_udp_port();
+    let target: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let config = write_config(
+        &dir,
+        "udp.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\n[force.estimator]\nmethod = \"F_PSM\"\n"
+        ),
+    );
+    // A misconfigured streamer: 7 chain joints (an MTM's measured_js), every 100 ms.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sender = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let socket = UdpSocket::bind("127.0.0.1:0").expect("bind sender");
+            for k in 0..600 {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let d = js("measured_js", &[0.1; 7], &[0.0; 7], 10.0 + k as f64 * 0.1);
+                let _ = socket.send_to(d.as_bytes(), target);
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    let mut run = Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "4"]);
+    let warning = run.wait_for("no usable measured_js", Duration::from_secs(60));
+    assert!(
+        warning.contains("warning")
+            && warning.contains(&format!("on {target} in the first 2.0 s"))
+            && warning.contains("messages_applied=0")
+            && warning.contains("wrong_joint_count="),
+        "{warning}"
+    );
+    let (code, output) = run.finish(Duration::from_secs(60));
+    stop.store(true, Ordering::Relaxed);
+    sender.join().expect("sender");
+    assert_ne!(code, 0, "{output}");
+    assert!(output.contains(&format!("no KinematicState was published in this run: no usable measured_js arrived on {target}")), "{output}");
+    assert!(output.contains("kinematics (exit code 1)"), "the launcher names the failed service:\n{output}");
+    assert!(!output.contains("panicked"), "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+// ---------------------------------------------------------------------------------------------
+// A recording with a time jump is refused, naming file and line, instead of crashing a service.
+
+#[test]
+fn a_labels_file_with_a_time_jump_is_refused_naming_file_and_line() {
+    let dir = scratch_dir("jump");
+    let instance = unique_instance("jump");
+    let file = dir.join("labels_30hz.txt");
+    write_labels_30hz(&file, 50.0, 60);
+    // From line 41 on, the clock jumps 10⁶ s (an hour of this would be 3.6 M samples; 10⁶ s,
+    // a billion — before, an abort on allocation).
+    let text = std::fs::read_to_string(&file).unwrap();
+    let shifted: Vec<String> = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            if i < 40 {
+                return l.to_owned();
+            }
+            let (t, rest) = l.split_once(',').unwrap();
+            format!("{:?},{rest}", t.parse::<f64>().unwrap() + 1e6)
+        })
+        .collect();
+    std::fs::write(&file, shifted.join("\n") + "\n").unwrap();
+    let config = write_config(
+        &dir,
+        "run.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"replay\"\nreplay.file = \"labels_30hz.txt\"\nreplay.format = \"labels-30hz\"\n"
+        ),
+    );
+    let (code, output) =
+        Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "3"]).finish(Duration::from_secs(60));
+    assert_ne!(code, 0, "{output}");
+    assert!(output.contains("labels_30hz.txt:41: column `0 (time)`: time jumps"), "{output}");
+    assert!(!output.contains("panicked") && !output.contains("memory allocation"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
