@@ -137,7 +137,7 @@ impl Drop for Service {
 }
 
 // ---------------------------------------------------------------------------------------------
-// sawSocketStreamer datagrams (reference/dvrk.md §4).
+// sawSocketStreamer datagrams (jhu-saw/sawSocketStreamer; byte-exact ones in tests/fixtures/).
 
 const JOINT_NAMES: &str =
     r#"["outer_yaw","outer_pitch","outer_insertion","outer_roll","outer_wrist_pitch","outer_wrist_yaw"]"#;
@@ -344,7 +344,10 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     }
     let last_marker = restart[3];
     for rejected in &restart[..2] {
-        assert!(!log.all.iter().any(|s| close(&s.joint_pos[..6], rejected, TOL)), "a pre-resync datagram was published");
+        assert!(
+            !log.all.iter().any(|s| close(&s.joint_pos[..6], rejected, TOL)),
+            "a pre-resync datagram was published"
+        );
     }
     assert!(log.all.iter().all(|s| s.joint_pos[0] != 0.777), "a rejected datagram's joints were published");
     assert!(
@@ -378,8 +381,14 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
     assert!(output.contains("measured_js timeline resynchronised"), "the resync is logged:\n{output}");
     // The last stop is the final silence (a loaded machine may have paused the test for longer
     // than the bound before).
-    let stopped = output.lines().rfind(|l| l.contains("stopped: nothing usable for")).unwrap_or_else(|| panic!("no stop warning:\n{output}"));
-    assert!(stopped.contains("warning") && stopped.contains("datagrams=") && stopped.contains("out_of_order=4"), "{stopped}");
+    let stopped = output
+        .lines()
+        .rfind(|l| l.contains("stopped: nothing usable for"))
+        .unwrap_or_else(|| panic!("no stop warning:\n{output}"));
+    assert!(
+        stopped.contains("warning") && stopped.contains("datagrams=") && stopped.contains("out_of_order=4"),
+        "{stopped}"
+    );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).expect("kinematics.json")).unwrap();
     let counters = &report["counters"];
@@ -397,7 +406,8 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
         "unknown_topic",
     ] {
         // The restart adds its two rejected stamps to the out-of-order ones.
-        let expected = bad.iter().filter(|(r, _)| *r == reason).count() as u64 + if reason == "out_of_order" { 2 } else { 0 };
+        let expected =
+            bad.iter().filter(|(r, _)| *r == reason).count() as u64 + if reason == "out_of_order" { 2 } else { 0 };
         assert_eq!(counter(&format!("rejected_{reason}")), expected, "udp_rejected_{reason} in {counters}");
     }
     assert_eq!(counter("messages_ignored"), 1, "{counters}");
@@ -437,7 +447,7 @@ fn demo_joints(t_rel_s: f64) -> ([f64; 7], [f64; 7], [f64; 7], [f64; 3]) {
     (q, q_des, effort, force)
 }
 
-/// A `labels_30hz.txt` file (reference/dvrk.md §5): 104 columns, no header, 30 rows per second.
+/// A `labels_30hz.txt` file (`haptics_runtime::robot_io::replay::parse_labels_30hz`): 104 columns, no header, 30 rows per second.
 fn write_labels_30hz(path: &Path, t0_s: f64, rows: usize) {
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
     for k in 0..rows {
@@ -760,7 +770,15 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
     );
     let mut service = Service::start(
         "haptics",
-        &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap(), "--record", record.to_str().unwrap()],
+        &[
+            "run",
+            "--config",
+            config.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+            "--record",
+            record.to_str().unwrap(),
+        ],
     );
     let go_ns = Arc::new(AtomicU64::new(0));
     let stop = Arc::new(AtomicBool::new(false));
@@ -781,7 +799,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
                 let go = go_ns.load(Ordering::Relaxed);
                 let tau_s = if go == 0 { 0.0 } else { now.saturating_sub(go) as f64 / 1e9 };
                 let (q, f_body) = period_motion(tau_s);
-                let effort: [f64; 6] = psm.efforts_from_wrench(&q, &f_body, &Vector3::zeros()).into();
+                let effort = psm.efforts_from_wrench(&q, &f_body, &Vector3::zeros());
                 for d in streamer_datagrams(layout, &q, &effort, 1000.0 + (now - start_ns) as f64 / 1e9) {
                     let _ = socket.send_to(d.as_bytes(), target);
                 }
@@ -946,7 +964,12 @@ fn a_run_without_usable_datagrams_warns_with_the_reasons_and_fails() {
     stop.store(true, Ordering::Relaxed);
     sender.join().expect("sender");
     assert_ne!(code, 0, "{output}");
-    assert!(output.contains(&format!("no KinematicState was published in this run: no usable measured_js arrived on {target}")), "{output}");
+    assert!(
+        output.contains(&format!(
+            "no KinematicState was published in this run: no usable measured_js arrived on {target}"
+        )),
+        "{output}"
+    );
     assert!(output.contains("kinematics (exit code 1)"), "the launcher names the failed service:\n{output}");
     assert!(!output.contains("panicked"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -983,8 +1006,8 @@ fn a_labels_file_with_a_time_jump_is_refused_naming_file_and_line() {
             "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"replay\"\nreplay.file = \"labels_30hz.txt\"\nreplay.format = \"labels-30hz\"\n"
         ),
     );
-    let (code, output) =
-        Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "3"]).finish(Duration::from_secs(60));
+    let (code, output) = Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "3"])
+        .finish(Duration::from_secs(60));
     assert_ne!(code, 0, "{output}");
     assert!(output.contains("labels_30hz.txt:41: column `0 (time)`: time jumps"), "{output}");
     assert!(!output.contains("panicked") && !output.contains("memory allocation"), "{output}");

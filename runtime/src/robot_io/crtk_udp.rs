@@ -19,9 +19,9 @@
 //! ([`Psm::fill_state`]): the streamer cannot serialise Cartesian wrenches.
 //!
 //! Timestamps are the robot's. Each stream keeps its own timeline; a message that goes back in
-//! time, or jumps ahead of the time that passed here, is rejected — and after
-//! [`RESYNC_AFTER`] consecutive rejected messages that agree with one another the stream is
-//! resynchronised to them (a restarted streamer, or one absurd stamp that was accepted first).
+//! time, or jumps ahead of the time that passed here, is rejected — unless it is the
+//! [`RESYNC_AFTER`]th consecutive such message agreeing with the ones before it: then the stream
+//! is resynchronised to their timeline (a restarted streamer, or one absurd stamp accepted first).
 
 use super::upsample::{self, PeriodEstimator, StaleRule, TimedJoints};
 use crate::contract::{KinematicState, PSM_JOINTS, kinematic_flags};
@@ -117,9 +117,7 @@ impl Topic {
 
     /// The topic a message key names, in any of the three spellings.
     pub fn from_key(key: &str) -> Option<Topic> {
-        Topic::ALL
-            .into_iter()
-            .find(|t| t.name() == key || t.cisst_name() == Some(key) || t.ros_1_7_name() == Some(key))
+        Topic::ALL.into_iter().find(|t| t.name() == key || t.cisst_name() == Some(key) || t.ros_1_7_name() == Some(key))
     }
 }
 
@@ -178,8 +176,9 @@ pub const IGNORED_KEYS: &[&str] = &[
     "jacobian_spatial",
 ];
 
-/// Consecutive messages, each rejected against a stream's timeline but consistent with one
-/// another, after which the stream adopts their timeline (counted, logged).
+/// Consecutive messages at odds with a stream's timeline but consistent with one another: the
+/// first `RESYNC_AFTER - 1` are rejected, the last is accepted and the stream adopts their
+/// timeline (counted, logged).
 pub const RESYNC_AFTER: u32 = 3;
 
 /// A timestamp may run ahead of the time that passed here by at most this much: datagrams
@@ -841,9 +840,7 @@ fn parse_body(
     let name = topic.name();
     Ok(match topic {
         Topic::MeasuredJs | Topic::SetpointJs => Parsed::Joints6(joint_sample(body, name, timestamp_s, recv_ns)?),
-        Topic::JawMeasuredJs | Topic::JawSetpointJs => {
-            Parsed::Joints1(joint_sample(body, name, timestamp_s, recv_ns)?)
-        }
+        Topic::JawMeasuredJs | Topic::JawSetpointJs => Parsed::Joints1(joint_sample(body, name, timestamp_s, recv_ns)?),
         Topic::MeasuredCp | Topic::SetpointCp => Parsed::Pose(pose_sample(body, name, timestamp_s, recv_ns)?),
         Topic::MeasuredCs => {
             let pose = pose_sample(body, name, timestamp_s, recv_ns)?;

@@ -15,14 +15,31 @@ use proptest::sample::Index;
 const CASES: u32 = 256;
 
 fn config() -> ProptestConfig {
+    // `PROPTEST_CASES` raises the count for a longer local hunt; CI keeps the bound.
+    let cases = std::env::var("PROPTEST_CASES").ok().and_then(|c| c.parse().ok()).unwrap_or(CASES);
     // No regression files written into the source tree; a failure prints its minimal input.
-    ProptestConfig { cases: CASES, failure_persistence: None, ..ProptestConfig::default() }
+    ProptestConfig { cases, failure_persistence: None, ..ProptestConfig::default() }
 }
 
 /// Tokens that have broken parsers: non-numbers, overflow, nesting, jsoncpp's specials.
 const TOKENS: &[&str] = &[
-    "null", "1e999", "-1e+9999", "1e300", "-0", "NaN", "\"x\"", "[]", "{}", "[[[[]]]]", "true", "0", "-1", "1e-320",
-    "\"\"", "18446744073709551616", "",
+    "null",
+    "1e999",
+    "-1e+9999",
+    "1e300",
+    "-0",
+    "NaN",
+    "\"x\"",
+    "[]",
+    "{}",
+    "[[[[]]]]",
+    "true",
+    "0",
+    "-1",
+    "1e-320",
+    "\"\"",
+    "18446744073709551616",
+    "",
 ];
 
 /// Applies mutation `kind` to `text` at `at`, with `token` where one is inserted.
@@ -210,7 +227,8 @@ fn error_line(e: &ReplayError) -> Option<usize> {
 }
 
 /// Cell tokens for recordings: numbers that break, words, separators.
-const CELLS: &[&str] = &["", "nan", "inf", "-inf", "1e999", "1e300", "-1e300", "x", "0x10", "1,2", "\u{00e9}", "2", "-0", " 7 ", "1e-400"];
+const CELLS: &[&str] =
+    &["", "nan", "inf", "-inf", "1e999", "1e300", "-1e300", "x", "0x10", "1,2", "\u{00e9}", "2", "-0", " 7 ", "1e-400"];
 
 proptest! {
     #![proptest_config(config())]

@@ -1,5 +1,6 @@
 //! Recorded demonstrations for replay: our own "kinematics CSV" (reader and writer) and the public
-//! datasets' `labels_30hz.txt` layout (`reference/dvrk.md` §5), both turned into a [`Recording`]
+//! datasets' `labels_30hz.txt` layout (one row per left image of the extracted ROS bags, 104
+//! columns: see [`parse_labels_30hz`]), both turned into a [`Recording`]
 //! on the 1 kHz grid.
 //!
 //! Every bad input is an error naming the file, the 1-based line and the column; nothing panics,
@@ -617,11 +618,7 @@ fn numbered_lines<'a, R: BufRead + 'a>(
                 buf.pop();
             } else if buf.len() > MAX_LINE_BYTES {
                 done = true;
-                return Some(Err(ReplayError::LineTooLong {
-                    file: file.to_owned(),
-                    line,
-                    max_bytes: MAX_LINE_BYTES,
-                }));
+                return Some(Err(ReplayError::LineTooLong { file: file.to_owned(), line, max_bytes: MAX_LINE_BYTES }));
             }
             let Ok(text) = std::str::from_utf8(&buf) else {
                 done = true;
@@ -658,7 +655,13 @@ fn check_time(
 ) -> Result<(), ReplayError> {
     if let Some(previous_s) = previous_s {
         if time_s <= previous_s {
-            return Err(ReplayError::TimeNotIncreasing { file: file.to_owned(), line, column: column(), time_s, previous_s });
+            return Err(ReplayError::TimeNotIncreasing {
+                file: file.to_owned(),
+                line,
+                column: column(),
+                time_s,
+                previous_s,
+            });
         }
         if time_s - previous_s > MAX_ROW_GAP_S {
             return Err(ReplayError::TimeJump {
@@ -871,7 +874,8 @@ mod tests {
         // One row an hour (or 1e300 s) later: before, this was resampled into 3.6 M (or usize::MAX
         // + 1 = 0) samples — an abort on allocation, or an empty recording and a remainder by zero.
         for jump_s in [3600.0, 1e6, 1e300] {
-            let rows = [labels_row(10.0, 0.0, 0.0), labels_row(10.0 + dt, 0.1, 0.0), labels_row(10.0 + dt + jump_s, 0.2, 0.0)];
+            let rows =
+                [labels_row(10.0, 0.0, 0.0), labels_row(10.0 + dt, 0.1, 0.0), labels_row(10.0 + dt + jump_s, 0.2, 0.0)];
             let err = parse_labels_30hz(labels_file(&rows).as_bytes(), "labels_30hz.txt").unwrap_err();
             assert!(
                 matches!(&err, ReplayError::TimeJump { line: 3, column, max_gap_s, .. } if column == "0 (time)" && *max_gap_s == MAX_ROW_GAP_S),

@@ -63,8 +63,12 @@ fn each_bad_datagram_gets_its_own_error_and_counter() {
         (js("measured_js", &q, &[0.0; 6], 2.0).replace("\"Effort\":[0.0,", "\"Effort\":[null,"), |e| {
             *e == DatagramError::NonFinite { field: "measured_js.Effort".into() }
         }),
-        (js("measured_js", &q, &[0.0; 6], 1.0), |e| matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })),
-        (js("measured_js", &q, &[0.0; 6], 0.5), |e| matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })),
+        (js("measured_js", &q, &[0.0; 6], 1.0), |e| {
+            matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
+        }),
+        (js("measured_js", &q, &[0.0; 6], 0.5), |e| {
+            matches!(e, DatagramError::OutOfOrder { topic: "measured_js", .. })
+        }),
         (js("measured_js", &q, &[0.0; 6], 3.0).replace("\"Valid\":true", "\"Valid\":false"), |e| {
             *e == DatagramError::Invalid { topic: "measured_js" }
         }),
@@ -191,7 +195,9 @@ fn a_combined_datagram_applies_its_good_keys_and_counts_its_bad_ones() {
     let a = s.apply(combined.as_bytes(), MS);
     assert!(a.updated(Topic::MeasuredJs) && !a.updated(Topic::JawMeasuredJs));
     assert_eq!(a.rejected, 1);
-    assert!(matches!(a.first_error, Some(DatagramError::WrongJointCount { ref field, .. }) if field == "jaw/measured_js.Position"));
+    assert!(
+        matches!(a.first_error, Some(DatagramError::WrongJointCount { ref field, .. }) if field == "jaw/measured_js.Position")
+    );
     // 1.0/1.1 send `null` (or nothing to key) when every read failed: nothing to do, no error.
     for empty in ["null\n", "{}\n"] {
         let a = s.apply(empty.as_bytes(), 2 * MS);
@@ -221,7 +227,9 @@ fn an_absurd_timestamp_is_rejected_and_does_not_poison_the_stream() {
 fn a_restarted_streamer_or_an_absurd_first_stamp_is_resynchronised_after_agreeing_messages() {
     let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
     // (stamps before, stamps after): a restart back to 0, and 1e300 accepted as the first stamp.
-    for (before, after) in [(vec![500.00, 500.01, 500.02], vec![0.0, 0.01, 0.02, 0.03]), (vec![1e300], vec![7.0, 7.01, 7.02])] {
+    for (before, after) in
+        [(vec![500.00, 500.01, 500.02], vec![0.0, 0.01, 0.02, 0.03]), (vec![1e300], vec![7.0, 7.01, 7.02])]
+    {
         let mut s = fixed(50.0);
         let mut now = 0;
         for t in &before {
