@@ -240,12 +240,12 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     Ok(Plan { config, instance, duration_s, report_dir, bins })
 }
 
+/// (service index, true: said READY / false: exited before READY).
+type ReadyEvents = crossbeam_channel::Receiver<(usize, bool)>;
+
 /// Starts every service; a thread per service forwards its stdout and reports READY (true) or
 /// an exit before READY (false) on the returned channel.
-fn spawn_services(
-    args: &RunArgs,
-    plan: &Plan,
-) -> anyhow::Result<(Vec<Running>, crossbeam_channel::Receiver<(usize, bool)>)> {
+fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, ReadyEvents)> {
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<(usize, bool)>();
     let mut running: Vec<Running> = Vec::new();
     for (i, service) in SERVICES.iter().enumerate() {
@@ -299,11 +299,7 @@ fn forward_output(stdout: std::process::ChildStdout, index: usize, ready: &cross
 
 /// Waits until every service said READY; a service that exits first, the timeout or Ctrl-C end
 /// the run.
-fn await_ready(
-    running: &mut [Running],
-    ready_rx: &crossbeam_channel::Receiver<(usize, bool)>,
-    timeout_s: f64,
-) -> anyhow::Result<()> {
+fn await_ready(running: &mut [Running], ready_rx: &ReadyEvents, timeout_s: f64) -> anyhow::Result<()> {
     let ready_deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     let mut ready = [false; SERVICES.len()];
     while !ready.iter().all(|r| *r) {

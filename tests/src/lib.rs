@@ -54,18 +54,24 @@ pub struct Launched {
 impl Launched {
     /// Starts `haptics <args>`.
     pub fn start(args: &[&str]) -> Self {
-        let mut child = Command::new(bin_dir().join("haptics"))
+        Self::start_bin("haptics", args)
+    }
+
+    /// Starts one of the built binaries (`haptics`, or a service such as `kinematics`).
+    pub fn start_bin(binary: &str, args: &[&str]) -> Self {
+        let mut child = Command::new(bin_dir().join(binary))
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .expect("spawn haptics");
+            .unwrap_or_else(|e| panic!("spawn {binary}: {e}"));
         let (tx, lines) = channel();
-        for stream in [
-            Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
-            Box::new(child.stderr.take().unwrap()),
-        ] {
+        let streams: [Box<dyn std::io::Read + Send>; 2] = [
+            Box::new(child.stdout.take().expect("piped stdout")),
+            Box::new(child.stderr.take().expect("piped stderr")),
+        ];
+        for stream in streams {
             let tx = tx.clone();
             std::thread::spawn(move || {
                 for line in BufReader::new(stream).lines().map_while(Result::ok) {
@@ -95,6 +101,11 @@ impl Launched {
         }
     }
 
+    /// Whether the process has exited (reaping it).
+    pub fn exited(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(Some(_)))
+    }
+
     /// Waits for the process to exit (bounded); returns its exit code and all output.
     pub fn finish(mut self, timeout: Duration) -> (i32, String) {
         let deadline = Instant::now() + timeout;
@@ -104,9 +115,13 @@ impl Launched {
             }
             if Instant::now() >= deadline {
                 let _ = self.child.kill();
-                panic!("haptics did not exit within {timeout:?}; output:\n{}", self.seen.join("\n"));
+                let _ = self.child.wait();
+                while let Ok(line) = self.lines.try_recv() {
+                    self.seen.push(line);
+                }
+                panic!("process did not exit within {timeout:?}; output:\n{}", self.seen.join("\n"));
             }
-            std::thread::sleep(Duration::from_millis(10));
+            std::thread::sleep(Duration::from_millis(5));
         };
         // Collect what is left once the pipes close.
         while let Ok(line) = self.lines.recv_timeout(Duration::from_millis(500)) {
@@ -115,11 +130,32 @@ impl Launched {
         (status.code().unwrap_or(-1), self.seen.join("\n"))
     }
 
-    /// Sends a signal to the launcher.
+    /// SIGTERM, then [`Self::finish`].
+    pub fn stop(self, timeout: Duration) -> (i32, String) {
+        self.signal(libc::SIGTERM);
+        self.finish(timeout)
+    }
+
+    /// Sends a signal to the process.
     pub fn signal(&self, signal: i32) {
         // SAFETY: kill on the pid of our own child.
         unsafe { libc::kill(self.child.id() as i32, signal) };
     }
+}
+
+impl Drop for Launched {
+    fn drop(&mut self) {
+        // A failed assertion must not leave the process running.
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Runs a binary to its end (bounded) and returns its exit code and output.
+pub fn run_bin(binary: &str, args: &[&str], timeout: Duration) -> (i32, String) {
+    Launched::start_bin(binary, args).finish(timeout)
 }
 
 /// The pid printed for `service` in a `started <service> pid <N>` line.

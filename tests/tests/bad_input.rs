@@ -2,14 +2,13 @@
 //! for bad frames, a skipped and counted frame), and no panic.
 
 use haptics_runtime::robot_io::replay::{KINEMATICS_CSV_COLUMNS, KinematicsCsvWriter, RecordedSample};
-use haptics_tests::{Launched, bin_dir, scratch_dir, unique_instance, write_config};
+use haptics_tests::{run_bin, scratch_dir, unique_instance, write_config};
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Runs `haptics <args>` to completion (bounded) and returns its exit code and output.
 fn haptics(args: &[&str]) -> (i32, String) {
-    Launched::start(args).finish(Duration::from_secs(60))
+    run_bin("haptics", args, Duration::from_secs(60))
 }
 
 fn assert_clean_failure(code: i32, output: &str, expected_code: i32) {
@@ -208,31 +207,6 @@ fn a_service_binary_that_cannot_be_found_is_named() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Runs a binary to completion with a deadline; returns its exit code and output.
-fn run_bounded(binary: &str, args: &[&str]) -> (i32, String) {
-    let mut child = Command::new(bin_dir().join(binary))
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn");
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while child.try_wait().expect("try_wait").is_none() {
-        if Instant::now() >= deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{binary} did not exit within 30 s");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let out = child.wait_with_output().expect("output");
-    (
-        out.status.code().unwrap_or(-1),
-        format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)),
-    )
-}
-
 #[test]
 fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     let (dir, config) = config_with("badinst", "");
@@ -240,8 +214,11 @@ fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     assert_clean_failure(code, &output, 2);
     assert!(output.contains("--instance `Bad Name!` is invalid"), "{output}");
 
-    let (code, output) =
-        run_bounded("kinematics", &["--standalone", "--config", config.to_str().unwrap(), "--instance", "UPPER/case"]);
+    let (code, output) = run_bin(
+        "kinematics",
+        &["--standalone", "--config", config.to_str().unwrap(), "--instance", "UPPER/case"],
+        Duration::from_secs(30),
+    );
     assert_clean_failure(code, &output, 1);
     assert!(output.contains("instance name `UPPER/case` is invalid"), "{output}");
 

@@ -12,13 +12,11 @@ use haptics_runtime::contract::{GroundTruth, KinematicState, kinematic_flags};
 use haptics_runtime::kinematics::psm::{Arm, Psm, Tool, WrenchFrame};
 use haptics_runtime::robot_io::replay::{self, KinematicsCsvWriter, RecordedSample, Recording};
 use haptics_runtime::transport::{Endpoint, Subscriber};
-use haptics_tests::{Launched, bin_dir, scratch_dir, unique_instance, write_config};
+use haptics_tests::{Launched, scratch_dir, unique_instance, write_config};
 use nalgebra::Vector3;
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
 
 /// Joint values are sent as shortest round-trip decimals and parsed back by serde_json, which
@@ -44,97 +42,6 @@ fn fk_pos(q: &[f64; 6]) -> [f64; 3] {
 
 // ---------------------------------------------------------------------------------------------
 // A service binary run on its own (no launcher), its output streamed to the test.
-
-struct Service {
-    child: Child,
-    lines: Receiver<String>,
-    seen: Vec<String>,
-}
-
-impl Service {
-    fn start(binary: &str, args: &[&str]) -> Self {
-        let mut child = Command::new(bin_dir().join(binary))
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawn {binary}: {e}"));
-        let (tx, lines) = channel();
-        let streams: [Box<dyn std::io::Read + Send>; 2] =
-            [Box::new(child.stdout.take().unwrap()), Box::new(child.stderr.take().unwrap())];
-        for stream in streams {
-            let tx = tx.clone();
-            std::thread::spawn(move || {
-                for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                    let _ = tx.send(line);
-                }
-            });
-        }
-        Self { child, lines, seen: Vec::new() }
-    }
-
-    /// Waits for a line containing `needle` (returns it); panics with all output after `timeout`.
-    fn wait_for_line(&mut self, needle: &str, timeout: Duration) -> String {
-        let deadline = Instant::now() + timeout;
-        loop {
-            match self.lines.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(line) => {
-                    self.seen.push(line.clone());
-                    if line.contains(needle) {
-                        return line;
-                    }
-                }
-                Err(_) => panic!("no line with `{needle}` within {timeout:?}; output:\n{}", self.seen.join("\n")),
-            }
-        }
-    }
-
-    fn collect_output(&mut self) {
-        while let Ok(line) = self.lines.try_recv() {
-            self.seen.push(line);
-        }
-    }
-
-    /// Whether the process has exited (reaping it).
-    fn exited(&mut self) -> bool {
-        matches!(self.child.try_wait(), Ok(Some(_)))
-    }
-
-    /// SIGTERM, then a bounded wait; returns the exit code and all output.
-    fn stop(mut self, timeout: Duration) -> (i32, String) {
-        // SAFETY: SIGTERM to our own child.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        let deadline = Instant::now() + timeout;
-        let status = loop {
-            if let Some(status) = self.child.try_wait().expect("try_wait") {
-                break status;
-            }
-            if Instant::now() >= deadline {
-                let _ = self.child.kill();
-                let _ = self.child.wait();
-                self.collect_output();
-                panic!("service did not stop within {timeout:?}; output:\n{}", self.seen.join("\n"));
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        };
-        // The pipes close when the process is gone; take what is left.
-        while let Ok(line) = self.lines.recv_timeout(Duration::from_millis(500)) {
-            self.seen.push(line);
-        }
-        (status.code().unwrap_or(-1), self.seen.join("\n"))
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        // A failed assertion must not leave the service running.
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
 
 // ---------------------------------------------------------------------------------------------
 // sawSocketStreamer datagrams (jhu-saw/sawSocketStreamer; byte-exact ones in tests/fixtures/).
@@ -233,7 +140,7 @@ fn udp_datagrams_become_kinematic_state_bad_ones_are_counted_and_silence_goes_st
             ),
         );
         // The launcher holds no iceoryx2 port of ours, so it is driven from this thread.
-        let mut service = Service::start(
+        let mut service = Launched::start_bin(
             "haptics",
             &["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap()],
         );
@@ -768,7 +675,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
             "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\n[force.estimator]\nmethod = \"F_PSM\"\n"
         ),
     );
-    let mut service = Service::start(
+    let mut service = Launched::start_bin(
         "haptics",
         &[
             "run",
@@ -806,7 +713,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
             }
         })
     };
-    service.wait_for_line("streamer period", Duration::from_secs(60));
+    service.wait_for("streamer period", Duration::from_secs(60));
     let go = clock::now_ns();
     go_ns.store(go, Ordering::Relaxed);
     // The motion runs to the end of the window and a little beyond; the record says what happened.
