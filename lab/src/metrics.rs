@@ -1,4 +1,4 @@
-//! Evaluation metrics as the paper defines them (DESIGN.md §5): force NRMSE per axis and of the
+//! Evaluation metrics as the paper defines them (docs/method.md): force NRMSE per axis and of the
 //! norm, contact accuracy / precision / recall / F1, normalised position RMSE, stiffness
 //! statistics, and per-demonstration min–max normalisation of positions (paper Eq. 4).
 //! Offline only (allocates freely).

@@ -1,4 +1,4 @@
-//! The message contract shared by every process (DESIGN.md §3).
+//! The message contract shared by every process (ARCHITECTURE.md, "Messages").
 //!
 //! Every message is `#[repr(C)]`, holds no pointers and carries the monotonic timestamps of its
 //! origins (`*_ns`, CLOCK_MONOTONIC, shared by all processes on one host), so any process can
@@ -138,7 +138,7 @@ pub struct VisionEstimate {
     /// Bits of [`vision_flags`].
     pub flags: u32,
     pub keypoints: [Keypoint; STEREO_KEYPOINTS],
-    /// Learned normalised tool position p̂ (DESIGN.md §5, FullVision).
+    /// Learned normalised tool position p̂ (docs/method.md, FullVision).
     pub normalised_position: [f32; 3],
     pub demo_id: u32,
     /// Per sub-stage durations, indexed by [`vision_stage`].

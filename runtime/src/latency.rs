@@ -1,4 +1,4 @@
-//! Per-stage latency histograms (DESIGN.md §8).
+//! Per-stage latency histograms (docs/timing.md, "Latency accounting").
 //!
 //! Histograms are allocated up front, when a service is created; recording is a bounded array
 //! increment that never allocates, so it is safe on the 1 kHz hot path. At exit each service

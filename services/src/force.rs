@@ -1,4 +1,4 @@
-//! force-synthesis: the 1 kHz loop (DESIGN.md §4).
+//! force-synthesis: the 1 kHz loop (docs/timing.md).
 //!
 //! Lifecycle: create (ports, estimator, shaper, recorder thread, real-time setup) → tick → stop
 //! (fade out, final zero command, report).

@@ -1,5 +1,5 @@
 //! Contact state from a sparse, late observation stream (30 Hz vision probability, or the 1 kHz
-//! sensor force norm) for the 1 kHz loop (DESIGN.md §4).
+//! sensor force norm) for the 1 kHz loop (docs/timing.md).
 //!
 //! - Hysteresis: contact begins when the value rises above `on_threshold` and ends only when it
 //!   stays at or below `off_threshold`.

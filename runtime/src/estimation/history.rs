@@ -1,4 +1,4 @@
-//! Fixed-capacity ring buffer of kinematic samples with lookup by time (DESIGN.md §4), so that a
+//! Fixed-capacity ring buffer of kinematic samples with lookup by time (docs/timing.md), so that a
 //! contact onset can be dated at a frame's capture time and `p_τ` read from that moment rather
 //! than from when the (late) vision estimate arrived.
 

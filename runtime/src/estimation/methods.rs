@@ -1,5 +1,5 @@
 //! The paper's estimation methods, computed side by side every tick by one [`Estimator`]
-//! (DESIGN.md §4–§5).
+//! (docs/timing.md, docs/method.md).
 //!
 //! Hot path: [`Estimator::push_kinematics`], [`Estimator::push_vision`],
 //! [`Estimator::push_ground_truth`] and [`Estimator::tick`] run in the 1 kHz loop: they do not

@@ -1,4 +1,4 @@
-//! Contact-conditional force estimation (DESIGN.md §4–§5). Pure: no I/O, no clock reads (time
+//! Contact-conditional force estimation (docs/timing.md, docs/method.md). Pure: no I/O, no clock reads (time
 //! is passed in as `now_ns`), and no allocation on the per-tick path.
 //!
 //! Code map:

@@ -1,5 +1,5 @@
 //! Local stiffness models `F ≈ k·s + c` per direction X, Y, Z+ (tension, `s_z > 0`) and Z−
-//! (compression) (DESIGN.md §5): the paper's per-demonstration least-squares fit, and a causal
+//! (compression) (docs/method.md): the paper's per-demonstration least-squares fit, and a causal
 //! recursive-least-squares estimator for the live loop. Both output `k·s` (no offset).
 
 use crate::validate::{Problems, key};
