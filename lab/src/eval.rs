@@ -474,7 +474,7 @@ fn print_table3(s: &Summary, dataset: &str) {
     }
     println!("  Offline: the paper's per-demonstration least squares F = k·s + c over in-contact samples.");
     println!(
-        "  Online: the live estimator's causal RLS (prior from the tissue preset, clamped) at the end of each demo;"
+        "  Online: the live estimator's causal RLS (prior from the scenario's tissue unless configured, clamped) at the end of each demo;"
     );
     println!("  directions never loaded past the displacement floor stay at the prior.");
 }
