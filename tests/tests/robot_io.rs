@@ -646,6 +646,8 @@ struct PeriodRun {
     /// Force ticks in the measurement window, and those with kinematics stale (or none yet).
     window_ticks: usize,
     stale_ticks: usize,
+    /// Stale ticks while the streamer was sending (not explained by a pause of the sender).
+    unexplained_stale_ticks: usize,
     /// (motion time s, commanded force N) per tick in the window.
     force: Vec<(f64, [f64; 3])>,
     kinematics: serde_json::Value,
@@ -696,6 +698,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
             let psm = psm();
             let start_ns = clock::now_ns();
             let period_ns = period_ms * 1_000_000;
+            let mut sent_ns = Vec::with_capacity((60_000 / period_ms) as usize);
             // Bounded: the test stops it long before, this only ends a forgotten sender.
             for k in 0..(60_000 / period_ms) {
                 if stop.load(Ordering::Relaxed) {
@@ -710,7 +713,9 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
                 for d in streamer_datagrams(layout, &q, &effort, 1000.0 + (now - start_ns) as f64 / 1e9) {
                     let _ = socket.send_to(d.as_bytes(), target);
                 }
+                sent_ns.push(clock::now_ns());
             }
+            sent_ns
         })
     };
     service.wait_for("streamer period", Duration::from_secs(60));
@@ -719,7 +724,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
     // The motion runs to the end of the window and a little beyond; the record says what happened.
     clock::sleep_until_ns(go + ((WINDOW_S.1 + 0.3) * 1e9) as u64);
     stop.store(true, Ordering::Relaxed);
-    sender.join().expect("sender");
+    let sent_ns = sender.join().expect("sender");
     let (code, output) = service.stop(Duration::from_secs(30));
     assert_eq!(code, 0, "{output}");
     assert!(!output.contains("panicked"), "{output}");
@@ -733,6 +738,7 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
     let mut run = PeriodRun {
         window_ticks: 0,
         stale_ticks: 0,
+        unexplained_stale_ticks: 0,
         force: Vec::new(),
         kinematics: serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).unwrap()).unwrap(),
         force_synthesis: serde_json::from_slice(&std::fs::read(report.join("force-synthesis.json")).unwrap()).unwrap(),
@@ -747,6 +753,15 @@ fn streamer_period_run(tag: &str, period_ms: u64, layout: Layout) -> PeriodRun {
         run.window_ticks += 1;
         if cells[faults].parse::<u32>().unwrap() & (KINEMATICS_STALE | NO_KINEMATICS_YET) != 0 {
             run.stale_ticks += 1;
+            // Stale is right when the streamer itself (this test's sender, descheduled on a
+            // loaded machine) sent nothing for longer than the staleness bound: 3 periods,
+            // at least 5 ms. Only the other stale ticks count against the runtime.
+            let tick_ns = cells[deadline].parse::<u64>().unwrap();
+            let last_sent = sent_ns[..sent_ns.partition_point(|&t| t <= tick_ns)].last().copied().unwrap_or(0);
+            let bound_ns = (3 * period_ms * 1_000_000).max(5_000_000);
+            if tick_ns.saturating_sub(last_sent) <= bound_ns {
+                run.unexplained_stale_ticks += 1;
+            }
         }
         let f = [0, 1, 2].map(|a| cells[fx + a].parse::<f64>().unwrap());
         run.force.push((tau_s, f));
@@ -800,7 +815,13 @@ fn a_10ms_streamer_is_upsampled_to_1khz_with_few_stale_ticks_and_the_force_of_a_
         // The target is the 10 ms case's; at 1 ms the 5 ms floor meets the scheduling jitter of
         // a loaded machine, so only a sanity bound.
         let bound = if period_us > 5000.0 { 0.01 } else { 0.05 };
-        assert!(stale < bound, "{name}: {:.2} % stale ticks", 100.0 * stale);
+        let unexplained = run.unexplained_stale_ticks as f64 / run.window_ticks as f64;
+        assert!(
+            unexplained < bound,
+            "{name}: {:.2} % stale ticks while the streamer was sending ({:.2} % in all)",
+            100.0 * unexplained,
+            100.0 * stale
+        );
     }
     let k = &slow.kinematics["counters"];
     assert!(k["udp_states_interpolated"].as_u64().unwrap() > 5 * k["udp_states_fresh"].as_u64().unwrap(), "{k}");
@@ -872,7 +893,7 @@ fn a_run_without_usable_datagrams_warns_with_the_reasons_and_fails() {
     );
     let (code, output) = run.finish(Duration::from_secs(60));
     stop.store(true, Ordering::Relaxed);
-    sender.join().expect("sender");
+    let sent_ns = sender.join().expect("sender");
     assert_ne!(code, 0, "{output}");
     assert!(
         output.contains(&format!(
