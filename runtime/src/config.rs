@@ -35,6 +35,12 @@ pub struct Config {
     pub kinematics: KinematicsConfig,
     #[serde(default)]
     pub force: ForceConfig,
+    /// `[display]`: the display-output process.
+    #[serde(default)]
+    pub display: crate::output_config::DisplayConfig,
+    /// `[[output]]`: the devices display-output drives (none: it idles).
+    #[serde(default, rename = "output")]
+    pub output: Vec<crate::output_config::OutputConfig>,
 }
 
 /// `[run]`: the launcher.
@@ -719,6 +725,7 @@ impl Config {
             }
         }
         self.force.estimator.validate("force.estimator", &mut p);
+        crate::output_config::validate_outputs(&self.display, &self.output, self.force.period_us, &mut p);
         p.into_result()
     }
 }

@@ -4,7 +4,7 @@
 //! - [`contract`]: the messages every process exchanges (no logic);
 //! - pure math, no I/O and no clock reads (time is passed in): [`kinematics`], [`estimation`],
 //!   [`twin`] mechanics and rendering, [`vision`] pre/post-processing;
-//! - [`config`] and [`validate`]: the TOML config and its checks;
+//! - [`config`], [`output_config`] and [`validate`]: the TOML config and its checks;
 //! - [`clock`], [`cycle`], [`latency`]: time, absolute-deadline loops, per-stage histograms;
 //! - [`transport`]: the one module that names iceoryx2;
 //! - [`inference`]: the one module that names `ort` (ONNX Runtime, loaded at run time);
@@ -20,6 +20,7 @@ pub mod inference;
 pub mod kinematics;
 pub mod latency;
 pub mod lifecycle;
+pub mod output_config;
 pub mod robot_io;
 pub mod transport;
 pub mod validate;
