@@ -14,8 +14,11 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The service binaries in start order; they are stopped in reverse (force synthesis first, so it
-/// fades out to a zero command while its inputs are still alive).
-pub const SERVICES: [&str; 4] = ["kinematics", "camera-ingest", "vision-inference", "force-synthesis"];
+/// fades out to a zero command while its inputs and display-output are still alive; display-output
+/// then sees that last zero command before it stops). display-output always starts: with no
+/// `[[output]]` it only idles, and one fixed list keeps start-up, supervision and reports uniform.
+pub const SERVICES: [&str; 5] =
+    ["kinematics", "camera-ingest", "vision-inference", "display-output", "force-synthesis"];
 
 /// `haptics run` options.
 #[derive(Debug, Clone, clap::Args)]

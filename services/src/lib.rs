@@ -5,6 +5,8 @@ pub mod alloc_count;
 pub mod camera;
 pub mod cli;
 pub mod common;
+pub mod display;
+pub mod display_sinks;
 pub mod force;
 pub mod kinematics;
 pub mod launcher;
