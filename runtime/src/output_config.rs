@@ -246,7 +246,12 @@ impl OutputConfig {
         Some(UdpSpec { address: address?, format, every_nth, ttl, interface })
     }
 
-    fn resolve_serial(&self, k: &dyn Fn(&str) -> String, p: &mut Problems, command_period_us: u64) -> Option<SerialSpec> {
+    fn resolve_serial(
+        &self,
+        k: &dyn Fn(&str) -> String,
+        p: &mut Problems,
+        command_period_us: u64,
+    ) -> Option<SerialSpec> {
         let device = match &self.device {
             None => {
                 p.push(k("device"), "required for kind = \"serial\" (e.g. \"/dev/ttyACM0\")");
@@ -317,7 +322,10 @@ mod tests {
     #[test]
     fn a_good_udp_output_resolves() {
         assert!(keys("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9000\"\n").is_empty());
-        assert!(keys("[[output]]\nkind = \"udp\"\naddress = \"239.1.2.3:9000\"\nttl = 2\ninterface = \"127.0.0.1\"\n").is_empty());
+        assert!(
+            keys("[[output]]\nkind = \"udp\"\naddress = \"239.1.2.3:9000\"\nttl = 2\ninterface = \"127.0.0.1\"\n")
+                .is_empty()
+        );
     }
 
     #[test]
@@ -325,16 +333,17 @@ mod tests {
         assert_eq!(keys("[[output]]\nkind = \"tcp\"\n"), ["output[0].kind"]);
         assert_eq!(keys("[[output]]\nkind = \"udp\"\naddress = \"localhost\"\n"), ["output[0].address"]);
         assert_eq!(keys("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nttl = 3\n"), ["output[0].ttl"]);
+        assert_eq!(keys("[[output]]\nkind = \"serial\"\ndevice = \"/nonexistent/tty\"\n"), ["output[0].device"]);
         assert_eq!(
-            keys("[[output]]\nkind = \"serial\"\ndevice = \"/nonexistent/tty\"\n"),
-            ["output[0].device"]
-        );
-        assert_eq!(
-            keys("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nmapping.exponent = nan\nmapping.curve = \"power\"\n"),
+            keys(
+                "[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nmapping.exponent = nan\nmapping.curve = \"power\"\n"
+            ),
             ["output[0].mapping.exponent"]
         );
         assert_eq!(
-            keys("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nmapping.deadband_n = 5.0\nmapping.saturation_n = 1.0\n"),
+            keys(
+                "[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nmapping.deadband_n = 5.0\nmapping.saturation_n = 1.0\n"
+            ),
             ["output[0].mapping.saturation_n"]
         );
     }

@@ -12,7 +12,7 @@
 //! here and can never block or slow the force loop.
 
 use crate::common::{self, ServiceArgs};
-use crate::display_sinks::{SerialSink, Sent, Sink, UdpSink};
+use crate::display_sinks::{Sent, SerialSink, Sink, UdpSink};
 use anyhow::Context;
 use haptics_runtime::contract::{ForceCommand, fault_flags};
 use haptics_runtime::cycle::Cycle;
@@ -90,8 +90,7 @@ impl Output {
         }
         self.next_zero_ns = (self.next_zero_ns + self.zero_period_ns).max(now_ns + self.zero_period_ns / 2);
         let channels = ChannelOutputs::zero(self.mapping.channel_count());
-        let mut frame =
-            DisplayFrame::from_command(last, &channels, display_faults::WATCHDOG_ZEROED, clock::now_ns());
+        let mut frame = DisplayFrame::from_command(last, &channels, display_faults::WATCHDOG_ZEROED, clock::now_ns());
         frame.zero_outputs();
         if self.send(&frame) {
             self.counts.zero_frames_sent += 1;
@@ -100,7 +99,11 @@ impl Output {
 }
 
 /// Opens every output of the config (binding sockets, opening serial lines).
-pub fn open_outputs(specs: &[OutputSpec], command_period_ns: u64, stages: &mut StageSet) -> anyhow::Result<Vec<Output>> {
+pub fn open_outputs(
+    specs: &[OutputSpec],
+    command_period_ns: u64,
+    stages: &mut StageSet,
+) -> anyhow::Result<Vec<Output>> {
     let mut udp_stage = None;
     let mut serial_stage = None;
     let mut outputs = Vec::with_capacity(specs.len());

@@ -159,6 +159,7 @@ impl SerialSink {
 }
 
 /// One output's transport.
+#[allow(clippy::large_enum_variant, reason = "one per output, built once at start; its buffers live inline on purpose")]
 pub enum Sink {
     Udp(UdpSink),
     Serial(SerialSink),

@@ -72,7 +72,11 @@ fn every_command_reaches_a_udp_receiver_in_order_decoded_exactly() {
     let mut buf = [0u8; 4096];
     let mut quiet_after_exit = 0;
     while quiet_after_exit < 50 {
-        commands.drain(|c| drop(seen.insert(c.tick_seq, *c))).unwrap();
+        commands
+            .drain(|c| {
+                seen.insert(c.tick_seq, *c);
+            })
+            .unwrap();
         match binary.recv(&mut buf) {
             Ok(n) => frames.push(wire::decode(&buf[..n]).unwrap()),
             Err(_) if driver.is_finished() => quiet_after_exit += 1,
@@ -96,7 +100,10 @@ fn every_command_reaches_a_udp_receiver_in_order_decoded_exactly() {
         assert!(f.sent_ns >= f.published_ns && f.published_ns >= f.deadline_ns);
         if let Some(c) = seen.get(&f.seq) {
             assert_eq!(f.force_n, c.force_n.map(|v| v as f32), "seq {}", f.seq);
-            assert_eq!((f.deadline_ns, f.published_ns, f.method, f.contact), (c.deadline_ns, c.published_ns, c.method, c.contact));
+            assert_eq!(
+                (f.deadline_ns, f.published_ns, f.method, f.contact),
+                (c.deadline_ns, c.published_ns, c.method, c.contact)
+            );
             assert_eq!(f.faults & 0xFFFF, c.faults);
             compared += 1;
         }
@@ -128,9 +135,7 @@ fn open_pty() -> (std::fs::File, PathBuf) {
     let mut name = [0 as libc::c_char; 128];
     // SAFETY: openpty writes two fds and a NUL-terminated name into buffers we own (128 bytes is
     // more than any pts path); termios and winsize pointers may be null.
-    let rc = unsafe {
-        libc::openpty(&mut master, &mut slave, name.as_mut_ptr(), std::ptr::null(), std::ptr::null())
-    };
+    let rc = unsafe { libc::openpty(&mut master, &mut slave, name.as_mut_ptr(), std::ptr::null(), std::ptr::null()) };
     assert_eq!(rc, 0, "openpty failed: {}", std::io::Error::last_os_error());
     // SAFETY: tcgetattr/tcsetattr on the slave fd we just opened, with a termios we own.
     unsafe {
@@ -210,7 +215,9 @@ fn killing_force_synthesis_drives_every_channel_to_zero_within_5_ms() {
     let config = config_with_outputs(
         &dir,
         &instance,
-        &format!("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:{port}\"\nmapping.layout = \"tactors\"\nmapping.tactor_count = 4\nmapping.deadband_n = 0.0\n"),
+        &format!(
+            "[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:{port}\"\nmapping.layout = \"tactors\"\nmapping.tactor_count = 4\nmapping.deadband_n = 0.0\n"
+        ),
     );
     let report = dir.join("report");
     let args = run_args(&config, &report, "40");
@@ -291,7 +298,8 @@ fn bad_outputs_are_config_errors_naming_their_keys() {
          [[output]]\nkind = \"serial\"\ndevice = \"/dev/null\"\nbaud = 115200\nrate_hz = 1000\n\n\
          [[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nmapping.curve = \"power\"\nmapping.exponent = nan\nmapping.min_level = 0.5\nmapping.max_level = 0.2\n",
     );
-    let (code, output) = Launched::start(&["run", "--config", config.to_str().unwrap()]).finish(Duration::from_secs(60));
+    let (code, output) =
+        Launched::start(&["run", "--config", config.to_str().unwrap()]).finish(Duration::from_secs(60));
     assert_eq!(code, 2, "{output}");
     for needle in [
         "output[0].kind: unknown output kind `tcp`",
