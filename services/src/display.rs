@@ -269,3 +269,54 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     common::finish(args, &stages, SERVICE, &counters)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use haptics_runtime::display::wire;
+    use haptics_runtime::output_config::OutputConfig;
+    use std::net::UdpSocket;
+
+    #[test]
+    fn an_output_sends_due_commands_then_zero_frames_at_its_rate_while_silent() {
+        let rx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        rx.set_read_timeout(Some(std::time::Duration::from_millis(200))).unwrap();
+        let table = OutputConfig {
+            kind: "udp".into(),
+            address: Some(rx.local_addr().unwrap().to_string()),
+            every_nth: Some(2),
+            ..OutputConfig::default()
+        };
+        let spec = table.resolve(0, 1000).unwrap();
+        let mut stages = StageSet::new(SERVICE, clock::now_ns());
+        let mut outputs = open_outputs(&[spec], 1_000_000, &mut stages).unwrap();
+        let o = &mut outputs[0];
+        for seq in 0..4 {
+            let now = clock::now_ns();
+            let c = ForceCommand { tick_seq: seq, published_ns: now, force_n: [0.0, 0.0, 2.0], ..Default::default() };
+            o.on_command(&c, &mut stages);
+        }
+        let last = ForceCommand { tick_seq: 3, force_n: [0.0, 0.0, 2.0], ..Default::default() };
+        let t = clock::now_ns();
+        o.on_silent(&last, t, true);
+        // Not due again until one rate period (2 ms) later.
+        o.on_silent(&last, t + 100_000, false);
+        o.on_silent(&last, t + 2_100_000, false);
+        let mut buf = [0u8; 512];
+        let mut frames = Vec::new();
+        for _ in 0..4 {
+            let n = rx.recv(&mut buf).unwrap();
+            frames.push(wire::decode(&buf[..n]).unwrap());
+        }
+        assert_eq!(frames.iter().map(|f| f.seq).collect::<Vec<_>>(), [0, 2, 3, 3]);
+        assert!(frames[0].amplitudes()[0] > 0.0 && frames[0].faults & display_faults::WATCHDOG_ZEROED == 0);
+        for f in &frames[2..] {
+            assert_eq!(f.faults & display_faults::WATCHDOG_ZEROED, display_faults::WATCHDOG_ZEROED);
+            assert_eq!(f.amplitudes(), [0.0]);
+            assert_eq!(f.force_n, [0.0; 3]);
+        }
+        assert_eq!(o.counts.frames_sent, 4);
+        assert_eq!(o.counts.zero_frames_sent, 2);
+        assert_eq!(stages.histogram(o.stage).len(), 2);
+    }
+}
