@@ -213,7 +213,7 @@ fn kill_9_of_a_service_stops_the_run_naming_it_and_the_next_run_starts_cleanly()
     // A crashed run: every process killed at once leaves dead nodes in shared memory.
     let mut run = Launched::start(&["run", "--config", config.to_str().unwrap()]);
     let mut pids = vec![run.child.id() as i32];
-    for service in ["kinematics", "camera-ingest", "vision-inference", "force-synthesis"] {
+    for service in ["kinematics", "camera-ingest", "vision-inference", "display-output", "force-synthesis"] {
         pids.push(pid_in(&run.wait_for(&format!("started {service}"), Duration::from_secs(30))));
     }
     run.wait_for("all services ready", Duration::from_secs(60));
