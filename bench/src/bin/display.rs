@@ -176,11 +176,21 @@ fn main() -> anyhow::Result<()> {
             }
         }
         missing.0 += u64::from(!got_udp && seq >= WARMUP);
-        match read_serial_frame(&mut master, &mut deframer, Duration::from_millis(5)) {
-            Some((f, t)) if f.seq == seq && seq >= WARMUP => serial.record_ns(t - published_ns),
-            Some(_) => {}
-            None => missing.1 += u64::from(seq >= WARMUP),
+        // Skip older frames (the zero frames sent before the first command, a late one).
+        let until = Instant::now() + Duration::from_millis(5);
+        let mut got_serial = false;
+        while let Some((f, t)) =
+            read_serial_frame(&mut master, &mut deframer, until.saturating_duration_since(Instant::now()))
+        {
+            if f.seq == seq && f.published_ns == published_ns {
+                if seq >= WARMUP {
+                    serial.record_ns(t - published_ns);
+                }
+                got_serial = true;
+                break;
+            }
         }
+        missing.1 += u64::from(!got_serial && seq >= WARMUP);
         // Bare baselines of the same sizes.
         let mut frame = [0u8; FRAME_BYTES];
         wire::encode(&DisplayFrame { seq, ..DisplayFrame::default() }, &mut frame);
