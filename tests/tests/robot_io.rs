@@ -893,7 +893,7 @@ fn a_run_without_usable_datagrams_warns_with_the_reasons_and_fails() {
     );
     let (code, output) = run.finish(Duration::from_secs(60));
     stop.store(true, Ordering::Relaxed);
-    let sent_ns = sender.join().expect("sender");
+    sender.join().expect("sender");
     assert_ne!(code, 0, "{output}");
     assert!(
         output.contains(&format!(
