@@ -49,11 +49,44 @@ pub struct RunConfig {
     pub ready_timeout_s: f64,
     /// How long each service may take to stop after SIGTERM before it is killed.
     pub stop_timeout_s: f64,
+    /// `[run.supervision]`: what the launcher watches and does when a service fails.
+    pub supervision: SupervisionConfig,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { instance: "haptics".into(), duration_s: None, ready_timeout_s: 30.0, stop_timeout_s: 5.0 }
+        Self {
+            instance: "haptics".into(),
+            duration_s: None,
+            ready_timeout_s: 30.0,
+            stop_timeout_s: 5.0,
+            supervision: SupervisionConfig::default(),
+        }
+    }
+}
+
+/// What the launcher does when a service dies, stops (SIGSTOP) or becomes a zombie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnFailure {
+    /// Name the service and the reason in one line, stop the run (force fades to zero), exit 1.
+    #[default]
+    Stop,
+}
+
+/// `[run.supervision]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisionConfig {
+    /// Policy on a failed service (only `"stop"` today).
+    pub on_failure: OnFailure,
+    /// The launcher checks every service's process state this often.
+    pub poll_ms: f64,
+}
+
+impl Default for SupervisionConfig {
+    fn default() -> Self {
+        Self { on_failure: OnFailure::Stop, poll_ms: 1.0 }
     }
 }
 
@@ -647,6 +680,7 @@ impl Config {
         }
         p.range("run.ready_timeout_s", self.run.ready_timeout_s, 0.1, 600.0);
         p.range("run.stop_timeout_s", self.run.stop_timeout_s, 0.1, 60.0);
+        p.range("run.supervision.poll_ms", self.run.supervision.poll_ms, 0.1, 1000.0);
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;

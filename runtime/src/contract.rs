@@ -224,6 +224,21 @@ pub mod fault_flags {
     pub const RATE_LIMITED: u32 = 1 << 6;
     /// The run is stopping; force is fading out.
     pub const SHUTTING_DOWN: u32 = 1 << 7;
+    /// The kinematics process is dead or stopped (its OS process state says so, not a late
+    /// sample): force fades on the fast fault fade.
+    pub const KINEMATICS_DEAD: u32 = 1 << 8;
+    /// The camera-ingest process is dead or stopped.
+    pub const CAMERA_DEAD: u32 = 1 << 9;
+    /// The vision-inference process is dead or stopped.
+    pub const VISION_DEAD: u32 = 1 << 10;
+    /// Information, not a fault: the kinematics producer is alive but its newest sample is older
+    /// than `kinematics_stale_ms`; the estimator holds the last sample (bounded by
+    /// `kinematics_bridge_ms`) instead of fading.
+    pub const KINEMATICS_BRIDGED: u32 = 1 << 11;
+    /// Liveness faults: a producer is gone, never merely late; these take the fast fault fade.
+    pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;
+    /// Bits that describe the output or the inputs but are no reason to fade.
+    pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED;
 }
 
 /// The 1 kHz output of force synthesis (force synthesis → displays, recorder).

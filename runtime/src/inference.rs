@@ -239,7 +239,14 @@ pub enum ModelLoadError {
     Description { role: String, file: PathBuf, message: String },
     #[error("{role} model {}: ONNX Runtime session setup failed: {message}", file.display())]
     Session { role: String, file: PathBuf, message: String },
+    /// The probe inference at load (inputs all 0, then all 0.5) gave a non-finite or absurd
+    /// value: broken weights (NaN, ±inf, ~3e38) are refused before the model serves a frame.
+    #[error("{role} model {}: probe inference at load is not sane: {message}", file.display())]
+    Probe { role: String, file: PathBuf, message: String },
 }
+
+/// Largest magnitude a probe output may have; beyond it the weights are broken, not the input.
+const PROBE_LIMIT: f32 = 1e30;
 
 /// One inference call failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -395,7 +402,29 @@ impl OnnxModel {
         let options = RunOptions::new()
             .map_err(|e| ModelLoadError::Session { role: role.clone(), file: file.clone(), message: e.to_string() })?
             .with_outputs(selector);
-        Ok(Self { desc: desc.clone(), session, input_shapes, options, outputs })
+        let mut model = Self { desc: desc.clone(), session, input_shapes, options, outputs };
+        model.probe().map_err(|message| ModelLoadError::Probe { role: role.clone(), file: file.clone(), message })?;
+        Ok(model)
+    }
+
+    /// Runs the model on constant inputs (0, then 0.5) and checks every output is finite and of
+    /// plausible magnitude. At load only (allocates).
+    fn probe(&mut self) -> Result<(), String> {
+        for fill in [0.0f32, 0.5] {
+            let inputs: Vec<Vec<f32>> =
+                self.input_shapes.iter().map(|shape| vec![fill; shape.iter().product()]).collect();
+            let views: Vec<&[f32]> = inputs.iter().map(Vec::as_slice).collect();
+            self.run(&views).map_err(|e| format!("the probe on inputs of {fill} failed: {e}"))?;
+            for (desc, buffer) in self.desc.outputs.iter().zip(&self.outputs) {
+                if let Some(v) = buffer.data.iter().find(|v| !v.is_finite() || v.abs() > PROBE_LIMIT) {
+                    return Err(format!(
+                        "output `{}` is {v} on inputs of {fill} (broken weights: NaN, inf or huge)",
+                        desc.name
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     pub fn desc(&self) -> &ModelDesc {

@@ -20,6 +20,7 @@ pub mod inference;
 pub mod kinematics;
 pub mod latency;
 pub mod lifecycle;
+pub mod liveness;
 pub mod robot_io;
 pub mod transport;
 pub mod validate;

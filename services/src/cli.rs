@@ -1,4 +1,4 @@
-//! The `haptics` command line: `run` (the launcher), `psm` (kinematics for people debugging a
+//! The `haptics` command line: `run` (the launcher), `clean` (stale shared memory), `psm` (kinematics for people debugging a
 //! robot), `dataset export` and `eval`.
 
 use crate::launcher::{self, RunArgs};
@@ -28,6 +28,8 @@ pub enum Command {
     },
     /// The paper's evaluation (Tables 3 and 4) on the twin's test demonstrations.
     Eval(EvalArgs),
+    /// Remove the shared memory that dead processes of an instance left behind.
+    Clean(crate::supervise::CleanArgs),
     /// Digital-twin datasets.
     Dataset {
         #[command(subcommand)]
@@ -95,6 +97,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
             Ok(0)
         }
         Command::Eval(args) => eval::run(&args),
+        Command::Clean(args) => crate::supervise::clean(&args),
         Command::Dataset { command: DatasetCommand::Export(args) } => dataset::export(&args).map(|_| 0),
     }
 }

@@ -24,6 +24,15 @@ pub struct ServiceArgs {
     /// Run without a launcher: no ready/start handshake; the epoch is now.
     #[arg(long)]
     pub standalone: bool,
+    /// A producer whose liveness force-synthesis watches, `service=pid` (given by the launcher).
+    #[arg(long = "watch", value_parser = parse_watch)]
+    pub watch: Vec<(String, u32)>,
+}
+
+fn parse_watch(text: &str) -> Result<(String, u32), String> {
+    let (name, pid) = text.split_once('=').ok_or_else(|| format!("`{text}`: expected service=pid"))?;
+    let pid = pid.parse::<u32>().map_err(|e| format!("`{text}`: bad pid: {e}"))?;
+    Ok((name.to_owned(), pid))
 }
 
 /// A started service: its config, its iceoryx2 endpoint.

@@ -12,10 +12,11 @@
 use crate::alloc_count::{self, Scope};
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
-use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate};
+use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags};
 use haptics_runtime::cycle::Cycle;
 use haptics_runtime::estimation::{Estimator, Method, Shaper, TickOutput};
 use haptics_runtime::latency::StageSet;
+use haptics_runtime::liveness::ProcessWatch;
 use haptics_runtime::{clock, lifecycle};
 use std::io::Write;
 use std::path::Path;
@@ -27,8 +28,28 @@ pub const SERVICE: &str = "force-synthesis";
 const RECORD_QUEUE: usize = 4096;
 /// Ticks before allocations on the hot path are counted (connections and buffers settle).
 const HOT_PATH_WARM_UP_TICKS: u64 = 500;
-/// The recorder flushes at least this often (rows), so a crash loses at most ~1 s.
-const RECORD_FLUSH_ROWS: u64 = 1000;
+/// The recorder flushes at least this often, so a crash loses at most this much of the recording.
+const RECORD_FLUSH_NS: u64 = 50_000_000;
+/// Margin kept between the end of an extended shutdown fade and the launcher's stop timeout.
+const STOP_MARGIN_MS: f64 = 250.0;
+
+/// A producer watched for liveness, and the fault bit its death or stop raises.
+struct Watched {
+    name: String,
+    watch: ProcessWatch,
+    bit: u32,
+    down_at_ns: Option<u64>,
+}
+
+/// The liveness fault bit of a producer service.
+fn liveness_bit(service: &str) -> Option<u32> {
+    match service {
+        "kinematics" => Some(fault_flags::KINEMATICS_DEAD),
+        "camera-ingest" => Some(fault_flags::CAMERA_DEAD),
+        "vision-inference" => Some(fault_flags::VISION_DEAD),
+        _ => None,
+    }
+}
 
 /// One recorded tick: the inputs used, every method's force, the shaped command, ground truth.
 #[derive(Debug, Clone, Copy)]
@@ -140,11 +161,24 @@ fn start_recorder(
         let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
         writeln!(out, "{}", record_header())?;
         let mut rows = 0u64;
-        for row in rx {
-            write_row(&mut out, &row)?;
-            rows += 1;
-            if rows.is_multiple_of(RECORD_FLUSH_ROWS) {
+        let mut flushed_ns = clock::now_ns();
+        let mut dirty = false;
+        loop {
+            // Flushed by time, not by rows: a crash of this process loses ≤ RECORD_FLUSH_NS.
+            match rx.recv_timeout(std::time::Duration::from_nanos(RECORD_FLUSH_NS / 2)) {
+                Ok(row) => {
+                    write_row(&mut out, &row)?;
+                    rows += 1;
+                    dirty = true;
+                }
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+            }
+            let now = clock::now_ns();
+            if dirty && (now.saturating_sub(flushed_ns) >= RECORD_FLUSH_NS / 2 || lifecycle::stop_requested()) {
                 out.flush()?;
+                flushed_ns = now;
+                dirty = false;
             }
         }
         out.flush()?;
@@ -168,6 +202,13 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut estimator = Estimator::new(&params).context("force.estimator")?;
     let mut shaper = Shaper::new(&config.force.output).context("force.output")?;
     let recorder = args.record.as_deref().map(start_recorder).transpose()?;
+    let mut watched: Vec<Watched> = Vec::new();
+    for (name, pid) in &args.watch {
+        let Some(bit) = liveness_bit(name) else {
+            anyhow::bail!("--watch {name}={pid}: {name} is not a producer force-synthesis watches");
+        };
+        watched.push(Watched { name: name.clone(), watch: ProcessWatch::open(*pid), bit, down_at_ns: None });
+    }
 
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let tick_compute = stages.add("force.tick_compute");
@@ -190,8 +231,14 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         config.force.spin_us * 1000,
         config.force.late_tolerance_us * 1000,
     );
-    // The shutdown fade ends when the shaper reaches zero; this bounds it whatever the rate limit.
-    let max_fade_ticks = (((config.force.output.shutdown_fade_ms + 2000.0) * 1e6) as u64).div_ceil(period_ns);
+    // The shutdown fade ends when the shaper reaches zero (the rate limit may extend it); this
+    // bounds it by the launcher's stop timeout, less a margin.
+    let fade_bound_ms =
+        (config.run.stop_timeout_s * 1000.0 - STOP_MARGIN_MS).max(config.force.output.shutdown_fade_ms);
+    let max_fade_ticks = ((fade_bound_ms * 1e6) as u64).div_ceil(period_ns);
+    let mut liveness_fault_ticks = 0u64;
+    let mut bridged_ticks = 0u64;
+    let mut fade_cut_short = false;
     let mut last_kin = KinematicState::default();
     let mut last_vision = VisionEstimate::default();
     let mut last_truth = GroundTruth::default();
@@ -228,19 +275,33 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             estimator.push_ground_truth(g);
             last_truth = *g;
         })?;
+        // Liveness, apart from freshness: a producer the OS reports dead or stopped is a fault
+        // now (fast fade); a live one that is late is bridged or stale by the estimator.
+        let mut liveness = 0u32;
+        for w in watched.iter_mut() {
+            if w.watch.state().is_down() {
+                liveness |= w.bit;
+                w.down_at_ns.get_or_insert(t0);
+            }
+        }
         let output = *estimator.tick(tick.deadline_ns);
-        let shaped = shaper.shape(tick.deadline_ns, &output.force_n, output.faults);
+        let faults = output.faults | (liveness & output.method.fault_mask());
+        let shaped = shaper.shape(tick.deadline_ns, &output.force_n, faults);
         command = ForceCommand {
             tick_seq: tick.seq,
             deadline_ns: tick.deadline_ns,
             force_n: shaped.force_n,
-            faults: shaped.flags,
+            faults: shaped.flags | liveness,
             ..ForceCommand::default()
         };
         output.fill_command(&mut command);
-        let last_tick = shaper.is_shut_down() || stop_tick.is_some_and(|s| tick.seq >= s + max_fade_ticks);
+        liveness_fault_ticks += u64::from(liveness != 0);
+        bridged_ticks += u64::from(output.faults & fault_flags::KINEMATICS_BRIDGED != 0);
+        let fade_bound_hit = stop_tick.is_some_and(|s| tick.seq >= s + max_fade_ticks);
+        let last_tick = shaper.is_shut_down() || fade_bound_hit;
         if last_tick {
             // The last command of a clean shutdown is exactly zero, whatever the fade reached.
+            fade_cut_short = !shaper.is_shut_down();
             command.force_n = [0.0; 3];
         }
         command.published_ns = clock::now_ns();
@@ -266,6 +327,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             break;
         }
     }
+    let recorder_used = recorder.is_some();
     let recorded = match recorder {
         Some((tx, handle)) => {
             drop(tx);
@@ -274,6 +336,25 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         None => 0,
     };
     let counts = cycle.counts();
+    for w in &watched {
+        if let Some(t) = w.down_at_ns {
+            common::warn(
+                SERVICE,
+                format!("{} (pid {}) went down at {t} ns; force faded on the fast fault fade", w.name, w.watch.pid()),
+            );
+        }
+    }
+    if fade_cut_short {
+        common::warn(
+            SERVICE,
+            format!("the rate limit could not reach zero within {fade_bound_ms:.0} ms of shutdown; the last step jumped to zero"),
+        );
+    }
+    // Every recorded tick reached the file: rows written == ticks − rows dropped.
+    let records_lost = if recorder_used { counts.ticks.saturating_sub(records_dropped).saturating_sub(recorded) } else { 0 };
+    if records_lost > 0 {
+        common::warn(SERVICE, format!("{records_lost} recorded ticks never reached the recording"));
+    }
     let inputs = estimator.counters();
     let on_time = counts.ticks - counts.late;
     common::finish(
@@ -292,6 +373,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             ("overruns", counts.overruns),
             ("records_written", recorded),
             ("records_dropped", records_dropped),
+            ("records_lost", records_lost),
+            ("liveness_fault_ticks", liveness_fault_ticks),
+            ("kinematics_bridged_ticks", bridged_ticks),
             ("hot_path_allocations", alloc_count::hot_path_allocations()),
             ("transport_send_allocations", alloc_count::transport_send_allocations()),
             ("last_command_zero", u64::from(command.force_n == [0.0; 3])),

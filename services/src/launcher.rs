@@ -50,9 +50,9 @@ pub struct RunSummary {
     pub counters: BTreeMap<String, u64>,
 }
 
-struct Running {
-    name: &'static str,
-    child: Child,
+pub(crate) struct Running {
+    pub(crate) name: &'static str,
+    pub(crate) child: Child,
     stdin: Option<ChildStdin>,
 }
 
@@ -77,8 +77,13 @@ fn stop_child(run: &mut Running, timeout: Duration) -> Option<std::process::Exit
     // Closing stdin also ends a service still waiting for START (a blocking read that signals
     // do not interrupt) and is the service's cue that the launcher is going away.
     drop(run.stdin.take());
-    // SAFETY: kill with a pid we spawned and have not reaped.
-    unsafe { libc::kill(run.child.id() as libc::pid_t, libc::SIGTERM) };
+    let pid = run.child.id() as libc::pid_t;
+    // SAFETY: kill with a pid we spawned and have not reaped. SIGCONT after SIGTERM lets a
+    // stopped (SIGSTOP) service handle the SIGTERM instead of waiting out the timeout.
+    unsafe {
+        libc::kill(pid, libc::SIGTERM);
+        libc::kill(pid, libc::SIGCONT);
+    }
     let deadline = Instant::now() + timeout;
     loop {
         if let Ok(Some(status)) = run.child.try_wait() {
@@ -154,7 +159,8 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         plan.duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
     );
     let started = Instant::now();
-    let failure = supervise(&mut running, started, plan.duration_s);
+    let poll = Duration::from_secs_f64(plan.config.run.supervision.poll_ms / 1000.0);
+    let failure = crate::supervise::watch(&mut running, started, plan.duration_s, poll);
     let elapsed_s = started.elapsed().as_secs_f64();
     if let Some(f) = &failure {
         eprintln!("[haptics] {f}; stopping the run");
@@ -182,6 +188,7 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
 /// the instance, prepares the report directory and finds the binaries.
 fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     let config = Config::load(&args.config).map_err(|e| early(2, e.to_string()))?;
+    crate::supervise::check_scenario(&config).map_err(|e| early(2, format!("{e:#}")))?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     if !transport::is_valid_instance(&instance) {
         return Err(early(
@@ -256,10 +263,14 @@ fn spawn_services(
             .arg(&plan.instance)
             .arg("--report-dir")
             .arg(&plan.report_dir);
-        if *service == "force-synthesis"
-            && let Some(record) = &args.record
-        {
-            cmd.arg("--record").arg(record);
+        if *service == "force-synthesis" {
+            if let Some(record) = &args.record {
+                cmd.arg("--record").arg(record);
+            }
+            // Liveness: force-synthesis watches every producer started before it.
+            for r in &running {
+                cmd.arg("--watch").arg(format!("{}={}", r.name, r.child.id()));
+            }
         }
         cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
         let mut child = match cmd.spawn() {
@@ -341,27 +352,6 @@ fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs until the duration ends, Ctrl-C, or a service dies (returned as the reason).
-fn supervise(running: &mut [Running], started: Instant, duration_s: Option<f64>) -> Option<String> {
-    loop {
-        if lifecycle::stop_requested() {
-            return None;
-        }
-        if let Some(d) = duration_s
-            && started.elapsed().as_secs_f64() >= d
-        {
-            return None;
-        }
-        if let Some((name, status)) = running.iter_mut().find_map(|r| match r.child.try_wait() {
-            Ok(Some(status)) => Some((r.name, status)),
-            _ => None,
-        }) {
-            return Some(format!("service {name} (pid {}) died: {}", pid_of(running, name), describe(Some(status))));
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
 /// Stops the services in reverse start order; returns those that did not exit cleanly.
 fn stop_in_order(running: &mut [Running], timeout: Duration) -> Vec<String> {
     let mut unclean = Vec::new();
@@ -374,11 +364,7 @@ fn stop_in_order(running: &mut [Running], timeout: Duration) -> Vec<String> {
     unclean
 }
 
-fn pid_of(running: &[Running], name: &str) -> u32 {
-    running.iter().find(|r| r.name == name).map(|r| r.child.id()).unwrap_or(0)
-}
-
-fn describe(status: Option<std::process::ExitStatus>) -> String {
+pub(crate) fn describe(status: Option<std::process::ExitStatus>) -> String {
     use std::os::unix::process::ExitStatusExt;
     match status {
         Some(s) => match (s.code(), s.signal()) {

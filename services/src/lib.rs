@@ -9,6 +9,7 @@ pub mod force;
 pub mod kinematics;
 pub mod launcher;
 pub mod replay_source;
+pub mod supervise;
 pub mod twin_source;
 pub mod vision;
 
@@ -23,6 +24,14 @@ pub fn service_main(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Resu
     let args = Args::parse();
     match run(&args.service) {
         Ok(()) => std::process::exit(0),
+        // The launcher went away before START (another service failed to start): that service's
+        // error is the one to read; this one leaves quietly.
+        Err(e) if e.downcast_ref::<haptics_runtime::lifecycle::HandshakeError>().is_some_and(|h| {
+            matches!(h, haptics_runtime::lifecycle::HandshakeError::Closed)
+        }) =>
+        {
+            std::process::exit(3)
+        }
         Err(e) => {
             eprintln!("[{service}] error: {e:#}");
             std::process::exit(1);

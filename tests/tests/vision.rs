@@ -43,6 +43,16 @@ fn a_missing_model_file_is_named() {
 }
 
 #[test]
+fn a_model_with_broken_weights_fails_its_probe_at_load() {
+    for file in ["contact_nan.onnx", "contact_huge.onnx"] {
+        let err = load_err(&contact_desc(file));
+        assert!(matches!(err, ModelLoadError::Probe { .. }), "{file}: {err:?}");
+        let text = err.to_string();
+        assert!(text.contains("contact model") && text.contains(file) && text.contains("probe"), "{text}");
+    }
+}
+
+#[test]
 fn a_corrupt_model_file_is_not_onnx() {
     let err = load_err(&contact_desc("corrupt.onnx"));
     assert!(matches!(err, ModelLoadError::NotOnnx { .. }), "{err:?}");

@@ -77,8 +77,8 @@ impl Method {
     /// Fault bits that make this method's output untrustworthy (the shaper fades on these).
     pub fn fault_mask(self) -> u32 {
         use fault_flags::*;
-        let kin = KINEMATICS_STALE | NO_KINEMATICS_YET | NON_FINITE_INPUT;
-        let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT;
+        let kin = KINEMATICS_STALE | NO_KINEMATICS_YET | NON_FINITE_INPUT | KINEMATICS_DEAD | KINEMATICS_BRIDGED;
+        let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT | CAMERA_DEAD | VISION_DEAD;
         match self {
             Method::FPsm | Method::PosDiff | Method::CfsKfs => kin,
             Method::CvKfs | Method::CvKpsm => kin | vision,
@@ -184,6 +184,10 @@ pub struct EstimatorParams {
     pub vision_stale_ms: f64,
     /// No kinematic sample within this long → `KINEMATICS_STALE`.
     pub kinematics_stale_ms: f64,
+    /// A live kinematics producer whose newest sample is older than `kinematics_stale_ms` is
+    /// bridged (the last sample held, `KINEMATICS_BRIDGED`, no fade) for up to this long more;
+    /// then it is stale. A dead or stopped producer is never bridged (`KINEMATICS_DEAD`).
+    pub kinematics_bridge_ms: f64,
     /// Live stiffness estimation (all three K estimators).
     pub stiffness: OnlineStiffnessParams,
     /// PosDiff live fit.
@@ -203,6 +207,7 @@ impl Default for EstimatorParams {
             sensor_contact: ContactParams::sensor_default(),
             vision_stale_ms: 250.0,
             kinematics_stale_ms: 5.0,
+            kinematics_bridge_ms: 50.0,
             stiffness: OnlineStiffnessParams::default(),
             pos_diff: PosDiffParams::default(),
             full_vision: FullVisionParams::default(),
@@ -222,6 +227,7 @@ impl EstimatorParams {
         self.sensor_contact.validate(&key(key_prefix, "sensor_contact"), problems);
         problems.range(&key(key_prefix, "vision_stale_ms"), self.vision_stale_ms, 1.0, 10_000.0);
         problems.range(&key(key_prefix, "kinematics_stale_ms"), self.kinematics_stale_ms, 0.5, 1000.0);
+        problems.range(&key(key_prefix, "kinematics_bridge_ms"), self.kinematics_bridge_ms, 0.0, 1000.0);
         self.stiffness.validate(&key(key_prefix, "stiffness"), problems);
         self.pos_diff.validate(&key(key_prefix, "pos_diff"), problems);
         for (i, g) in self.full_vision.gain_n.iter().enumerate() {
@@ -367,6 +373,7 @@ pub struct Estimator {
     method: Method,
     vision_stale_ns: u64,
     kinematics_stale_ns: u64,
+    kinematics_bridge_ns: u64,
     reset_on_demo_change: bool,
     full_vision_gain: [f64; DIRECTIONS],
     history: KinematicHistory,
@@ -416,6 +423,7 @@ impl Estimator {
             method: params.method,
             vision_stale_ns: ms_to_ns(params.vision_stale_ms),
             kinematics_stale_ns: ms_to_ns(params.kinematics_stale_ms),
+            kinematics_bridge_ns: ms_to_ns(params.kinematics_bridge_ms),
             reset_on_demo_change: params.reset_on_demo_change,
             full_vision_gain: params.full_vision.gain_n,
             history: KinematicHistory::with_capacity(params.history_capacity),
@@ -602,10 +610,16 @@ impl Estimator {
                 false
             }
             Some(k)
-                if now_ns.saturating_sub(k.sample_ns) > self.kinematics_stale_ns
+                if now_ns.saturating_sub(k.sample_ns) > self.kinematics_stale_ns + self.kinematics_bridge_ns
                     || k.flags & kinematic_flags::STALE != 0 =>
             {
                 faults |= fault_flags::KINEMATICS_STALE;
+                false
+            }
+            Some(k) if now_ns.saturating_sub(k.sample_ns) > self.kinematics_stale_ns => {
+                // A gap of a live producer (descheduled, not dead: liveness is the force loop's
+                // separate check): hold the last sample, learn nothing from it, do not fade.
+                faults |= fault_flags::KINEMATICS_BRIDGED;
                 false
             }
             Some(_) => true,

@@ -25,6 +25,9 @@ pub struct ShapingParams {
     pub lowpass_cutoff_hz: f64,
     /// Fade to zero on a fault (and back up after it clears) over this time.
     pub fault_fade_ms: f64,
+    /// Fade to zero when a producer is dead or stopped (`fault_flags::PRODUCER_DEAD`) over this
+    /// time. This fade is a safety stop: neither the rate limit nor the low-pass slows it.
+    pub fast_fault_fade_ms: f64,
     /// Fade to zero after [`Shaper::begin_shutdown`] over this time.
     pub shutdown_fade_ms: f64,
 }
@@ -38,6 +41,7 @@ impl Default for ShapingParams {
             max_rate_n_per_s: 200.0,
             lowpass_cutoff_hz: 0.0,
             fault_fade_ms: 100.0,
+            fast_fault_fade_ms: 3.0,
             shutdown_fade_ms: 200.0,
         }
     }
@@ -51,11 +55,12 @@ impl ShapingParams {
         problems.range(&key(key_prefix, "lowpass_cutoff_hz"), self.lowpass_cutoff_hz, 0.0, 500.0);
         problems.range(&key(key_prefix, "fault_fade_ms"), self.fault_fade_ms, 0.0, 10_000.0);
         problems.range(&key(key_prefix, "shutdown_fade_ms"), self.shutdown_fade_ms, 0.0, 10_000.0);
+        problems.range(&key(key_prefix, "fast_fault_fade_ms"), self.fast_fault_fade_ms, 0.0, 1000.0);
     }
 }
 
-/// Fault bits that are about the output itself, not a reason to fade.
-const OUTPUT_FLAGS: u32 = fault_flags::CLAMPED | fault_flags::RATE_LIMITED;
+/// Fault bits that are no reason to fade (output limits, bridged kinematics).
+const OUTPUT_FLAGS: u32 = fault_flags::INFORMATIONAL;
 /// Longest time step honoured (a stalled loop must not unlock a huge step).
 const MAX_DT_NS: u64 = 10_000_000;
 
@@ -75,6 +80,7 @@ pub struct Shaper {
     max_rate_n_per_s: f64,
     cutoff_hz: f64,
     fault_fade_ns: u64,
+    fast_fault_fade_ns: u64,
     shutdown_fade_ns: u64,
     fade: Fade,
     shutting_down: bool,
@@ -94,6 +100,7 @@ impl Shaper {
             max_rate_n_per_s: p.max_rate_n_per_s,
             cutoff_hz: p.lowpass_cutoff_hz,
             fault_fade_ns: ms_to_ns(p.fault_fade_ms),
+            fast_fault_fade_ns: ms_to_ns(p.fast_fault_fade_ms),
             shutdown_fade_ns: ms_to_ns(p.shutdown_fade_ms),
             fade: Fade::at(1.0),
             shutting_down: false,
@@ -118,8 +125,10 @@ impl Shaper {
         self.out
     }
 
-    /// Shapes `raw_force_n` at `now_ns`; any `faults` bit (except `CLAMPED` / `RATE_LIMITED`)
-    /// fades the output to zero. Pass the selected method's faults. Hot path.
+    /// Shapes `raw_force_n` at `now_ns`; any `faults` bit (except the informational ones) fades
+    /// the output to zero, a `PRODUCER_DEAD` bit on the fast fade, unslowed by the rate limit.
+    /// The shutdown fade never replaces a faster fault fade, and obeys the rate limit (the caller
+    /// ends the run when [`Shaper::is_shut_down`]). Pass the selected method's faults. Hot path.
     pub fn shape(&mut self, now_ns: u64, raw_force_n: &[f64; 3], faults: u32) -> Shaped {
         let mut flags = 0;
         let dt_ns = self.last_ns.map_or(0, |t| now_ns.saturating_sub(t).min(MAX_DT_NS));
@@ -131,12 +140,15 @@ impl Shaper {
             flags |= fault_flags::NON_FINITE_INPUT;
         }
         let input = if finite { *raw_force_n } else { [0.0; 3] };
+        let dead = faults & fault_flags::PRODUCER_DEAD != 0;
+        let healthy = finite && faults & !OUTPUT_FLAGS == 0;
+        let fault_fade_ns = if dead { self.fast_fault_fade_ns } else { self.fault_fade_ns };
         let gain = if self.shutting_down {
             flags |= fault_flags::SHUTTING_DOWN;
-            self.fade.advance(now_ns, false, self.shutdown_fade_ns)
+            let fade_ns = if healthy { self.shutdown_fade_ns } else { self.shutdown_fade_ns.min(fault_fade_ns) };
+            self.fade.advance(now_ns, false, fade_ns)
         } else {
-            let healthy = finite && faults & !OUTPUT_FLAGS == 0;
-            self.fade.advance(now_ns, healthy, self.fault_fade_ns)
+            self.fade.advance(now_ns, healthy, fault_fade_ns)
         };
         let mut x = input.map(|f| f * gain);
 
@@ -147,6 +159,12 @@ impl Shaper {
             flags |= fault_flags::CLAMPED;
         }
 
+        if dead {
+            // Safety stop: the fade alone shapes the way down; the filter follows the output.
+            self.lowpass = x;
+            self.out = x;
+            return Shaped { force_n: x, flags };
+        }
         if self.cutoff_hz > 0.0 {
             let alpha = 1.0 - (-std::f64::consts::TAU * self.cutoff_hz * dt_s).exp();
             for (y, u) in self.lowpass.iter_mut().zip(x) {
@@ -246,6 +264,57 @@ mod tests {
         // 200 ms fade (the rate limit is faster here).
         assert!((t - 200 * MS).abs_diff(200 * MS) <= MS, "{t}");
         assert_eq!(s.last(), [0.0; 3]);
+    }
+
+    #[test]
+    fn dead_producer_fades_fast_despite_rate_limit_and_shutdown() {
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 200.0, lowpass_cutoff_hz: 20.0, ..Default::default() });
+        for i in 0..2000u64 {
+            s.shape(i * MS, &[0.0, 0.0, 2.0], 0);
+        }
+        assert!((s.last()[2] - 2.0).abs() < 1e-3);
+        s.begin_shutdown();
+        let mut t = 2000 * MS;
+        let mut ticks = 0;
+        while s.last() != [0.0; 3] {
+            t += MS;
+            ticks += 1;
+            s.shape(t, &[0.0, 0.0, 2.0], fault_flags::KINEMATICS_DEAD);
+            assert!(ticks <= 3, "dead producer took more than 3 ms: {:?}", s.last());
+        }
+        assert!(s.is_shut_down());
+    }
+
+    #[test]
+    fn bridged_kinematics_do_not_fade() {
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 1e6, ..Default::default() });
+        s.shape(0, &[1.0, 0.0, 0.0], 0);
+        let o = s.shape(MS, &[1.0, 0.0, 0.0], fault_flags::KINEMATICS_BRIDGED);
+        assert_eq!(o.force_n[0], 1.0);
+    }
+
+    #[test]
+    fn shutdown_obeys_the_rate_limit_and_ends_at_zero() {
+        let mut s = shaper(ShapingParams { max_rate_n_per_s: 0.2, ..Default::default() });
+        s.shape(0, &[0.0; 3], 0);
+        for i in 1..=2000u64 {
+            s.shape(i * MS, &[0.0, 0.0, 0.5], 0);
+        }
+        let start = s.last()[2];
+        assert!((start - 0.4).abs() < 1e-6, "{start}");
+        s.begin_shutdown();
+        let mut t = 2000 * MS;
+        let mut prev = s.last();
+        while !s.is_shut_down() {
+            t += MS;
+            let o = s.shape(t, &[0.0, 0.0, 0.5], 0);
+            let step = norm3(&[o.force_n[0] - prev[0], o.force_n[1] - prev[1], o.force_n[2] - prev[2]]);
+            assert!(step <= 0.2e-3 + 1e-12, "step {step} at {t}");
+            prev = o.force_n;
+            assert!(t < 5000 * MS);
+        }
+        // 0.4 N at 0.2 N/s: 2 s, far beyond the 200 ms fade.
+        assert!(t - 2000 * MS >= 1999 * MS, "{t}");
     }
 
     #[test]

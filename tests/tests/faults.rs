@@ -1,0 +1,235 @@
+#![allow(clippy::unwrap_used, clippy::expect_used, reason = "a failed unwrap in a test is a failed test")]
+//! Fault injection through the real `haptics run --record FILE` on the ground-truth benchmark
+//! config: kill -9 and SIGSTOP of each producer, kill -9 of force-synthesis, and a fault-free run.
+//!
+//! The fault instant is when the test sent the signal, read with CLOCK_MONOTONIC (the clock the
+//! services stamp their messages with). From the recording: detection is the first tick that
+//! carries the producer's liveness bit, zero is the first tick from which every command is
+//! exactly zero; both are measured by the tick's `published_ns`.
+//!
+//! The runs are serialised (one at a time), so the 2-core CI machine measures one pipeline.
+
+use haptics_runtime::contract::{ForceCommand, fault_flags};
+use haptics_runtime::transport::Endpoint;
+use haptics_tests::{Launched, pid_in, scratch_dir, unique_instance, write_config};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const SERVICES: [&str; 4] = ["kinematics", "camera-ingest", "vision-inference", "force-synthesis"];
+/// Detection bound (ms after the signal).
+const DETECT_MS: f64 = 2.0;
+/// Zero-force bound (ms after the signal).
+const ZERO_MS: f64 = 5.0;
+
+fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes only into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// config/ground-truth-benchmark.toml in its own instance.
+fn benchmark_config(dir: &Path, instance: &str) -> PathBuf {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/ground-truth-benchmark.toml");
+    let mut table: toml::Table = std::fs::read_to_string(shipped).unwrap().parse().unwrap();
+    table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
+    write_config(dir, "faults.toml", &toml::to_string(&table).unwrap())
+}
+
+/// One recorded tick, the columns this suite reads.
+#[derive(Debug, Clone, Copy)]
+struct Tick {
+    published_ns: u64,
+    faults: u32,
+    force_n: [f64; 3],
+}
+
+fn read_recording(path: &Path) -> Vec<Tick> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let (published, faults, fx, fy, fz) =
+        (col("published_ns"), col("faults"), col("force_x_n"), col("force_y_n"), col("force_z_n"));
+    lines
+        .filter(|l| !l.is_empty())
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Tick {
+                published_ns: f[published].parse().unwrap(),
+                faults: f[faults].parse().unwrap(),
+                force_n: [f[fx].parse().unwrap(), f[fy].parse().unwrap(), f[fz].parse().unwrap()],
+            }
+        })
+        .collect()
+}
+
+struct Started {
+    run: Launched,
+    pids: Vec<i32>,
+    record: PathBuf,
+    commands: haptics_runtime::transport::Subscriber<ForceCommand>,
+    _endpoint: Endpoint,
+}
+
+fn start(tag: &str, duration_s: f64) -> Started {
+    let dir = scratch_dir(tag);
+    let instance = unique_instance(tag);
+    let config = benchmark_config(&dir, &instance);
+    let record = dir.join("ticks.csv");
+    let endpoint = Endpoint::open(&instance, "observer").unwrap();
+    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
+    let duration = duration_s.to_string();
+    let mut run = Launched::start(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--record",
+        record.to_str().unwrap(),
+        "--report",
+        dir.join("report").to_str().unwrap(),
+        "--duration",
+        &duration,
+    ]);
+    let pids = SERVICES.iter().map(|s| pid_in(&run.wait_for(&format!("started {s}"), Duration::from_secs(60)))).collect();
+    run.wait_for("all services ready", Duration::from_secs(120));
+    Started { run, pids, record, commands, _endpoint: endpoint }
+}
+
+/// Waits until the commanded force is clearly non-zero (so a fade is visible), up to `timeout`.
+fn wait_for_force(s: &Started, timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    let mut seen = 0.0f64;
+    while Instant::now() < deadline {
+        let mut strong = false;
+        s.commands
+            .drain(|c| {
+                let n = c.force_n.iter().map(|f| f * f).sum::<f64>().sqrt();
+                seen = seen.max(n);
+                strong = n > 0.3;
+            })
+            .unwrap();
+        if strong {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    panic!("the commanded force never exceeded 0.3 N within {timeout:?} (max {seen} N)");
+}
+
+/// (detection ms, zero ms) after `t_signal_ns` for the liveness `bit`.
+fn measure(ticks: &[Tick], t_signal_ns: u64, bit: u32) -> (f64, f64) {
+    let after: Vec<&Tick> = ticks.iter().filter(|t| t.published_ns >= t_signal_ns).collect();
+    assert!(!after.is_empty(), "no ticks after the signal");
+    let before = ticks.iter().rev().find(|t| t.published_ns < t_signal_ns).expect("ticks before the signal");
+    assert_ne!(before.force_n, [0.0; 3], "force was already zero when the fault was injected");
+    let detected = after.iter().find(|t| t.faults & bit != 0).expect("the liveness fault was never flagged");
+    let last_nonzero = after.iter().rposition(|t| t.force_n != [0.0; 3]);
+    let zero = match last_nonzero {
+        None => after[0],
+        Some(i) => after.get(i + 1).copied().expect("force never reached zero"),
+    };
+    let ms = |t: &Tick| (t.published_ns - t_signal_ns) as f64 / 1e6;
+    (ms(detected), ms(zero))
+}
+
+fn fault_case(service: &str, signal: i32) {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tag = format!("f{}{}", &service[..3], signal);
+    let mut s = start(&tag, 60.0);
+    let index = SERVICES.iter().position(|n| *n == service).unwrap();
+    wait_for_force(&s, Duration::from_secs(30));
+    let t_signal_ns = now_ns();
+    // SAFETY: a signal to a service process the launcher under test started.
+    unsafe { libc::kill(s.pids[index], signal) };
+    s.run.wait_for(&format!("service {service} (pid {})", s.pids[index]), Duration::from_secs(10));
+    let (code, output) = s.run.finish(Duration::from_secs(60));
+    assert_eq!(code, 1, "a failed service ends the run with exit code 1:\n{output}");
+    let ticks = read_recording(&s.record);
+    let bit = match service {
+        "kinematics" => fault_flags::KINEMATICS_DEAD,
+        "camera-ingest" => fault_flags::CAMERA_DEAD,
+        _ => fault_flags::VISION_DEAD,
+    };
+    let (detect_ms, zero_ms) = measure(&ticks, t_signal_ns, bit);
+    let name = if signal == libc::SIGKILL { "kill -9" } else { "SIGSTOP" };
+    println!("FAULT {name:<8} {service:<17} detection {detect_ms:6.2} ms  zero {zero_ms:6.2} ms");
+    assert!(detect_ms <= DETECT_MS, "{name} {service}: detected after {detect_ms} ms");
+    assert!(zero_ms <= ZERO_MS, "{name} {service}: force zero after {zero_ms} ms");
+    assert_eq!(ticks.last().unwrap().force_n, [0.0; 3]);
+}
+
+#[test]
+fn kill_kinematics() {
+    fault_case("kinematics", libc::SIGKILL);
+}
+
+#[test]
+fn stop_kinematics() {
+    fault_case("kinematics", libc::SIGSTOP);
+}
+
+#[test]
+fn kill_camera() {
+    fault_case("camera-ingest", libc::SIGKILL);
+}
+
+#[test]
+fn stop_camera() {
+    fault_case("camera-ingest", libc::SIGSTOP);
+}
+
+#[test]
+fn kill_vision() {
+    fault_case("vision-inference", libc::SIGKILL);
+}
+
+#[test]
+fn stop_vision() {
+    fault_case("vision-inference", libc::SIGSTOP);
+}
+
+#[test]
+fn kill_force_synthesis_is_named_and_stops_the_run() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut s = start("fforce", 60.0);
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: a signal to a service process the launcher under test started.
+    unsafe { libc::kill(s.pids[3], libc::SIGKILL) };
+    let line = s.run.wait_for("service force-synthesis", Duration::from_secs(10));
+    assert!(line.contains("died") && line.contains("signal 9"), "{line}");
+    let (code, output) = s.run.finish(Duration::from_secs(60));
+    assert_eq!(code, 1, "{output}");
+}
+
+/// Counts fade episodes of a fault-free run: ticks (after the first healthy one, before
+/// shutdown) with a fault bit that fades force.
+fn spurious_fades(ticks: &[Tick]) -> (usize, usize) {
+    let fading = !fault_flags::INFORMATIONAL & !fault_flags::SHUTTING_DOWN;
+    let first_healthy = ticks.iter().position(|t| t.faults & fading == 0).expect("never healthy");
+    let (mut episodes, mut bridged, mut in_episode) = (0, 0, false);
+    for t in ticks[first_healthy..].iter().take_while(|t| t.faults & fault_flags::SHUTTING_DOWN == 0) {
+        let faulted = t.faults & fading != 0;
+        episodes += usize::from(faulted && !in_episode);
+        in_episode = faulted;
+        bridged += usize::from(t.faults & fault_flags::KINEMATICS_BRIDGED != 0);
+    }
+    (episodes, bridged)
+}
+
+#[test]
+fn fault_free_run_has_no_spurious_fades() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = start("fclean", 20.0);
+    let (code, output) = s.run.finish(Duration::from_secs(90));
+    assert_eq!(code, 0, "{output}");
+    let ticks = read_recording(&s.record);
+    assert!(ticks.len() > 19_000, "{} ticks", ticks.len());
+    let (episodes, bridged) = spurious_fades(&ticks);
+    println!("fault-free 20 s: {episodes} fade episodes, {bridged} bridged ticks");
+    assert_eq!(episodes, 0, "spurious fades in a fault-free run ({bridged} bridged ticks)");
+    assert!(output.contains("records_lost=0"), "{output}");
+}
