@@ -254,7 +254,10 @@ fn stale_kinematics_and_no_input_faults() {
     assert_eq!(est.tick(5 * MS).faults & fault_flags::KINEMATICS_STALE, 0);
     // A gap beyond kinematics_stale_ms (5) is bridged for kinematics_bridge_ms (50), then stale.
     let o = est.tick(7 * MS);
-    assert_eq!(o.faults & (fault_flags::KINEMATICS_STALE | fault_flags::KINEMATICS_BRIDGED), fault_flags::KINEMATICS_BRIDGED);
+    assert_eq!(
+        o.faults & (fault_flags::KINEMATICS_STALE | fault_flags::KINEMATICS_BRIDGED),
+        fault_flags::KINEMATICS_BRIDGED
+    );
     assert_eq!(est.tick(55 * MS).faults & fault_flags::KINEMATICS_STALE, 0);
     assert_eq!(est.tick(57 * MS).faults & fault_flags::KINEMATICS_STALE, fault_flags::KINEMATICS_STALE);
     est.push_kinematics(&kin(58 * MS, [f64::NAN; 3], [0.0; 3], [0.0; 3]));

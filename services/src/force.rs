@@ -233,8 +233,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     );
     // The shutdown fade ends when the shaper reaches zero (the rate limit may extend it); this
     // bounds it by the launcher's stop timeout, less a margin.
-    let fade_bound_ms =
-        (config.run.stop_timeout_s * 1000.0 - STOP_MARGIN_MS).max(config.force.output.shutdown_fade_ms);
+    let fade_bound_ms = (config.run.stop_timeout_s * 1000.0 - STOP_MARGIN_MS).max(config.force.output.shutdown_fade_ms);
     let max_fade_ticks = ((fade_bound_ms * 1e6) as u64).div_ceil(period_ns);
     let mut liveness_fault_ticks = 0u64;
     let mut bridged_ticks = 0u64;
@@ -347,11 +346,14 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     if fade_cut_short {
         common::warn(
             SERVICE,
-            format!("the rate limit could not reach zero within {fade_bound_ms:.0} ms of shutdown; the last step jumped to zero"),
+            format!(
+                "the rate limit could not reach zero within {fade_bound_ms:.0} ms of shutdown; the last step jumped to zero"
+            ),
         );
     }
     // Every recorded tick reached the file: rows written == ticks − rows dropped.
-    let records_lost = if recorder_used { counts.ticks.saturating_sub(records_dropped).saturating_sub(recorded) } else { 0 };
+    let records_lost =
+        if recorder_used { counts.ticks.saturating_sub(records_dropped).saturating_sub(recorded) } else { 0 };
     if records_lost > 0 {
         common::warn(SERVICE, format!("{records_lost} recorded ticks never reached the recording"));
     }

@@ -26,9 +26,9 @@ pub fn service_main(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Resu
         Ok(()) => std::process::exit(0),
         // The launcher went away before START (another service failed to start): that service's
         // error is the one to read; this one leaves quietly.
-        Err(e) if e.downcast_ref::<haptics_runtime::lifecycle::HandshakeError>().is_some_and(|h| {
-            matches!(h, haptics_runtime::lifecycle::HandshakeError::Closed)
-        }) =>
+        Err(e)
+            if e.downcast_ref::<haptics_runtime::lifecycle::HandshakeError>()
+                .is_some_and(|h| matches!(h, haptics_runtime::lifecycle::HandshakeError::Closed)) =>
         {
             std::process::exit(3)
         }

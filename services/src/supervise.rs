@@ -17,7 +17,12 @@ use std::time::{Duration, Instant};
 
 /// Runs until the duration ends, Ctrl-C, or a service dies or stops (returned as the reason,
 /// one line naming the service).
-pub(crate) fn watch(running: &mut [Running], started: Instant, duration_s: Option<f64>, poll: Duration) -> Option<String> {
+pub(crate) fn watch(
+    running: &mut [Running],
+    started: Instant,
+    duration_s: Option<f64>,
+    poll: Duration,
+) -> Option<String> {
     loop {
         if lifecycle::stop_requested() {
             return None;

@@ -94,7 +94,8 @@ fn start(tag: &str, duration_s: f64) -> Started {
         "--duration",
         &duration,
     ]);
-    let pids = SERVICES.iter().map(|s| pid_in(&run.wait_for(&format!("started {s}"), Duration::from_secs(60)))).collect();
+    let pids =
+        SERVICES.iter().map(|s| pid_in(&run.wait_for(&format!("started {s}"), Duration::from_secs(60)))).collect();
     run.wait_for("all services ready", Duration::from_secs(120));
     Started { run, pids, record, commands, _endpoint: endpoint }
 }
