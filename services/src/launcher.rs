@@ -247,12 +247,12 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     Ok(Plan { config, instance, duration_s, report_dir, bins })
 }
 
+/// The running services and the channel their READY (or early exit) arrives on.
+type Spawned = (Vec<Running>, crossbeam_channel::Receiver<(usize, bool)>);
+
 /// Starts every service; a thread per service forwards its stdout and reports READY (true) or
 /// an exit before READY (false) on the returned channel.
-fn spawn_services(
-    args: &RunArgs,
-    plan: &Plan,
-) -> anyhow::Result<(Vec<Running>, crossbeam_channel::Receiver<(usize, bool)>)> {
+fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<Spawned> {
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<(usize, bool)>();
     let mut running: Vec<Running> = Vec::new();
     for (i, service) in SERVICES.iter().enumerate() {

@@ -116,7 +116,7 @@ fn pure_modules_do_no_io_read_no_clock_and_name_no_transport() {
     // The contract names iceoryx2 only for the derive that makes its messages shareable.
     for (path, code) in &files {
         let iox: Vec<&str> = code.lines().filter(|l| l.contains("iceoryx2")).collect();
-        if !iox.is_empty() && !(path.ends_with("contract.rs") && iox == ["use iceoryx2::prelude::ZeroCopySend;"]) {
+        if !(iox.is_empty() || path.ends_with("contract.rs") && iox == ["use iceoryx2::prelude::ZeroCopySend;"]) {
             found.push(format!("{} names iceoryx2: {iox:?}", path.display()));
         }
     }
