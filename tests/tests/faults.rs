@@ -234,3 +234,18 @@ fn fault_free_run_has_no_spurious_fades() {
     assert_eq!(episodes, 0, "spurious fades in a fault-free run ({bridged} bridged ticks)");
     assert!(output.contains("records_lost=0"), "{output}");
 }
+
+#[test]
+fn a_bad_scenario_fails_before_any_service_starts() {
+    let dir = scratch_dir("fscen");
+    let instance = unique_instance("fscen");
+    let config = benchmark_config(&dir, &instance);
+    let mut table: toml::Table = std::fs::read_to_string(&config).unwrap().parse().unwrap();
+    table["twin"].as_table_mut().unwrap().insert("scenario".into(), "no-such-scenario".into());
+    std::fs::write(&config, toml::to_string(&table).unwrap()).unwrap();
+    let (code, output) = Launched::start(&["run", "--config", config.to_str().unwrap(), "--duration", "1"])
+        .finish(Duration::from_secs(60));
+    assert_eq!(code, 2, "{output}");
+    assert!(output.contains("twin.scenario"), "{output}");
+    assert!(!output.contains("started"), "no service may start:\n{output}");
+}
