@@ -42,7 +42,7 @@ struct Watched {
 }
 
 /// The liveness fault bit of a producer service.
-fn liveness_bit(service: &str) -> Option<u32> {
+pub fn liveness_bit(service: &str) -> Option<u32> {
     match service {
         "kinematics" => Some(fault_flags::KINEMATICS_DEAD),
         "camera-ingest" => Some(fault_flags::CAMERA_DEAD),

@@ -270,8 +270,9 @@ fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, 
             if let Some(record) = &args.record {
                 cmd.arg("--record").arg(record);
             }
-            // Liveness: force-synthesis watches every producer started before it.
-            for r in &running {
+            // Liveness: force-synthesis watches every producer of its inputs (display-output,
+            // downstream of it, has its own watchdog).
+            for r in running.iter().filter(|r| crate::force::liveness_bit(r.name).is_some()) {
                 cmd.arg("--watch").arg(format!("{}={}", r.name, r.child.id()));
             }
         }
