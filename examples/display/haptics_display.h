@@ -36,6 +36,10 @@
 #define HXFC_FAULT_CLAMPED (1u << 5)
 #define HXFC_FAULT_RATE_LIMITED (1u << 6)
 #define HXFC_FAULT_SHUTTING_DOWN (1u << 7)
+#define HXFC_FAULT_KINEMATICS_DEAD (1u << 8)
+#define HXFC_FAULT_CAMERA_DEAD (1u << 9)
+#define HXFC_FAULT_VISION_DEAD (1u << 10)
+#define HXFC_FAULT_KINEMATICS_BRIDGED (1u << 11) /* information: last robot sample held, no fade */
 #define HXFC_FAULT_WATCHDOG_ZEROED (1u << 16)
 #define HXFC_FAULT_SATURATED (1u << 17)
 #define HXFC_FAULT_NON_FINITE_FORCE (1u << 18)
@@ -233,5 +237,36 @@ static inline int hxfc_watchdog_must_zero(const hxfc_watchdog *w, uint64_t now_n
     if (!w->seen || w->zero_bits) return 1;
     return now_ns > w->last_new_ns && now_ns - w->last_new_ns > w->timeout_ns;
 }
+
+/*
+ * haptics_force_command: the runtime's own ForceCommand (runtime/src/contract.rs, #[repr(C)]),
+ * for a C program on the same host that subscribes over iceoryx2 (its C bindings) instead of
+ * UDP: service "haptics/force/command", payload type name "haptics::ForceCommand", file prefix
+ * "hx_<instance>_". Native byte order, natural alignment (no packing); the static asserts and
+ * runtime/tests/display_examples.rs keep it equal to the Rust layout.
+ */
+typedef struct haptics_force_command {
+    uint64_t tick_seq;
+    uint64_t deadline_ns;
+    uint64_t published_ns;
+    double force_n[3];              /* shaped command, N, robot base axes */
+    double raw_force_n[3];          /* the method's estimate before shaping */
+    double stiffness_n_per_m[4];    /* x, y, z+ (tension), z- (compression) */
+    uint32_t contact;               /* HXFC_CONTACT_* */
+    uint32_t method;
+    uint64_t frame_capture_ns;      /* 0: no frame used */
+    uint64_t frame_seq;
+    uint64_t kinematics_sample_ns;  /* 0: no kinematics used */
+    uint64_t kinematics_seq;
+    uint32_t faults;                /* HXFC_FAULT_* bits 0..15 */
+    uint32_t demo_id;               /* UINT32_MAX: none */
+} haptics_force_command;
+
+_Static_assert(sizeof(double) == 8, "double must be IEEE-754 binary64");
+_Static_assert(sizeof(haptics_force_command) == 152, "haptics_force_command size");
+_Static_assert(offsetof(haptics_force_command, force_n) == 24, "force_n");
+_Static_assert(offsetof(haptics_force_command, contact) == 104, "contact");
+_Static_assert(offsetof(haptics_force_command, frame_capture_ns) == 112, "frame_capture_ns");
+_Static_assert(offsetof(haptics_force_command, faults) == 144, "faults");
 
 #endif /* HAPTICS_DISPLAY_H */

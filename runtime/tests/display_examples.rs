@@ -362,3 +362,95 @@ fn display_example_frame_writer_is_deterministic() {
     sink.write_all(&a).expect("write");
     assert_eq!(wire::decode(&sink), Ok(f));
 }
+
+/// The C header's constants and its `haptics_force_command` mirror agree with the Rust contract:
+/// every fault bit by name, and every field's offset (printed by a C program built with gcc).
+#[test]
+fn display_example_c_header_mirrors_the_contract() {
+    let header = std::fs::read_to_string(examples_dir().join("haptics_display.h")).expect("read header");
+    let bits = [
+        ("VISION_STALE", fault_flags::VISION_STALE),
+        ("KINEMATICS_STALE", fault_flags::KINEMATICS_STALE),
+        ("NON_FINITE_INPUT", fault_flags::NON_FINITE_INPUT),
+        ("NO_VISION_YET", fault_flags::NO_VISION_YET),
+        ("NO_KINEMATICS_YET", fault_flags::NO_KINEMATICS_YET),
+        ("CLAMPED", fault_flags::CLAMPED),
+        ("RATE_LIMITED", fault_flags::RATE_LIMITED),
+        ("SHUTTING_DOWN", fault_flags::SHUTTING_DOWN),
+        ("KINEMATICS_DEAD", fault_flags::KINEMATICS_DEAD),
+        ("CAMERA_DEAD", fault_flags::CAMERA_DEAD),
+        ("VISION_DEAD", fault_flags::VISION_DEAD),
+        ("KINEMATICS_BRIDGED", fault_flags::KINEMATICS_BRIDGED),
+        ("WATCHDOG_ZEROED", display_faults::WATCHDOG_ZEROED),
+        ("SATURATED", display_faults::SATURATED),
+        ("NON_FINITE_FORCE", display_faults::NON_FINITE_FORCE),
+    ];
+    for (name, value) in bits {
+        let define = format!("#define HXFC_FAULT_{name} (1u << {})", value.trailing_zeros());
+        assert!(header.contains(&define), "haptics_display.h lacks `{define}`");
+    }
+    let defined = header.lines().filter(|l| l.starts_with("#define HXFC_FAULT_")).count();
+    assert_eq!(defined, bits.len(), "the header defines fault bits the contract does not have");
+
+    if !tool_available("gcc", "--version") {
+        skip("display_example_c_header_mirrors_the_contract (offsets)", "gcc is not on PATH");
+        return;
+    }
+    let dir = scratch_dir("c-offsets");
+    let src = dir.join("offsets.c");
+    let fields = [
+        "tick_seq",
+        "deadline_ns",
+        "published_ns",
+        "force_n",
+        "raw_force_n",
+        "stiffness_n_per_m",
+        "contact",
+        "method",
+        "frame_capture_ns",
+        "frame_seq",
+        "kinematics_sample_ns",
+        "kinematics_seq",
+        "faults",
+        "demo_id",
+    ];
+    let mut c = String::from("#include <stdio.h>\n#include \"haptics_display.h\"\nint main(void) {\n");
+    c.push_str("    printf(\"size %zu\\n\", sizeof(haptics_force_command));\n");
+    for f in fields {
+        c.push_str(&format!("    printf(\"{f} %zu\\n\", offsetof(haptics_force_command, {f}));\n"));
+    }
+    c.push_str("    return 0;\n}\n");
+    std::fs::write(&src, c).expect("write C source");
+    let exe = dir.join("offsets");
+    let out = Command::new("gcc")
+        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I"])
+        .arg(examples_dir())
+        .arg(&src)
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .expect("run gcc");
+    assert!(out.status.success(), "gcc failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(&exe).output().expect("run the offsets program");
+    let printed = String::from_utf8_lossy(&out.stdout).into_owned();
+    let rust = [
+        ("size", std::mem::size_of::<ForceCommand>()),
+        ("tick_seq", std::mem::offset_of!(ForceCommand, tick_seq)),
+        ("deadline_ns", std::mem::offset_of!(ForceCommand, deadline_ns)),
+        ("published_ns", std::mem::offset_of!(ForceCommand, published_ns)),
+        ("force_n", std::mem::offset_of!(ForceCommand, force_n)),
+        ("raw_force_n", std::mem::offset_of!(ForceCommand, raw_force_n)),
+        ("stiffness_n_per_m", std::mem::offset_of!(ForceCommand, stiffness_n_per_m)),
+        ("contact", std::mem::offset_of!(ForceCommand, contact)),
+        ("method", std::mem::offset_of!(ForceCommand, method)),
+        ("frame_capture_ns", std::mem::offset_of!(ForceCommand, frame_capture_ns)),
+        ("frame_seq", std::mem::offset_of!(ForceCommand, frame_seq)),
+        ("kinematics_sample_ns", std::mem::offset_of!(ForceCommand, kinematics_sample_ns)),
+        ("kinematics_seq", std::mem::offset_of!(ForceCommand, kinematics_seq)),
+        ("faults", std::mem::offset_of!(ForceCommand, faults)),
+        ("demo_id", std::mem::offset_of!(ForceCommand, demo_id)),
+    ];
+    let expected: String = rust.iter().map(|(n, v)| format!("{n} {v}\n")).collect();
+    assert_eq!(printed, expected, "C mirror and Rust ForceCommand differ");
+    let _ = std::fs::remove_dir_all(&dir);
+}
