@@ -243,6 +243,15 @@ impl OutputConfig {
         {
             p.push(k("address"), format!("`{a}`: IPv6 multicast is not supported; use an IPv4 group (224.0.0.0/4)"));
         }
+        if let Some(a) = address
+            && !multicast
+            && let Err(e) = route_exists(a)
+        {
+            p.push(
+                k("address"),
+                format!("`{a}` cannot be sent to from this host (no route, or a broadcast address): {e}"),
+            );
+        }
         Some(UdpSpec { address: address?, format, every_nth, ttl, interface })
     }
 
@@ -304,6 +313,16 @@ pub fn validate_outputs(display: &DisplayConfig, outputs: &[OutputConfig], comma
     }
 }
 
+/// Whether the host has a route to `address`: connecting a UDP socket sends nothing but asks the
+/// routing table, so "network unreachable" is a config error before any service starts.
+fn route_exists(address: SocketAddr) -> std::io::Result<()> {
+    let local: SocketAddr = match address {
+        SocketAddr::V4(_) => (std::net::Ipv4Addr::UNSPECIFIED, 0).into(),
+        SocketAddr::V6(_) => (std::net::Ipv6Addr::UNSPECIFIED, 0).into(),
+    };
+    std::net::UdpSocket::bind(local)?.connect(address)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -332,6 +351,9 @@ mod tests {
     fn bad_outputs_name_their_keys() {
         assert_eq!(keys("[[output]]\nkind = \"tcp\"\n"), ["output[0].kind"]);
         assert_eq!(keys("[[output]]\nkind = \"udp\"\naddress = \"localhost\"\n"), ["output[0].address"]);
+        // The limited broadcast address without SO_BROADCAST: Linux refuses to route to it, on
+        // any host (a host without a route to a destination is refused the same way).
+        assert_eq!(keys("[[output]]\nkind = \"udp\"\naddress = \"255.255.255.255:9000\"\n"), ["output[0].address"]);
         assert_eq!(keys("[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9\"\nttl = 3\n"), ["output[0].ttl"]);
         assert_eq!(keys("[[output]]\nkind = \"serial\"\ndevice = \"/nonexistent/tty\"\n"), ["output[0].device"]);
         assert_eq!(
