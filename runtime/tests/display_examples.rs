@@ -40,6 +40,26 @@ fn skip(test: &str, why: &str) {
 }
 
 /// A frame as display-output would build it: a command through a 4-tactor ring mapping.
+/// Reads an example's stdout to its end (after `first`, its first line, already read), waits
+/// for it and takes its stderr: (status, stdout, stderr).
+fn finish_child(
+    child: &mut std::process::Child,
+    reader: impl BufRead,
+    first: String,
+) -> (std::process::ExitStatus, String, String) {
+    let mut output = first;
+    for line in reader.lines() {
+        output.push_str(&line.expect("line"));
+        output.push('\n');
+    }
+    let status = child.wait().expect("the example exits");
+    let mut stderr = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = std::io::Read::read_to_string(&mut e, &mut stderr);
+    }
+    (status, output, stderr)
+}
+
 fn frame(seq: u64, force_n: [f64; 3], faults: u32) -> DisplayFrame {
     let params = MappingParams {
         deadband_n: 0.0,
@@ -237,16 +257,7 @@ fn display_example_udp_receiver_py() {
     zeroed.faults |= display_faults::WATCHDOG_ZEROED;
     send(&zeroed);
 
-    let mut output = first.clone();
-    for line in reader.lines() {
-        output.push_str(&line.expect("line"));
-        output.push('\n');
-    }
-    let status = child.wait().expect("python3 exits");
-    let mut stderr = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = std::io::Read::read_to_string(&mut e, &mut stderr);
-    }
+    let (status, output, stderr) = finish_child(&mut child, reader, first.clone());
     assert!(status.success(), "receiver failed ({status}):\n{output}\n{stderr}");
 
     let lines: Vec<&str> = output.lines().collect();
@@ -321,16 +332,7 @@ fn display_example_force_subscriber_py() {
         publisher.send(command).expect("send");
         std::thread::sleep(Duration::from_millis(2));
     }
-    let mut output = first;
-    for line in reader.lines() {
-        output.push_str(&line.expect("line"));
-        output.push('\n');
-    }
-    let status = child.wait().expect("subscriber exits");
-    let mut stderr = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = std::io::Read::read_to_string(&mut e, &mut stderr);
-    }
+    let (status, output, stderr) = finish_child(&mut child, reader, first);
     drop(publisher);
     drop(endpoint);
     let _ = remove_stale_resources(&instance);
