@@ -19,7 +19,7 @@ pub struct Cli {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the pipeline: four service processes over shared memory.
+    /// Run the pipeline: five service processes over shared memory.
     Run(RunArgs),
     /// PSM kinematics: forward kinematics and the wrench from joint efforts, as JSON.
     Psm {

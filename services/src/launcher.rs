@@ -1,4 +1,4 @@
-//! `haptics run`: validates the config, removes stale shared memory, spawns the four services as
+//! `haptics run`: validates the config, removes stale shared memory, spawns the five services as
 //! separate processes (pinning comes from config), waits until each is ready, starts them on one
 //! epoch, supervises them, stops them in order and collects their latency reports.
 
