@@ -111,8 +111,8 @@ pub struct EvalArgs {
     /// cost about 20 ms a frame, so 1 (every frame) triples the wall time.
     #[arg(long, default_value_t = DEFAULT_FRAME_STRIDE, value_parser = clap::value_parser!(u32).range(1..=30))]
     pub frame_stride: u32,
-    /// Worker threads (default: available cores, at most the number of demonstrations).
-    #[arg(long)]
+    /// Worker threads, 1 … 1024 (default: available cores, at most the number of demonstrations).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
     pub jobs: Option<usize>,
 }
 

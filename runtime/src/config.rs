@@ -13,6 +13,8 @@ use std::path::{Path, PathBuf};
 pub enum ConfigLoadError {
     #[error("cannot read config {path}: {source}")]
     Read { path: PathBuf, source: std::io::Error },
+    #[error("config {path} {source}")]
+    NotUtf8 { path: PathBuf, source: crate::validate::NotUtf8 },
     #[error("config {path} does not parse: {message}")]
     Parse { path: PathBuf, message: String },
     #[error("config {path} has {} problem(s):\n{}", problems.len(), problems.iter().map(|p| format!("  - {p}")).collect::<Vec<_>>().join("\n"))]
@@ -78,13 +80,16 @@ pub enum OnFailure {
     /// Name the service and the reason in one line, stop the run (force fades to zero), exit 1.
     #[default]
     Stop,
+    /// Restart the failed service. Parsed so the config can say why it is refused: not
+    /// supported yet (see `Config::validate`).
+    Restart,
 }
 
 /// `[run.supervision]`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisionConfig {
-    /// Policy on a failed service (only `"stop"` today).
+    /// Policy on a failed service (only `"stop"` today; `"restart"` is refused with the reason).
     pub on_failure: OnFailure,
     /// The launcher checks every service's process state this often.
     pub poll_ms: f64,
@@ -246,7 +251,12 @@ pub enum TensorLayout {
 #[serde(untagged)]
 pub enum NormalisationConfig {
     Named(String),
-    MeanStd { mean: [f64; 3], std: [f64; 3] },
+    MeanStd {
+        #[serde(deserialize_with = "crate::validate::exact")]
+        mean: [f64; 3],
+        #[serde(deserialize_with = "crate::validate::exact")]
+        std: [f64; 3],
+    },
 }
 
 impl Default for NormalisationConfig {
@@ -293,6 +303,7 @@ pub struct KeypointModelConfig {
     pub input: String,
     pub layout: TensorLayout,
     /// Network input `[height, width]`; must divide 540×960.
+    #[serde(deserialize_with = "crate::validate::exact")]
     pub size: [usize; 2],
     pub normalisation: NormalisationConfig,
     pub outputs: KeypointOutputs,
@@ -355,6 +366,7 @@ pub struct ContactModelConfig {
     pub input: String,
     pub layout: TensorLayout,
     /// Crop `[height, width]` in full-frame pixels.
+    #[serde(deserialize_with = "crate::validate::exact")]
     pub size: [usize; 2],
     pub normalisation: NormalisationConfig,
     pub outputs: ContactOutputs,
@@ -644,8 +656,9 @@ impl Default for ForceConfig {
 impl Config {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigLoadError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
+        let text = crate::validate::utf8_text(bytes)
+            .map_err(|source| ConfigLoadError::NotUtf8 { path: path.to_owned(), source })?;
         Self::from_toml_str(&text, path)
     }
 
@@ -688,6 +701,13 @@ impl Config {
         p.range("run.ready_timeout_s", self.run.ready_timeout_s, 0.1, 600.0);
         p.range("run.stop_timeout_s", self.run.stop_timeout_s, 0.1, 60.0);
         p.range("run.supervision.poll_ms", self.run.supervision.poll_ms, 0.1, 1000.0);
+        if self.run.supervision.on_failure == OnFailure::Restart {
+            p.push(
+                "run.supervision.on_failure",
+                "\"restart\" is not supported yet: force-synthesis watches the pids it was started with, so a \
+                 restarted producer would stay flagged dead; use \"stop\" (the default)",
+            );
+        }
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;
@@ -768,6 +788,9 @@ impl Config {
 }
 
 #[cfg(test)]
+mod fuzz;
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
@@ -816,5 +839,46 @@ mod tests {
     fn a_missing_image_directory_is_named() {
         let errs = problems("[camera]\nsource = \"image-sequence\"\nimage_sequence.dir = \"/nonexistent/frames\"\n");
         assert_eq!(errs, ["camera.image_sequence.dir"]);
+    }
+
+    #[test]
+    fn fixed_length_arrays_must_have_exactly_their_length() {
+        for (text, key, n) in [
+            ("[force.estimator.full_vision]\ngain_n = [1.0, 2.0, 3.0, 4.0, 5.0]\n", "gain_n", "4"),
+            ("[vision.models.keypoints]\nfile = \"k.onnx\"\nsize = [270, 480, 5]\n", "size", "2"),
+            ("[vision.models.contact]\nfile = \"c.onnx\"\nsize = [234]\n", "size", "2"),
+        ] {
+            let err = Config::from_toml_str(text, Path::new("t.toml")).unwrap_err();
+            assert!(matches!(err, ConfigLoadError::Parse { .. }), "{err}");
+            let msg = err.to_string();
+            assert!(
+                msg.contains(key) && msg.contains(&format!("exactly {n} values")) && msg.contains("t.toml"),
+                "{msg}"
+            );
+        }
+        // An untagged enum swallows the inner message, but the value is still refused at its key.
+        let err = Config::from_toml_str(
+            "[vision.models.keypoints]\nfile = \"k.onnx\"\nnormalisation = { mean = [0.5, 0.5, 0.5, 0.5], std = [1.0, 1.0, 1.0] }\n",
+            Path::new("t.toml"),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("normalisation"), "{err}");
+    }
+
+    #[test]
+    fn invalid_utf8_names_the_file_and_the_position() {
+        let dir = std::env::temp_dir().join(format!("haptics-cfg-utf8-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bad.toml");
+        std::fs::write(&path, b"[run]\ninstance = \"ab\xc3\x28\"\n").unwrap();
+        let msg = Config::load(&path).unwrap_err().to_string();
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(msg.contains("bad.toml") && msg.contains("offset 20") && msg.contains("line 2, column 15"), "{msg}");
+    }
+
+    #[test]
+    fn restart_on_failure_is_refused_with_the_reason() {
+        let errs = problems("[run.supervision]\non_failure = \"restart\"\n");
+        assert_eq!(errs, ["run.supervision.on_failure"]);
     }
 }

@@ -80,6 +80,58 @@ pub fn join_problems(problems: &[Problem]) -> String {
     problems.iter().map(Problem::to_string).collect::<Vec<_>>().join("; ")
 }
 
+/// `#[serde(deserialize_with = "exact")]` for a fixed-length array field: serde's own `[T; N]`
+/// stops after N elements and the TOML deserializer does not complain about the rest, so
+/// `gain_n = [1, 2, 3, 4, 5]` would silently drop the 5. This takes exactly N, else fails with
+/// the expected and the given length (the TOML error then points at the key's line).
+pub fn exact<'de, D, T, const N: usize>(deserializer: D) -> Result<[T; N], D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    struct Exact<T, const N: usize>(std::marker::PhantomData<T>);
+    impl<'de, T: serde::Deserialize<'de>, const N: usize> serde::de::Visitor<'de> for Exact<T, N> {
+        type Value = [T; N];
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            write!(f, "an array of exactly {N} values")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<[T; N], A::Error> {
+            let mut items = Vec::with_capacity(N);
+            while let Some(item) = seq.next_element()? {
+                items.push(item);
+            }
+            let len = items.len();
+            items.try_into().map_err(|_| {
+                <A::Error as serde::de::Error>::custom(format!("expected an array of exactly {N} values, got {len}"))
+            })
+        }
+    }
+    deserializer.deserialize_seq(Exact::<T, N>(std::marker::PhantomData))
+}
+
+/// Where a text file stops being UTF-8.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("is not UTF-8 text: invalid byte at offset {byte} (line {line}, column {column})")]
+pub struct NotUtf8 {
+    /// 0-based byte offset of the first invalid byte.
+    pub byte: usize,
+    /// 1-based line of that byte.
+    pub line: usize,
+    /// 1-based byte column of that byte within its line.
+    pub column: usize,
+}
+
+/// The text of a config or scenario file, or where its first invalid UTF-8 byte sits.
+pub fn utf8_text(bytes: Vec<u8>) -> Result<String, NotUtf8> {
+    String::from_utf8(bytes).map_err(|e| {
+        let byte = e.utf8_error().valid_up_to();
+        let before = &e.as_bytes()[..byte];
+        let line = before.iter().filter(|b| **b == b'\n').count() + 1;
+        let line_start = before.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
+        NotUtf8 { byte, line, column: byte - line_start + 1 }
+    })
+}
+
 /// Joins a parent key path and a child key.
 pub fn key(parent: &str, child: &str) -> String {
     if parent.is_empty() { child.to_owned() } else { format!("{parent}.{child}") }
@@ -88,6 +140,30 @@ pub fn key(parent: &str, child: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    struct Three {
+        #[serde(deserialize_with = "exact")]
+        v: [f64; 3],
+    }
+
+    #[test]
+    fn exact_arrays_reject_extra_and_missing_elements() {
+        let ok: Three = toml::from_str("v = [1.0, 2.0, 3.0]").unwrap();
+        assert_eq!(ok.v, [1.0, 2.0, 3.0]);
+        for (text, got) in [("v = [1.0, 2.0, 3.0, 4.0]", "got 4"), ("v = [1.0, 2.0]", "got 2")] {
+            let err = toml::from_str::<Three>(text).unwrap_err().to_string();
+            assert!(err.contains("exactly 3 values") && err.contains(got) && err.contains("v = ["), "{err}");
+        }
+    }
+
+    #[test]
+    fn invalid_utf8_is_located() {
+        assert_eq!(utf8_text(b"a = 1\n".to_vec()).unwrap(), "a = 1\n");
+        let err = utf8_text(b"a = 1\nname = \"x\xff\"\n".to_vec()).unwrap_err();
+        assert_eq!(err, NotUtf8 { byte: 15, line: 2, column: 10 });
+        assert!(err.to_string().contains("offset 15 (line 2, column 10)"), "{err}");
+    }
 
     #[test]
     fn range_rejects_nan_and_infinity() {

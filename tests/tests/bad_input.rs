@@ -229,3 +229,88 @@ fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     assert!(output.contains("run.instance") && output.contains("bad.toml"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn fixed_length_arrays_with_extra_elements_are_refused_with_key_and_length() {
+    for (tag, text, key, n) in [
+        ("gain", "[force.estimator.full_vision]\ngain_n = [1.0, 2.0, 3.0, 4.0, 5.0]\n", "gain_n", 4),
+        ("kpsize", "[vision.models.keypoints]\nfile = \"k.onnx\"\nsize = [270, 480, 5]\n", "size", 2),
+    ] {
+        let (dir, config) = config_with(tag, text);
+        let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
+        assert_clean_failure(code, &output, 2);
+        assert!(output.contains(config.to_str().unwrap()), "{tag}: the file is not named:\n{output}");
+        assert!(output.contains(key) && output.contains(&format!("exactly {n} values")), "{tag}:\n{output}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn a_config_that_is_not_utf8_names_the_file_and_the_position() {
+    let dir = scratch_dir("utf8");
+    let config = dir.join("run.toml");
+    std::fs::write(&config, b"[run]\nduration_s = 1.0\n# caf\xe9\n").unwrap();
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains(config.to_str().unwrap()), "the file is not named:\n{output}");
+    assert!(output.contains("offset 27") && output.contains("line 3, column 6"), "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The shipped silicone suite with `edit` applied, as `twin.scenario` of a run config.
+fn scenario_run(tag: &str, edit: impl Fn(&str) -> String) -> (i32, String) {
+    let dir = scratch_dir(tag);
+    let suite = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/silicone.toml");
+    let scenario = dir.join("scenario.toml");
+    std::fs::write(&scenario, edit(&std::fs::read_to_string(suite).unwrap())).unwrap();
+    let instance = unique_instance(tag);
+    let config = write_config(
+        &dir,
+        "run.toml",
+        &format!("[run]\ninstance = \"{instance}\"\nduration_s = 1.0\n[twin]\nscenario = \"{}\"\n", scenario.display()),
+    );
+    let out = haptics(&["run", "--config", config.to_str().unwrap()]);
+    let _ = std::fs::remove_dir_all(&dir);
+    out
+}
+
+#[test]
+fn implausible_scenario_values_are_named_before_anything_starts() {
+    let k = "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 60.0, max = 320.0 }";
+    let (code, output) =
+        scenario_run("k1e9", |t| t.replace(k, "k_x_n_per_m = { mean = 1e9, std = 47.0, min = 60.0, max = 1e9 }"));
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("tissue.k_x_n_per_m.mean") && output.contains("tissue.k_x_n_per_m.max"), "{output}");
+    assert!(!output.contains("non-finite") && !output.contains("started"), "{output}");
+    let (code, output) =
+        scenario_run("count", |t| t.replace("count = 46", "count = 10000").replace("test = 22", "test = 9976"));
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("demonstrations.count") && output.contains("1..=1000"), "{output}");
+    let (code, output) = scenario_run("eye", |t| t.replacen("eye_m = [", "eye_m = [0.0, ", 1));
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("eye_m") && output.contains("exactly 3 values, got 4"), "{output}");
+    let (code, output) = scenario_run("nosec", |t| {
+        t.lines()
+            .filter(|l| !l.starts_with("[sensor]") && !l.starts_with("noise_n") && !l.starts_with("bias_n"))
+            .map(|l| format!("{l}\n"))
+            .collect()
+    });
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("missing section [sensor]") && !output.contains("line 1"), "{output}");
+}
+
+#[test]
+fn eval_jobs_zero_is_refused() {
+    let (code, output) = haptics(&["eval", "--jobs", "0"]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("--jobs") && output.contains("0"), "{output}");
+}
+
+#[test]
+fn restart_on_failure_is_refused_with_the_reason() {
+    let (dir, config) = config_with("restart", "[run.supervision]\non_failure = \"restart\"\n");
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("run.supervision.on_failure") && output.contains("not supported"), "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -33,9 +33,23 @@ fn now_ns() -> u64 {
 
 /// config/ground-truth-benchmark.toml in its own instance.
 fn benchmark_config(dir: &Path, instance: &str) -> PathBuf {
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/ground-truth-benchmark.toml");
-    let mut table: toml::Table = std::fs::read_to_string(shipped).unwrap().parse().unwrap();
+    shipped_config("ground-truth-benchmark.toml", dir, instance)
+}
+
+/// A shipped config (config/NAME) in its own instance, written into `dir` with its model paths
+/// made absolute (they are relative to config/).
+fn shipped_config(name: &str, dir: &Path, instance: &str) -> PathBuf {
+    let config_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+    let mut table: toml::Table = std::fs::read_to_string(config_dir.join(name)).unwrap().parse().unwrap();
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
+    if let Some(models) = table.get_mut("vision").and_then(|v| v.get_mut("models")).and_then(|m| m.as_table_mut()) {
+        for model in models.values_mut() {
+            if let Some(file) = model.get("file").and_then(|f| f.as_str()) {
+                let absolute = config_dir.join(file).to_str().unwrap().to_owned();
+                model.as_table_mut().unwrap().insert("file".into(), absolute.into());
+            }
+        }
+    }
     write_config(dir, "faults.toml", &toml::to_string(&table).unwrap())
 }
 
@@ -76,9 +90,14 @@ struct Started {
 }
 
 fn start(tag: &str, duration_s: f64) -> Started {
+    start_with("ground-truth-benchmark.toml", tag, duration_s)
+}
+
+/// `haptics run` of the shipped config/NAME, recording; waits until every service is ready.
+fn start_with(name: &str, tag: &str, duration_s: f64) -> Started {
     let dir = scratch_dir(tag);
     let instance = unique_instance(tag);
-    let config = benchmark_config(&dir, &instance);
+    let config = shipped_config(name, &dir, &instance);
     let record = dir.join("ticks.csv");
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
     let commands = endpoint.subscriber::<ForceCommand>().unwrap();
@@ -206,6 +225,48 @@ fn kill_force_synthesis_is_named_and_stops_the_run() {
     assert_eq!(code, 1, "{output}");
 }
 
+#[test]
+fn a_killed_force_synthesis_loses_at_most_50_ms_of_the_recording() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut s = start("fcrash", 60.0);
+    wait_for_force(&s, Duration::from_secs(30));
+    std::thread::sleep(Duration::from_millis(500));
+    let t_kill_ns = now_ns();
+    // SAFETY: a signal to a service process the launcher under test started.
+    unsafe { libc::kill(s.pids[3], libc::SIGKILL) };
+    s.run.wait_for("service force-synthesis", Duration::from_secs(10));
+    let (code, output) = s.run.finish(Duration::from_secs(60));
+    assert_eq!(code, 1, "{output}");
+    // The recorder flushes by time (every 25 ms, at most 50 ms apart) through a 1 MiB buffer, so
+    // the file ends at a flush, which may fall inside a row: a torn line is allowed only as the
+    // very last one. Every complete row must parse.
+    let text = std::fs::read_to_string(&s.record).unwrap();
+    let mut lines: Vec<&str> = text.split('\n').collect();
+    let header: Vec<&str> = lines.remove(0).split(',').collect();
+    let torn = lines.pop().filter(|l| !l.is_empty());
+    let deadline = header.iter().position(|h| *h == "deadline_ns").unwrap();
+    let mut last_deadline_ns = 0u64;
+    for (i, line) in lines.iter().enumerate() {
+        let fields: Vec<&str> = line.split(',').collect();
+        assert_eq!(fields.len(), header.len(), "row {} is incomplete but not the last line: {line}", i + 1);
+        for (name, f) in header.iter().zip(&fields) {
+            let parses = f.parse::<f64>().is_ok() || matches!(*f, "true" | "false") || *name == "method";
+            assert!(parses, "row {}: {name} = {f:?} does not parse", i + 1);
+        }
+        last_deadline_ns = fields[deadline].parse().unwrap();
+    }
+    if let Some(torn) = torn {
+        assert!(torn.split(',').count() <= header.len(), "the torn last line is longer than a row: {torn}");
+    }
+    let lost_ms = (t_kill_ns as f64 - last_deadline_ns as f64) / 1e6;
+    println!(
+        "crash loss: {} complete rows, last deadline {lost_ms:.1} ms before the kill, torn last line: {}",
+        lines.len(),
+        torn.is_some()
+    );
+    assert!(lost_ms.abs() <= 50.0, "the recording ends {lost_ms} ms before the kill");
+}
+
 /// Counts fade episodes of a fault-free run: ticks (after the first healthy one, before
 /// shutdown) with a fault bit that fades force.
 fn spurious_fades(ticks: &[Tick]) -> (usize, usize) {
@@ -248,4 +309,30 @@ fn a_bad_scenario_fails_before_any_service_starts() {
     assert_eq!(code, 2, "{output}");
     assert!(output.contains("twin.scenario"), "{output}");
     assert!(!output.contains("started"), "no service may start:\n{output}");
+}
+
+/// The main job (config/default.toml: the twin, real ONNX keypoint, contact and position models,
+/// vision on) for 60 s on the machine's cores: not one fade. 60 s of run time would push this
+/// suite past ~2 min, hence ignored by default.
+#[test]
+#[ignore = "60 s; run with --ignored"]
+fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = start_with("default.toml", "fvision", 60.0);
+    let (code, output) = s.run.finish(Duration::from_secs(150));
+    assert_eq!(code, 0, "{output}");
+    let ticks = read_recording(&s.record);
+    assert!(ticks.len() > 59_000, "{} ticks", ticks.len());
+    let (episodes, bridged) = spurious_fades(&ticks);
+    let fading = !fault_flags::INFORMATIONAL & !fault_flags::SHUTTING_DOWN;
+    let faulted = ticks
+        .iter()
+        .filter(|t| t.faults & fading & !fault_flags::NO_VISION_YET & !fault_flags::NO_KINEMATICS_YET != 0)
+        .count();
+    println!(
+        "fault-free 60 s with vision: {} ticks, {episodes} fade episodes, {faulted} faulted ticks, {bridged} bridged ticks",
+        ticks.len()
+    );
+    assert_eq!(episodes, 0, "spurious fades in a fault-free run with vision ({bridged} bridged ticks)");
+    assert!(output.contains("records_lost=0"), "{output}");
 }

@@ -84,7 +84,7 @@
 use crate::twin::scene::{TissueLook, Viewpoint};
 use haptics_runtime::config::DemoSplit;
 use haptics_runtime::estimation::stiffness::DIRECTIONS;
-use haptics_runtime::validate::{Problem, Problems, key};
+use haptics_runtime::validate::{Problem, Problems, exact, key};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -106,6 +106,9 @@ pub enum ScenarioError {
     /// The file could not be read.
     #[error("cannot read scenario {path}: {source}")]
     Read { path: String, source: std::io::Error },
+    /// The file is not UTF-8 text.
+    #[error("scenario {path} {source}")]
+    NotUtf8 { path: String, source: haptics_runtime::validate::NotUtf8 },
     /// The text is not valid TOML for the scenario format (unknown key, wrong type, ...).
     #[error("{origin}: {message}")]
     Parse { origin: String, message: String },
@@ -118,6 +121,13 @@ pub enum ScenarioError {
 }
 
 use haptics_runtime::validate::join_problems;
+
+/// Lowest tissue stiffness a scenario may draw (`tissue.k_*`).
+pub const STIFFNESS_MIN_N_PER_M: f64 = 1.0;
+/// Highest tissue stiffness a scenario may draw (`tissue.k_*`).
+pub const STIFFNESS_MAX_N_PER_M: f64 = 1e5;
+/// Most demonstrations a scenario may hold (`demonstrations.count`): ~8 h of 1 kHz data at 30 s each.
+pub const MAX_DEMONSTRATIONS: u32 = 1000;
 
 /// A normal distribution clamped to `[min, max]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -141,12 +151,13 @@ impl NormalRange {
     }
 
     fn check(&self, p: &mut Problems, at: &str) {
-        p.positive(&key(at, "mean"), self.mean);
-        p.non_negative(&key(at, "std"), self.std);
+        // Tissue stiffness: from very soft tissue (1 N/m) to far stiffer than any organ (1e5 N/m);
+        // beyond that the 1 kHz twin's contact force overflows.
+        p.range(&key(at, "mean"), self.mean, STIFFNESS_MIN_N_PER_M, STIFFNESS_MAX_N_PER_M);
+        p.range(&key(at, "std"), self.std, 0.0, STIFFNESS_MAX_N_PER_M);
+        p.range(&key(at, "min"), self.min, STIFFNESS_MIN_N_PER_M, STIFFNESS_MAX_N_PER_M);
+        p.range(&key(at, "max"), self.max, STIFFNESS_MIN_N_PER_M, STIFFNESS_MAX_N_PER_M);
         p.ordered(&key(at, "min..max"), self.min, self.max);
-        if self.min.is_finite() && self.min <= 0.0 {
-            p.push(key(at, "min"), format!("must be > 0 (a stiffness), got {}", self.min));
-        }
         if !(self.min <= self.mean && self.mean <= self.max) {
             p.push(key(at, "mean"), format!("must lie in [min, max] = [{}, {}]", self.min, self.max));
         }
@@ -165,6 +176,13 @@ fn check_range(p: &mut Problems, at: &str, r: Range, positive: bool) {
         p.push(at, format!("must be a non-decreasing pair of finite numbers, got [{}, {}]", r[0], r[1]));
     } else if positive && r[0] <= 0.0 {
         p.push(at, format!("must be > 0, got [{}, {}]", r[0], r[1]));
+    }
+}
+
+/// Both ends of an already well-formed `[min, max]` within `[lo, hi]` (a plausible physical range).
+fn check_upper(p: &mut Problems, at: &str, r: Range, lo: f64, hi: f64) {
+    if r[0].is_finite() && r[1].is_finite() && r[0] <= r[1] && !(lo <= r[0] && r[1] <= hi) {
+        p.push(at, format!("must lie within [{lo}, {hi}], got [{}, {}]", r[0], r[1]));
     }
 }
 
@@ -213,6 +231,7 @@ pub struct DemonstrationsSpec {
     /// Number of demonstrations.
     pub count: u32,
     /// Duration range of one demonstration.
+    #[serde(deserialize_with = "exact")]
     pub duration_s: Range,
     /// Share of palpations; the rest are retractions.
     pub palpation_fraction: f64,
@@ -239,6 +258,7 @@ pub struct ArmSpec {
     /// Left or right PSM.
     pub side: ArmSide,
     /// x, y of the manipulated area in this arm's base frame.
+    #[serde(deserialize_with = "exact")]
     pub tissue_center_m: [f64; 2],
     /// Indexes into `[[viewpoints]]`.
     pub viewpoints: Vec<usize>,
@@ -259,6 +279,7 @@ pub struct TissueSpec {
     /// Share of demonstrations whose tissue deforms plastically.
     pub plastic_fraction: f64,
     /// Time constant of the plastic flow, drawn per plastic demonstration.
+    #[serde(deserialize_with = "exact")]
     pub plastic_time_constant_s: Range,
 }
 
@@ -281,14 +302,19 @@ pub struct MotionSpec {
     /// The tool stays within this x-y radius of the tissue centre.
     pub workspace_radius_m: f64,
     /// Height above the surface between contacts.
+    #[serde(deserialize_with = "exact")]
     pub hover_height_m: Range,
     /// Palpation indentation below the surface.
+    #[serde(deserialize_with = "exact")]
     pub press_depth_m: Range,
     /// Retraction lift above the surface.
+    #[serde(deserialize_with = "exact")]
     pub pull_height_m: Range,
     /// Lateral travel while in contact.
+    #[serde(deserialize_with = "exact")]
     pub lateral_m: Range,
     /// Path speed.
+    #[serde(deserialize_with = "exact")]
     pub speed_m_per_s: Range,
     /// Where the contact sites lie (default `disk`).
     #[serde(default)]
@@ -337,6 +363,7 @@ pub struct ControllerSpec {
     /// Damping ratio of that response.
     pub damping_ratio: f64,
     /// Servo stiffness per chain joint: contact torque deflects q by τ / stiffness.
+    #[serde(deserialize_with = "exact")]
     pub joint_stiffness: [f64; CHAIN_JOINTS],
 }
 
@@ -345,29 +372,35 @@ pub struct ControllerSpec {
 #[serde(deny_unknown_fields)]
 pub struct DynamicsSpec {
     /// Coulomb friction magnitude.
+    #[serde(deserialize_with = "exact")]
     pub coulomb_friction: [f64; CHAIN_JOINTS],
     /// Viscous friction per unit joint velocity.
+    #[serde(deserialize_with = "exact")]
     pub viscous_friction: [f64; CHAIN_JOINTS],
     /// Amplitude of the configuration-dependent gravity residual.
+    #[serde(deserialize_with = "exact")]
     pub gravity_residual: [f64; CHAIN_JOINTS],
     /// Inertia residual times joint acceleration.
+    #[serde(deserialize_with = "exact")]
     pub inertia_residual: [f64; CHAIN_JOINTS],
     /// White noise std per 1 kHz sample.
+    #[serde(deserialize_with = "exact")]
     pub effort_noise: [f64; CHAIN_JOINTS],
     /// Std of a slowly varying bias (first-order, 2 s correlation).
+    #[serde(deserialize_with = "exact")]
     pub effort_drift: [f64; CHAIN_JOINTS],
     /// Systematic relative error of the current→torque constants (the robot's calibration, the
     /// same in every demonstration): the measured effort is `(1 + bias + spread·N(0,1))` times the
     /// true one. In −0.5 … 0.5; default 0.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact")]
     pub torque_gain_bias: [f64; CHAIN_JOINTS],
     /// Std of the per-demonstration variation of that gain (cable re-tensioning, motor heating,
     /// a re-mounted tool), relative; the draw is clamped to ±2.5 std. In 0 … 0.3; default 0.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact")]
     pub torque_gain_spread: [f64; CHAIN_JOINTS],
     /// Load-dependent transmission friction: a fraction of the contact torque's magnitude, opposing
     /// the joint's motion (cable and capstan friction grow with tension). In 0 … 0.5; default 0.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "exact")]
     pub load_friction: [f64; CHAIN_JOINTS],
 }
 
@@ -497,15 +530,17 @@ impl Scenario {
 
     /// Reads, parses and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
+        let bytes =
+            std::fs::read(path).map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
+        let text = haptics_runtime::validate::utf8_text(bytes)
+            .map_err(|source| ScenarioError::NotUtf8 { path: path.display().to_string(), source })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
     /// Parses and validates scenario text; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
         let spec: ScenarioSpec = toml::from_str(text)
-            .map_err(|e| ScenarioError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
+            .map_err(|e| ScenarioError::Parse { origin: origin.to_owned(), message: parse_message(text, &e) })?;
         Self::from_spec(spec, origin)
     }
 
@@ -615,12 +650,43 @@ impl Scenario {
     }
 }
 
+/// A TOML error as the user needs it. A missing section or key is reported by toml at the span of
+/// the table that lacks it, which for a top-level section is the whole file ("line 1"); name the
+/// dotted path instead.
+fn parse_message(text: &str, e: &toml::de::Error) -> String {
+    let msg = e.message();
+    let Some(field) = msg.strip_prefix("missing field `").and_then(|m| m.split('`').next()) else {
+        return e.to_string();
+    };
+    const SECTIONS: [&str; 9] =
+        ["demonstrations", "split", "arms", "tissue", "motion", "controller", "dynamics", "sensor", "viewpoints"];
+    let start = e.span().map_or(0, |s| s.start);
+    // The table the field is missing from: the last `[header]` at or before the span.
+    let header = text
+        .get(..start.min(text.len()))
+        .and_then(|before| {
+            let line_start = text[start.min(text.len())..].lines().next().filter(|l| l.trim_start().starts_with('['));
+            line_start.or_else(|| before.lines().rev().find(|l| l.trim_start().starts_with('[')))
+        })
+        .map(|l| l.trim().trim_start_matches('[').split(']').next().unwrap_or("").trim().to_owned())
+        .filter(|h| !h.is_empty() && start > 0);
+    match header {
+        Some(h) => format!("missing key `{h}.{field}` (required in [{h}]; see config/suites/README.md)"),
+        None if SECTIONS.contains(&field) => {
+            let brackets =
+                if matches!(field, "arms" | "viewpoints") { format!("[[{field}]]") } else { format!("[{field}]") };
+            format!("missing section {brackets} (required; see config/suites/README.md)")
+        }
+        None => format!("missing top-level key `{field}` (required; see config/suites/README.md)"),
+    }
+}
+
 /// Collects every problem of a spec, each under its key.
 fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.range("surface_z_m", s.surface_z_m, -0.30, 0.0);
 
     let d = &s.demonstrations;
-    p.count("demonstrations.count", u64::from(d.count), 1, 10_000);
+    p.count("demonstrations.count", u64::from(d.count), 1, u64::from(MAX_DEMONSTRATIONS));
     check_range(p, "demonstrations.duration_s", d.duration_s, true);
     if d.duration_s[1].is_finite() && d.duration_s[1] > 600.0 {
         p.push("demonstrations.duration_s", "must be at most 600 s per demonstration");
@@ -682,6 +748,7 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     t.k_z_compression_n_per_m.check(p, "tissue.k_z_compression_n_per_m");
     p.range("tissue.plastic_fraction", t.plastic_fraction, 0.0, 1.0);
     check_range(p, "tissue.plastic_time_constant_s", t.plastic_time_constant_s, true);
+    check_upper(p, "tissue.plastic_time_constant_s", t.plastic_time_constant_s, 0.01, 1000.0);
 
     let m = &s.motion;
     p.range("motion.workspace_radius_m", m.workspace_radius_m, 0.0, 0.05);
@@ -690,6 +757,7 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     check_range(p, "motion.pull_height_m", m.pull_height_m, true);
     check_range(p, "motion.lateral_m", m.lateral_m, false);
     check_range(p, "motion.speed_m_per_s", m.speed_m_per_s, true);
+    check_upper(p, "motion.speed_m_per_s", m.speed_m_per_s, 1e-4, 0.5);
     if m.hover_height_m[1] > 0.05 || m.press_depth_m[1] > 0.02 || m.pull_height_m[1] > 0.03 {
         p.push("motion", "heights must stay within the benchtop: hover <= 0.05 m, press <= 0.02 m, pull <= 0.03 m");
     }
@@ -712,7 +780,8 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
     p.range("controller.bandwidth_hz", c.bandwidth_hz, 0.5, 100.0);
     p.range("controller.damping_ratio", c.damping_ratio, 0.3, 3.0);
     for (j, k) in c.joint_stiffness.iter().enumerate() {
-        p.positive(&format!("controller.joint_stiffness[{j}]"), *k);
+        // N·m/rad (revolute) or N/m (insertion): a compliant wrist to a near-rigid insertion.
+        p.range(&format!("controller.joint_stiffness[{j}]"), *k, 0.1, 1e6);
     }
 
     let dy = &s.dynamics;
@@ -725,7 +794,8 @@ fn validate(s: &ScenarioSpec, p: &mut Problems) {
         ("effort_drift", &dy.effort_drift),
     ] {
         for (j, v) in values.iter().enumerate() {
-            p.non_negative(&format!("dynamics.{name}[{j}]"), *v);
+            // N·m or N: a dVRK's unmodelled terms are below 1; 10 leaves room for a bad arm.
+            p.range(&format!("dynamics.{name}[{j}]"), *v, 0.0, 10.0);
         }
     }
     for (name, values, lo, hi) in [
@@ -792,6 +862,9 @@ pub(crate) fn workspace_corners(s: &ScenarioSpec, arm: &ArmSpec) -> Vec<[f64; 3]
     }
     corners
 }
+
+#[cfg(test)]
+mod fuzz;
 
 #[cfg(test)]
 mod tests {
@@ -925,5 +998,81 @@ mod tests {
         let kinds = |k: DemoKind| demos.iter().filter(|d| d.kind == k).count();
         assert!(kinds(DemoKind::Palpation) > 10 && kinds(DemoKind::Retraction) > 10);
         assert!(matches!(Scenario::suite("nope"), Err(ScenarioError::UnknownSuite(_))));
+    }
+
+    fn parse_error(text: &str) -> String {
+        match Scenario::from_toml_str(text, "test.toml") {
+            Err(e @ ScenarioError::Parse { .. }) => e.to_string(),
+            other => panic!("expected a parse error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn fixed_length_arrays_must_have_exactly_their_length() {
+        let eye = silicone_text().replacen("eye_m = [", "eye_m = [0.0, ", 1);
+        let err = parse_error(&eye);
+        assert!(err.contains("eye_m") && err.contains("exactly 3 values, got 4"), "{err}");
+        let joints = silicone_text().replace("joint_stiffness = [40.0,", "joint_stiffness = [40.0, 40.0,");
+        let err = parse_error(&joints);
+        assert!(err.contains("joint_stiffness") && err.contains("exactly 6 values, got 7"), "{err}");
+        let range = silicone_text().replace("speed_m_per_s = [0.006,", "speed_m_per_s = [0.006, 0.007,");
+        let err = parse_error(&range);
+        assert!(err.contains("speed_m_per_s") && err.contains("exactly 2 values, got 3"), "{err}");
+    }
+
+    #[test]
+    fn a_missing_section_or_key_is_named() {
+        let no_sensor: String = silicone_text()
+            .lines()
+            .filter(|l| !l.starts_with("[sensor]") && !l.starts_with("noise_n") && !l.starts_with("bias_n"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let err = parse_error(&no_sensor);
+        assert!(err.contains("missing section [sensor]") && !err.contains("line 1"), "{err}");
+        let no_count: String =
+            silicone_text().lines().filter(|l| !l.starts_with("count =")).map(|l| format!("{l}\n")).collect();
+        let err = parse_error(&no_count);
+        assert!(err.contains("missing key `demonstrations.count`"), "{err}");
+        let no_seed: String =
+            silicone_text().lines().filter(|l| !l.starts_with("seed =")).map(|l| format!("{l}\n")).collect();
+        let err = parse_error(&no_seed);
+        assert!(err.contains("missing top-level key `seed`"), "{err}");
+    }
+
+    #[test]
+    fn stiffness_outside_the_plausible_range_is_named() {
+        let k = "k_x_n_per_m = { mean = 168.0, std = 47.0, min = 60.0, max = 320.0 }";
+        assert!(silicone_text().contains(k));
+        for (mean, max) in [("1e6", "1e7"), ("1e9", "1e9"), ("nan", "320.0")] {
+            let text = silicone_text()
+                .replace(k, &format!("k_x_n_per_m = {{ mean = {mean}, std = 47.0, min = 60.0, max = {max} }}"));
+            let keys = problem_keys(&text);
+            assert!(keys.iter().any(|k| k == "tissue.k_x_n_per_m.mean"), "{mean}: {keys:?}");
+        }
+        // 1e5 N/m (the documented maximum) is accepted.
+        let text = silicone_text().replace(k, "k_x_n_per_m = { mean = 1e5, std = 0.0, min = 5e4, max = 1e5 }");
+        Scenario::from_toml_str(&text, "t").unwrap_or_else(|e| panic!("{e}"));
+    }
+
+    #[test]
+    fn demonstration_counts_are_bounded() {
+        let text = silicone_text().replace("count = 46", "count = 10000").replace("test = 22", "test = 9976");
+        let keys = problem_keys(&text);
+        assert_eq!(keys, ["demonstrations.count"]);
+        let err = Scenario::from_toml_str(&text, "t").unwrap_err().to_string();
+        assert!(err.contains("1..=1000") && err.contains("10000"), "{err}");
+    }
+
+    #[test]
+    fn invalid_utf8_names_the_file_and_the_position() {
+        let dir = std::env::temp_dir().join(format!("haptics-scen-utf8-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bad.toml");
+        let mut bytes = b"name = \"x\"\nseed = 4\xff\n".to_vec();
+        bytes.extend_from_slice(silicone_text().as_bytes());
+        std::fs::write(&path, bytes).unwrap();
+        let err = Scenario::from_file(&path).unwrap_err().to_string();
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(err.contains("bad.toml") && err.contains("line 2, column 9"), "{err}");
     }
 }

@@ -20,10 +20,13 @@ pub enum TissueLook {
 #[serde(deny_unknown_fields)]
 pub struct Viewpoint {
     /// Midpoint between the two camera centres.
+    #[serde(deserialize_with = "haptics_runtime::validate::exact")]
     pub eye_m: [f64; 3],
     /// Point the optical axis passes through.
+    #[serde(deserialize_with = "haptics_runtime::validate::exact")]
     pub look_at_m: [f64; 3],
     /// Which way is up in the image (projected onto the image plane).
+    #[serde(deserialize_with = "haptics_runtime::validate::exact")]
     pub up: [f64; 3],
     /// Distance between the left and right camera centres.
     pub baseline_m: f64,

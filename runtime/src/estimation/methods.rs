@@ -157,6 +157,7 @@ impl PosDiffParams {
 #[serde(deny_unknown_fields, default)]
 pub struct FullVisionParams {
     /// Gain `[x, y, z+, z-]` from normalised displacement (unitless) to force.
+    #[serde(deserialize_with = "crate::validate::exact")]
     pub gain_n: [f64; DIRECTIONS],
 }
 
