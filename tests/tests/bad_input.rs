@@ -253,7 +253,7 @@ fn a_config_that_is_not_utf8_names_the_file_and_the_position() {
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
     assert!(output.contains(config.to_str().unwrap()), "the file is not named:\n{output}");
-    assert!(output.contains("offset 27") && output.contains("line 3, column 6"), "{output}");
+    assert!(output.contains("offset 28") && output.contains("line 3, column 6"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

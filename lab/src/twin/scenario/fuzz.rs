@@ -116,7 +116,8 @@ proptest! {
         match Scenario::from_toml_str(&text, &origin) {
             Ok(s) => simulate_finite(&s, demo, 1000)?,
             Err(e) => {
-                prop_assert!(matches!(e, ScenarioError::Parse { .. } | ScenarioError::Invalid { .. }));
+                let expected = matches!(e, ScenarioError::Parse { .. } | ScenarioError::Invalid { .. });
+                prop_assert!(expected, "an unexpected kind of error: {}", e);
                 prop_assert!(e.to_string().contains(&origin), "the error does not name the scenario: {}", e);
             }
         }
@@ -128,7 +129,7 @@ proptest! {
         demo in any::<Index>(),
     ) {
         let mut spec = Scenario::suite("silicone").unwrap().spec().clone();
-        let fixed = |k: f64| NormalRange { mean: k, std: 0.0, min: k, max: k };
+        let fixed = |k: f64| NormalRange { mean: k, std: 0.0, min: STIFFNESS_MIN_N_PER_M, max: STIFFNESS_MAX_N_PER_M };
         spec.tissue.k_x_n_per_m = fixed(k_n_per_m[0]);
         spec.tissue.k_y_n_per_m = fixed(k_n_per_m[1]);
         spec.tissue.k_z_tension_n_per_m = fixed(k_n_per_m[2]);
