@@ -43,7 +43,7 @@ fn shipped_config(name: &str, dir: &Path, instance: &str) -> PathBuf {
     let mut table: toml::Table = std::fs::read_to_string(config_dir.join(name)).unwrap().parse().unwrap();
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
     if let Some(models) = table.get_mut("vision").and_then(|v| v.get_mut("models")).and_then(|m| m.as_table_mut()) {
-        for model in models.values_mut() {
+        for (_, model) in models.iter_mut() {
             if let Some(file) = model.get("file").and_then(|f| f.as_str()) {
                 let absolute = config_dir.join(file).to_str().unwrap().to_owned();
                 model.as_table_mut().unwrap().insert("file".into(), absolute.into());
@@ -325,14 +325,20 @@ fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     assert!(ticks.len() > 59_000, "{} ticks", ticks.len());
     let (episodes, bridged) = spurious_fades(&ticks);
     let fading = !fault_flags::INFORMATIONAL & !fault_flags::SHUTTING_DOWN;
-    let faulted = ticks
-        .iter()
-        .filter(|t| t.faults & fading & !fault_flags::NO_VISION_YET & !fault_flags::NO_KINEMATICS_YET != 0)
-        .count();
+    // Which bits faded, for the diagnosis (on a loaded machine: VISION_STALE, frames older
+    // than force.estimator.vision_stale_ms).
+    let mut by_bit = [0usize; 16];
+    for t in &ticks {
+        for (b, n) in by_bit.iter_mut().enumerate() {
+            *n += usize::from(t.faults & fading & (1 << b) != 0);
+        }
+    }
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
-        "fault-free 60 s with vision: {} ticks, {episodes} fade episodes, {faulted} faulted ticks, {bridged} bridged ticks",
-        ticks.len()
+        "fault-free 60 s with vision: {} ticks, {episodes} fade episodes, faulted ticks by bit {by_bit:?}, {bridged} bridged ticks, load average {}",
+        ticks.len(),
+        load.trim()
     );
-    assert_eq!(episodes, 0, "spurious fades in a fault-free run with vision ({bridged} bridged ticks)");
+    assert_eq!(episodes, 0, "spurious fades in a fault-free run with vision (ticks by bit {by_bit:?}, load {load})");
     assert!(output.contains("records_lost=0"), "{output}");
 }
