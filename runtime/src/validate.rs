@@ -109,6 +109,22 @@ where
     deserializer.deserialize_seq(Exact::<T, N>(std::marker::PhantomData))
 }
 
+/// [`exact`] for an optional list of fixed-length arrays (`tactor_directions = [[1, 0, 0], ...]`).
+pub fn exact_list<'de, D, T, const N: usize>(deserializer: D) -> Result<Option<Vec<[T; N]>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    struct Item<T, const N: usize>([T; N]);
+    impl<'de, T: serde::Deserialize<'de>, const N: usize> serde::Deserialize<'de> for Item<T, N> {
+        fn deserialize<D2: serde::Deserializer<'de>>(d: D2) -> Result<Self, D2::Error> {
+            exact(d).map(Item)
+        }
+    }
+    let items: Option<Vec<Item<T, N>>> = serde::Deserialize::deserialize(deserializer)?;
+    Ok(items.map(|v| v.into_iter().map(|Item(a)| a).collect()))
+}
+
 /// Where a text file stops being UTF-8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("is not UTF-8 text: invalid byte at offset {byte} (line {line}, column {column})")]

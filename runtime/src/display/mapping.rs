@@ -104,6 +104,7 @@ pub struct MappingParams {
     /// Rotation of tactor 0 from the plane's first axis, degrees.
     pub tactor_phase_deg: f64,
     /// `layout = "tactors"`: explicit tactor directions along base axes (normalised on load).
+    #[serde(deserialize_with = "crate::validate::exact_list")]
     pub tactor_directions: Option<Vec<[f64; 3]>>,
     pub modulation: Modulation,
     /// Carrier frequency of `modulation = "amplitude"`.
