@@ -313,7 +313,10 @@ fn a_bad_scenario_fails_before_any_service_starts() {
 
 /// The main job (config/default.toml: the twin, real ONNX keypoint, contact and position models,
 /// vision on) for 60 s on the machine's cores: not one fade. 60 s of run time would push this
-/// suite past ~2 min, hence ignored by default.
+/// suite past ~2 min, hence ignored by default. On a machine loaded beyond its cores by other
+/// jobs the frames can age past `force.estimator.vision_stale_ms` (250 ms) and fade on
+/// VISION_STALE (a true stale, not a spurious one): the failure message gives the faulted ticks
+/// by bit and the load average.
 #[test]
 #[ignore = "60 s; run with --ignored"]
 fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
@@ -328,7 +331,8 @@ fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     // Which bits faded, for the diagnosis (on a loaded machine: VISION_STALE, frames older
     // than force.estimator.vision_stale_ms).
     let mut by_bit = [0usize; 16];
-    for t in &ticks {
+    let first_healthy = ticks.iter().position(|t| t.faults & fading == 0).unwrap();
+    for t in ticks[first_healthy..].iter().take_while(|t| t.faults & fault_flags::SHUTTING_DOWN == 0) {
         for (b, n) in by_bit.iter_mut().enumerate() {
             *n += usize::from(t.faults & fading & (1 << b) != 0);
         }
