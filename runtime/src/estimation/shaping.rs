@@ -41,7 +41,7 @@ impl Default for ShapingParams {
             max_rate_n_per_s: 200.0,
             lowpass_cutoff_hz: 0.0,
             fault_fade_ms: 100.0,
-            fast_fault_fade_ms: 3.0,
+            fast_fault_fade_ms: 2.0,
             shutdown_fade_ms: 200.0,
         }
     }
