@@ -215,6 +215,11 @@ pub enum ContactCode {
     Releasing = 2,
 }
 
+impl ContactCode {
+    /// Every code with its name, for recordings' schema.
+    pub const NAMES: [(u32, &str); 3] = [(0, "free"), (1, "in-contact"), (2, "releasing")];
+}
+
 /// Fault bits of a [`ForceCommand`]; any of them fades force to zero.
 pub mod fault_flags {
     pub const VISION_STALE: u32 = 1 << 0;
@@ -243,6 +248,27 @@ pub mod fault_flags {
     pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;
     /// Bits that describe the output or the inputs but are no reason to fade.
     pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED;
+    /// Every bit with its name (the constant's), for recordings' schema and status lines.
+    pub const NAMES: [(u32, &str); 12] = [
+        (VISION_STALE, "VISION_STALE"),
+        (KINEMATICS_STALE, "KINEMATICS_STALE"),
+        (NON_FINITE_INPUT, "NON_FINITE_INPUT"),
+        (NO_VISION_YET, "NO_VISION_YET"),
+        (NO_KINEMATICS_YET, "NO_KINEMATICS_YET"),
+        (CLAMPED, "CLAMPED"),
+        (RATE_LIMITED, "RATE_LIMITED"),
+        (SHUTTING_DOWN, "SHUTTING_DOWN"),
+        (KINEMATICS_DEAD, "KINEMATICS_DEAD"),
+        (CAMERA_DEAD, "CAMERA_DEAD"),
+        (VISION_DEAD, "VISION_DEAD"),
+        (KINEMATICS_BRIDGED, "KINEMATICS_BRIDGED"),
+    ];
+
+    /// The names of the set bits, `|`-separated (`-` when none).
+    pub fn describe(bits: u32) -> String {
+        let names: Vec<&str> = NAMES.iter().filter(|(b, _)| bits & b != 0).map(|(_, n)| *n).collect();
+        if names.is_empty() { "-".to_owned() } else { names.join("|") }
+    }
 }
 
 /// The 1 kHz output of force synthesis (force synthesis → displays, recorder).

@@ -1,12 +1,19 @@
 //! Per-stage latency histograms (docs/timing.md, "Latency accounting").
 //!
 //! Histograms are allocated up front, when a service is created; recording is a bounded array
-//! increment that never allocates, so it is safe on the 1 kHz hot path. At exit each service
-//! writes its histograms as one HdrHistogram interval log (V2, deflate-compressed, one tagged
-//! histogram per stage — the format HdrHistogram's own tools read) and a JSON summary.
+//! increment that never allocates, so it is safe on the 1 kHz hot path. Each stage keeps two
+//! histograms: the whole run (summary.json's percentiles) and the current 1 s interval. Once per
+//! second [`StageSet::rotate`] swaps each interval histogram for a spare one (no allocation, a
+//! `try_send` of the full one) and a writer thread encodes it and hands it back reset, so the
+//! encoding (deflate, base64) never runs on the service's loop. At exit each service writes
+//! `<service>.hlog`, an HdrHistogram interval log with the reference writer's header (format
+//! version 1.3, StartTime = the run's start, the column legend) and one tagged interval per stage
+//! per second — a time series HdrHistogram's own tools (HistogramLogAnalyzer, HistogramLogProcessor,
+//! hdr-plot) draw — and `<service>.json`, the whole-run summary.
 //!
 //! Stage names are stable; see ARCHITECTURE.md for the list.
 
+use crate::clock::{self, WallClockAnchor};
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
@@ -19,6 +26,17 @@ use std::time::Duration;
 pub const HIGHEST_TRACKABLE_NS: u64 = 60_000_000_000;
 /// Significant decimal digits of every stage histogram.
 pub const SIGNIFICANT_DIGITS: u8 = 3;
+/// Length of one interval of the `.hlog` time series.
+pub const INTERVAL_NS: u64 = 1_000_000_000;
+/// Spare interval histograms per stage (in flight to the writer thread or waiting for a rotation).
+const SPARES_PER_STAGE: usize = 2;
+/// The most stages a set may have (sizes the writer channels, which are allocated up front).
+pub const MAX_STAGES: usize = 32;
+/// The reference writer's column legend (HdrHistogram's `HistogramLogWriter.outputLegend`).
+pub const HLOG_LEGEND: &str =
+    "\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"";
+/// The format version line of the reference writer.
+pub const HLOG_VERSION_LINE: &str = "#[Histogram log format version 1.3]";
 
 /// Errors writing latency reports.
 #[derive(Debug, thiserror::Error)]
@@ -70,34 +88,144 @@ pub struct ServiceReport {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StageId(usize);
 
+/// A finished interval of one stage, on its way to the writer thread.
+struct Finished {
+    tag: &'static str,
+    /// Seconds since the log's StartTime.
+    start: Duration,
+    length: Duration,
+    hist: Histogram<u64>,
+}
+
+/// What the writer thread returns at the end: the encoded interval lines, or the first error.
+type WriterResult = Result<Vec<u8>, String>;
+
+/// The writer thread: encodes finished intervals into interval-log lines, returns their
+/// histograms reset.
+struct IntervalWriter {
+    finished: crossbeam_channel::Sender<Finished>,
+    spares: crossbeam_channel::Receiver<Histogram<u64>>,
+    /// The spare side, kept to seed spares when a stage is added.
+    spare_tx: crossbeam_channel::Sender<Histogram<u64>>,
+    handle: std::thread::JoinHandle<WriterResult>,
+}
+
+#[allow(clippy::expect_used, reason = "the bounds are constants that hdrhistogram accepts (tested)")]
+fn new_histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, HIGHEST_TRACKABLE_NS, SIGNIFICANT_DIGITS)
+        .expect("constant histogram bounds are valid")
+}
+
+/// Appends one tagged interval line to `out`.
+fn encode_interval(
+    out: &mut Vec<u8>,
+    serializer: &mut V2DeflateSerializer,
+    tag: &str,
+    start: Duration,
+    length: Duration,
+    hist: &Histogram<u64>,
+) -> Result<(), String> {
+    let mut writer = IntervalLogWriterBuilder::new().begin_log_with(out, serializer).map_err(|e| e.to_string())?;
+    writer.write_histogram(hist, start, length, Tag::new(tag)).map_err(|e| format!("stage `{tag}`: {e:?}"))
+}
+
+impl IntervalWriter {
+    fn start() -> Option<Self> {
+        let (finished, finished_rx) = crossbeam_channel::bounded::<Finished>(MAX_STAGES * SPARES_PER_STAGE);
+        let (spare_tx, spares) = crossbeam_channel::bounded::<Histogram<u64>>(MAX_STAGES * SPARES_PER_STAGE);
+        let back = spare_tx.clone();
+        let handle = std::thread::Builder::new()
+            .name("hlog-writer".into())
+            .spawn(move || {
+                let mut text = Vec::with_capacity(64 * 1024);
+                let mut serializer = V2DeflateSerializer::new();
+                let mut error = None;
+                for mut f in finished_rx {
+                    if error.is_none()
+                        && let Err(e) = encode_interval(&mut text, &mut serializer, f.tag, f.start, f.length, &f.hist)
+                    {
+                        error = Some(e);
+                    }
+                    f.hist.reset();
+                    let _ = back.try_send(f.hist);
+                }
+                error.map_or(Ok(text), Err)
+            })
+            .ok()?;
+        Some(Self { finished, spares, spare_tx, handle })
+    }
+}
+
 /// A service's latency histograms, one per stage, allocated up front.
 pub struct StageSet {
     service: &'static str,
     names: Vec<&'static str>,
+    /// Whole-run histograms.
     hists: Vec<Histogram<u64>>,
+    /// Current-interval histograms.
+    interval: Vec<Histogram<u64>>,
+    /// Monotonic start of each stage's current interval.
+    interval_start_ns: Vec<u64>,
     started_ns: u64,
+    anchor: WallClockAnchor,
+    /// Monotonic time of the next rotation.
+    next_rotation_ns: u64,
+    /// None when the thread could not be started: intervals then merge into one at exit.
+    writer: Option<IntervalWriter>,
 }
 
 impl StageSet {
-    /// Creates an empty set for `service`; `started_ns` is the monotonic start of recording.
+    /// Creates an empty set for `service`; `started_ns` is the monotonic start of recording
+    /// (moved to the run's epoch by [`Self::begin`]).
     pub fn new(service: &'static str, started_ns: u64) -> Self {
-        Self { service, names: Vec::new(), hists: Vec::new(), started_ns }
+        Self {
+            service,
+            names: Vec::new(),
+            hists: Vec::new(),
+            interval: Vec::new(),
+            interval_start_ns: Vec::new(),
+            started_ns,
+            anchor: WallClockAnchor::of(started_ns),
+            next_rotation_ns: started_ns + INTERVAL_NS,
+            writer: IntervalWriter::start(),
+        }
     }
 
-    /// Allocates the histogram of a stage (at set-up, never on the hot path).
-    #[allow(clippy::expect_used, reason = "the bounds are constants that hdrhistogram accepts (tested)")]
+    /// Starts the time series at the run's epoch (monotonic): the log's StartTime, and the start
+    /// of its first interval.
+    pub fn begin(&mut self, epoch_ns: u64) {
+        self.started_ns = epoch_ns;
+        self.anchor = WallClockAnchor::of(epoch_ns);
+        self.interval_start_ns.iter_mut().for_each(|s| *s = epoch_ns);
+        self.next_rotation_ns = epoch_ns + INTERVAL_NS;
+    }
+
+    /// The wall-clock anchor of the log's StartTime.
+    pub fn anchor(&self) -> WallClockAnchor {
+        self.anchor
+    }
+
+    /// Allocates the histograms of a stage (at set-up, never on the hot path). A set holds at
+    /// most [`MAX_STAGES`]; more still record but share the writer's spares.
     pub fn add(&mut self, name: &'static str) -> StageId {
-        let hist = Histogram::new_with_bounds(1, HIGHEST_TRACKABLE_NS, SIGNIFICANT_DIGITS)
-            .expect("constant histogram bounds are valid");
         self.names.push(name);
-        self.hists.push(hist);
+        self.hists.push(new_histogram());
+        self.interval.push(new_histogram());
+        self.interval_start_ns.push(self.started_ns);
+        if let Some(w) = &self.writer {
+            for _ in 0..SPARES_PER_STAGE {
+                let _ = w.spare_tx.try_send(new_histogram());
+            }
+        }
         StageId(self.hists.len() - 1)
     }
 
     /// Records one duration. Hot path: no allocation; out-of-range values saturate.
     #[inline]
     pub fn record(&mut self, stage: StageId, ns: u64) {
-        self.hists[stage.0].saturating_record(ns.max(1));
+        let ns = ns.max(1);
+        self.hists[stage.0].saturating_record(ns);
+        self.interval[stage.0].saturating_record(ns);
     }
 
     /// Records `later_ns − earlier_ns`, or nothing when the clock order is wrong (an unset stamp).
@@ -108,19 +236,77 @@ impl StageSet {
         }
     }
 
-    /// The histogram of a stage.
+    /// Ends the current interval of every stage when a second (or more) has passed since it
+    /// began: call it from every loop, once per iteration. Cheap when no interval is due (one
+    /// comparison); when one is, each stage's histogram is swapped for a spare and sent to the
+    /// writer thread — no allocation, no encoding here. An interval whose spare is not back yet
+    /// simply goes on into the next second (it is then longer than 1 s in the log).
+    #[inline]
+    pub fn rotate(&mut self, now_ns: u64) {
+        if now_ns < self.next_rotation_ns {
+            return;
+        }
+        self.rotate_due(now_ns);
+    }
+
+    fn rotate_due(&mut self, now_ns: u64) {
+        // The boundary: the last whole second after the start that `now_ns` passed.
+        let boundary = self.started_ns + (now_ns.saturating_sub(self.started_ns) / INTERVAL_NS) * INTERVAL_NS;
+        self.next_rotation_ns = boundary + INTERVAL_NS;
+        let Some(w) = &self.writer else { return };
+        for i in 0..self.interval.len() {
+            let begin = self.interval_start_ns[i];
+            if boundary <= begin {
+                continue;
+            }
+            let Ok(spare) = w.spares.try_recv() else { continue };
+            let hist = std::mem::replace(&mut self.interval[i], spare);
+            let finished = Finished {
+                tag: self.names[i],
+                start: Duration::from_nanos(begin.saturating_sub(self.started_ns)),
+                length: Duration::from_nanos(boundary - begin),
+                hist,
+            };
+            match w.finished.try_send(finished) {
+                Ok(()) => self.interval_start_ns[i] = boundary,
+                Err(e) => {
+                    // Not expected (the channels hold every histogram); keep the data.
+                    let back = std::mem::replace(&mut self.interval[i], e.into_inner().hist);
+                    let _ = w.spare_tx.try_send(back);
+                }
+            }
+        }
+    }
+
+    /// The histogram of a stage (the whole run).
     pub fn histogram(&self, stage: StageId) -> &Histogram<u64> {
         &self.hists[stage.0]
     }
 
-    /// Summaries of every stage, by name.
+    /// Summaries of every stage, by name (the whole run).
     pub fn summaries(&self) -> BTreeMap<String, StageSummary> {
         self.names.iter().zip(&self.hists).map(|(n, h)| ((*n).to_owned(), StageSummary::of(h))).collect()
     }
 
-    /// Writes `<dir>/<service>.hlog` (HdrHistogram interval log) and `<dir>/<service>.json`.
+    /// The `.hlog` header: a comment, the format version, StartTime (the run's start, with its
+    /// date), BaseTime (= StartTime: interval timestamps are seconds since it) and the legend.
+    pub fn hlog_header(&self) -> String {
+        let start_s = self.anchor.realtime_unix_ns as f64 / 1e9;
+        format!(
+            "#[haptics runtime: latency of service {} in ns (Interval_Max too), one interval per stage per second, Tag = stage]\n\
+             {HLOG_VERSION_LINE}\n\
+             #[StartTime: {start_s:.3} (seconds since epoch), {}]\n\
+             #[BaseTime: {start_s:.3} (seconds since epoch)]\n\
+             {HLOG_LEGEND}\n",
+            self.service,
+            clock::utc_date_string(self.anchor.realtime_unix_ns)
+        )
+    }
+
+    /// Writes `<dir>/<service>.hlog` (HdrHistogram interval log, the intervals so far plus the
+    /// last, partial one) and `<dir>/<service>.json`. Call once, at exit.
     pub fn write_reports(
-        &self,
+        &mut self,
         dir: &Path,
         now_ns: u64,
         counters: &[(&str, u64)],
@@ -131,23 +317,22 @@ impl StageSet {
         };
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let hlog_path = dir.join(format!("{}.hlog", self.service));
-        let mut text = Vec::new();
+        let encode_err =
+            |message: String| ReportWriteError::Encode { path: hlog_path.clone(), stage: "interval".into(), message };
+        let mut text = self.hlog_header().into_bytes();
+        if let Some(w) = self.writer.take() {
+            drop(w.finished);
+            let lines = w.handle.join().map_err(|_| encode_err("the hlog writer thread panicked".into()))?;
+            text.extend_from_slice(&lines.map_err(encode_err)?);
+        }
+        // The last, partial interval of every stage (the whole run's, had the writer failed to start).
         let mut serializer = V2DeflateSerializer::new();
-        {
-            let mut writer = IntervalLogWriterBuilder::new()
-                .add_comment(&format!("haptics runtime: latency of service {} in ns", self.service))
-                .with_start_time(std::time::SystemTime::now())
-                .begin_log_with(&mut text, &mut serializer)
-                .map_err(io_err(&hlog_path))?;
-            let duration = Duration::from_nanos(now_ns.saturating_sub(self.started_ns));
-            for (name, hist) in self.names.iter().zip(&self.hists) {
-                let tag = Tag::new(name);
-                writer.write_histogram(hist, Duration::ZERO, duration, tag).map_err(|e| ReportWriteError::Encode {
-                    path: hlog_path.clone(),
-                    stage: (*name).to_owned(),
-                    message: format!("{e:?}"),
-                })?;
-            }
+        for i in 0..self.names.len() {
+            let begin = self.interval_start_ns[i];
+            let start = Duration::from_nanos(begin.saturating_sub(self.started_ns));
+            let length = Duration::from_nanos(now_ns.saturating_sub(begin));
+            encode_interval(&mut text, &mut serializer, self.names[i], start, length, &self.interval[i])
+                .map_err(encode_err)?;
         }
         std::fs::write(&hlog_path, &text).map_err(io_err(&hlog_path))?;
         let report = ServiceReport {
@@ -165,11 +350,29 @@ impl StageSet {
     }
 }
 
-/// Reads the histograms of an interval log written by [`StageSet::write_reports`], by tag.
-pub fn read_hlog(bytes: &[u8]) -> Result<BTreeMap<String, Histogram<u64>>, String> {
+/// One interval of an interval log.
+#[derive(Debug, Clone)]
+pub struct HlogInterval {
+    pub tag: String,
+    /// Seconds since the log's BaseTime (here: its StartTime).
+    pub start: Duration,
+    pub length: Duration,
+    pub hist: Histogram<u64>,
+}
+
+/// An interval log's StartTime (seconds since the UNIX epoch) and intervals, in file order.
+#[derive(Debug, Clone, Default)]
+pub struct HlogContents {
+    pub start_time_s: Option<f64>,
+    pub base_time_s: Option<f64>,
+    pub intervals: Vec<HlogInterval>,
+}
+
+/// Parses an interval log written by [`StageSet::write_reports`] (or any V2 interval log).
+pub fn read_hlog_intervals(bytes: &[u8]) -> Result<HlogContents, String> {
     use hdrhistogram::serialization::Deserializer;
     use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
-    let mut out = BTreeMap::new();
+    let mut out = HlogContents::default();
     let mut deserializer = Deserializer::new();
     for entry in IntervalLogIterator::new(bytes) {
         match entry.map_err(|e| format!("interval log does not parse: {e:?}"))? {
@@ -179,9 +382,24 @@ pub fn read_hlog(bytes: &[u8]) -> Result<BTreeMap<String, Histogram<u64>>, Strin
                     .deserialize(&mut std::io::Cursor::new(decoded))
                     .map_err(|e| format!("histogram does not decode: {e:?}"))?;
                 let tag = ilh.tag().map(|t| t.as_str().to_owned()).unwrap_or_default();
-                out.insert(tag, hist);
+                out.intervals.push(HlogInterval { tag, start: ilh.start_timestamp(), length: ilh.duration(), hist });
             }
-            LogEntry::StartTime(_) | LogEntry::BaseTime(_) => {}
+            LogEntry::StartTime(t) => out.start_time_s = Some(t.as_secs_f64()),
+            LogEntry::BaseTime(t) => out.base_time_s = Some(t.as_secs_f64()),
+        }
+    }
+    Ok(out)
+}
+
+/// Reads the histograms of an interval log, every tag's intervals merged (the whole run).
+pub fn read_hlog(bytes: &[u8]) -> Result<BTreeMap<String, Histogram<u64>>, String> {
+    let mut out: BTreeMap<String, Histogram<u64>> = BTreeMap::new();
+    for interval in read_hlog_intervals(bytes)?.intervals {
+        match out.get_mut(&interval.tag) {
+            Some(merged) => merged.add(&interval.hist).map_err(|e| format!("tag `{}`: {e:?}", interval.tag))?,
+            None => {
+                out.insert(interval.tag, interval.hist);
+            }
         }
     }
     Ok(out)
@@ -230,6 +448,7 @@ mod tests {
     #[test]
     fn reports_round_trip_through_the_interval_log() {
         let mut set = StageSet::new("unit", 0);
+        set.begin(0);
         let a = set.add("stage.a");
         let b = set.add("stage.b");
         for i in 1..=1000 {
@@ -246,10 +465,80 @@ mod tests {
         let p50 = report.stages["stage.a"].p50_ns;
         assert!((499_000..=501_000).contains(&p50), "p50 {p50}");
         let logs = read_hlog(&std::fs::read(dir.join("unit.hlog")).unwrap()).unwrap();
+        assert_eq!(logs["stage.b"].len(), 1);
         assert_eq!(logs["stage.a"].len(), 1000);
         assert_eq!(logs["stage.a"].max(), set.histogram(a).max());
         let json: ServiceReport = serde_json::from_slice(&std::fs::read(dir.join("unit.json")).unwrap()).unwrap();
         assert_eq!(json, report);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn intervals_rotate_once_per_second_and_merge_to_the_whole_run() {
+        let t0 = clock::now_ns();
+        let mut set = StageSet::new("unit-rotate", t0);
+        set.begin(t0);
+        let a = set.add("stage.a");
+        let b = set.add("stage.b");
+        // 3.5 s of simulated time, one sample per simulated ms, rotation called every ms.
+        for ms in 0..3500u64 {
+            let now = t0 + ms * 1_000_000;
+            set.record(a, 1000 + ms);
+            if ms % 2 == 0 {
+                set.record(b, 5000);
+            }
+            set.rotate(now);
+            if ms % 100 == 0 {
+                // Give the writer thread time to hand spares back (it does in µs in practice).
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("haptics-latency-rotate-{}", std::process::id()));
+        set.write_reports(&dir, t0 + 3_500_000_000, &[]).unwrap();
+        let bytes = std::fs::read(dir.join("unit-rotate.hlog")).unwrap();
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[1], HLOG_VERSION_LINE);
+        assert!(lines[2].starts_with("#[StartTime: ") && lines[2].contains("(seconds since epoch), "), "{}", lines[2]);
+        assert!(lines[3].starts_with("#[BaseTime: "), "{}", lines[3]);
+        assert_eq!(lines[4], HLOG_LEGEND);
+        let log = read_hlog_intervals(&bytes).unwrap();
+        let start = log.start_time_s.unwrap();
+        assert!((start - set.anchor().realtime_unix_ns as f64 / 1e9).abs() < 0.01);
+        for tag in ["stage.a", "stage.b"] {
+            let mine: Vec<&HlogInterval> = log.intervals.iter().filter(|i| i.tag == tag).collect();
+            assert_eq!(mine.len(), 4, "{tag}: 3 whole seconds and the last half");
+            for (k, i) in mine.iter().enumerate() {
+                assert_eq!(i.start, Duration::from_secs(k as u64), "{tag} interval {k}");
+            }
+            assert_eq!(mine[3].length, Duration::from_millis(500));
+        }
+        let a_counts: Vec<u64> = log.intervals.iter().filter(|i| i.tag == "stage.a").map(|i| i.hist.len()).collect();
+        // Rotation at `now` = k s closes the interval before the sample of ms k·1000 is recorded
+        // in the next loop iteration, so each second holds its own samples (the first one more).
+        assert_eq!(a_counts.iter().sum::<u64>(), 3500, "{a_counts:?}");
+        let merged = read_hlog(&bytes).unwrap();
+        assert_eq!(merged["stage.a"].len(), 3500);
+        assert_eq!(merged["stage.b"].len(), 1750);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn rotation_does_not_allocate_on_the_calling_thread_when_due() {
+        // Spares are preallocated; a due rotation is a swap and a try_send. (The counting
+        // allocator of force-synthesis proves it in the running loop; here: it works when the
+        // spares run out — the interval just goes on.)
+        let mut set = StageSet::new("unit-spares", 0);
+        set.begin(0);
+        let a = set.add("stage.a");
+        for s in 1..=10u64 {
+            set.record(a, 10);
+            set.rotate(s * INTERVAL_NS);
+        }
+        let dir = std::env::temp_dir().join(format!("haptics-latency-spares-{}", std::process::id()));
+        set.write_reports(&dir, 10 * INTERVAL_NS + 1, &[]).unwrap();
+        let merged = read_hlog(&std::fs::read(dir.join("unit-spares.hlog")).unwrap()).unwrap();
+        assert_eq!(merged["stage.a"].len(), 10, "no sample lost whether or not spares were back");
         std::fs::remove_dir_all(dir).unwrap();
     }
 

@@ -113,8 +113,25 @@ fn instance_prefix(instance: &str) -> Result<FileName, NodeCreateError> {
     if !valid {
         return Err(NodeCreateError::InvalidInstance(instance.to_owned()));
     }
-    FileName::new(format!("hx_{instance}_").as_bytes())
+    FileName::new(instance_file_prefix(instance).as_bytes())
         .map_err(|_| NodeCreateError::InvalidInstance(instance.to_owned()))
+}
+
+/// The iceoryx2 global prefix of an instance's files (`hx_<instance>_`), as iceoryx2's
+/// `[global] prefix` config key takes it.
+pub fn instance_file_prefix(instance: &str) -> String {
+    format!("hx_{instance}_")
+}
+
+/// An iceoryx2 config file (TOML) that puts iceoryx2's own tools (`iox2`) into the instance:
+/// only `[global] prefix`, every other key keeps iceoryx2's default, as this runtime's nodes do.
+pub fn iceoryx2_config_toml(instance: &str) -> String {
+    format!(
+        "# iceoryx2 config of the haptics run instance `{instance}`, written by `haptics run`.\n\
+         # iceoryx2's tools read ./config/iceoryx2.toml: `cd <report directory> && iox2 service list`.\n\
+         [global]\nprefix = \"{}\"\n",
+        instance_file_prefix(instance)
+    )
 }
 
 /// Whether `instance` is a valid instance name.
@@ -432,4 +449,22 @@ pub fn remove_stale_resources(instance: &str) -> Result<CleanupReport, NodeCreat
     });
     listed.map_err(|e| NodeCreateError::Node { node: "(listing)".into(), message: e.to_string() })?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_written_iceoryx2_config_parses_to_the_instance_prefix() {
+        let dir = std::env::temp_dir().join(format!("haptics-iox2-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("iceoryx2.toml");
+        std::fs::write(&path, iceoryx2_config_toml("run-1")).unwrap();
+        let file = FilePath::new(path.to_str().unwrap().as_bytes()).unwrap();
+        let parsed = Config::from_file(&file).unwrap();
+        assert_eq!(parsed.global.prefix, instance_config("run-1").unwrap().global.prefix);
+        assert_eq!(parsed.global.prefix.to_string(), "hx_run-1_");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }

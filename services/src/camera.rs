@@ -300,6 +300,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let period_ns = (1e9 / config.camera.fps) as u64;
     let epoch_ns = common::wait_for_epoch(args)?;
+    stages.begin(epoch_ns);
     let (mut published, mut bad_frames, mut late_frames) = (0u64, 0u64, 0u64);
     let mut index = 0u64;
     let mut finished = false;
@@ -336,6 +337,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             }
         }
         index += 1;
+        stages.rotate(clock::now_ns());
         // A frame that took longer than a period pushes the next capture into the past: skip
         // ahead to the current period instead of bursting, and count what was skipped.
         let now = clock::now_ns();
@@ -353,7 +355,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     common::finish(
         args,
-        &stages,
+        &mut stages,
         SERVICE,
         &[("frames_published", published), ("frames_bad", bad_frames), ("frames_not_produced_in_time", late_frames)],
     )

@@ -61,7 +61,12 @@ pub fn wait_for_epoch(args: &ServiceArgs) -> anyhow::Result<u64> {
 
 /// Writes the service's latency report when a directory was given, and prints a one-line summary
 /// on stderr.
-pub fn finish(args: &ServiceArgs, stages: &StageSet, service: &str, counters: &[(&str, u64)]) -> anyhow::Result<()> {
+pub fn finish(
+    args: &ServiceArgs,
+    stages: &mut StageSet,
+    service: &str,
+    counters: &[(&str, u64)],
+) -> anyhow::Result<()> {
     if let Some(dir) = &args.report_dir {
         stages.write_reports(dir, clock::now_ns(), counters)?;
     }

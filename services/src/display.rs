@@ -174,13 +174,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut watchdog = Watchdog::new(timeout_ns).with_max_stamp_age((config.display.max_command_age_ms * 1e6) as u64);
 
     let epoch_ns = common::wait_for_epoch(args)?;
+    stages.begin(epoch_ns);
     pin(config);
     if outputs.is_empty() {
         // Nothing configured: stay a member of the run (supervised, reported) without waking.
         while !lifecycle::stop_requested() {
             std::thread::sleep(std::time::Duration::from_millis(20));
+            stages.rotate(clock::now_ns());
         }
-        return common::finish(args, &stages, SERVICE, &[("display_outputs", 0)]);
+        return common::finish(args, &mut stages, SERVICE, &[("display_outputs", 0)]);
     }
     for o in &outputs {
         eprintln!("[{SERVICE}] output {} ready", o.name);
@@ -195,6 +197,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     loop {
         let tick = cycle.wait_next();
         stages.record(wake_lateness, tick.lateness_ns());
+        stages.rotate(clock::now_ns());
         commands.drain(|c| match watchdog.on_arrival(clock::now_ns(), c.tick_seq, c.published_ns) {
             Arrival::New { .. } | Arrival::Restarted => {
                 accepted += 1;
@@ -267,7 +270,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             o.name, c.frames_sent, c.zero_frames_sent, c.drops_would_block, c.send_errors
         );
     }
-    common::finish(args, &stages, SERVICE, &counters)
+    common::finish(args, &mut stages, SERVICE, &counters)
 }
 
 #[cfg(test)]

@@ -12,7 +12,10 @@
 use crate::alloc_count::{self, Scope};
 use crate::common::{self, ServiceArgs};
 use anyhow::Context;
-use haptics_runtime::contract::{ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags};
+use haptics_runtime::clock::WallClockAnchor;
+use haptics_runtime::contract::{
+    ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
+};
 use haptics_runtime::cycle::Cycle;
 use haptics_runtime::estimation::{Estimator, Method, Shaper, TickOutput};
 use haptics_runtime::latency::StageSet;
@@ -61,94 +64,274 @@ pub struct RecordRow {
     pub truth: GroundTruth,
 }
 
-/// The recording's CSV header (pandas reads it with `pd.read_csv`).
-pub fn record_header() -> String {
-    let mut cols: Vec<String> = [
-        "tick_seq",
-        "deadline_ns",
-        "published_ns",
-        "demo_id",
-        "method",
-        "contact",
+/// How a recording column's cells parse.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ColumnType {
+    /// An unsigned decimal integer.
+    Integer,
+    /// A decimal floating-point number (`NaN`/`inf` possible only where the meaning says).
+    Float,
+    /// Text without commas.
+    String,
+}
+
+/// One column of the recording: the header and the schema sidecar are both made from this table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RecordColumn {
+    pub name: String,
+    /// SI unit (`ns` for CLOCK_MONOTONIC stamps, `1` for counts and ids, `bits`/`code` for flags).
+    pub unit: &'static str,
+    #[serde(rename = "type")]
+    pub kind: ColumnType,
+    /// Whether a cell may be empty (a missing value: NaN in pandas).
+    pub nullable: bool,
+    pub meaning: String,
+}
+
+/// The recording's columns, in order.
+pub fn record_columns() -> Vec<RecordColumn> {
+    use ColumnType::{Float, Integer, String as Text};
+    let mut cols = Vec::new();
+    let mut col = |name: &str, unit: &'static str, kind: ColumnType, nullable: bool, meaning: &str| {
+        cols.push(RecordColumn { name: name.to_owned(), unit, kind, nullable, meaning: meaning.to_owned() });
+    };
+    col("tick_seq", "1", Integer, false, "force tick number, 0 at the run's epoch");
+    col("deadline_ns", "ns", Integer, false, "the tick's deadline (CLOCK_MONOTONIC)");
+    col("published_ns", "ns", Integer, false, "when the command was published (CLOCK_MONOTONIC)");
+    col("demo_id", "1", Integer, true, "demonstration shown (twin, replay); empty: none (a live robot)");
+    let methods: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+    col("method", "", Text, false, &format!("the selected estimation method, one of {}", methods.join(", ")));
+    col("contact", "code", Integer, false, "contact state of the selected method, see contact_codes");
+    col(
         "faults",
-        "force_x_n",
-        "force_y_n",
-        "force_z_n",
-        "raw_force_x_n",
-        "raw_force_y_n",
-        "raw_force_z_n",
-        "k_x_n_per_m",
-        "k_y_n_per_m",
-        "k_zpos_n_per_m",
-        "k_zneg_n_per_m",
-        "frame_seq",
-        "frame_capture_ns",
+        "bits",
+        Integer,
+        false,
+        "fault bits of the command, see fault_bits (any non-informational bit fades force)",
+    );
+    for axis in ["x", "y", "z"] {
+        col(
+            &format!("force_{axis}_n"),
+            "N",
+            Float,
+            false,
+            &format!("shaped force command sent to displays, base {axis} axis"),
+        );
+    }
+    for axis in ["x", "y", "z"] {
+        col(
+            &format!("raw_force_{axis}_n"),
+            "N",
+            Float,
+            false,
+            &format!("the selected method's raw estimate, base {axis} axis"),
+        );
+    }
+    for (name, what) in [("k_x", "x"), ("k_y", "y"), ("k_zpos", "z+ (tension)"), ("k_zneg", "z- (compression)")] {
+        col(&format!("{name}_n_per_m"), "N/m", Float, false, &format!("stiffness in use along {what}"));
+    }
+    col("frame_seq", "1", Integer, true, "sequence number of the newest camera frame used; empty: none yet");
+    col("frame_capture_ns", "ns", Integer, true, "capture time of that frame (CLOCK_MONOTONIC); empty: none yet");
+    col(
         "contact_probability",
-        "kinematics_seq",
-        "kinematics_sample_ns",
-        "tip_x_m",
-        "tip_y_m",
-        "tip_z_m",
-        "desired_x_m",
-        "desired_y_m",
-        "desired_z_m",
-        "f_psm_x_n",
-        "f_psm_y_n",
-        "f_psm_z_n",
-        "displacement_x_m",
-        "displacement_y_m",
-        "displacement_z_m",
-        "vision_contact",
-        "sensor_contact",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    for m in Method::ALL {
+        "1",
+        Float,
+        true,
+        "vision contact probability of the newest estimate; empty: none valid",
+    );
+    col("kinematics_seq", "1", Integer, true, "sequence number of the kinematic state used; empty: none yet");
+    col("kinematics_sample_ns", "ns", Integer, true, "sample time of that state (CLOCK_MONOTONIC); empty: none yet");
+    for (prefix, what) in [("tip", "measured tip position"), ("desired", "setpoint tip position")] {
         for axis in ["x", "y", "z"] {
-            cols.push(format!("{}_{axis}_n", m.name()));
+            col(
+                &format!("{prefix}_{axis}_m"),
+                "m",
+                Float,
+                true,
+                &format!("{what}, base {axis} axis; empty: not measured"),
+            );
         }
     }
-    cols.extend(["truth_sample_ns", "sensor_x_n", "sensor_y_n", "sensor_z_n", "true_contact"].map(String::from));
-    cols.join(",")
+    for axis in ["x", "y", "z"] {
+        col(
+            &format!("f_psm_{axis}_n"),
+            "N",
+            Float,
+            true,
+            &format!("the robot's force estimate from joint efforts (F_PSM), base {axis} axis; empty: no efforts"),
+        );
+    }
+    for axis in ["x", "y", "z"] {
+        col(
+            &format!("displacement_{axis}_m"),
+            "m",
+            Float,
+            false,
+            &format!("vision-contact displacement p_t - p_onset, base {axis} axis (0 when free)"),
+        );
+    }
+    col("vision_contact", "code", Integer, false, "contact state from vision, see contact_codes");
+    col(
+        "sensor_contact",
+        "code",
+        Integer,
+        true,
+        "contact state from the force sensor, see contact_codes; empty: no ground truth (a live robot)",
+    );
+    for m in Method::ALL {
+        for axis in ["x", "y", "z"] {
+            col(
+                &format!("{}_{axis}_n", m.name()),
+                "N",
+                Float,
+                true,
+                &format!("method {}'s raw force, base {axis} axis; empty: not computable this tick", m.name()),
+            );
+        }
+    }
+    col(
+        "truth_sample_ns",
+        "ns",
+        Integer,
+        true,
+        "sample time of the ground truth (CLOCK_MONOTONIC); empty: no ground truth (a live robot)",
+    );
+    for axis in ["x", "y", "z"] {
+        col(
+            &format!("sensor_{axis}_n"),
+            "N",
+            Float,
+            true,
+            &format!("force-sensor reading, base {axis} axis; empty: no ground truth"),
+        );
+    }
+    col("true_contact", "1", Integer, true, "1 when |F_sensor| > 0.2 N, else 0; empty: no ground truth");
+    cols
+}
+
+/// The recording's CSV header (pandas reads it with `pd.read_csv`).
+pub fn record_header() -> String {
+    record_columns().iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(",")
+}
+
+/// The schema sidecar of a recording: `<file>.schema.json` beside it.
+pub fn schema_path(record: &Path) -> std::path::PathBuf {
+    let mut name = record.file_name().unwrap_or_default().to_owned();
+    name.push(".schema.json");
+    record.with_file_name(name)
+}
+
+/// The schema sidecar's content: every column (from [`record_columns`], like the header), the
+/// fault bits and contact codes by name, the clocks and the run's wall-clock anchor.
+pub fn record_schema(record: &Path, anchor: &WallClockAnchor) -> serde_json::Value {
+    let bits: serde_json::Map<String, serde_json::Value> = fault_flags::NAMES
+        .iter()
+        .map(|(bit, name)| (bit.trailing_zeros().to_string(), serde_json::Value::from(*name)))
+        .collect();
+    let informational: Vec<&str> =
+        fault_flags::NAMES.iter().filter(|(b, _)| fault_flags::INFORMATIONAL & b != 0).map(|(_, n)| *n).collect();
+    let codes: serde_json::Map<String, serde_json::Value> =
+        ContactCode::NAMES.iter().map(|(code, name)| (code.to_string(), serde_json::Value::from(*name))).collect();
+    serde_json::json!({
+        "format": "haptics force-synthesis recording",
+        "version": 1,
+        "file": record.file_name().map(|n| n.to_string_lossy().into_owned()),
+        "csv": {"delimiter": ",", "header_rows": 1, "missing": "empty cell", "one_row_per": "force tick (1 kHz)"},
+        "clock": "every *_ns column is CLOCK_MONOTONIC in ns (one clock for all processes of a host); wall_clock_anchor places it on the calendar: unix_ns = realtime_unix_ns + (t - monotonic_ns)",
+        "wall_clock_anchor": anchor,
+        "fault_bits": bits,
+        "fault_bits_informational": informational,
+        "contact_codes": codes,
+        "columns": record_columns(),
+    })
+}
+
+/// Writes `v`, or nothing (an empty cell) when `present` is false.
+fn cell(out: &mut impl Write, present: bool, v: impl std::fmt::Display) -> std::io::Result<()> {
+    if present { write!(out, ",{v}") } else { write!(out, ",") }
 }
 
 fn write_row(out: &mut impl Write, r: &RecordRow) -> std::io::Result<()> {
     let c = &r.command;
     let o = &r.output;
     let k = &r.kinematics;
-    write!(
-        out,
-        "{},{},{},{},{},{},{}",
-        c.tick_seq,
-        c.deadline_ns,
-        c.published_ns,
-        c.demo_id,
-        Method::from_id(c.method).map(|m| m.name()).unwrap_or("?"),
-        c.contact,
-        c.faults
-    )?;
+    write!(out, "{},{},{},", c.tick_seq, c.deadline_ns, c.published_ns)?;
+    if c.demo_id != u32::MAX {
+        write!(out, "{}", c.demo_id)?;
+    }
+    write!(out, ",{},{},{}", Method::from_id(c.method).map(|m| m.name()).unwrap_or("?"), c.contact, c.faults)?;
     for v in c.force_n.iter().chain(&c.raw_force_n).chain(&c.stiffness_n_per_m) {
         write!(out, ",{v}")?;
     }
-    write!(
-        out,
-        ",{},{},{},{},{}",
-        c.frame_seq, c.frame_capture_ns, r.vision.contact_probability, c.kinematics_seq, c.kinematics_sample_ns
-    )?;
-    for v in k.tip_pos_m.iter().chain(&k.desired_pos_m).chain(&k.f_psm_n).chain(&o.displacement_m) {
+    let frame = c.frame_capture_ns != 0;
+    cell(out, frame, c.frame_seq)?;
+    cell(out, frame, c.frame_capture_ns)?;
+    let probability = r.vision.contact_probability;
+    cell(out, r.vision.has(vision_flags::CONTACT_VALID) && probability.is_finite(), probability)?;
+    let kin = c.kinematics_sample_ns != 0;
+    cell(out, kin, c.kinematics_seq)?;
+    cell(out, kin, c.kinematics_sample_ns)?;
+    let seen = k.sample_ns != 0;
+    for (values, valid) in [
+        (&k.tip_pos_m, seen && k.has(kinematic_flags::MEASURED_VALID)),
+        (&k.desired_pos_m, seen && k.has(kinematic_flags::SETPOINT_VALID)),
+        (&k.f_psm_n, seen && k.has(kinematic_flags::EFFORT_VALID)),
+    ] {
+        for v in values {
+            cell(out, valid && v.is_finite(), v)?;
+        }
+    }
+    for v in &o.displacement_m {
         write!(out, ",{v}")?;
     }
-    write!(out, ",{},{}", o.vision_contact as u32, o.sensor_contact as u32)?;
-    for f in &o.method_force_n {
-        write!(out, ",{},{},{}", f[0], f[1], f[2])?;
-    }
     let t = &r.truth;
-    writeln!(
-        out,
-        ",{},{},{},{},{}",
-        t.sample_ns, t.sensor_force_n[0], t.sensor_force_n[1], t.sensor_force_n[2], t.in_contact
-    )
+    let truth = t.sample_ns != 0;
+    write!(out, ",{}", o.vision_contact as u32)?;
+    cell(out, truth, o.sensor_contact as u32)?;
+    for f in &o.method_force_n {
+        for v in f {
+            cell(out, v.is_finite(), v)?;
+        }
+    }
+    cell(out, truth, t.sample_ns)?;
+    for v in &t.sensor_force_n {
+        cell(out, truth && v.is_finite(), v)?;
+    }
+    cell(out, truth, t.in_contact)?;
+    writeln!(out)
+}
+
+/// Ticks between two status lines (1 s at 1 kHz).
+const STATUS_EVERY_TICKS: u64 = 1000;
+
+/// What the 1 Hz status line says.
+#[derive(Debug, Clone, Copy)]
+struct Status {
+    ticks: u64,
+    late: u64,
+    frames: u64,
+    faults: u32,
+    records_dropped: u64,
+}
+
+/// Starts the thread printing the status line on stdout (the launcher forwards it); the loop
+/// hands it a [`Status`] with `try_send`, so a slow stdout never blocks a tick.
+fn start_status_thread() -> anyhow::Result<crossbeam_channel::Sender<Status>> {
+    let (tx, rx) = crossbeam_channel::bounded::<Status>(4);
+    std::thread::Builder::new().name("status".into()).spawn(move || {
+        for s in rx {
+            println!(
+                "[{SERVICE}] status: ticks={} late={} frames={} records_dropped={} faults={}",
+                s.ticks,
+                s.late,
+                s.frames,
+                s.records_dropped,
+                fault_flags::describe(s.faults)
+            );
+        }
+    })?;
+    Ok(tx)
 }
 
 /// Starts the recorder thread writing `path`; returns the sender the loop feeds.
@@ -219,6 +402,14 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let e2e_sample = stages.add("e2e.sample_to_command");
 
     let epoch_ns = common::wait_for_epoch(args)?;
+    stages.begin(epoch_ns);
+    if let Some(path) = args.record.as_deref() {
+        let schema = schema_path(path);
+        let text = serde_json::to_vec_pretty(&record_schema(path, &stages.anchor()))?;
+        std::fs::write(&schema, text).with_context(|| format!("cannot write {}", schema.display()))?;
+    }
+    let status = start_status_thread()?;
+    let mut frames_used = 0u64;
     // Real-time treatment for this thread only, after the handshake (which blocks on stdin).
     let rt = lifecycle::make_realtime(config.force.cpu, config.force.realtime_priority, config.force.lock_memory);
     if !rt.refused.is_empty() {
@@ -312,6 +503,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         stages.record_between(e2e_sample, output.kinematics_sample_ns, command.published_ns);
         if output.frame_capture_ns != 0 && output.frame_capture_ns != last_frame_used {
             last_frame_used = output.frame_capture_ns;
+            frames_used += 1;
             stages.record_between(e2e_capture, output.frame_capture_ns, command.published_ns);
         }
         if let Some((tx, _)) = &recorder {
@@ -321,6 +513,18 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             }
         }
         alloc_count::enter(Scope::Outside);
+        // Outside the counted scope, and cheap: a swap and a try_send once a second.
+        stages.rotate(done);
+        if tick.seq % STATUS_EVERY_TICKS == STATUS_EVERY_TICKS - 1 {
+            let counts = cycle.counts();
+            let _ = status.try_send(Status {
+                ticks: tick.seq + 1,
+                late: counts.late,
+                frames: frames_used,
+                faults: command.faults,
+                records_dropped,
+            });
+        }
         cycle.finish(&tick, done);
         if last_tick {
             break;
@@ -361,7 +565,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let on_time = counts.ticks - counts.late;
     common::finish(
         args,
-        &stages,
+        &mut stages,
         SERVICE,
         &[
             ("force_ticks", counts.ticks),

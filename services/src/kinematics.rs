@@ -279,14 +279,17 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         }
     }
     let epoch_ns = common::wait_for_epoch(args)?;
+    stages.begin(epoch_ns);
     let period_ns = config.kinematics.period_us * 1000;
     let mut cycle = Cycle::new(epoch_ns, period_ns, period_ns / 10, period_ns / 2);
-    let mut state = KinematicState::default();
+    // No demonstration until a source says which (live robots never do): `demo_id` none.
+    let mut state = KinematicState { demo_id: u32::MAX, ..KinematicState::default() };
     let mut truth = GroundTruth::default();
     let (mut published, mut truths_published) = (0u64, 0u64);
     while !lifecycle::stop_requested() {
         let tick = cycle.wait_next();
         let t0 = clock::now_ns();
+        stages.rotate(t0);
         let produced = source.sample(&tick, epoch_ns, &psm, &mut state, &mut truth);
         let t1 = clock::now_ns();
         stages.record(compute, t1 - t0);
@@ -314,7 +317,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         ("kinematics_overruns", counts.overruns),
     ];
     counters.extend(source.counters());
-    common::finish(args, &stages, SERVICE, &counters)?;
+    common::finish(args, &mut stages, SERVICE, &counters)?;
     // A run without any kinematics is a failed run, whatever else worked: say why and exit
     // non-zero so the launcher reports it.
     anyhow::ensure!(published > 0, "no KinematicState was published in this run: {}", source.no_input());

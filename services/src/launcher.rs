@@ -3,6 +3,7 @@
 //! epoch, supervises them, stops them in order and collects their latency reports.
 
 use anyhow::{Context, bail};
+use haptics_runtime::clock::WallClockAnchor;
 use haptics_runtime::config::Config;
 use haptics_runtime::latency::{ServiceReport, StageSummary};
 use haptics_runtime::{clock, lifecycle, transport};
@@ -23,9 +24,10 @@ pub const SERVICES: [&str; 5] =
 /// `haptics run` options.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
-    /// Config file.
-    #[arg(long, default_value = "config/default.toml")]
-    pub config: PathBuf,
+    /// Config file [default: config/default.toml, looked up in the current directory, then in
+    /// the project this executable was built from].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Stop after this many seconds (overrides `run.duration_s`).
     #[arg(long)]
     pub duration: Option<f64>,
@@ -35,7 +37,8 @@ pub struct RunArgs {
     /// Shared-memory instance (overrides `run.instance`).
     #[arg(long)]
     pub instance: Option<String>,
-    /// Record every force tick to this CSV file.
+    /// Record every force tick to this CSV file (and its schema to `<file>.schema.json`); its
+    /// directory must exist and be writable.
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Directory holding the service binaries (default: next to this executable).
@@ -48,6 +51,10 @@ pub struct RunArgs {
 pub struct RunSummary {
     pub instance: String,
     pub duration_s: f64,
+    /// The run's epoch on CLOCK_MONOTONIC and CLOCK_REALTIME (every `*_ns` of the run's
+    /// reports and recording is CLOCK_MONOTONIC).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wall_clock_anchor: Option<WallClockAnchor>,
     pub pids: BTreeMap<String, u32>,
     pub stages: BTreeMap<String, StageSummary>,
     pub counters: BTreeMap<String, u64>,
@@ -119,7 +126,9 @@ fn early(code: i32, message: impl Into<String>) -> anyhow::Error {
 /// killed service leaves nothing in /dev/shm.
 pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     let result = run_pipeline(args);
-    let instance = args.instance.clone().or_else(|| Config::load(&args.config).ok().map(|c| c.run.instance));
+    let instance = args.instance.clone().or_else(|| {
+        resolve_config(args.config.as_deref()).ok().and_then(|p| Config::load(&p).ok()).map(|c| c.run.instance)
+    });
     if let Some(instance) = instance.filter(|i| transport::is_valid_instance(i)) {
         let _ = transport::remove_stale_resources(&instance);
     }
@@ -140,6 +149,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
 /// Everything checked before any service starts.
 struct Plan {
     config: Config,
+    config_path: PathBuf,
     instance: String,
     duration_s: Option<f64>,
     report_dir: PathBuf,
@@ -156,7 +166,8 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         stop_all(&mut running, Duration::from_secs(2));
         return Err(e);
     }
-    start_on_one_epoch(&mut running)?;
+    let epoch_ns = start_on_one_epoch(&mut running)?;
+    let anchor = WallClockAnchor::of(epoch_ns);
     println!(
         "[haptics] all services ready; running{}",
         plan.duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
@@ -174,7 +185,7 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         // The dead service is already named; the others' exit is a consequence.
         unclean.clear();
     }
-    let summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids)?;
+    let summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor))?;
     print_table(&summary);
     println!("[haptics] reports in {}", plan.report_dir.display());
     if failure.is_some() {
@@ -190,7 +201,11 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
 /// Loads and checks the config and arguments, checks /dev/shm, removes stale shared memory of
 /// the instance, prepares the report directory and finds the binaries.
 fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
-    let config = Config::load(&args.config).map_err(|e| early(2, e.to_string()))?;
+    let config_path = resolve_config(args.config.as_deref()).map_err(|e| early(2, e))?;
+    let config = Config::load(&config_path).map_err(|e| early(2, e.to_string()))?;
+    if let Some(record) = &args.record {
+        check_record_path(record).map_err(|e| early(2, e))?;
+    }
     crate::supervise::check_scenario(&config).map_err(|e| early(2, format!("{e:#}")))?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     if !transport::is_valid_instance(&instance) {
@@ -234,6 +249,7 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     };
     std::fs::create_dir_all(&report_dir)
         .with_context(|| format!("cannot create report directory {}", report_dir.display()))?;
+    write_iceoryx2_config(&report_dir, &instance)?;
     for service in SERVICES {
         let _ = std::fs::remove_file(report_dir.join(format!("{service}.json")));
     }
@@ -247,7 +263,65 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
             );
         }
     }
-    Ok(Plan { config, instance, duration_s, report_dir, bins })
+    Ok(Plan { config, config_path, instance, duration_s, report_dir, bins })
+}
+
+/// The default config, relative to the current directory or to the project.
+const DEFAULT_CONFIG: &str = "config/default.toml";
+
+/// The config file to load: `--config` as given, else [`DEFAULT_CONFIG`] in the current
+/// directory, else in the project of this executable (`<exe>/../../config/` when it runs from
+/// `target/<profile>/`), else in the project it was built from. The error lists where it looked.
+pub fn resolve_config(given: Option<&Path>) -> Result<PathBuf, String> {
+    if let Some(path) = given {
+        return Ok(path.to_owned());
+    }
+    let mut candidates = vec![PathBuf::from(DEFAULT_CONFIG)];
+    if let Some(project) = std::env::current_exe().ok().and_then(|e| e.parent()?.parent()?.parent().map(Path::to_owned))
+    {
+        candidates.push(project.join(DEFAULT_CONFIG));
+    }
+    candidates.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(DEFAULT_CONFIG));
+    if let Some(found) = candidates.iter().find(|p| p.is_file()) {
+        return Ok(found.clone());
+    }
+    let looked: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+    Err(format!("no --config given and no {DEFAULT_CONFIG} found; looked in: {}", looked.join(", ")))
+}
+
+/// A recording must be creatable: its directory exists and is writable, and it is no directory.
+fn check_record_path(record: &Path) -> Result<(), String> {
+    let parent = match record.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if record.is_dir() {
+        return Err(format!("--record {}: is a directory, not a file", record.display()));
+    }
+    if !parent.is_dir() {
+        return Err(format!("--record {}: directory {} does not exist", record.display(), parent.display()));
+    }
+    let c_parent = std::ffi::CString::new(parent.as_os_str().as_encoded_bytes())
+        .map_err(|_| format!("--record {}: the path contains a NUL byte", record.display()))?;
+    // SAFETY: access only reads the NUL-terminated path we own.
+    if unsafe { libc::access(c_parent.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
+        return Err(format!("--record {}: directory {} is not writable", record.display(), parent.display()));
+    }
+    if record.exists() && std::fs::OpenOptions::new().append(true).open(record).is_err() {
+        return Err(format!("--record {}: the file exists and is not writable", record.display()));
+    }
+    Ok(())
+}
+
+/// Writes `<report>/iceoryx2.toml` and `<report>/config/iceoryx2.toml` (where iceoryx2 looks).
+fn write_iceoryx2_config(report_dir: &Path, instance: &str) -> anyhow::Result<()> {
+    let text = transport::iceoryx2_config_toml(instance);
+    let config_dir = report_dir.join("config");
+    std::fs::create_dir_all(&config_dir).with_context(|| format!("cannot create {}", config_dir.display()))?;
+    for path in [report_dir.join("iceoryx2.toml"), config_dir.join("iceoryx2.toml")] {
+        std::fs::write(&path, &text).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
 }
 
 /// (service index, true: said READY / false: exited before READY).
@@ -261,7 +335,7 @@ fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, 
     for (i, service) in SERVICES.iter().enumerate() {
         let mut cmd = Command::new(plan.bins.join(service));
         cmd.arg("--config")
-            .arg(&args.config)
+            .arg(&plan.config_path)
             .arg("--instance")
             .arg(&plan.instance)
             .arg("--report-dir")
@@ -340,7 +414,7 @@ fn await_ready(running: &mut [Running], ready_rx: &ReadyEvents, timeout_s: f64) 
 
 /// Sends START with one epoch a short lead ahead, so every service is waiting on it before it
 /// passes.
-fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<()> {
+fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<u64> {
     let epoch_ns = clock::now_ns() + 20_000_000;
     for r in running {
         if let Some(stdin) = r.stdin.as_mut() {
@@ -349,7 +423,7 @@ fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<()> {
                 .with_context(|| format!("cannot start {}", r.name))?;
         }
     }
-    Ok(())
+    Ok(epoch_ns)
 }
 
 /// Stops the services in reverse start order; returns those that did not exit cleanly.
@@ -390,10 +464,12 @@ pub fn collect_reports(
     instance: &str,
     duration_s: f64,
     pids: BTreeMap<String, u32>,
+    wall_clock_anchor: Option<WallClockAnchor>,
 ) -> anyhow::Result<RunSummary> {
     let mut summary = RunSummary {
         instance: instance.to_owned(),
         duration_s,
+        wall_clock_anchor,
         pids,
         stages: BTreeMap::new(),
         counters: BTreeMap::new(),

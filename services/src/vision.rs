@@ -108,12 +108,14 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         }
     }
     let mut history = GroundTruthHistory { samples: VecDeque::with_capacity(GROUND_TRUTH_HISTORY) };
-    let _epoch = common::wait_for_epoch(args)?;
+    let epoch_ns = common::wait_for_epoch(args)?;
+    stages.begin(epoch_ns);
     let (mut processed, mut skipped, mut in_shm, mut not_in_shm, mut bad_frames, mut no_truth) =
         (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let (mut failed, mut contact_low, mut position_low, mut non_finite) = (0u64, 0u64, 0u64, 0u64);
     let mut last_seq: Option<u64> = None;
     while !lifecycle::stop_requested() {
+        stages.rotate(clock::now_ns());
         ground_truth.drain(|g| history.push(g))?;
         if let Some(frame) = frames.wait_for_frame(WAIT_TIMEOUT)? {
             let received_ns = clock::now_ns();
@@ -202,7 +204,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     common::finish(
         args,
-        &stages,
+        &mut stages,
         SERVICE,
         &[
             ("frames_processed", processed),
