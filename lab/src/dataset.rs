@@ -32,9 +32,9 @@ pub struct ExportArgs {
 /// Runs the export with a progress bar on stderr; prints the summary as JSON on stdout.
 pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let scenario = match (&args.suite, &args.scenario) {
-        (Some(name), _) => Scenario::suite(name)?,
+        (Some(name), _) => Scenario::suite(name).map_err(|e| crate::UsageError(format!("--suite {name}: {e}")))?,
         (None, Some(path)) => Scenario::from_file(path)?,
-        (None, None) => anyhow::bail!("give --suite NAME or --scenario FILE"),
+        (None, None) => return Err(crate::UsageError("give --suite NAME or --scenario FILE".into()).into()),
     };
     let options = ExportOptions {
         image_every_nth_frame: args.every_nth_frame,

@@ -750,15 +750,17 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
 /// Checks the arguments, loads the scenario, the estimator's parameters (the scenario's tissue
 /// as the prior unless the config sets one) and, with `--contact vision`, the models' config.
 fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
-    anyhow::ensure!(
-        args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms),
-        "--vision-latency-ms must be within 0..=10000, got {}",
-        args.vision_latency_ms
-    );
+    if !(args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms)) {
+        return Err(crate::UsageError(format!(
+            "--vision-latency-ms must be within 0..=10000, got {}",
+            args.vision_latency_ms
+        ))
+        .into());
+    }
     let scenario = match (&args.suite, &args.scenario) {
         (_, Some(path)) => Scenario::from_file(path)?,
-        (Some(name), None) => Scenario::load(name)?,
-        (None, None) => anyhow::bail!("give --suite NAME or --scenario FILE"),
+        (Some(name), None) => Scenario::load(name).map_err(|e| crate::UsageError(format!("--suite {name}: {e}")))?,
+        (None, None) => return Err(crate::UsageError("give --suite NAME or --scenario FILE".into()).into()),
     };
     let dataset = paper_dataset(&scenario);
     let mut params = match &args.config {

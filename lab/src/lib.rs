@@ -18,3 +18,8 @@ pub mod twin;
 
 #[cfg(test)]
 mod offline_tests;
+
+/// A bad command-line argument (the `haptics` CLI exits 2 on it, like clap's own errors).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct UsageError(pub String);

@@ -3,10 +3,11 @@
 
 use crate::launcher::{self, RunArgs};
 use clap::{Parser, Subcommand};
+use haptics_lab::UsageError;
 use haptics_lab::dataset::{self, ExportArgs};
 use haptics_lab::eval::{self, EvalArgs};
 use haptics_runtime::kinematics::psm::{Arm, Tool, WrenchFrame};
-use haptics_runtime::kinematics::psm_cli::{fk_json, parse_joint_list, wrench_json};
+use haptics_runtime::kinematics::psm_cli::{check_joint_limits, fk_json, parse_joint_list, wrench_json};
 
 /// The haptics runtime: vision-based tool–tissue force estimation at 1 kHz.
 #[derive(Debug, Parser)]
@@ -54,7 +55,8 @@ pub struct PsmPose {
     /// Arm: psm or psm-si.
     #[arg(long, default_value = "psm")]
     pub arm: Arm,
-    /// Six joint positions (rad, rad, m, rad, rad, rad), comma-separated.
+    /// Six joint positions (rad, rad, m, rad, rad, rad), comma-separated, within the arm's joint
+    /// limits (insertion 0 … 0.24 m on psm, 0 … 0.29 m on psm-si).
     #[arg(long, allow_hyphen_values = true, value_parser = parse_joints)]
     pub q: [f64; 6],
 }
@@ -81,19 +83,41 @@ pub enum PsmCommand {
     },
 }
 
-fn psm(command: &PsmCommand) -> String {
-    match command {
+fn psm(command: &PsmCommand) -> Result<String, UsageError> {
+    let pose = match command {
+        PsmCommand::Fk(p) | PsmCommand::Wrench { pose: p, .. } => p,
+    };
+    check_joint_limits(pose.arm, pose.tool, &pose.q).map_err(|e| UsageError(format!("--q: {e}")))?;
+    Ok(match command {
         PsmCommand::Fk(p) => fk_json(p.arm, p.tool, &p.q).to_string(),
         PsmCommand::Wrench { pose: p, effort, frame } => wrench_json(p.arm, p.tool, &p.q, effort, *frame).to_string(),
+    })
+}
+
+/// Exit code 2 for argument errors (as clap's own), the error otherwise.
+fn usage_to_exit_2(result: anyhow::Result<i32>) -> anyhow::Result<i32> {
+    match result {
+        Err(e) => match e.downcast_ref::<UsageError>() {
+            Some(usage) => {
+                eprintln!("error: {usage}");
+                Ok(2)
+            }
+            None => Err(e),
+        },
+        ok => ok,
     }
 }
 
-/// Runs a parsed command line; returns the exit code.
+/// Runs a parsed command line; returns the exit code (2: bad arguments, everywhere).
 pub fn run(cli: Cli) -> anyhow::Result<i32> {
+    usage_to_exit_2(run_command(cli))
+}
+
+fn run_command(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Psm { command } => {
-            println!("{}", psm(&command));
+            println!("{}", psm(&command)?);
             Ok(0)
         }
         Command::Eval(args) => eval::run(&args),

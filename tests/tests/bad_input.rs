@@ -229,3 +229,45 @@ fn an_invalid_instance_is_refused_by_the_launcher_and_by_a_service() {
     assert!(output.contains("run.instance") && output.contains("bad.toml"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_record_path_that_cannot_be_written_fails_before_any_service_starts() {
+    let (dir, config) = config_with("badrec", "");
+    let missing = dir.join("no-such-dir/ticks.csv");
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap(), "--record", missing.to_str().unwrap()]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("--record") && output.contains("does not exist"), "{output}");
+    assert!(!output.contains("started kinematics"), "a service started:\n{output}");
+    let (code, output) = haptics(&["run", "--config", config.to_str().unwrap(), "--record", dir.to_str().unwrap()]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("is a directory"), "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn argument_errors_exit_2_everywhere_and_joint_limits_name_the_joint() {
+    let (code, output) = haptics(&["psm", "fk", "--q", "0,0,0.26,0,0,0"]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("joint 3 (outer_insertion) = 0.26 m") && output.contains("0 … 0.24 m"), "{output}");
+    // Within the S/Si arm's longer insertion.
+    let (code, output) = haptics(&["psm", "fk", "--arm", "psm-si", "--q", "0,0,0.26,0,0,0"]);
+    assert_eq!(code, 0, "{output}");
+    let (code, output) =
+        haptics(&["psm", "wrench", "--q", "0,2,0.1,0,0,0", "--effort", "0,0,1,0,0,0", "--tool", "cadiere"]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("outer_pitch"), "{output}");
+    let (code, output) = haptics(&["psm", "fk", "--q", "0,0"]);
+    assert_clean_failure(code, &output, 2);
+    let (code, output) = haptics(&["eval", "--suite", "no-such-suite"]);
+    assert_clean_failure(code, &output, 2);
+    let (code, output) = haptics(&["eval", "--suite", "silicone", "--vision-latency-ms", "-1"]);
+    assert_clean_failure(code, &output, 2);
+    let (code, output) = haptics(&["dataset", "export", "--suite", "no-such-suite", "--out", "/tmp/haptics-nowhere"]);
+    assert_clean_failure(code, &output, 2);
+    // Help on every argument of psm wrench.
+    let (_, help) = haptics(&["psm", "wrench", "--help"]);
+    for arg in ["--tool <TOOL>  ", "--arm <ARM>  ", "--q <Q>  ", "--effort <EFFORT>  ", "--frame <FRAME>  "] {
+        let line = help.lines().find(|l| l.contains(arg)).unwrap_or_else(|| panic!("no {arg} in\n{help}"));
+        assert!(line.split(arg).nth(1).is_some_and(|doc| !doc.trim().is_empty()), "{arg} undocumented:\n{help}");
+    }
+}

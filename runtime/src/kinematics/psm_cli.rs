@@ -26,6 +26,47 @@ pub enum JointListError {
     },
 }
 
+/// Names of the six chain joints, in order (dVRK: outer yaw, outer pitch, insertion, outer roll,
+/// wrist pitch, wrist yaw).
+pub const JOINT_NAMES: [&str; 6] =
+    ["outer_yaw", "outer_pitch", "outer_insertion", "outer_roll", "wrist_pitch", "wrist_yaw"];
+
+/// A joint position outside the arm's limits.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("joint {position} ({name}) = {value} {unit} is outside the {arm} limits {lo} … {hi} {unit}")]
+pub struct JointLimitError {
+    /// 1-based position in `--q`.
+    pub position: usize,
+    pub name: &'static str,
+    pub value: f64,
+    pub lo: f64,
+    pub hi: f64,
+    /// `m` for the insertion, `rad` otherwise.
+    pub unit: &'static str,
+    /// The arm's name.
+    pub arm: &'static str,
+}
+
+/// Checks `q` against the joint limits of `arm` (insertion 0 … 0.24 m on a classic PSM,
+/// 0 … 0.29 m on an S/Si PSM; see [`Psm::joint_limits`]); names the first joint outside.
+pub fn check_joint_limits(arm: Arm, tool: Tool, q: &[f64; 6]) -> Result<(), JointLimitError> {
+    let limits = Psm::new(arm, tool).joint_limits();
+    for (i, (&value, (lo, hi))) in q.iter().zip(limits).enumerate() {
+        if !(lo..=hi).contains(&value) {
+            return Err(JointLimitError {
+                position: i + 1,
+                name: JOINT_NAMES[i],
+                value,
+                lo,
+                hi,
+                unit: if i == 2 { "m" } else { "rad" },
+                arm: arm.name(),
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Parses `"q1,q2,..."` (spaces allowed around items) into exactly `N` finite values.
 pub fn parse_joint_list<const N: usize>(text: &str) -> Result<[f64; N], JointListError> {
     let got = text.split(',').count();
@@ -80,6 +121,18 @@ mod tests {
         assert!(err.to_string().contains("item 2 of 3"), "{err}");
         assert!(matches!(parse_joint_list::<2>("1,NaN"), Err(JointListError::BadItem { position: 2, .. })));
         assert!(matches!(parse_joint_list::<2>("1,"), Err(JointListError::BadItem { position: 2, .. })));
+    }
+
+    #[test]
+    fn joint_limits_name_the_joint_and_differ_by_arm() {
+        let q = [0.0, 0.0, 0.26, 0.0, 0.0, 0.0];
+        let err = check_joint_limits(Arm::Psm, Tool::Cadiere, &q).unwrap_err();
+        assert_eq!((err.position, err.name, err.hi), (3, "outer_insertion", 0.24));
+        assert!(err.to_string().contains("joint 3 (outer_insertion) = 0.26 m"), "{err}");
+        assert!(check_joint_limits(Arm::PsmSi, Tool::Cadiere, &q).is_ok());
+        let err = check_joint_limits(Arm::Psm, Tool::Cadiere, &[0.0, 0.0, 0.1, 0.0, 2.0, 0.0]).unwrap_err();
+        assert_eq!(err.name, "wrist_pitch");
+        assert!(check_joint_limits(Arm::Psm, Tool::Cadiere, &[0.0, 0.0, -0.01, 0.0, 0.0, 0.0]).is_err());
     }
 
     #[test]
