@@ -524,10 +524,10 @@ mod tests {
     }
 
     #[test]
-    fn rotation_does_not_allocate_on_the_calling_thread_when_due() {
-        // Spares are preallocated; a due rotation is a swap and a try_send. (The counting
-        // allocator of force-synthesis proves it in the running loop; here: it works when the
-        // spares run out — the interval just goes on.)
+    fn intervals_keep_every_sample_when_spares_come_back_late() {
+        // Spares are preallocated; a due rotation is a swap and a try_send (force-synthesis's
+        // counting allocator proves it allocation-free in the running loop). Rotating faster than
+        // the writer hands spares back only lengthens intervals; no sample is lost.
         let mut set = StageSet::new("unit-spares", 0);
         set.begin(0);
         let a = set.add("stage.a");

@@ -590,3 +590,38 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         ],
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_match_the_column_table_and_leave_missing_values_empty() {
+        let columns = record_columns();
+        assert_eq!(record_header().split(',').count(), columns.len());
+        let row = RecordRow {
+            command: ForceCommand { demo_id: u32::MAX, ..ForceCommand::default() },
+            output: TickOutput::default(),
+            kinematics: KinematicState::default(),
+            vision: VisionEstimate::default(),
+            truth: GroundTruth::default(),
+        };
+        let mut out = Vec::new();
+        write_row(&mut out, &row).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let cells: Vec<&str> = text.trim_end().split(',').collect();
+        assert_eq!(cells.len(), columns.len(), "{text}");
+        for (cell, c) in cells.iter().zip(&columns) {
+            assert!(!cell.is_empty() || c.nullable, "{} is empty but not nullable", c.name);
+        }
+        let col = |name: &str| columns.iter().position(|c| c.name == name).unwrap();
+        for name in ["demo_id", "frame_seq", "tip_x_m", "sensor_z_n", "truth_sample_ns", "sensor_contact"] {
+            assert_eq!(cells[col(name)], "", "{name} without input");
+        }
+        let schema =
+            record_schema(Path::new("/tmp/ticks.csv"), &WallClockAnchor { monotonic_ns: 1, realtime_unix_ns: 2 });
+        assert_eq!(schema["columns"].as_array().unwrap().len(), columns.len());
+        assert_eq!(schema["wall_clock_anchor"]["realtime_unix_ns"], 2);
+        assert_eq!(schema_path(Path::new("a/ticks.csv")), Path::new("a/ticks.csv.schema.json"));
+    }
+}
