@@ -947,3 +947,83 @@ fn a_labels_file_with_a_time_jump_is_refused_naming_file_and_line() {
     assert!(!output.contains("panicked") && !output.contains("memory allocation"), "{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The last joint positions a fixture's datagrams set (`measured_js` / `GetStateJoint`).
+fn fixture_last_position(datagrams: &[&str]) -> [f64; 6] {
+    let mut last = None;
+    for d in datagrams {
+        let v: serde_json::Value = serde_json::from_str(d).expect("fixture line is JSON");
+        for key in ["measured_js", "GetStateJoint"] {
+            if let Some(p) = v[key]["Position"].as_array() {
+                let q: Vec<f64> = p.iter().map(|x| x.as_f64().unwrap()).collect();
+                last = Some(<[f64; 6]>::try_from(&q[..6]).unwrap());
+            }
+        }
+    }
+    last.expect("the fixture sets joint positions")
+}
+
+/// Every shipped streamer fixture (sawSocketStreamer 1.0.0 / 1.1.0 combined datagrams, 1.2.0
+/// per-command datagrams; dVRK 1.x cisst names and 2.x CRTK names), sent byte for byte to a real
+/// `haptics run` (one run per fixture, in parallel), becomes published kinematics; the only
+/// rejections are the reads the fixture itself marks `"Valid":false`.
+#[test]
+fn every_shipped_streamer_fixture_flows_through_haptics_run() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/sawsocketstreamer");
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&fixtures)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "jsonl"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 4, "fixtures: {names:?}");
+    std::thread::scope(|scope| {
+        for path in &names {
+            scope.spawn(move || replay_fixture(path));
+        }
+    });
+}
+
+fn replay_fixture(path: &Path) {
+    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+    let text = std::fs::read_to_string(path).unwrap();
+    // One datagram per line, its trailing newline kept (FastWriter ends each with one).
+    let datagrams: Vec<&str> = text.split_inclusive('\n').collect();
+    let want = fixture_last_position(&datagrams);
+    let marked_invalid = text.matches("\"Valid\":false").count() as u64;
+    let tag = "fixture";
+    let dir = scratch_dir(tag);
+    let instance = unique_instance(tag);
+    let report = dir.join("report");
+    let endpoint = Endpoint::open(&instance, "fixture-test").unwrap();
+    let mut log = StateLog { sub: endpoint.subscriber::<KinematicState>().unwrap(), all: Vec::new() };
+    let target: SocketAddr = format!("127.0.0.1:{}", free_udp_port()).parse().unwrap();
+    let config = write_config(
+        &dir,
+        "udp.toml",
+        &format!(
+            "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"test-pattern\"\n[kinematics]\nsource = \"udp\"\nudp.bind = \"{target}\"\n[force.estimator]\nmethod = \"F_PSM\"\n"
+        ),
+    );
+    let mut run = Launched::start(&["run", "--config", config.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    // The kinematics socket is bound before its service says READY.
+    run.wait_for("all services ready", Duration::from_secs(120));
+    let sender = UdpSocket::bind("127.0.0.1:0").unwrap();
+    for d in &datagrams {
+        sender.send_to(d.as_bytes(), target).unwrap();
+        std::thread::sleep(Duration::from_millis(10)); // the streamer's shipped period
+    }
+    let seen = log.wait_for(Duration::from_secs(20), |s| close(&s.joint_pos[..6], &want, 1e-9));
+    let (code, output) = run.stop(Duration::from_secs(30));
+    assert!(seen.is_some(), "{name}: no published state with the fixture's joints {want:?}:\n{output}");
+    assert_eq!(code, 0, "{name}:\n{output}");
+    let k: serde_json::Value = serde_json::from_slice(&std::fs::read(report.join("kinematics.json")).unwrap()).unwrap();
+    let k = &k["counters"];
+    assert_eq!(k["udp_rejected"].as_u64(), Some(marked_invalid), "{name}: {k}");
+    assert_eq!(k["udp_rejected_invalid"].as_u64(), Some(marked_invalid), "{name}: {k}");
+    assert!(k["udp_messages_applied"].as_u64().unwrap() >= 1, "{name}: {k}");
+    assert!(k["kinematics_published"].as_u64().unwrap() >= 1, "{name}: {k}");
+    drop(log);
+    drop(endpoint);
+    let _ = std::fs::remove_dir_all(&dir);
+}
