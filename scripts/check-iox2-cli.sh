@@ -21,8 +21,12 @@ instance="iox2check$$"
 target/release/haptics run --instance "$instance" --report "$report" --duration 6 &
 run_pid=$!
 trap 'kill "$run_pid" 2>/dev/null || true' EXIT
-sleep 4
 cd "$report"
+# Wait (bounded) until the run's services exist, instead of guessing how long the start takes.
+for _ in $(seq 120); do
+    iox2 service list 2>/dev/null | grep -q 'haptics/force/command' && break
+    sleep 0.25
+done
 echo "--- iox2 service list (from $report, prefix hx_${instance}_)"
 iox2 service list
 echo "--- iox2 node list"
