@@ -42,6 +42,12 @@ fn shipped_config(name: &str, dir: &Path, instance: &str) -> PathBuf {
     let config_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
     let mut table: toml::Table = std::fs::read_to_string(config_dir.join(name)).unwrap().parse().unwrap();
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
+    // The safety path is measured as a rig runs it: the force loop at SCHED_FIFO (the launcher
+    // warns once and goes on where that is not permitted). Unprivileged, its wake-up on a busy
+    // 2-core machine is late by up to a few ms (force.tick_lateness p99), which is what the
+    // detection then measures, not liveness.
+    let force = table.entry("force").or_insert_with(|| toml::Table::new().into());
+    force.as_table_mut().unwrap().insert("realtime_priority".into(), 80.into());
     if let Some(models) = table.get_mut("vision").and_then(|v| v.get_mut("models")).and_then(|m| m.as_table_mut()) {
         for (_, model) in models.iter_mut() {
             if let Some(file) = model.get("file").and_then(|f| f.as_str()) {
@@ -250,7 +256,9 @@ fn a_killed_force_synthesis_loses_at_most_50_ms_of_the_recording() {
         let fields: Vec<&str> = line.split(',').collect();
         assert_eq!(fields.len(), header.len(), "row {} is incomplete but not the last line: {line}", i + 1);
         for (name, f) in header.iter().zip(&fields) {
-            let parses = f.parse::<f64>().is_ok() || matches!(*f, "true" | "false") || *name == "method";
+            // An empty cell is a missing value (the recording's schema marks those columns nullable).
+            let parses =
+                f.is_empty() || f.parse::<f64>().is_ok() || matches!(*f, "true" | "false") || *name == "method";
             assert!(parses, "row {}: {name} = {f:?} does not parse", i + 1);
         }
         last_deadline_ns = fields[deadline].parse().unwrap();
