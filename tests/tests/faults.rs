@@ -65,6 +65,8 @@ struct Tick {
     published_ns: u64,
     faults: u32,
     force_n: [f64; 3],
+    /// The twin's demonstration (None: empty cell, no demonstration).
+    demo_id: Option<u32>,
 }
 
 fn read_recording(path: &Path) -> Vec<Tick> {
@@ -72,8 +74,8 @@ fn read_recording(path: &Path) -> Vec<Tick> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
-    let (published, faults, fx, fy, fz) =
-        (col("published_ns"), col("faults"), col("force_x_n"), col("force_y_n"), col("force_z_n"));
+    let (published, faults, fx, fy, fz, demo) =
+        (col("published_ns"), col("faults"), col("force_x_n"), col("force_y_n"), col("force_z_n"), col("demo_id"));
     lines
         .filter(|l| !l.is_empty())
         .map(|l| {
@@ -82,6 +84,7 @@ fn read_recording(path: &Path) -> Vec<Tick> {
                 published_ns: f[published].parse().unwrap(),
                 faults: f[faults].parse().unwrap(),
                 force_n: [f[fx].parse().unwrap(), f[fy].parse().unwrap(), f[fz].parse().unwrap()],
+                demo_id: f[demo].parse().ok(),
             }
         })
         .collect()
@@ -281,9 +284,16 @@ fn spurious_fades(ticks: &[Tick]) -> (usize, usize) {
     let fading = !fault_flags::INFORMATIONAL & !fault_flags::SHUTTING_DOWN;
     let first_healthy = ticks.iter().position(|t| t.faults & fading == 0).expect("never healthy");
     let (mut episodes, mut bridged, mut in_episode) = (0, 0, false);
+    let mut previous_demo = None;
     for t in ticks[first_healthy..].iter().take_while(|t| t.faults & fault_flags::SHUTTING_DOWN == 0) {
         let faulted = t.faults & fading != 0;
-        episodes += usize::from(faulted && !in_episode);
+        // When the twin starts its next demonstration (a new tissue, the tool back at its start),
+        // the estimator begins afresh and waits for that demonstration's first frame
+        // (NO_VISION_YET): a reset between demonstrations, with no force to fade, not a fade.
+        let new_demo = previous_demo.is_some() && t.demo_id != previous_demo;
+        previous_demo = t.demo_id;
+        let reset = new_demo && t.faults & fading == fault_flags::NO_VISION_YET;
+        episodes += usize::from(faulted && !in_episode && !reset);
         in_episode = faulted;
         bridged += usize::from(t.faults & fault_flags::KINEMATICS_BRIDGED != 0);
     }
