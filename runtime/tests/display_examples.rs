@@ -60,6 +60,20 @@ fn finish_child(
     (status, output, stderr)
 }
 
+/// Builds a C program against the example header, strictly (C11, all warnings are errors).
+fn compile_c(src: &Path, exe: &Path) -> PathBuf {
+    let out = Command::new("gcc")
+        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O1", "-I"])
+        .arg(examples_dir())
+        .arg(src)
+        .arg("-o")
+        .arg(exe)
+        .output()
+        .expect("run gcc");
+    assert!(out.status.success(), "gcc failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    exe.to_owned()
+}
+
 fn frame(seq: u64, force_n: [f64; 3], faults: u32) -> DisplayFrame {
     let params = MappingParams {
         deadband_n: 0.0,
@@ -158,16 +172,7 @@ fn display_example_c_header_decodes_rust_frames() {
     let dir = scratch_dir("c");
     let src = dir.join("decode.c");
     std::fs::write(&src, C_PROGRAM).expect("write C source");
-    let exe = dir.join("decode");
-    let out = Command::new("gcc")
-        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O1", "-I"])
-        .arg(examples_dir())
-        .arg(&src)
-        .arg("-o")
-        .arg(&exe)
-        .output()
-        .expect("run gcc");
-    assert!(out.status.success(), "gcc failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let exe = compile_c(&src, &dir.join("decode"));
 
     let frames = [
         frame(1, [1.5, -0.25, 0.75], fault_flags::CLAMPED),
@@ -423,16 +428,7 @@ fn display_example_c_header_mirrors_the_contract() {
     }
     c.push_str("    return 0;\n}\n");
     std::fs::write(&src, c).expect("write C source");
-    let exe = dir.join("offsets");
-    let out = Command::new("gcc")
-        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-I"])
-        .arg(examples_dir())
-        .arg(&src)
-        .arg("-o")
-        .arg(&exe)
-        .output()
-        .expect("run gcc");
-    assert!(out.status.success(), "gcc failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let exe = compile_c(&src, &dir.join("offsets"));
     let out = Command::new(&exe).output().expect("run the offsets program");
     let printed = String::from_utf8_lossy(&out.stdout).into_owned();
     let rust = [

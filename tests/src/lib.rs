@@ -204,3 +204,30 @@ pub fn run_observed(args: &[&str], timeout: Duration, poll: Duration, mut observ
     observe();
     driver.join().expect("launcher thread")
 }
+
+/// A palpation-like kinematics recording of `samples` at 1 kHz: the tip moves down and up, the
+/// sensor sees force (2 N peak) while pressed; every sample carries `demo_id`.
+pub fn write_palpation_recording(path: &Path, samples: usize, demo_id: Option<u32>) {
+    use haptics_runtime::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
+    let file = std::fs::File::create(path).expect("create recording");
+    let mut w = KinematicsCsvWriter::new(std::io::BufWriter::new(file)).expect("recording header");
+    for i in 0..samples {
+        let t = i as f64 / 1000.0;
+        let press = (t * 2.0).sin().max(0.0);
+        let q = [0.05 * t.sin(), 0.02, 0.12 + 0.004 * press, 0.0, 0.0, 0.0, 0.3];
+        let f = 2.0 * press;
+        w.write(&RecordedSample {
+            time_s: t,
+            joint_pos: q,
+            joint_pos_desired: q,
+            joint_effort: [0.0, 0.0, 0.4 * press, 0.0, 0.0, 0.0, 0.0],
+            measured_pos_m: [0.0; 3],
+            setpoint_pos_m: [0.0; 3],
+            sensor_force_n: Some([0.0, 0.0, f]),
+            contact: Some(f > 0.2),
+            demo_id,
+        })
+        .expect("write recording row");
+    }
+    w.finish().expect("finish recording");
+}

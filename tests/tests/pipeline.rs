@@ -1,39 +1,13 @@
 //! End to end: the real launcher and the four service processes over iceoryx2.
 
 use haptics_runtime::contract::{ForceCommand, KinematicState, VisionEstimate};
-use haptics_runtime::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
 use haptics_runtime::transport::Endpoint;
-use haptics_tests::{Launched, pid_in, scratch_dir, unique_instance, write_config};
+use haptics_tests::{Launched, pid_in, scratch_dir, unique_instance, write_config, write_palpation_recording};
 use std::path::Path;
 use std::time::Duration;
 
-/// A 10 s palpation-like recording: the tip moves down and up, the sensor sees force while pressed.
-fn write_recording(path: &Path) {
-    let file = std::fs::File::create(path).unwrap();
-    let mut w = KinematicsCsvWriter::new(std::io::BufWriter::new(file)).unwrap();
-    for i in 0..10_000 {
-        let t = i as f64 / 1000.0;
-        let press = (t * 2.0).sin().max(0.0);
-        let q = [0.05 * t.sin(), 0.02, 0.12 + 0.004 * press, 0.0, 0.0, 0.0, 0.3];
-        let f = 2.0 * press;
-        w.write(&RecordedSample {
-            time_s: t,
-            joint_pos: q,
-            joint_pos_desired: q,
-            joint_effort: [0.0, 0.0, 0.4 * press, 0.0, 0.0, 0.0, 0.0],
-            measured_pos_m: [0.0; 3],
-            setpoint_pos_m: [0.0; 3],
-            sensor_force_n: Some([0.0, 0.0, f]),
-            contact: Some(f > 0.2),
-            demo_id: Some(7),
-        })
-        .unwrap();
-    }
-    w.finish().unwrap();
-}
-
 fn replay_config(dir: &Path, instance: &str) -> std::path::PathBuf {
-    write_recording(&dir.join("demo.csv"));
+    write_palpation_recording(&dir.join("demo.csv"), 10_000, Some(7));
     write_config(
         dir,
         "run.toml",

@@ -3,36 +3,11 @@
 //! (and pandas, when the machine has it), the HdrHistogram logs as a 1 s time series from the
 //! run's start, the wall-clock anchor, the iceoryx2 config and the 1 Hz status line.
 
-use haptics_runtime::robot_io::replay::{KinematicsCsvWriter, RecordedSample};
-use haptics_tests::{Launched, scratch_dir, unique_instance, write_config};
+use haptics_tests::{Launched, scratch_dir, unique_instance, write_config, write_palpation_recording};
 use serde_json::Value;
-use std::path::Path;
 use std::time::Duration;
 
 const RUN_S: f64 = 4.0;
-
-fn write_replay(path: &Path) {
-    let file = std::fs::File::create(path).unwrap();
-    let mut w = KinematicsCsvWriter::new(std::io::BufWriter::new(file)).unwrap();
-    for i in 0..8_000 {
-        let t = i as f64 / 1000.0;
-        let press = (t * 2.0).sin().max(0.0);
-        let q = [0.05 * t.sin(), 0.02, 0.12 + 0.004 * press, 0.0, 0.0, 0.0, 0.3];
-        w.write(&RecordedSample {
-            time_s: t,
-            joint_pos: q,
-            joint_pos_desired: q,
-            joint_effort: [0.0, 0.0, 0.4 * press, 0.0, 0.0, 0.0, 0.0],
-            measured_pos_m: [0.0; 3],
-            setpoint_pos_m: [0.0; 3],
-            sensor_force_n: Some([0.0, 0.0, 2.0 * press]),
-            contact: Some(press > 0.1),
-            demo_id: None,
-        })
-        .unwrap();
-    }
-    w.finish().unwrap();
-}
 
 fn realtime_s() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
@@ -75,7 +50,7 @@ fn check_against_schema(csv: &str, schema: &Value) -> Vec<Vec<String>> {
 fn a_run_is_readable_through_its_schema_its_hlog_series_and_iceoryx2_tools() {
     let dir = scratch_dir("rec");
     let instance = unique_instance("rec");
-    write_replay(&dir.join("demo.csv"));
+    write_palpation_recording(&dir.join("demo.csv"), 8_000, None);
     let config = write_config(
         &dir,
         "run.toml",
