@@ -6,6 +6,7 @@ use crate::estimation::{EstimatorParams, ShapingParams};
 use crate::kinematics::psm::{Arm, Tool};
 use crate::validate::{Problem, Problems};
 use serde::Deserialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Failure to load a config file.
@@ -80,24 +81,90 @@ pub enum OnFailure {
     /// Name the service and the reason in one line, stop the run (force fades to zero), exit 1.
     #[default]
     Stop,
-    /// Restart the failed service. Parsed so the config can say why it is refused: not
-    /// supported yet (see `Config::validate`).
+    /// Kill what is left of the service (a stopped one gets SIGKILL), wait the back-off, start
+    /// it again on the run's epoch and let it rejoin; force-synthesis keeps running and fades
+    /// on the fault until the new process publishes. After `max_restarts`, as `Stop`.
     Restart,
 }
+
+/// The services whose failure may be answered by a restart. force-synthesis is not among them:
+/// it is the force path itself, and its death is what the displays' watchdogs zero on.
+pub const RESTARTABLE_SERVICES: [&str; 4] = ["kinematics", "camera-ingest", "vision-inference", "display-output"];
 
 /// `[run.supervision]`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisionConfig {
-    /// Policy on a failed service (only `"stop"` today; `"restart"` is refused with the reason).
+    /// Policy on a failed service, for every service not named in `services`.
     pub on_failure: OnFailure,
+    /// Per-service policy, e.g. `vision-inference = "restart"` (keys: [`RESTARTABLE_SERVICES`]
+    /// and `force-synthesis`, which only takes `"stop"`).
+    pub services: BTreeMap<String, OnFailure>,
+    /// Restarts allowed per service over the run; one more failure stops the run.
+    pub max_restarts: u32,
+    /// Wait before the first restart of a service; doubles with each further restart of it.
+    pub restart_backoff_ms: f64,
+    /// Upper bound of the doubling back-off.
+    pub max_backoff_ms: f64,
     /// The launcher checks every service's process state this often.
     pub poll_ms: f64,
 }
 
 impl Default for SupervisionConfig {
     fn default() -> Self {
-        Self { on_failure: OnFailure::Stop, poll_ms: 1.0 }
+        Self {
+            on_failure: OnFailure::Stop,
+            services: BTreeMap::new(),
+            max_restarts: 3,
+            restart_backoff_ms: 100.0,
+            max_backoff_ms: 5000.0,
+            poll_ms: 1.0,
+        }
+    }
+}
+
+impl SupervisionConfig {
+    /// The policy for `service`: its own entry, else `on_failure`; force-synthesis always stops.
+    pub fn policy(&self, service: &str) -> OnFailure {
+        if !RESTARTABLE_SERVICES.contains(&service) {
+            return OnFailure::Stop;
+        }
+        self.services.get(service).copied().unwrap_or(self.on_failure)
+    }
+
+    /// The back-off before restart number `restart` (1-based) of a service.
+    pub fn backoff_ms(&self, restart: u32) -> f64 {
+        let doublings = restart.saturating_sub(1).min(30);
+        (self.restart_backoff_ms * f64::from(1u32 << doublings)).min(self.max_backoff_ms)
+    }
+
+    fn validate(&self, p: &mut Problems) {
+        p.range("run.supervision.poll_ms", self.poll_ms, 0.1, 1000.0);
+        p.range("run.supervision.restart_backoff_ms", self.restart_backoff_ms, 0.0, 60_000.0);
+        p.range("run.supervision.max_backoff_ms", self.max_backoff_ms, 0.0, 600_000.0);
+        if self.max_restarts > 1000 {
+            p.push("run.supervision.max_restarts", format!("{} is out of range 0..=1000", self.max_restarts));
+        }
+        for (service, policy) in &self.services {
+            let key = format!("run.supervision.services.{service}");
+            if service == "force-synthesis" {
+                if *policy == OnFailure::Restart {
+                    p.push(
+                        &key,
+                        "force-synthesis cannot be restarted: it is the force path, and the displays \
+                         zero on its loss; use \"stop\"",
+                    );
+                }
+            } else if !RESTARTABLE_SERVICES.contains(&service.as_str()) {
+                p.push(
+                    &key,
+                    format!(
+                        "unknown service `{service}`; expected one of {}, force-synthesis",
+                        RESTARTABLE_SERVICES.join(", ")
+                    ),
+                );
+            }
+        }
     }
 }
 
@@ -700,14 +767,7 @@ impl Config {
         }
         p.range("run.ready_timeout_s", self.run.ready_timeout_s, 0.1, 600.0);
         p.range("run.stop_timeout_s", self.run.stop_timeout_s, 0.1, 60.0);
-        p.range("run.supervision.poll_ms", self.run.supervision.poll_ms, 0.1, 1000.0);
-        if self.run.supervision.on_failure == OnFailure::Restart {
-            p.push(
-                "run.supervision.on_failure",
-                "\"restart\" is not supported yet: force-synthesis watches the pids it was started with, so a \
-                 restarted producer would stay flagged dead; use \"stop\" (the default)",
-            );
-        }
+        self.run.supervision.validate(&mut p);
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;
@@ -877,8 +937,20 @@ mod tests {
     }
 
     #[test]
-    fn restart_on_failure_is_refused_with_the_reason() {
-        let errs = problems("[run.supervision]\non_failure = \"restart\"\n");
-        assert_eq!(errs, ["run.supervision.on_failure"]);
+    fn supervision_policies_resolve_per_service_and_force_synthesis_never_restarts() {
+        let c = Config::from_toml_str(
+            "[run.supervision]\non_failure = \"restart\"\nservices.kinematics = \"stop\"\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        let s = &c.run.supervision;
+        assert_eq!(s.policy("vision-inference"), OnFailure::Restart);
+        assert_eq!(s.policy("kinematics"), OnFailure::Stop);
+        assert_eq!(s.policy("force-synthesis"), OnFailure::Stop);
+        assert_eq!((s.backoff_ms(1), s.backoff_ms(2), s.backoff_ms(3)), (100.0, 200.0, 400.0));
+        assert_eq!(s.backoff_ms(40), 5000.0);
+        let errs = problems("[run.supervision.services]\nforce-synthesis = \"restart\"\nvision = \"restart\"\n");
+        assert_eq!(errs, ["run.supervision.services.force-synthesis", "run.supervision.services.vision"]);
+        assert_eq!(problems("[run.supervision]\nrestart_backoff_ms = nan\n"), ["run.supervision.restart_backoff_ms"]);
     }
 }

@@ -58,6 +58,16 @@ impl Cycle {
         }
     }
 
+    /// Skips the ticks whose deadlines passed before `now_ns`: a service joining a schedule that
+    /// is already running (a restart on the run's epoch) starts at the current period instead of
+    /// bursting through the missed ones. They are not counted: this process was not there.
+    pub fn joined_at(mut self, now_ns: u64) -> Self {
+        if now_ns > self.start_ns {
+            self.next_seq = (now_ns - self.start_ns).div_ceil(self.period_ns);
+        }
+        self
+    }
+
     pub fn period_ns(&self) -> u64 {
         self.period_ns
     }
@@ -119,6 +129,18 @@ mod tests {
             cycle.finish(&tick, clock::now_ns());
         }
         assert_eq!(cycle.counts().ticks, 20);
+    }
+
+    #[test]
+    fn a_cycle_joined_late_starts_at_the_current_period_without_counting_the_missed_ones() {
+        let start = clock::now_ns().saturating_sub(10_500_000);
+        let mut cycle = Cycle::new(start, 1_000_000, 0, 200_000).joined_at(start + 10_500_000);
+        let tick = cycle.wait_next();
+        assert_eq!(tick.seq, 11);
+        assert_eq!(tick.deadline_ns, start + 11_000_000);
+        assert_eq!(cycle.counts().ticks, 1);
+        let ahead = Cycle::new(start + 5_000_000, 1_000_000, 0, 200_000).joined_at(start);
+        assert_eq!(ahead.deadline_ns(ahead.next_seq), start + 5_000_000);
     }
 
     #[test]

@@ -4,7 +4,9 @@
 //! Handshake (line-based, over the child's stdio): the service prints [`READY_LINE`] on stdout
 //! once its ports exist; the launcher answers `START <epoch_ns>` on the service's stdin when every
 //! service is ready, so all of them share one epoch (the twin's simulated clock starts there).
-//! End of stdin means the launcher is gone: the service stops.
+//! After START the launcher may send further lines ([`WATCH_PREFIX`] `<service>=<pid>`: a
+//! producer was restarted under a new pid); a service that cares passes a handler to
+//! [`handshake_with_launcher_then`]. End of stdin means the launcher is gone: the service stops.
 
 use std::io::BufRead;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -13,6 +15,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub const READY_LINE: &str = "HAPTICS-READY";
 /// Prefix of the launcher's start line.
 pub const START_PREFIX: &str = "START ";
+/// Prefix of the launcher's line naming a restarted producer's new pid: `WATCH <service>=<pid>`.
+pub const WATCH_PREFIX: &str = "WATCH ";
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -59,6 +63,12 @@ pub enum HandshakeError {
 /// Prints the ready line, waits for `START <epoch_ns>` on stdin, then watches stdin in a
 /// background thread: its end (the launcher died) requests a stop. Returns the epoch.
 pub fn handshake_with_launcher() -> Result<u64, HandshakeError> {
+    handshake_with_launcher_then(|_| {})
+}
+
+/// [`handshake_with_launcher`], and every later line from the launcher (trimmed) goes to
+/// `on_line`, on the stdin thread (never a real-time one).
+pub fn handshake_with_launcher_then(mut on_line: impl FnMut(&str) + Send + 'static) -> Result<u64, HandshakeError> {
     println!("{READY_LINE}");
     use std::io::Write;
     std::io::stdout().flush()?;
@@ -75,14 +85,14 @@ pub fn handshake_with_launcher() -> Result<u64, HandshakeError> {
     drop(stdin);
     std::thread::Builder::new()
         .name("launcher-watch".into())
-        .spawn(|| {
+        .spawn(move || {
             let mut sink = String::new();
             let stdin = std::io::stdin();
             loop {
                 sink.clear();
                 match stdin.lock().read_line(&mut sink) {
                     Ok(0) | Err(_) => break,
-                    Ok(_) => {}
+                    Ok(_) => on_line(sink.trim()),
                 }
             }
             request_stop();

@@ -451,9 +451,63 @@ pub fn remove_stale_resources(instance: &str) -> Result<CleanupReport, NodeCreat
     Ok(report)
 }
 
+/// Where iceoryx2 keeps its shared memory on Linux.
+const SHM_DIR: &str = "/dev/shm";
+
+/// Removes the one small management file iceoryx2 leaves per instance after its last node is
+/// gone (`<prefix><40 hex>_node.….global_mgmt`), but only when no node of the instance, live or
+/// dead, remains: a finished run then leaves nothing in /dev/shm. Returns the files removed.
+pub fn remove_instance_leftovers(instance: &str) -> Result<usize, NodeCreateError> {
+    let config = instance_config(instance)?;
+    let mut nodes = 0usize;
+    Node::<ipc::Service>::list(&config, |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    })
+    .map_err(|e| NodeCreateError::Node { node: "(listing)".into(), message: e.to_string() })?;
+    if nodes > 0 {
+        return Ok(0);
+    }
+    let prefix = config.global.prefix.to_string();
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else { return Ok(0) };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if is_instance_mgmt_file(name, &prefix) && std::fs::remove_file(entry.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
+/// `<prefix><40 hex digits>_node.<…>.global_mgmt`: exact, so instance `a` never matches `a_b`.
+fn is_instance_mgmt_file(name: &str, prefix: &str) -> bool {
+    let Some(rest) = name.strip_prefix(prefix) else { return false };
+    rest.len() > 40
+        && rest.as_bytes()[..40].iter().all(u8::is_ascii_hexdigit)
+        && rest[40..].starts_with("_node.")
+        && rest.ends_with(".global_mgmt")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_the_instance_own_management_file_matches() {
+        let file = "hx_run-1_9204dd183d1c4d8e1ff592a30766ffa6765aa8b5_node.0_10_0.global_mgmt";
+        assert!(is_instance_mgmt_file(file, "hx_run-1_"));
+        assert!(!is_instance_mgmt_file(file, "hx_run_"));
+        assert!(!is_instance_mgmt_file(
+            "hx_a_b_9204dd183d1c4d8e1ff592a30766ffa6765aa8b5_node.0_10_0.global_mgmt",
+            "hx_a_"
+        ));
+        assert!(!is_instance_mgmt_file(
+            "hx_run-1_9204dd183d1c4d8e1ff592a30766ffa6765aa8b5_node.0_10_0.data",
+            "hx_run-1_"
+        ));
+    }
 
     #[test]
     fn the_written_iceoryx2_config_parses_to_the_instance_prefix() {

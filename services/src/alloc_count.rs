@@ -4,6 +4,10 @@
 //!
 //! The iceoryx2 0.10 publisher allocates one small `Rc` (48 B) per loaned sample; that call is
 //! counted apart (`transport_send_allocations`), so the report says exactly what allocates.
+//! Receiving allocates nothing in steady state; when a producer's new process appears (a
+//! restart), iceoryx2 connects the loop's subscriber to its publisher inside the next receive,
+//! which allocates: that is counted apart too (`transport_receive_allocations`, 0 in a run
+//! without restarts).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -21,10 +25,13 @@ pub enum Scope {
     HotPath,
     /// Inside the transport's send (iceoryx2's loan).
     TransportSend,
+    /// Inside the transport's receive (iceoryx2 connecting to a new publisher).
+    TransportReceive,
 }
 
 static HOT_PATH_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 static TRANSPORT_SEND_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static TRANSPORT_RECEIVE_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 
 thread_local! {
     static SCOPE: Cell<Scope> = const { Cell::new(Scope::Outside) };
@@ -65,6 +72,9 @@ fn count() {
         Scope::TransportSend => {
             TRANSPORT_SEND_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
         }
+        Scope::TransportReceive => {
+            TRANSPORT_RECEIVE_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -81,4 +91,9 @@ pub fn hot_path_allocations() -> u64 {
 /// Allocations counted inside transport sends on the hot path.
 pub fn transport_send_allocations() -> u64 {
     TRANSPORT_SEND_ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Allocations counted inside transport receives on the hot path.
+pub fn transport_receive_allocations() -> u64 {
+    TRANSPORT_RECEIVE_ALLOCATIONS.load(Ordering::Relaxed)
 }

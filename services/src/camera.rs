@@ -302,7 +302,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);
     let (mut published, mut bad_frames, mut late_frames) = (0u64, 0u64, 0u64);
-    let mut index = 0u64;
+    // 0 on a normal start (the epoch lies ahead); after a restart on the run's epoch, the
+    // current period: a rejoining camera captures now, not from the start of the run.
+    let mut index = next_due_index(source.as_ref(), 0, clock::now_ns().saturating_sub(epoch_ns), period_ns);
     let mut finished = false;
     while !lifecycle::stop_requested() {
         let capture_ns = epoch_ns + source.capture_offset_ns(index).unwrap_or(index * period_ns);
@@ -340,11 +342,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         stages.rotate(clock::now_ns());
         // A frame that took longer than a period pushes the next capture into the past: skip
         // ahead to the current period instead of bursting, and count what was skipped.
-        let now = clock::now_ns();
-        while source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns) {
-            late_frames += 1;
-            index += 1;
-        }
+        let due = next_due_index(source.as_ref(), index, clock::now_ns().saturating_sub(epoch_ns), period_ns);
+        late_frames += due - index;
+        index = due;
     }
     if finished {
         // An exhausted sequence keeps the process alive until the run ends, so the launcher
@@ -359,4 +359,12 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         SERVICE,
         &[("frames_published", published), ("frames_bad", bad_frames), ("frames_not_produced_in_time", late_frames)],
     )
+}
+
+/// The first frame at or after `index` whose period has not ended `since_epoch_ns` into the run.
+fn next_due_index(source: &dyn FrameProducer, mut index: u64, since_epoch_ns: u64, period_ns: u64) -> u64 {
+    while source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= since_epoch_ns {
+        index += 1;
+    }
+    index
 }

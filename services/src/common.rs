@@ -29,7 +29,7 @@ pub struct ServiceArgs {
     pub watch: Vec<(String, u32)>,
 }
 
-fn parse_watch(text: &str) -> Result<(String, u32), String> {
+pub(crate) fn parse_watch(text: &str) -> Result<(String, u32), String> {
     let (name, pid) = text.split_once('=').ok_or_else(|| format!("`{text}`: expected service=pid"))?;
     let pid = pid.parse::<u32>().map_err(|e| format!("`{text}`: bad pid: {e}"))?;
     Ok((name.to_owned(), pid))
@@ -53,10 +53,15 @@ pub fn start(args: &ServiceArgs, service: &str) -> anyhow::Result<Started> {
 
 /// The ready/start handshake with the launcher (or now, standalone): returns the run's epoch.
 pub fn wait_for_epoch(args: &ServiceArgs) -> anyhow::Result<u64> {
+    wait_for_epoch_then(args, |_| {})
+}
+
+/// [`wait_for_epoch`], with a handler for the launcher's later lines (see `lifecycle`).
+pub fn wait_for_epoch_then(args: &ServiceArgs, on_line: impl FnMut(&str) + Send + 'static) -> anyhow::Result<u64> {
     if args.standalone {
         return Ok(clock::now_ns());
     }
-    lifecycle::handshake_with_launcher().context("start-up handshake with the launcher failed")
+    lifecycle::handshake_with_launcher_then(on_line).context("start-up handshake with the launcher failed")
 }
 
 /// Writes the service's latency report when a directory was given, and prints a one-line summary

@@ -188,7 +188,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         eprintln!("[{SERVICE}] output {} ready", o.name);
     }
     let poll_ns = config.display.poll_us * 1000;
-    let mut cycle = Cycle::new(epoch_ns, poll_ns, 0, poll_ns);
+    let mut cycle = Cycle::new(epoch_ns, poll_ns, 0, poll_ns).joined_at(clock::now_ns());
     let mut last = ForceCommand::default();
     let mut was_zeroed = true;
     let mut ever_live = false;

@@ -42,6 +42,31 @@ struct Watched {
     watch: ProcessWatch,
     bit: u32,
     down_at_ns: Option<u64>,
+    /// Whether the last tick saw it down, and how often it went down / came back under a new pid.
+    down: bool,
+    downs: u64,
+    rejoins: u64,
+}
+
+/// How many restarted producers' new watches may wait for the loop (the launcher restarts one
+/// service at a time, with a back-off).
+const REWATCH_QUEUE: usize = 8;
+
+/// A `WATCH <service>=<pid>` line from the launcher, opened off the real-time thread (opening
+/// allocates) and queued for the loop: (fault bit, the new process's watch).
+fn on_launcher_line(line: &str, queue: &std::sync::mpsc::SyncSender<(u32, ProcessWatch)>) {
+    let Some(spec) = line.strip_prefix(lifecycle::WATCH_PREFIX) else { return };
+    match common::parse_watch(spec) {
+        Ok((name, pid)) => match liveness_bit(&name) {
+            Some(bit) => {
+                if queue.try_send((bit, ProcessWatch::open(pid))).is_err() {
+                    common::warn(SERVICE, format!("dropped the launcher's `{line}`: the loop is not taking watches"));
+                }
+            }
+            None => common::warn(SERVICE, format!("launcher line `{line}`: {name} is not a watched producer")),
+        },
+        Err(e) => common::warn(SERVICE, format!("launcher line `{line}`: {e}")),
+    }
 }
 
 /// The liveness fault bit of a producer service.
@@ -390,8 +415,17 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         let Some(bit) = liveness_bit(name) else {
             anyhow::bail!("--watch {name}={pid}: {name} is not a producer force-synthesis watches");
         };
-        watched.push(Watched { name: name.clone(), watch: ProcessWatch::open(*pid), bit, down_at_ns: None });
+        watched.push(Watched {
+            name: name.clone(),
+            watch: ProcessWatch::open(*pid),
+            bit,
+            down_at_ns: None,
+            down: false,
+            downs: 0,
+            rejoins: 0,
+        });
     }
+    let (rewatch_tx, rewatch) = std::sync::mpsc::sync_channel::<(u32, ProcessWatch)>(REWATCH_QUEUE);
 
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let tick_compute = stages.add("force.tick_compute");
@@ -401,7 +435,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let e2e_capture = stages.add("e2e.capture_to_force");
     let e2e_sample = stages.add("e2e.sample_to_command");
 
-    let epoch_ns = common::wait_for_epoch(args)?;
+    let epoch_ns = common::wait_for_epoch_then(args, move |line| on_launcher_line(line, &rewatch_tx))?;
     stages.begin(epoch_ns);
     if let Some(path) = args.record.as_deref() {
         let schema = schema_path(path);
@@ -451,28 +485,50 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             alloc_count::enter(Scope::HotPath);
         }
         let t0 = clock::now_ns();
+        // The receive itself is attributed apart; what the loop does with each message is hot.
+        let (hot, receive) =
+            if counted { (Scope::HotPath, Scope::TransportReceive) } else { (Scope::Outside, Scope::Outside) };
+        alloc_count::enter(receive);
         kinematics.drain(|k| {
+            alloc_count::enter(hot);
             stages.record_between(transport_kinematics, k.published_ns, t0);
             estimator.push_kinematics(k);
             last_kin = *k;
+            alloc_count::enter(receive);
         })?;
         vision.drain(|v| {
+            alloc_count::enter(hot);
             stages.record_between(transport_estimate, v.published_ns, t0);
             estimator.push_vision(v);
             last_vision = *v;
+            alloc_count::enter(receive);
         })?;
         truth.drain(|g| {
+            alloc_count::enter(hot);
             estimator.push_ground_truth(g);
             last_truth = *g;
+            alloc_count::enter(receive);
         })?;
+        alloc_count::enter(hot);
         // Liveness, apart from freshness: a producer the OS reports dead or stopped is a fault
         // now (fast fade); a live one that is late is bridged or stale by the estimator.
+        // A restarted producer's new process replaces the dead one's watch (no allocation: the
+        // watch was opened on the stdin thread; dropping the old one only closes its files).
+        while let Ok((bit, watch)) = rewatch.try_recv() {
+            if let Some(w) = watched.iter_mut().find(|w| w.bit == bit) {
+                w.watch = watch;
+                w.rejoins += 1;
+            }
+        }
         let mut liveness = 0u32;
         for w in watched.iter_mut() {
-            if w.watch.state().is_down() {
+            let down = w.watch.state().is_down();
+            if down {
                 liveness |= w.bit;
                 w.down_at_ns.get_or_insert(t0);
+                w.downs += u64::from(!w.down);
             }
+            w.down = down;
         }
         let output = *estimator.tick(tick.deadline_ns);
         let faults = output.faults | (liveness & output.method.fault_mask());
@@ -541,9 +597,16 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let counts = cycle.counts();
     for w in &watched {
         if let Some(t) = w.down_at_ns {
+            let rejoined = match w.rejoins {
+                0 => String::new(),
+                n => format!("; rejoined {n} time(s) under a new pid (now {})", w.watch.pid()),
+            };
             common::warn(
                 SERVICE,
-                format!("{} (pid {}) went down at {t} ns; force faded on the fast fault fade", w.name, w.watch.pid()),
+                format!(
+                    "{} went down {} time(s), first at {t} ns; force faded on the fast fault fade{rejoined}",
+                    w.name, w.downs
+                ),
             );
         }
     }
@@ -581,9 +644,11 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             ("records_dropped", records_dropped),
             ("records_lost", records_lost),
             ("liveness_fault_ticks", liveness_fault_ticks),
+            ("liveness_rejoins", watched.iter().map(|w| w.rejoins).sum()),
             ("kinematics_bridged_ticks", bridged_ticks),
             ("hot_path_allocations", alloc_count::hot_path_allocations()),
             ("transport_send_allocations", alloc_count::transport_send_allocations()),
+            ("transport_receive_allocations", alloc_count::transport_receive_allocations()),
             ("last_command_zero", u64::from(command.force_n == [0.0; 3])),
             ("inputs_rejected", inputs.kinematics_rejected + inputs.vision_non_finite + inputs.ground_truth_rejected),
             ("vision_dropped", inputs.vision_dropped),

@@ -281,7 +281,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);
     let period_ns = config.kinematics.period_us * 1000;
-    let mut cycle = Cycle::new(epoch_ns, period_ns, period_ns / 10, period_ns / 2);
+    let mut cycle = Cycle::new(epoch_ns, period_ns, period_ns / 10, period_ns / 2).joined_at(clock::now_ns());
     // No demonstration until a source says which (live robots never do): `demo_id` none.
     let mut state = KinematicState { demo_id: u32::MAX, ..KinematicState::default() };
     let mut truth = GroundTruth::default();

@@ -58,12 +58,23 @@ pub struct RunSummary {
     pub pids: BTreeMap<String, u32>,
     pub stages: BTreeMap<String, StageSummary>,
     pub counters: BTreeMap<String, u64>,
+    /// Restarts per service under `[run.supervision]` (absent when none).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub restarts: BTreeMap<String, u32>,
 }
 
 pub(crate) struct Running {
     pub(crate) name: &'static str,
     pub(crate) child: Child,
     stdin: Option<ChildStdin>,
+}
+
+impl Running {
+    /// Writes one line of the launcher protocol (`lifecycle`) to the service's stdin.
+    pub(crate) fn send_line(&mut self, line: &str) -> anyhow::Result<()> {
+        let stdin = self.stdin.as_mut().with_context(|| format!("{}: stdin already closed", self.name))?;
+        writeln!(stdin, "{line}").and_then(|_| stdin.flush()).with_context(|| format!("cannot write to {}", self.name))
+    }
 }
 
 fn free_shm_bytes() -> Option<u64> {
@@ -131,6 +142,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     });
     if let Some(instance) = instance.filter(|i| transport::is_valid_instance(i)) {
         let _ = transport::remove_stale_resources(&instance);
+        let _ = transport::remove_instance_leftovers(&instance);
     }
     match result {
         Err(e) => match e.downcast_ref::<EarlyExit>() {
@@ -161,7 +173,9 @@ struct Plan {
 fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
     let plan = plan(args)?;
     lifecycle::install_termination_handlers();
-    let (mut running, ready_rx) = spawn_services(args, &plan)?;
+    let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<ReadyEvent>();
+    let spawner = Spawner { args, plan: &plan, ready_tx };
+    let mut running = spawn_services(&spawner)?;
     if let Err(e) = await_ready(&mut running, &ready_rx, plan.config.run.ready_timeout_s) {
         stop_all(&mut running, Duration::from_secs(2));
         return Err(e);
@@ -173,8 +187,15 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         plan.duration_s.map(|d| format!(" for {d} s")).unwrap_or_else(|| " until Ctrl-C".into())
     );
     let started = Instant::now();
-    let poll = Duration::from_secs_f64(plan.config.run.supervision.poll_ms / 1000.0);
-    let failure = crate::supervise::watch(&mut running, started, plan.duration_s, poll);
+    let supervision = crate::supervise::Supervision {
+        config: &plan.config.run.supervision,
+        epoch_ns,
+        instance: &plan.instance,
+        ready_timeout: Duration::from_secs_f64(plan.config.run.ready_timeout_s),
+        ready: &ready_rx,
+        respawn: &mut |index: usize, running: &[Running]| spawner.spawn(index, running),
+    };
+    let (failure, restarts) = crate::supervise::watch(&mut running, supervision, started, plan.duration_s);
     let elapsed_s = started.elapsed().as_secs_f64();
     if let Some(f) = &failure {
         eprintln!("[haptics] {f}; stopping the run");
@@ -185,7 +206,11 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         // The dead service is already named; the others' exit is a consequence.
         unclean.clear();
     }
-    let summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor))?;
+    let mut summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor))?;
+    if !restarts.is_empty() {
+        summary.restarts = restarts;
+        write_summary(&plan.report_dir, &summary)?;
+    }
     print_table(&summary);
     println!("[haptics] reports in {}", plan.report_dir.display());
     if failure.is_some() {
@@ -324,15 +349,24 @@ fn write_iceoryx2_config(report_dir: &Path, instance: &str) -> anyhow::Result<()
     Ok(())
 }
 
-/// (service index, true: said READY / false: exited before READY).
-type ReadyEvents = crossbeam_channel::Receiver<(usize, bool)>;
+/// A service's start-up news: (service index, pid, true: said READY / false: exited before READY).
+pub(crate) type ReadyEvent = (usize, u32, bool);
+pub(crate) type ReadyEvents = crossbeam_channel::Receiver<ReadyEvent>;
 
-/// Starts every service; a thread per service forwards its stdout and reports READY (true) or
-/// an exit before READY (false) on the returned channel.
-fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, ReadyEvents)> {
-    let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<(usize, bool)>();
-    let mut running: Vec<Running> = Vec::new();
-    for (i, service) in SERVICES.iter().enumerate() {
+/// Starts services of the plan, at the run's start and when supervision restarts one.
+struct Spawner<'a> {
+    args: &'a RunArgs,
+    plan: &'a Plan,
+    ready_tx: crossbeam_channel::Sender<ReadyEvent>,
+}
+
+impl Spawner<'_> {
+    /// Starts service `index`; a thread forwards its stdout and reports READY (true) or an exit
+    /// before READY (false). `running` are the services started before it (force-synthesis
+    /// watches their pids).
+    fn spawn(&self, index: usize, running: &[Running]) -> anyhow::Result<Running> {
+        let service = SERVICES[index];
+        let (args, plan) = (self.args, self.plan);
         let mut cmd = Command::new(plan.bins.join(service));
         cmd.arg("--config")
             .arg(&plan.config_path)
@@ -340,7 +374,7 @@ fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, 
             .arg(&plan.instance)
             .arg("--report-dir")
             .arg(&plan.report_dir);
-        if *service == "force-synthesis" {
+        if service == "force-synthesis" {
             if let Some(record) = &args.record {
                 cmd.arg("--record").arg(record);
             }
@@ -351,38 +385,53 @@ fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, 
             }
         }
         cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
-        let mut child = match cmd.spawn() {
-            Ok(c) => c,
-            Err(e) => {
-                stop_all(&mut running, Duration::from_secs(2));
-                bail!("cannot start {service} ({}): {e}", plan.bins.join(service).display());
-            }
-        };
+        let mut child =
+            cmd.spawn().with_context(|| format!("cannot start {service} ({})", plan.bins.join(service).display()))?;
         println!("[haptics] started {service:<17} pid {}", child.id());
         if let Some(stdout) = child.stdout.take() {
-            let tx = ready_tx.clone();
-            std::thread::spawn(move || forward_output(stdout, i, &tx));
+            let tx = self.ready_tx.clone();
+            let pid = child.id();
+            std::thread::spawn(move || forward_output(stdout, index, pid, &tx));
         }
         let stdin = child.stdin.take();
-        running.push(Running { name: service, child, stdin });
+        Ok(Running { name: service, child, stdin })
     }
-    Ok((running, ready_rx))
+}
+
+/// Starts every service in order.
+fn spawn_services(spawner: &Spawner) -> anyhow::Result<Vec<Running>> {
+    let mut running: Vec<Running> = Vec::new();
+    for i in 0..SERVICES.len() {
+        match spawner.spawn(i, &running) {
+            Ok(r) => running.push(r),
+            Err(e) => {
+                stop_all(&mut running, Duration::from_secs(2));
+                return Err(e);
+            }
+        }
+    }
+    Ok(running)
 }
 
 /// Prints a service's stdout, except its READY line, which goes to the channel instead.
-fn forward_output(stdout: std::process::ChildStdout, index: usize, ready: &crossbeam_channel::Sender<(usize, bool)>) {
+fn forward_output(
+    stdout: std::process::ChildStdout,
+    index: usize,
+    pid: u32,
+    ready: &crossbeam_channel::Sender<ReadyEvent>,
+) {
     let mut saw_ready = false;
     for line in BufReader::new(stdout).lines() {
         let Ok(line) = line else { break };
         if !saw_ready && line.trim() == lifecycle::READY_LINE {
             saw_ready = true;
-            let _ = ready.send((index, true));
+            let _ = ready.send((index, pid, true));
         } else {
             println!("{line}");
         }
     }
     if !saw_ready {
-        let _ = ready.send((index, false));
+        let _ = ready.send((index, pid, false));
     }
 }
 
@@ -394,8 +443,8 @@ fn await_ready(running: &mut [Running], ready_rx: &ReadyEvents, timeout_s: f64) 
     while !ready.iter().all(|r| *r) {
         let remaining = ready_deadline.saturating_duration_since(Instant::now());
         match ready_rx.recv_timeout(remaining.min(Duration::from_millis(100))) {
-            Ok((i, true)) => ready[i] = true,
-            Ok((i, false)) => {
+            Ok((i, _, true)) => ready[i] = true,
+            Ok((i, _, false)) => {
                 let status = running[i].child.wait().ok();
                 return Err(early(1, format!("{} exited before it was ready ({})", SERVICES[i], describe(status))));
             }
@@ -417,11 +466,7 @@ fn await_ready(running: &mut [Running], ready_rx: &ReadyEvents, timeout_s: f64) 
 fn start_on_one_epoch(running: &mut [Running]) -> anyhow::Result<u64> {
     let epoch_ns = clock::now_ns() + 20_000_000;
     for r in running {
-        if let Some(stdin) = r.stdin.as_mut() {
-            writeln!(stdin, "{}{epoch_ns}", lifecycle::START_PREFIX)
-                .and_then(|_| stdin.flush())
-                .with_context(|| format!("cannot start {}", r.name))?;
-        }
+        r.send_line(&format!("{}{epoch_ns}", lifecycle::START_PREFIX))?;
     }
     Ok(epoch_ns)
 }
@@ -473,6 +518,7 @@ pub fn collect_reports(
         pids,
         stages: BTreeMap::new(),
         counters: BTreeMap::new(),
+        restarts: BTreeMap::new(),
     };
     for service in SERVICES {
         let path = dir.join(format!("{service}.json"));
@@ -485,10 +531,14 @@ pub fn collect_reports(
         summary.stages.extend(report.stages);
         summary.counters.extend(report.counters);
     }
-    let path = dir.join("summary.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?)
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    write_summary(dir, &summary)?;
     Ok(summary)
+}
+
+fn write_summary(dir: &Path, summary: &RunSummary) -> anyhow::Result<()> {
+    let path = dir.join("summary.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(summary)?)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn us(ns: u64) -> String {

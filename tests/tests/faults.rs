@@ -39,8 +39,14 @@ fn benchmark_config(dir: &Path, instance: &str) -> PathBuf {
 /// A shipped config (config/NAME) in its own instance, written into `dir` with its model paths
 /// made absolute (they are relative to config/).
 fn shipped_config(name: &str, dir: &Path, instance: &str) -> PathBuf {
+    shipped_config_with(name, dir, instance, |_| {})
+}
+
+/// [`shipped_config`], edited by `edit` before it is written.
+fn shipped_config_with(name: &str, dir: &Path, instance: &str, edit: impl FnOnce(&mut toml::Table)) -> PathBuf {
     let config_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
     let mut table: toml::Table = std::fs::read_to_string(config_dir.join(name)).unwrap().parse().unwrap();
+    edit(&mut table);
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
     // The safety path is measured as a rig runs it: the force loop at SCHED_FIFO (the launcher
     // warns once and goes on where that is not permitted). Unprivileged, its wake-up on a busy
@@ -94,6 +100,7 @@ struct Started {
     run: Launched,
     pids: Vec<i32>,
     record: PathBuf,
+    report: PathBuf,
     commands: haptics_runtime::transport::Subscriber<ForceCommand>,
     _endpoint: Endpoint,
 }
@@ -104,9 +111,14 @@ fn start(tag: &str, duration_s: f64) -> Started {
 
 /// `haptics run` of the shipped config/NAME, recording; waits until every service is ready.
 fn start_with(name: &str, tag: &str, duration_s: f64) -> Started {
+    start_edited(name, tag, duration_s, |_| {})
+}
+
+/// [`start_with`] of the shipped config/NAME edited by `edit`.
+fn start_edited(name: &str, tag: &str, duration_s: f64, edit: impl FnOnce(&mut toml::Table)) -> Started {
     let dir = scratch_dir(tag);
     let instance = unique_instance(tag);
-    let config = shipped_config(name, &dir, &instance);
+    let config = shipped_config_with(name, &dir, &instance, edit);
     let record = dir.join("ticks.csv");
     let endpoint = Endpoint::open(&instance, "observer").unwrap();
     let commands = endpoint.subscriber::<ForceCommand>().unwrap();
@@ -125,17 +137,26 @@ fn start_with(name: &str, tag: &str, duration_s: f64) -> Started {
     let pids =
         SERVICES.iter().map(|s| pid_in(&run.wait_for(&format!("started {s}"), Duration::from_secs(60)))).collect();
     run.wait_for("all services ready", Duration::from_secs(120));
-    Started { run, pids, record, commands, _endpoint: endpoint }
+    Started { run, pids, record, commands, report: dir.join("report"), _endpoint: endpoint }
 }
 
 /// Waits until the commanded force is clearly non-zero (so a fade is visible), up to `timeout`.
 fn wait_for_force(s: &Started, timeout: Duration) {
+    wait_for_force_after(s, 0, timeout);
+}
+
+/// [`wait_for_force`] counting only commands published at or after `after_ns` (the
+/// subscriber's buffer may still hold commands from before a fault).
+fn wait_for_force_after(s: &Started, after_ns: u64, timeout: Duration) {
     let deadline = Instant::now() + timeout;
     let mut seen = 0.0f64;
     while Instant::now() < deadline {
         let mut strong = false;
         s.commands
             .drain(|c| {
+                if c.published_ns < after_ns {
+                    return;
+                }
                 let n = c.force_n.iter().map(|f| f * f).sum::<f64>().sqrt();
                 seen = seen.max(n);
                 strong = n > 0.3;
@@ -363,4 +384,99 @@ fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     );
     assert_eq!(episodes, 0, "spurious fades in a fault-free run with vision (ticks by bit {by_bit:?}, load {load})");
     assert!(output.contains("records_lost=0"), "{output}");
+}
+
+/// `[run.supervision]` asking for restarts of `service`, at most `max_restarts`.
+fn restart_policy(service: &str, max_restarts: i64) -> impl FnOnce(&mut toml::Table) {
+    move |table| {
+        let run = table.get_mut("run").unwrap().as_table_mut().unwrap();
+        let mut supervision = toml::Table::new();
+        let mut services = toml::Table::new();
+        services.insert(service.into(), "restart".into());
+        supervision.insert("services".into(), services.into());
+        supervision.insert("max_restarts".into(), max_restarts.into());
+        run.insert("supervision".into(), supervision.into());
+    }
+}
+
+/// The pid in the launcher's "… rejoined the run (pid N) …" line.
+fn pid_of_rejoined(line: &str) -> i32 {
+    let rest = &line[line.find("(pid ").unwrap_or_else(|| panic!("no pid in `{line}`")) + 5..];
+    rest[..rest.find(')').unwrap()].parse().unwrap()
+}
+
+/// The ticks up to the one that clears `bit` again after `t_signal_ns` (a restarted producer
+/// rejoined): the window in which the fault's fade is measured.
+fn until_cleared(ticks: &[Tick], t_signal_ns: u64, bit: u32) -> &[Tick] {
+    let flagged =
+        ticks.iter().position(|t| t.published_ns >= t_signal_ns && t.faults & bit != 0).expect("never flagged");
+    let cleared = ticks[flagged..].iter().position(|t| t.faults & bit == 0).map_or(ticks.len(), |i| flagged + i);
+    &ticks[..cleared]
+}
+
+/// The ticks published after `from_ns` that show `service` live again: no liveness bit, force on.
+fn resumed_after(ticks: &[Tick], from_ns: u64, bit: u32) -> usize {
+    ticks.iter().filter(|t| t.published_ns > from_ns && t.faults & bit == 0 && t.force_n != [0.0; 3]).count()
+}
+
+/// kill -9 vision-inference under `restart`: the fault is faded as without a restart, the
+/// launcher restarts it, the new process rejoins the running force loop (same pid, one
+/// continuous recording) and vision-contact force comes back; the run ends normally.
+#[test]
+fn a_killed_vision_service_is_restarted_and_rejoins_the_running_force_loop() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut s = start_edited("default.toml", "rsvis", 25.0, restart_policy("vision-inference", 3));
+    wait_for_force(&s, Duration::from_secs(30));
+    let t_signal_ns = now_ns();
+    // SAFETY: a signal to a service process the launcher under test started.
+    unsafe { libc::kill(s.pids[2], libc::SIGKILL) };
+    s.run.wait_for("restarting it in 100 ms (restart 1 of 3)", Duration::from_secs(10));
+    let rejoined = s.run.wait_for("vision-inference rejoined the run", Duration::from_secs(60));
+    let new_pid = pid_of_rejoined(&rejoined);
+    assert_ne!(new_pid, s.pids[2]);
+    wait_for_force_after(&s, now_ns(), Duration::from_secs(30));
+    let (code, output) = s.run.finish(Duration::from_secs(90));
+    assert_eq!(code, 0, "a restarted service that rejoined is not a failed run:\n{output}");
+    assert!(output.contains("rejoined 1 time(s) under a new pid"), "force-synthesis took the new pid:\n{output}");
+    let ticks = read_recording(&s.record);
+    let (detect_ms, zero_ms) =
+        measure(until_cleared(&ticks, t_signal_ns, fault_flags::VISION_DEAD), t_signal_ns, fault_flags::VISION_DEAD);
+    println!("RESTART kill -9 vision-inference: detection {detect_ms:.2} ms, zero {zero_ms:.2} ms");
+    assert!(detect_ms <= DETECT_MS && zero_ms <= ZERO_MS, "detected {detect_ms} ms, zero {zero_ms} ms");
+    let resumed = resumed_after(&ticks, t_signal_ns, fault_flags::VISION_DEAD);
+    assert!(resumed > 100, "force came back on the new vision process for only {resumed} ticks");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(s.report.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["restarts"]["vision-inference"], 1, "{summary}");
+    assert_eq!(summary["pids"]["force-synthesis"], s.pids[3], "force-synthesis never restarted");
+    assert_eq!(summary["pids"]["vision-inference"], new_pid);
+    assert_eq!(summary["counters"]["liveness_rejoins"], 1);
+    assert_eq!(summary["counters"]["hot_path_allocations"], 0, "taking the new watch allocated on the loop");
+    println!("transport_receive_allocations {}", summary["counters"]["transport_receive_allocations"]);
+}
+
+/// SIGSTOP of camera-ingest under `restart` with a limit of one: the stopped process is
+/// killed and replaced, frames flow again; the next failure is over the limit and stops the
+/// run, naming the service, the reason and the limit.
+#[test]
+fn a_stopped_camera_is_replaced_and_the_restart_limit_stops_the_run() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut s = start_edited("default.toml", "rscam", 60.0, restart_policy("camera-ingest", 1));
+    wait_for_force(&s, Duration::from_secs(30));
+    // SAFETY: a signal to a service process the launcher under test started.
+    unsafe { libc::kill(s.pids[1], libc::SIGSTOP) };
+    s.run.wait_for(&format!("service camera-ingest (pid {}) is stopped", s.pids[1]), Duration::from_secs(10));
+    let rejoined = s.run.wait_for("camera-ingest rejoined the run", Duration::from_secs(60));
+    let t_rejoin_ns = now_ns();
+    let new_pid = pid_of_rejoined(&rejoined);
+    wait_for_force_after(&s, t_rejoin_ns, Duration::from_secs(30));
+    // SAFETY: as above, the restarted camera.
+    unsafe { libc::kill(new_pid, libc::SIGKILL) };
+    let line = s.run.wait_for(&format!("service camera-ingest (pid {new_pid}) died"), Duration::from_secs(10));
+    assert!(line.contains("restarted 1 time(s), the limit (run.supervision.max_restarts)"), "{line}");
+    let (code, output) = s.run.finish(Duration::from_secs(90));
+    assert_eq!(code, 1, "a failure over the restart limit fails the run:\n{output}");
+    let ticks = read_recording(&s.record);
+    assert!(resumed_after(&ticks, t_rejoin_ns, fault_flags::CAMERA_DEAD) > 100, "no force after the camera rejoined");
+    assert_eq!(ticks.last().unwrap().force_n, [0.0; 3]);
 }

@@ -144,6 +144,7 @@ fn frames_estimates_kinematics_and_commands_flow_across_processes_and_sigterm_en
     assert_eq!(counters["last_command_zero"], 1);
     // The real loop, under a counting allocator: nothing of ours allocates on the hot path.
     assert_eq!(counters["hot_path_allocations"], 0, "the force loop's hot path allocated");
+    assert_eq!(counters["transport_receive_allocations"], 0, "receiving allocated with no producer restarted");
     assert_eq!(counters["frame_read_in_shared_memory"], 1, "vision must read the frame in place in /dev/shm");
     for service in ["kinematics", "camera-ingest", "vision-inference", "force-synthesis"] {
         let bytes = std::fs::read(report.join(format!("{service}.hlog"))).unwrap();
