@@ -1,7 +1,18 @@
-//! Shared measurement and reporting for the benchmark binaries in `bench/src/bin/`.
+//! `haptics bench` and its parts (`cmd::run` runs them all into one report), plus the shared
+//! measurement helpers.
 //!
 //! The machine is shared and noisy: every benchmark measures its baseline in the same run and
 //! reports percentiles and the ratio to that baseline, never a single absolute time.
+
+pub mod cmd;
+pub mod fanout;
+pub mod handoff;
+pub mod lateness;
+pub mod micro;
+pub mod pipeline;
+pub mod report;
+pub mod svg;
+pub mod vision;
 
 use hdrhistogram::Histogram;
 use std::time::Instant;

@@ -211,6 +211,7 @@ impl Endpoint {
 
     fn frame_service(
         &self,
+        shape: FrameShape,
     ) -> Result<
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], StereoFrameHeader>,
         PortCreateError,
@@ -220,7 +221,7 @@ impl Endpoint {
             .publish_subscribe::<[u8]>()
             .user_header::<StereoFrameHeader>()
             .max_publishers(1)
-            .max_subscribers(FRAME_MAX_SUBSCRIBERS)
+            .max_subscribers(shape.max_subscribers)
             .history_size(0)
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(1)
@@ -231,43 +232,67 @@ impl Endpoint {
 
     fn frame_arrival_service(
         &self,
+        shape: FrameShape,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortCreateError> {
         self.node
             .service_builder(&Self::service_name(FRAME_ARRIVAL_SERVICE)?)
             .event()
             .max_notifiers(1)
-            .max_listeners(FRAME_MAX_SUBSCRIBERS)
+            .max_listeners(shape.max_subscribers)
             .open_or_create()
             .map_err(|e| PortCreateError::Service { service: FRAME_ARRIVAL_SERVICE.to_owned(), message: e.to_string() })
     }
 
     /// The frame publisher: statically allocated for one stereo frame of `STEREO_FRAME_BYTES`.
     pub fn frame_publisher(&self) -> Result<FramePublisher, PortCreateError> {
+        self.frame_publisher_shaped(FrameShape::STEREO)
+    }
+
+    /// The frame subscriber: holds at most the newest frame.
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortCreateError> {
+        self.frame_subscriber_shaped(FrameShape::STEREO)
+    }
+
+    /// A frame publisher of another frame size or subscriber count (benchmarks sweep both); every
+    /// port of one instance must use the same shape.
+    pub fn frame_publisher_shaped(&self, shape: FrameShape) -> Result<FramePublisher, PortCreateError> {
         let port_err =
             |message: String| PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "publisher", message };
         let inner = self
-            .frame_service()?
+            .frame_service(shape)?
             .publisher_builder()
-            .initial_max_slice_len(STEREO_FRAME_BYTES)
+            .initial_max_slice_len(shape.frame_bytes)
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(1)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| port_err(e.to_string()))?;
         let arrival =
-            self.frame_arrival_service()?.notifier_builder().create().map_err(arrival_port_err("notifier"))?;
-        Ok(FramePublisher { inner, arrival })
+            self.frame_arrival_service(shape)?.notifier_builder().create().map_err(arrival_port_err("notifier"))?;
+        Ok(FramePublisher { inner, arrival, frame_bytes: shape.frame_bytes })
     }
 
-    /// The frame subscriber: holds at most the newest frame.
-    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, PortCreateError> {
-        let inner = self.frame_service()?.subscriber_builder().buffer_size(1).create().map_err(|e| {
+    /// The frame subscriber of a [`FrameShape`] (see [`Endpoint::frame_publisher_shaped`]).
+    pub fn frame_subscriber_shaped(&self, shape: FrameShape) -> Result<FrameSubscriber, PortCreateError> {
+        let inner = self.frame_service(shape)?.subscriber_builder().buffer_size(1).create().map_err(|e| {
             PortCreateError::Port { service: FRAME_SERVICE.to_owned(), port: "subscriber", message: e.to_string() }
         })?;
         let arrival =
-            self.frame_arrival_service()?.listener_builder().create().map_err(arrival_port_err("listener"))?;
+            self.frame_arrival_service(shape)?.listener_builder().create().map_err(arrival_port_err("listener"))?;
         Ok(FrameSubscriber { inner, arrival })
     }
+}
+
+/// Size and fan-out of the frame service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameShape {
+    pub frame_bytes: usize,
+    pub max_subscribers: usize,
+}
+
+impl FrameShape {
+    /// What the pipeline uses: one stereo frame, `FRAME_MAX_SUBSCRIBERS`.
+    pub const STEREO: Self = Self { frame_bytes: STEREO_FRAME_BYTES, max_subscribers: FRAME_MAX_SUBSCRIBERS };
 }
 
 /// The error of creating a port of the frame-arrival event service.
@@ -317,6 +342,7 @@ impl<T: Message> Subscriber<T> {
 pub struct FramePublisher {
     inner: IoxPublisher<ipc::Service, [u8], StereoFrameHeader>,
     arrival: Notifier<ipc::Service>,
+    frame_bytes: usize,
 }
 
 /// A loaned frame sample: the producer writes pixels into it in place, then sends it.
@@ -330,7 +356,7 @@ impl FramePublisher {
     pub fn loan(&self) -> Result<FrameLoan<'_>, SendError> {
         let inner = self
             .inner
-            .loan_slice_uninit(STEREO_FRAME_BYTES)
+            .loan_slice_uninit(self.frame_bytes)
             .map_err(|e| SendError { service: FRAME_SERVICE, message: e.to_string() })?;
         Ok(FrameLoan { inner, arrival: &self.arrival })
     }
@@ -342,7 +368,7 @@ impl FrameLoan<'_> {
         self.inner.user_header_mut()
     }
 
-    /// The pixel buffer in shared memory (`STEREO_FRAME_BYTES`), to be written in place.
+    /// The pixel buffer in shared memory (`STEREO_FRAME_BYTES`, or the shape's size), to be written in place.
     pub fn pixels_mut(&mut self) -> &mut [u8] {
         let payload = self.inner.payload_mut();
         // SAFETY: u8 has no invalid bit patterns, and the segment is mmap'd shared memory that

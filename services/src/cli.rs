@@ -1,5 +1,5 @@
 //! The `haptics` command line: `run` (the launcher), `clean` (stale shared memory), `psm` (kinematics for people debugging a
-//! robot), `dataset export` and `eval`.
+//! robot), `dataset export`, `eval` and `bench`.
 
 use crate::launcher::{self, RunArgs};
 use clap::{Parser, Subcommand};
@@ -31,6 +31,8 @@ pub enum Command {
     Eval(EvalArgs),
     /// Remove the shared memory that dead processes of an instance left behind.
     Clean(crate::supervise::CleanArgs),
+    /// Benchmarks, one run side by side: a report directory (JSON, Markdown, SVG plots).
+    Bench(haptics_bench::cmd::BenchArgs),
     /// Digital-twin datasets.
     Dataset {
         #[command(subcommand)]
@@ -122,6 +124,7 @@ fn run_command(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Eval(args) => eval::run(&args),
         Command::Clean(args) => crate::supervise::clean(&args),
+        Command::Bench(args) => haptics_bench::cmd::run(&args, &std::env::current_exe()?),
         Command::Dataset { command: DatasetCommand::Export(args) } => dataset::export(&args).map(|_| 0),
     }
 }
