@@ -71,7 +71,7 @@ impl Mode {
                 name: "quick",
                 sizes: handoff::SIZES.to_vec(),
                 handoff_messages: 300,
-                handoff_budget_s: 1.2,
+                handoff_budget_s: 1.5,
                 rates_hz: vec![1000, 2000, 4000],
                 lateness_s: 0.7,
                 fanout_counts: fanout::COUNTS.to_vec(),
@@ -161,14 +161,13 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
     let handoff_plan = handoff::Plan {
         sizes: mode.sizes.clone(),
         messages: mode.handoff_messages,
-        warmup: (mode.handoff_messages / 10).max(5),
+        warmup: (mode.handoff_messages / 20).clamp(3, 20),
         budget: Duration::from_secs_f64(mode.handoff_budget_s),
         realtime_priority: prio,
     };
     let exe_owned = exe.to_owned();
-    let (handoff, refused) = lateness::on_measuring_thread(None, prio, move || {
-        handoff::run(&handoff_plan, &exe_owned, |_| {})
-    })?;
+    let (handoff, refused) =
+        lateness::on_measuring_thread(None, prio, move || handoff::run(&handoff_plan, &exe_owned, |_| {}))?;
     for _ in &mode.sizes {
         tick("hand-off");
     }

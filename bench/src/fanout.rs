@@ -12,7 +12,7 @@ use anyhow::{Context, bail};
 use haptics_runtime::clock::now_ns;
 use haptics_runtime::contract::{ForceCommand, STEREO_FRAME_BYTES};
 use haptics_runtime::cycle::Cycle;
-use haptics_runtime::transport::{self, Endpoint, FrameShape, FRAME_MAX_SUBSCRIBERS};
+use haptics_runtime::transport::{self, Endpoint, FRAME_MAX_SUBSCRIBERS, FrameShape};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -172,7 +172,12 @@ fn publish(
         let tick = cycle.wait_next();
         if let Some(p) = &force {
             let t0 = now_ns();
-            p.send(ForceCommand { tick_seq: seq, deadline_ns: tick.deadline_ns, published_ns: t0, ..Default::default() })?;
+            p.send(ForceCommand {
+                tick_seq: seq,
+                deadline_ns: tick.deadline_ns,
+                published_ns: t0,
+                ..Default::default()
+            })?;
             send.record_ns(now_ns() - t0);
         }
         if let Some(f) = &frames {

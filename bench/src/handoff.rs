@@ -3,8 +3,8 @@
 //! service, no header, no event) and a copy of the same bytes over a Unix socket (the baseline),
 //! measured in the same run.
 //!
-//! - The producer loans (or allocates) the message and fills every byte, timed apart; then stamps
-//!   `CLOCK_MONOTONIC` and sends. The subscriber (a second process: `haptics bench` re-executed
+//! - The producer loans (or allocates) the message and fills every byte, timed apart; then wakes
+//!   the subscriber, stamps `CLOCK_MONOTONIC` and sends. The subscriber (a second process: `haptics bench` re-executed
 //!   as a worker) busy-polls, stamps right after the sample (or the socket's last byte) is seen,
 //!   spot-checks the bytes, and acks over iceoryx2. One way = receive − publish; both processes
 //!   share the clock.
@@ -52,6 +52,7 @@ const ACK_SPINNING: u64 = 101;
 /// The transports, in the order they alternate; the index is also the wake token and ack kind.
 pub const TRANSPORTS: [&str; 3] = ["iceoryx2 (runtime)", "iceoryx2 (raw)", "unix socket copy"];
 pub const BASELINE: &str = TRANSPORTS[2];
+pub const PRODUCE: &str = "produce (fill every byte, runtime loan)";
 const TOKEN_DONE: u8 = 255;
 /// Stamp and sequence number at the start of raw and socket messages.
 const PREFIX_BYTES: usize = 16;
@@ -81,10 +82,12 @@ fn fill(bytes: &mut [u8], seq: u64) {
     }
 }
 
+/// Spot-checks `bytes[from..]`, which `fill` wrote (its pattern restarts at `from`).
 fn check_bytes(bytes: &[u8], from: usize, seq: u64) -> anyhow::Result<()> {
     for i in [from, (from + bytes.len()) / 2, bytes.len() - 1] {
-        if bytes[i] != pattern(i, seq) {
-            bail!("message {seq}: byte {i} is {} instead of {}", bytes[i], pattern(i, seq));
+        let expected = pattern(i - from, seq);
+        if bytes[i] != expected {
+            bail!("message {seq}: byte {i} is {} instead of {expected}", bytes[i]);
         }
     }
     Ok(())
@@ -165,6 +168,10 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         progress(&format!("hand-off {}", crate::report::fmt_bytes(bytes as f64)));
     }
     section.compute_ratios();
+    // Producing is not a hand-off: no ratio to the socket's hand-off.
+    for row in section.rows.iter_mut().filter(|r| r.series == PRODUCE) {
+        row.p99_ratio_to_baseline = None;
+    }
     Ok(section)
 }
 
@@ -259,7 +266,7 @@ fn produce(
         control.write_all(&[kind as u8])?;
         wait_ack(acks, seq, ACK_SPINNING)
     };
-    let mut produce = Series::new("produce (fill every byte)");
+    let mut produce = Series::new(PRODUCE);
     let mut buf = vec![0u8; bytes];
     let started = Instant::now();
     for i in 0..(plan.warmup + plan.messages) {
@@ -267,20 +274,21 @@ fn produce(
             break;
         }
         let seq = i as u64;
+        // Each message is produced first, then the subscriber is woken (so it spins only for the
+        // hand-off itself), then stamped and sent.
         // Runtime transport: loan, fill in place, send (stamps the header, fires the event).
-        wake(0, seq)?;
         let mut loan = frames.loan()?;
         let t0 = now_ns();
         fill(loan.pixels_mut(), seq);
         loan.header_mut().seq = seq;
         let t1 = now_ns();
+        wake(0, seq)?;
         loan.send(now_ns())?;
         wait_ack(acks, seq, 0)?;
         if i >= plan.warmup {
             produce.record_ns(t1 - t0);
         }
         // Raw iceoryx2: loan, fill, stamp in the payload, send.
-        wake(1, seq)?;
         let mut sample = raw.loan_slice_uninit(bytes).map_err(|e| anyhow::anyhow!("raw loan: {e}"))?;
         let payload = sample.payload_mut();
         // SAFETY: u8 has no invalid bit patterns and the shared-memory segment is mapped, zero-filled
@@ -288,15 +296,16 @@ fn produce(
         let out = unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), payload.len()) };
         fill(&mut out[PREFIX_BYTES..], seq);
         out[8..16].copy_from_slice(&seq.to_le_bytes());
+        wake(1, seq)?;
         out[..8].copy_from_slice(&now_ns().to_le_bytes());
         // SAFETY: every byte was written above.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| anyhow::anyhow!("raw send: {e}"))?;
         wait_ack(acks, seq, 1)?;
         // Socket: fill a buffer, stamp, write (the kernel copies it twice).
-        wake(2, seq)?;
         fill(&mut buf[PREFIX_BYTES..], seq);
         buf[8..16].copy_from_slice(&seq.to_le_bytes());
+        wake(2, seq)?;
         buf[..8].copy_from_slice(&now_ns().to_le_bytes());
         stream.write_all(&buf)?;
         wait_ack(acks, seq, 2)?;

@@ -120,14 +120,21 @@ fn bare_loop(period_ns: u64, duration: Duration) -> Series {
 /// `# Histogram Overflows: <n>` are recorded at the histogram's limit).
 pub fn parse_cyclictest(text: &str, limit_us: u64) -> anyhow::Result<Series> {
     let mut series = Series::new(CYCLICTEST);
+    // Buckets run from `# Histogram` to the next comment line (the overflow cycle numbers that
+    // may follow later are not buckets).
     let mut in_histogram = false;
     for line in text.lines() {
-        if line.starts_with("# Histogram Overflows:") {
-            let n: u64 = line.split(':').nth(1).unwrap_or("").split_whitespace().next().unwrap_or("0").parse()?;
-            series.hist.record_n(limit_us * 1000, n).context("record cyclictest overflow")?;
-        } else if line.starts_with("# Histogram") {
+        if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
+            let n: u64 = rest.trim().parse().with_context(|| format!("cyclictest line `{line}`"))?;
+            if n > 0 {
+                series.hist.record_n(limit_us * 1000, n).context("record cyclictest overflow")?;
+            }
+            in_histogram = false;
+        } else if line == "# Histogram" {
             in_histogram = true;
-        } else if in_histogram && !line.starts_with('#') {
+        } else if line.starts_with('#') {
+            in_histogram = false;
+        } else if in_histogram {
             let mut cols = line.split_whitespace();
             let (Some(us), Some(n)) = (cols.next(), cols.next()) else { continue };
             let (us, n): (u64, u64) = (us.parse()?, n.parse()?);
@@ -276,10 +283,12 @@ mod tests {
 
     #[test]
     fn cyclictest_histogram_and_overflows_are_read() {
-        let text = "# /dev/cpu_dma_latency set to 0us\n# Histogram\n000003 000010\n000004 000000\n000050 000002\n# Total: 000000012\n# Histogram Overflows: 00001\n";
+        let text = "# /dev/cpu_dma_latency set to 0us\n# Histogram\n000003 000010\n000004 000000\n000050 000002\n# Total: 000000012\n# Histogram Overflows: 00001\n# Thread 0:\n 00042\n";
         let s = parse_cyclictest(text, 100).expect("parses");
         assert_eq!(s.hist.len(), 13);
         assert!(s.hist.max() >= 99_000, "the overflow is recorded at the limit");
         assert!(parse_cyclictest("no histogram here", 100).is_err());
+        let none = parse_cyclictest("# Histogram\n000003 000002\n# Histogram Overflows: 00000\n", 100).expect("parses");
+        assert_eq!((none.hist.len(), none.hist.max() < 4_000), (2, true), "no overflow, no sample at the limit");
     }
 }

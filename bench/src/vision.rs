@@ -51,7 +51,10 @@ fn view(pixels: &[u8]) -> View<'_> {
 pub fn vision_config(config: &Path) -> anyhow::Result<VisionConfig> {
     let c = Config::load(config).with_context(|| format!("vision models from {}", config.display()))?;
     if vision::setup(&c.vision).is_none() {
-        anyhow::bail!("{}: [vision.models.keypoints] is not set, so there is no vision model to time", config.display());
+        anyhow::bail!(
+            "{}: [vision.models.keypoints] is not set, so there is no vision model to time",
+            config.display()
+        );
     }
     Ok(c.vision)
 }
