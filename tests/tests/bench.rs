@@ -102,11 +102,13 @@ fn bench_smoke_writes_a_complete_sane_report() {
         let marks = if s["x_name"].is_null() { "<rect x=" } else { "<polyline" };
         assert!(svg.contains(marks), "{} plots its rows", s["id"]);
     }
-    // Every instance of the run (named after its pid) is gone from shared memory.
+    // Every instance of the run (named after its pid) is gone from shared memory, but for the one
+    // management file iceoryx2 keeps per instance prefix (as after any `haptics run`).
     let leftovers: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .filter(|n| ["bh", "bl", "bf", "bp"].iter().any(|p| n.contains(&format!("{p}{pid}-"))))
+        .filter(|n| !n.ends_with(".global_mgmt"))
         .collect();
     assert!(leftovers.is_empty(), "shared memory left behind: {leftovers:?}");
     let _ = std::fs::remove_dir_all(&dir);
