@@ -58,7 +58,7 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         let dir = plan.out_dir.join(format!("pipeline-run-{i}"));
         let summary = run_once(exe, plan, &dir, i, extra).with_context(|| format!("live pipeline ({condition})"))?;
         for stage in STAGES {
-            if let Some(s) = summary.stages.get(stage) {
+            if let Some(s) = summary.stages.get(stage).filter(|s| s.count > 0) {
                 section.rows.push(Row::from_summary(stage, condition, s));
             }
         }

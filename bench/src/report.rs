@@ -168,7 +168,10 @@ impl Report {
     pub fn markdown(&self) -> String {
         let mut md = String::new();
         let rt = match self.realtime_priority {
-            Some(p) => format!("SCHED_FIFO priority {p} for the measuring threads"),
+            Some(p) => format!(
+                "SCHED_FIFO priority {p} for the measuring threads of hand-off, lateness and fan-out (vision, \
+                 micro-benchmarks and the live pipeline run as configured)"
+            ),
             None => "SCHED_OTHER (no --realtime-priority)".into(),
         };
         let _ = writeln!(

@@ -8,7 +8,7 @@ use serde_json::Value;
 use std::path::Path;
 use std::time::Duration;
 
-fn rows<'a>(section: &'a Value) -> &'a Vec<Value> {
+fn rows(section: &Value) -> &Vec<Value> {
     section["rows"].as_array().expect("rows")
 }
 
