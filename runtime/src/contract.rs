@@ -271,7 +271,10 @@ pub mod fault_flags {
     }
 }
 
-/// The 1 kHz output of force synthesis (force synthesis → displays, recorder).
+/// Estimation methods whose raw force every [`ForceCommand`] carries (`estimation::Method::COUNT`).
+pub const FORCE_METHODS: usize = 6;
+
+/// The 1 kHz output of force synthesis (force synthesis → displays, recorder, viewers).
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("haptics::ForceCommand")]
 #[repr(C)]
@@ -298,6 +301,13 @@ pub struct ForceCommand {
     /// Bits of [`fault_flags`].
     pub faults: u32,
     pub demo_id: u32,
+    /// Contact state from vision alone (a [`ContactCode`] as u32), whichever method is selected.
+    pub vision_contact: u32,
+    /// Padding, always 0 (keeps the layout explicit).
+    pub reserved: u32,
+    /// Every method's raw force, indexed by `estimation::Method::index` (NaN: not computable
+    /// this tick), so a viewer compares methods without running them.
+    pub method_force_n: [[f64; 3]; FORCE_METHODS],
 }
 
 /// Digital-twin ground truth at 1 kHz (twin → evaluation, benchmark contact mode).

@@ -97,6 +97,35 @@ struct Finished {
     hist: Histogram<u64>,
 }
 
+/// Where the writer thread also appends each encoded interval as it finishes (a live viewer
+/// tails it): the file and the header written first. Set once, after the run's epoch is known.
+type LiveLog = std::sync::Arc<std::sync::OnceLock<(PathBuf, String)>>;
+
+/// The live interval log of `service` in `dir`: the same lines as `<service>.hlog`, appended once
+/// a second while the service runs (`<service>.json` and `.hlog` are written only at exit).
+pub fn live_hlog_path(dir: &Path, service: &str) -> PathBuf {
+    dir.join(format!("{service}.live.hlog"))
+}
+
+/// Appends `bytes` to the live log (creating it with its header); an error ends live logging
+/// (the final `.hlog` does not depend on it).
+fn append_live(file: &mut Option<std::fs::File>, live: &LiveLog, bytes: &[u8]) -> bool {
+    use std::io::Write;
+    let Some((path, header)) = live.get() else { return true };
+    if file.is_none() {
+        match std::fs::File::create(path) {
+            Ok(mut f) => {
+                if f.write_all(header.as_bytes()).is_err() {
+                    return false;
+                }
+                *file = Some(f);
+            }
+            Err(_) => return false,
+        }
+    }
+    file.as_mut().is_some_and(|f| f.write_all(bytes).is_ok())
+}
+
 /// What the writer thread returns at the end: the encoded interval lines, or the first error.
 type WriterResult = Result<Vec<u8>, String>;
 
@@ -107,6 +136,7 @@ struct IntervalWriter {
     spares: crossbeam_channel::Receiver<Histogram<u64>>,
     /// The spare side, kept to seed spares when a stage is added.
     spare_tx: crossbeam_channel::Sender<Histogram<u64>>,
+    live: LiveLog,
     handle: std::thread::JoinHandle<WriterResult>,
 }
 
@@ -134,17 +164,24 @@ impl IntervalWriter {
         let (finished, finished_rx) = crossbeam_channel::bounded::<Finished>(MAX_STAGES * SPARES_PER_STAGE);
         let (spare_tx, spares) = crossbeam_channel::bounded::<Histogram<u64>>(MAX_STAGES * SPARES_PER_STAGE);
         let back = spare_tx.clone();
+        let live = LiveLog::default();
+        let live_in_thread = live.clone();
         let handle = std::thread::Builder::new()
             .name("hlog-writer".into())
             .spawn(move || {
                 let mut text = Vec::with_capacity(64 * 1024);
                 let mut serializer = V2DeflateSerializer::new();
                 let mut error = None;
+                let (mut live_file, mut live_ok) = (None, true);
                 for mut f in finished_rx {
+                    let before = text.len();
                     if error.is_none()
                         && let Err(e) = encode_interval(&mut text, &mut serializer, f.tag, f.start, f.length, &f.hist)
                     {
                         error = Some(e);
+                    }
+                    if live_ok && text.len() > before {
+                        live_ok = append_live(&mut live_file, &live_in_thread, &text[before..]);
                     }
                     f.hist.reset();
                     let _ = back.try_send(f.hist);
@@ -152,7 +189,7 @@ impl IntervalWriter {
                 error.map_or(Ok(text), Err)
             })
             .ok()?;
-        Some(Self { finished, spares, spare_tx, handle })
+        Some(Self { finished, spares, spare_tx, live, handle })
     }
 }
 
@@ -198,6 +235,14 @@ impl StageSet {
         self.anchor = WallClockAnchor::of(epoch_ns);
         self.interval_start_ns.iter_mut().for_each(|s| *s = epoch_ns);
         self.next_rotation_ns = epoch_ns + INTERVAL_NS;
+    }
+
+    /// Also appends every finished interval to [`live_hlog_path`] in `dir` while the service
+    /// runs (for a live viewer). Call after [`Self::begin`]; the writer thread does the I/O.
+    pub fn stream_live(&mut self, dir: &Path) {
+        if let Some(w) = &self.writer {
+            let _ = w.live.set((live_hlog_path(dir, self.service), self.hlog_header()));
+        }
     }
 
     /// The wall-clock anchor of the log's StartTime.
@@ -470,6 +515,40 @@ mod tests {
         assert_eq!(logs["stage.a"].max(), set.histogram(a).max());
         let json: ServiceReport = serde_json::from_slice(&std::fs::read(dir.join("unit.json")).unwrap()).unwrap();
         assert_eq!(json, report);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn the_live_log_holds_each_finished_interval_while_the_service_runs() {
+        let t0 = clock::now_ns();
+        let dir = std::env::temp_dir().join(format!("haptics-latency-live-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut set = StageSet::new("unit-live", t0);
+        set.begin(t0);
+        let a = set.add("stage.a");
+        set.stream_live(&dir);
+        for ms in 0..2500u64 {
+            set.record(a, 7000);
+            set.rotate(t0 + ms * 1_000_000);
+            if ms % 100 == 0 {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        // Two whole seconds finished: both reach the live log before the run ends.
+        let path = live_hlog_path(&dir, "unit-live");
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        let log = loop {
+            let log = std::fs::read(&path).ok().and_then(|b| read_hlog_intervals(&b).ok()).unwrap_or_default();
+            if log.intervals.len() == 2 || std::time::Instant::now() > deadline {
+                break log;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        assert_eq!(log.intervals.len(), 2, "live log of {}", path.display());
+        assert!(log.start_time_s.is_some(), "the live log starts with the header");
+        assert_eq!(log.intervals.iter().map(|i| i.hist.len()).sum::<u64>(), 2000);
+        assert_eq!(log.intervals[1].start, Duration::from_secs(1));
+        set.write_reports(&dir, t0 + 2_500_000_000, &[]).unwrap();
         std::fs::remove_dir_all(dir).unwrap();
     }
 

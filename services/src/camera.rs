@@ -300,7 +300,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let period_ns = (1e9 / config.camera.fps) as u64;
     let epoch_ns = common::wait_for_epoch(args)?;
-    stages.begin(epoch_ns);
+    common::begin_stages(args, &mut stages, epoch_ns);
     let (mut published, mut bad_frames, mut late_frames) = (0u64, 0u64, 0u64);
     let mut index = 0u64;
     let mut finished = false;

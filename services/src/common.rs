@@ -27,6 +27,10 @@ pub struct ServiceArgs {
     /// A producer whose liveness force-synthesis watches, `service=pid` (given by the launcher).
     #[arg(long = "watch", value_parser = parse_watch)]
     pub watch: Vec<(String, u32)>,
+    /// Append each second's latency intervals to `<report-dir>/<service>.live.hlog` while
+    /// running (given by the launcher for `haptics run --view`).
+    #[arg(long)]
+    pub live_latency: bool,
 }
 
 fn parse_watch(text: &str) -> Result<(String, u32), String> {
@@ -57,6 +61,17 @@ pub fn wait_for_epoch(args: &ServiceArgs) -> anyhow::Result<u64> {
         return Ok(clock::now_ns());
     }
     lifecycle::handshake_with_launcher().context("start-up handshake with the launcher failed")
+}
+
+/// Starts the service's latency time series at the run's epoch, streamed live to the report
+/// directory when `--live-latency` asks for it.
+pub fn begin_stages(args: &ServiceArgs, stages: &mut StageSet, epoch_ns: u64) {
+    stages.begin(epoch_ns);
+    if args.live_latency
+        && let Some(dir) = &args.report_dir
+    {
+        stages.stream_live(dir);
+    }
 }
 
 /// Writes the service's latency report when a directory was given, and prints a one-line summary

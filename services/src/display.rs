@@ -174,7 +174,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut watchdog = Watchdog::new(timeout_ns).with_max_stamp_age((config.display.max_command_age_ms * 1e6) as u64);
 
     let epoch_ns = common::wait_for_epoch(args)?;
-    stages.begin(epoch_ns);
+    common::begin_stages(args, &mut stages, epoch_ns);
     pin(config);
     if outputs.is_empty() {
         // Nothing configured: stay a member of the run (supervised, reported) without waking.

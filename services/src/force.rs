@@ -402,7 +402,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let e2e_sample = stages.add("e2e.sample_to_command");
 
     let epoch_ns = common::wait_for_epoch(args)?;
-    stages.begin(epoch_ns);
+    common::begin_stages(args, &mut stages, epoch_ns);
     if let Some(path) = args.record.as_deref() {
         let schema = schema_path(path);
         let text = serde_json::to_vec_pretty(&record_schema(path, &stages.anchor()))?;

@@ -279,7 +279,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         }
     }
     let epoch_ns = common::wait_for_epoch(args)?;
-    stages.begin(epoch_ns);
+    common::begin_stages(args, &mut stages, epoch_ns);
     let period_ns = config.kinematics.period_us * 1000;
     let mut cycle = Cycle::new(epoch_ns, period_ns, period_ns / 10, period_ns / 2);
     // No demonstration until a source says which (live robots never do): `demo_id` none.

@@ -44,6 +44,10 @@ pub struct RunArgs {
     /// Directory holding the service binaries (default: next to this executable).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    /// Serve a live browser view of the run at this address [`--view` alone: 127.0.0.1:8080;
+    /// port 0: any free port]. Another address than loopback only when given, with a warning.
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8080")]
+    pub view: Option<std::net::SocketAddr>,
 }
 
 /// summary.json.
@@ -167,6 +171,12 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         return Err(e);
     }
     let epoch_ns = start_on_one_epoch(&mut running)?;
+    let view = match args.view {
+        Some(addr) => crate::view::ViewProcess::spawn(&plan.bins, &plan.config_path, &plan.instance, &plan.report_dir, addr)
+            .map_err(|e| eprintln!("[haptics] warning: running without the view: {e:#}"))
+            .ok(),
+        None => None,
+    };
     let anchor = WallClockAnchor::of(epoch_ns);
     println!(
         "[haptics] all services ready; running{}",
@@ -181,6 +191,9 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
     }
     let pids: BTreeMap<String, u32> = running.iter().map(|r| (r.name.to_owned(), r.child.id())).collect();
     let mut unclean = stop_in_order(&mut running, Duration::from_secs_f64(plan.config.run.stop_timeout_s));
+    if let Some(view) = view {
+        view.stop(Duration::from_secs(2));
+    }
     if failure.is_some() {
         // The dead service is already named; the others' exit is a consequence.
         unclean.clear();
@@ -205,6 +218,9 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     let config = Config::load(&config_path).map_err(|e| early(2, e.to_string()))?;
     if let Some(record) = &args.record {
         check_record_path(record).map_err(|e| early(2, e))?;
+    }
+    if let Some(addr) = args.view {
+        crate::view::check_address(addr).map_err(|e| early(2, e))?;
     }
     crate::supervise::check_scenario(&config).map_err(|e| early(2, format!("{e:#}")))?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
@@ -252,9 +268,11 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     write_iceoryx2_config(&report_dir, &instance)?;
     for service in SERVICES {
         let _ = std::fs::remove_file(report_dir.join(format!("{service}.json")));
+        let _ = std::fs::remove_file(haptics_runtime::latency::live_hlog_path(&report_dir, service));
     }
     let bins = bin_dir(args)?;
-    for service in SERVICES {
+    let view_bin = args.view.map(|_| crate::view::SERVICE);
+    for service in SERVICES.into_iter().chain(view_bin) {
         let path = bins.join(service);
         if !path.is_file() {
             bail!(
@@ -340,6 +358,9 @@ fn spawn_services(args: &RunArgs, plan: &Plan) -> anyhow::Result<(Vec<Running>, 
             .arg(&plan.instance)
             .arg("--report-dir")
             .arg(&plan.report_dir);
+        if args.view.is_some() {
+            cmd.arg("--live-latency");
+        }
         if *service == "force-synthesis" {
             if let Some(record) = &args.record {
                 cmd.arg("--record").arg(record);

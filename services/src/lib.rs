@@ -13,6 +13,8 @@ pub mod launcher;
 pub mod replay_source;
 pub mod supervise;
 pub mod twin_source;
+pub mod view;
+pub mod view_http;
 pub mod vision;
 
 /// Runs a service `main`: parses its arguments, runs it, prints an error chain and exits 1 on failure.

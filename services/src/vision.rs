@@ -109,7 +109,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let mut history = GroundTruthHistory { samples: VecDeque::with_capacity(GROUND_TRUTH_HISTORY) };
     let epoch_ns = common::wait_for_epoch(args)?;
-    stages.begin(epoch_ns);
+    common::begin_stages(args, &mut stages, epoch_ns);
     let (mut processed, mut skipped, mut in_shm, mut not_in_shm, mut bad_frames, mut no_truth) =
         (0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
     let (mut failed, mut contact_low, mut position_low, mut non_finite) = (0u64, 0u64, 0u64, 0u64);

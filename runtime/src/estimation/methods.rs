@@ -303,8 +303,13 @@ impl TickOutput {
         cmd.kinematics_seq = self.kinematics_seq;
         cmd.faults |= self.faults;
         cmd.demo_id = self.demo_id;
+        cmd.vision_contact = self.vision_contact as u32;
+        cmd.method_force_n = self.method_force_n;
     }
 }
+
+// A ForceCommand carries every method's force.
+const _: () = assert!(Method::COUNT == crate::contract::FORCE_METHODS);
 
 /// Counts of rejected or dropped inputs (never silent).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
