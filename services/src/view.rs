@@ -33,6 +33,8 @@ pub const SERVICE: &str = "view";
 const EVENTS_PER_S: u64 = 30;
 /// One force point per this many ticks (1 kHz → 100 Hz on the plots).
 const TICK_DECIMATION: u64 = 10;
+/// Counter updates per second.
+const COUNTER_EVENTS_PER_S: u64 = 5;
 /// Thumbnails per second.
 const THUMBNAILS_PER_S: u64 = 2;
 /// Thumbnail scale: 1/4 of each view (960×540 → 240×135).
@@ -438,7 +440,9 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
                 .collect();
             hub.broadcast_sticky("latency", &json!({ "stages": rows }).to_string());
         }
-        hub.broadcast_sticky("counters", &counters_json(&counters, selected_method, &hub).to_string());
+        if iteration % (EVENTS_PER_S / COUNTER_EVENTS_PER_S) == 0 {
+            hub.broadcast_sticky("counters", &counters_json(&counters, selected_method, &hub).to_string());
+        }
     }
     eprintln!(
         "[{SERVICE}] stopped: ticks_seen={} view_missed_ticks={} thumbnails={} events_dropped={}",

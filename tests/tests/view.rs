@@ -1,0 +1,92 @@
+//! The live view in a real browser: `haptics run --view 127.0.0.1:0` with the shipped config
+//! (twin, real ONNX models), the page opened in Debian's headless Chromium driven by
+//! playwright-core (`tests/browser/view_check.mjs`): the force plot's data advance, the latency
+//! table fills in, a thumbnail is drawn, no console errors.
+//!
+//! Needs the browser and the driver (`.ci/run` installs both when missing):
+//!   apt-get install -y chromium
+//!   npm ci --prefix tests/browser        (playwright-core, pinned in tests/browser/package-lock.json)
+//! Without them the test says so loudly and skips. `HAPTICS_UPDATE_SCREENSHOT=1` also writes the
+//! screenshot to docs/img/view.png (the README's).
+
+use haptics_tests::{Launched, scratch_dir, unique_instance};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+fn browser_missing(browser_dir: &Path) -> Option<String> {
+    let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    if !Path::new(&chromium).is_file() {
+        return Some(format!("no Chromium at {chromium}: apt-get install -y chromium"));
+    }
+    if Command::new("node").arg("--version").output().is_err() {
+        return Some("no node on PATH: install Node.js (apt-get install -y nodejs npm)".into());
+    }
+    if !browser_dir.join("node_modules/playwright-core").is_dir() {
+        return Some(format!("no playwright-core in {0}/node_modules: npm ci --prefix {0}", browser_dir.display()));
+    }
+    None
+}
+
+#[test]
+fn the_live_view_plots_force_and_latency_in_a_headless_browser() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let browser_dir = root.join("tests/browser");
+    if let Some(why) = browser_missing(&browser_dir) {
+        eprintln!("\n!!!!!!!! SKIPPED the browser test of the live view: {why} !!!!!!!!\n");
+        return;
+    }
+    let dir = scratch_dir("view");
+    let instance = unique_instance("view");
+    let config = root.join("config/default.toml");
+    let report = dir.join("report");
+    let args = [
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--instance",
+        &instance,
+        "--report",
+        report.to_str().unwrap(),
+        "--duration",
+        "60",
+        "--view",
+        "127.0.0.1:0",
+    ];
+    let mut run = Launched::start(&args);
+    // The view starts once the services run, so its line comes after "all services ready".
+    let line = run.wait_for("[view] serving http://", Duration::from_secs(90));
+    let url = line.split_once("serving ").unwrap().1.trim().to_owned();
+    assert!(url.starts_with("http://127.0.0.1:"), "loopback by default: {url}");
+    let screenshot = dir.join("view.png");
+    let out = Command::new("node")
+        .arg(browser_dir.join("view_check.mjs"))
+        .arg(&url)
+        .arg(&screenshot)
+        .output()
+        .expect("run node");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let (code, output) = run.stop(Duration::from_secs(30));
+    assert!(
+        out.status.success(),
+        "browser check failed:\n{stdout}\n{}\nrun output:\n{output}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!("browser saw: {stdout}");
+    let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(seen["console_errors"], serde_json::json!([]), "{stdout}");
+    let (first, later) = (&seen["checks"]["first"], &seen["checks"]["later"]);
+    assert!(later["last_t"].as_f64().unwrap() > first["last_t"].as_f64().unwrap() + 1.0, "{stdout}");
+    assert!(later["cmd_values"].as_u64().unwrap() > 0 && later["sensor_values"].as_u64().unwrap() > 0, "{stdout}");
+    // Every service's stages, all cells filled.
+    let rows = later["latency_rows"].as_u64().unwrap();
+    assert!(rows >= 10, "latency rows: {stdout}");
+    assert_eq!(later["filled_cells"].as_u64().unwrap(), rows * 9, "{stdout}");
+    assert!(std::fs::metadata(&screenshot).unwrap().len() > 10_000, "screenshot {}", screenshot.display());
+    if std::env::var_os("HAPTICS_UPDATE_SCREENSHOT").is_some() {
+        std::fs::copy(&screenshot, root.join("docs/img/view.png")).unwrap();
+    }
+    assert_eq!(code, 0, "{output}");
+    assert!(output.contains("[view] stopped:"), "the view stopped with the run:\n{output}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
