@@ -36,6 +36,18 @@ pub enum Command {
         #[command(subcommand)]
         command: DatasetCommand,
     },
+    /// Pages of finished runs.
+    Report {
+        #[command(subcommand)]
+        command: ReportCommand,
+    },
+}
+
+/// `haptics report` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum ReportCommand {
+    /// Write DIR/index.html: a static page of a run's latency logs, counters, recorded ticks and figures.
+    View(crate::report_page::ReportViewArgs),
 }
 
 /// `haptics dataset` subcommands.
@@ -123,5 +135,9 @@ fn run_command(cli: Cli) -> anyhow::Result<i32> {
         Command::Eval(args) => eval::run(&args),
         Command::Clean(args) => crate::supervise::clean(&args),
         Command::Dataset { command: DatasetCommand::Export(args) } => dataset::export(&args).map(|_| 0),
+        Command::Report { command: ReportCommand::View(args) } => {
+            println!("[haptics] wrote {}", crate::report_page::write(&args)?.display());
+            Ok(0)
+        }
     }
 }

@@ -11,6 +11,7 @@ pub mod force;
 pub mod kinematics;
 pub mod launcher;
 pub mod replay_source;
+pub mod report_page;
 pub mod supervise;
 pub mod twin_source;
 pub mod view;

@@ -67,30 +67,26 @@ fn stay_out_of_the_way(force_cpu: Option<usize>) -> Vec<String> {
         notes.push("could not lower its priority".to_owned());
     }
     if let Some(cpu) = force_cpu {
-        let others: Vec<_> =
-            core_affinity::get_core_ids().unwrap_or_default().into_iter().filter(|c| c.id != cpu).collect();
-        // Threads spawned later inherit the main thread's affinity.
-        if others.len() == 1 {
-            if !core_affinity::set_for_current(others[0]) {
-                notes.push(format!("could not move off cpu {cpu}"));
-            }
-        } else if !others.is_empty() {
-            let mut set = unsafe_cpu_set(others.iter().map(|c| c.id));
-            // SAFETY: sched_setaffinity of the calling thread with a set we own.
-            if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } != 0 {
-                notes.push(format!("could not move off cpu {cpu}"));
+        let others: Vec<usize> =
+            core_affinity::get_core_ids().unwrap_or_default().into_iter().map(|c| c.id).filter(|id| *id != cpu).collect();
+        if !others.is_empty() {
+            let set = cpu_set_of(&others);
+            // SAFETY: sched_setaffinity of the calling thread (threads spawned later inherit it)
+            // with a set we own, of the size we pass.
+            if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } != 0 {
+                notes.push(format!("could not move off cpu {cpu} (force.cpu)"));
             }
         }
     }
     notes
 }
 
-fn unsafe_cpu_set(cpus: impl Iterator<Item = usize>) -> libc::cpu_set_t {
+fn cpu_set_of(cpus: &[usize]) -> libc::cpu_set_t {
     // SAFETY: an all-zero cpu_set_t is the empty set.
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     for cpu in cpus {
         // SAFETY: CPU_SET writes one bit of the set we own; ids come from the OS's own list.
-        unsafe { libc::CPU_SET(cpu, &mut set) };
+        unsafe { libc::CPU_SET(*cpu, &mut set) };
     }
     set
 }
@@ -138,7 +134,9 @@ struct Thumbnail {
     height: u32,
 }
 
-/// Shrinks both views of a frame side by side (box filter of `THUMBNAIL_STEP`²) to RGB bytes.
+/// Shrinks both views of a frame side by side to RGB bytes: the mean of 4 pixels near the centre
+/// of each `THUMBNAIL_STEP`² block (a full box filter reads 4× more of the 6 MB frame for a
+/// thumbnail nobody can tell apart).
 pub fn shrink_stereo(pixels: &[u8], left: std::ops::Range<usize>, right: std::ops::Range<usize>, width: usize, height: usize, stride: usize) -> (Vec<u8>, usize, usize) {
     let (tw, th) = (width / THUMBNAIL_STEP, height / THUMBNAIL_STEP);
     let mut out = vec![0u8; 2 * tw * th * 3];
@@ -147,9 +145,10 @@ pub fn shrink_stereo(pixels: &[u8], left: std::ops::Range<usize>, right: std::op
         for ty in 0..th {
             for tx in 0..tw {
                 let mut sum = [0u32; 3];
-                for dy in 0..THUMBNAIL_STEP {
+                let centre = THUMBNAIL_STEP / 2;
+                for dy in centre - 1..=centre {
                     let row = (ty * THUMBNAIL_STEP + dy) * stride;
-                    for dx in 0..THUMBNAIL_STEP {
+                    for dx in centre - 1..=centre {
                         let p = row + (tx * THUMBNAIL_STEP + dx) * 3;
                         for (c, s) in sum.iter_mut().enumerate() {
                             *s += u32::from(src[p + c]);
@@ -158,7 +157,7 @@ pub fn shrink_stereo(pixels: &[u8], left: std::ops::Range<usize>, right: std::op
                 }
                 let o = (ty * 2 * tw + view * tw + tx) * 3;
                 for c in 0..3 {
-                    out[o + c] = (sum[c] / (THUMBNAIL_STEP * THUMBNAIL_STEP) as u32) as u8;
+                    out[o + c] = (sum[c] / 4) as u8;
                 }
             }
         }
@@ -226,6 +225,29 @@ impl LiveLog {
     }
 }
 
+/// Values at ascending `quantiles` in one pass over the histogram's counts (a `value_at_quantile`
+/// per quantile would walk them once each, which at ~40 points × 20 stages a second is the
+/// view's biggest cost).
+pub fn values_at_quantiles(hist: &Histogram<u64>, quantiles: &[f64]) -> Vec<u64> {
+    let n = hist.len();
+    let mut out = Vec::with_capacity(quantiles.len());
+    let mut seen = 0u64;
+    for v in hist.iter_recorded() {
+        seen += v.count_since_last_iteration();
+        let value = hist.highest_equivalent(v.value_iterated_to());
+        while let Some(q) = quantiles.get(out.len()) {
+            // As `value_at_quantile`: the first value with at least ⌈q·n⌉ (≥ 1) samples at or below it.
+            let needed = ((q * n as f64).ceil() as u64).max(1);
+            if seen < needed {
+                break;
+            }
+            out.push(value);
+        }
+    }
+    out.resize(quantiles.len(), hist.max());
+    out
+}
+
 /// The HdrHistogram percentile curve of a histogram: x = 1 / (1 − quantile) (the classic log
 /// axis: 10 = p90, 100 = p99 …), y = value in µs, from p0 to the largest quantile the count
 /// supports, plus the maximum.
@@ -234,29 +256,25 @@ pub fn percentile_curve(hist: &Histogram<u64>) -> Vec<[f64; 2]> {
         return Vec::new();
     }
     let n = hist.len() as f64;
-    let mut points = Vec::new();
     // Eight points per decade of 1 / (1 − q).
-    for k in 0.. {
-        let x = 10f64.powf(f64::from(k) / 8.0);
-        if x >= n {
-            break;
-        }
-        let q = 1.0 - 1.0 / x;
-        points.push([x, hist.value_at_quantile(q) as f64 / 1e3]);
-    }
-    points.push([n.max(1.0), hist.max() as f64 / 1e3]);
+    let xs: Vec<f64> = (0..).map(|k| 10f64.powf(f64::from(k) / 8.0)).take_while(|x| *x < n).collect();
+    let qs: Vec<f64> = xs.iter().map(|x| 1.0 - 1.0 / x).collect();
+    let values = values_at_quantiles(hist, &qs);
+    let mut points: Vec<[f64; 2]> = xs.iter().zip(values).map(|(x, v)| [*x, v as f64 / 1e3]).collect();
+    points.push([n, hist.max() as f64 / 1e3]);
     points
 }
 
-/// A stage's percentiles as the page's table shows them (µs).
+/// A stage's percentiles as the page's table shows them (µs), and its curve.
 pub fn stage_row(name: &str, service: &str, whole: &Histogram<u64>) -> serde_json::Map<String, Value> {
-    let us = |q: f64| whole.value_at_quantile(q) as f64 / 1e3;
+    let keys = ["p50_us", "p90_us", "p99_us", "p999_us"];
+    let values = values_at_quantiles(whole, &[0.5, 0.9, 0.99, 0.999]);
     let mut row = serde_json::Map::new();
     row.insert("name".into(), name.into());
     row.insert("service".into(), service.into());
     row.insert("count".into(), whole.len().into());
-    for (key, q) in [("p50_us", 0.5), ("p90_us", 0.9), ("p99_us", 0.99), ("p999_us", 0.999)] {
-        row.insert(key.into(), us(q).into());
+    for (key, v) in keys.iter().zip(values) {
+        row.insert((*key).into(), (v as f64 / 1e3).into());
     }
     row.insert("max_us".into(), (whole.max() as f64 / 1e3).into());
     row.insert("curve".into(), json!(percentile_curve(whole)));
@@ -373,29 +391,32 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
             batch.vision_contact.push(c.vision_contact);
             batch.sensor_contact.push(paired.then_some(g.in_contact));
         })?;
-        if !batch.t_s.is_empty() || !batch.prob.is_empty() {
+        // With no page open the view only keeps its counters and histograms up to date.
+        let watched = hub.clients() > 0;
+        if watched && (!batch.t_s.is_empty() || !batch.prob.is_empty()) {
             hub.broadcast("tick", &tick_json(&batch).to_string());
         }
 
         // Thumbnails: take the newest frame now and then, show it once its estimate is in.
-        if iteration % (EVENTS_PER_S / THUMBNAILS_PER_S) == 0
+        if watched
+            && iteration % (EVENTS_PER_S / THUMBNAILS_PER_S) == 0
             && pending.is_none()
             && let Some(frame) = frames.receive()?
         {
             pending = make_thumbnail(&frame, clock::now_ns());
         }
-        if let Some(p) = &pending {
+        let ready = pending.as_ref().map(|p| {
             let estimate = estimates[p.frame_seq as usize % ESTIMATE_RING];
             let has_estimate = estimate.frame_seq == p.frame_seq && estimate.published_ns != 0;
-            if has_estimate || clock::now_ns() > p.taken_ns + ESTIMATE_WAIT_NS {
-                let p = pending.take().map(|p| (p, has_estimate.then_some(estimate)));
-                if let Some((p, estimate)) = p {
-                    counters.thumbnails += 1;
-                    let event = frame_json(&p, estimate.as_ref(), crop_size);
-                    hub.set_thumbnail(p.frame_seq, p.png);
-                    hub.broadcast_sticky("frame", &event.to_string());
-                }
-            }
+            (has_estimate.then_some(estimate), has_estimate || clock::now_ns() > p.taken_ns + ESTIMATE_WAIT_NS)
+        });
+        if let Some((estimate, true)) = ready
+            && let Some(p) = pending.take()
+        {
+            counters.thumbnails += 1;
+            let event = frame_json(&p, estimate.as_ref(), crop_size);
+            hub.set_thumbnail(p.frame_seq, p.png);
+            hub.broadcast_sticky("frame", &event.to_string());
         }
 
         // Latency: once a second, whatever the services appended.
@@ -429,6 +450,8 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
                 }
             }
             counters.latency_files = logs.iter().filter(|l| !l.header.is_empty()).count() as u64;
+        }
+        if watched && iteration % EVENTS_PER_S == 0 {
             let rows: Vec<Value> = stages
                 .iter()
                 .map(|(name, s)| {
@@ -563,6 +586,10 @@ mod tests {
         // x = 100 is p99.
         let p99 = curve.iter().find(|p| (p[0] - 100.0).abs() < 1e-6).unwrap();
         assert!((p99[1] - 9_900.0).abs() < 10.0, "{p99:?}");
+        // One pass gives what value_at_quantile gives.
+        let qs = [0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 0.9999, 1.0];
+        let expected: Vec<u64> = qs.iter().map(|q| h.value_at_quantile(*q)).collect();
+        assert_eq!(values_at_quantiles(&h, &qs), expected);
     }
 }
 
@@ -602,7 +629,6 @@ impl ViewProcess {
             .arg(instance)
             .arg("--report-dir")
             .arg(report_dir)
-            .arg("--standalone")
             .arg("--listen")
             .arg(addr.to_string())
             .stdin(std::process::Stdio::null())

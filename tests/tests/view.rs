@@ -88,5 +88,45 @@ fn the_live_view_plots_force_and_latency_in_a_headless_browser() {
     }
     assert_eq!(code, 0, "{output}");
     assert!(output.contains("[view] stopped:"), "the view stopped with the run:\n{output}");
+
+    // The finished run's static page, opened from file:// in the same browser.
+    let (code, output) = haptics_tests::run_bin(
+        "haptics",
+        &["report", "view", report.to_str().unwrap()],
+        Duration::from_secs(60),
+    );
+    assert_eq!(code, 0, "{output}");
+    let page = report.join("index.html");
+    let html = std::fs::read_to_string(&page).unwrap();
+    assert!(html.contains("force.tick_lateness") && html.contains("uPlot"), "{}", page.display());
+    let out = Command::new("node")
+        .arg(browser_dir.join("report_check.mjs"))
+        .arg(&page)
+        .arg(dir.join("report.png"))
+        .output()
+        .expect("run node");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "report page check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert!(seen["seen"]["latency_rows"].as_u64().unwrap() >= 10, "{stdout}");
+    if std::env::var_os("HAPTICS_UPDATE_SCREENSHOT").is_some() {
+        std::fs::copy(dir.join("report.png"), root.join("docs/img/report.png")).unwrap();
+    }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_view_address_that_cannot_be_served_is_refused_before_anything_starts() {
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = busy.local_addr().unwrap().to_string();
+    let instance = unique_instance("view-busy");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/default.toml");
+    let (code, output) = haptics_tests::run_bin(
+        "haptics",
+        &["run", "--config", config.to_str().unwrap(), "--instance", &instance, "--duration", "1", "--view", &addr],
+        Duration::from_secs(60),
+    );
+    assert_eq!(code, 2, "{output}");
+    assert!(output.contains(&format!("--view {addr}: cannot listen there")), "{output}");
+    assert!(!output.contains("started kinematics"), "nothing started:\n{output}");
 }

@@ -219,6 +219,13 @@ function onLatency(d) {
   state.latencyRows = d.stages.length;
 }
 
+// Percentile labels at the decades of 1/(1 − q) only: 1 → p0, 10 → p90, 100 → p99, …
+function decadeLabel(t) {
+  const d = Math.log10(t);
+  if (Math.abs(d - Math.round(d)) > 1e-9) return "";
+  return d === 0 ? "p0" : "p" + (100 - 100 / t).toFixed(Math.max(0, Math.round(d) - 2));
+}
+
 // One HdrHistogram percentile plot per stage: x = 1/(1 − q) on a log axis, y = µs (log).
 function hdrPlot(s) {
   const x = s.curve.map((p) => p[0]);
@@ -236,8 +243,8 @@ function hdrPlot(s) {
         series: [{}, { stroke: "#1565c0", width: 1.5 }],
         scales: { x: { time: false, distr: 3 }, y: { distr: 3 } },
         axes: [
-          { values: (u, v) => v.map((t) => (t <= 1 ? "p0" : "p" + (100 - 100 / t).toPrecision(Math.max(2, Math.log10(t) + 1)))) },
-          { size: 55 },
+          { values: (u, v) => v.map(decadeLabel) },
+          { size: 65 },
         ],
       },
       [x, y],
@@ -267,8 +274,10 @@ function onFrame(d) {
       ctx.fillStyle = COLOURS[i % 8];
       ctx.globalAlpha = Math.max(0.3, score);
       ctx.beginPath();
-      ctx.arc(u, v, 2.5, 0, 2 * Math.PI);
+      ctx.arc(u, v, 3, 0, 2 * Math.PI);
       ctx.fill();
+      ctx.strokeStyle = "#fff";
+      ctx.stroke();
     });
     ctx.globalAlpha = 1;
     state.frames++;

@@ -1,0 +1,168 @@
+//! `haptics report view DIR`: writes `DIR/index.html`, one self-contained static page of a
+//! finished run (no server, no network: uPlot, the page's script and the data are inlined):
+//! the per-stage table and HdrHistogram percentile plots from every `<service>.hlog` in DIR,
+//! each stage's p99 per second, the counters of `summary.json`, the recorded ticks (`--record`)
+//! and the SVG figures found in DIR (an eval's).
+
+use crate::view::stage_row;
+use anyhow::Context;
+use haptics_runtime::latency::read_hlog_intervals;
+use hdrhistogram::Histogram;
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Most points per recorded series on the page.
+const MAX_TICK_POINTS: usize = 5000;
+
+/// `haptics report view` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReportViewArgs {
+    /// A run's report directory (`haptics run --report DIR`) or an eval's output directory.
+    pub dir: PathBuf,
+    /// A recording of the run (`haptics run --record FILE`) to plot as well.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
+/// Writes `DIR/index.html`; returns its path.
+pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
+    let dir = &args.dir;
+    anyhow::ensure!(dir.is_dir(), "report view {}: not a directory", dir.display());
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot list {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    let mut stages = Vec::new();
+    for path in entries.iter().filter(|p| is_final_hlog(p)) {
+        let service = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let log = read_hlog_intervals(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let mut merged: BTreeMap<String, (Histogram<u64>, Vec<[f64; 2]>)> = BTreeMap::new();
+        for i in log.intervals {
+            let point = [(i.start + i.length).as_secs_f64(), i.hist.value_at_quantile(0.99) as f64 / 1e3];
+            match merged.get_mut(&i.tag) {
+                Some((h, series)) => {
+                    h.add(&i.hist).map_err(|e| anyhow::anyhow!("{}: stage {}: {e:?}", path.display(), i.tag))?;
+                    if !i.hist.is_empty() {
+                        series.push(point);
+                    }
+                }
+                None => {
+                    let series = if i.hist.is_empty() { Vec::new() } else { vec![point] };
+                    merged.insert(i.tag.clone(), (i.hist, series));
+                }
+            }
+        }
+        for (name, (hist, series)) in merged {
+            let mut row = stage_row(&name, &service, &hist);
+            row.insert("p99_per_interval".into(), json!(series));
+            stages.push(Value::Object(row));
+        }
+    }
+    stages.sort_by(|a, b| a["name"].as_str().cmp(&b["name"].as_str()));
+    let counters = match std::fs::read(dir.join("summary.json")) {
+        Ok(bytes) => {
+            let summary: Value = serde_json::from_slice(&bytes)
+                .with_context(|| format!("{} does not parse", dir.join("summary.json").display()))?;
+            summary.get("counters").cloned().unwrap_or(json!({}))
+        }
+        Err(_) => json!({}),
+    };
+    let ticks = args.record.as_deref().map(read_ticks).transpose()?;
+    let figures: Vec<String> = entries
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "svg" || e == "png"))
+        .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .collect();
+    let data = json!({
+        "title": format!("haptics report: {}", dir.display()),
+        "stages": stages,
+        "counters": counters,
+        "ticks": ticks,
+        "figures": figures,
+    });
+    let (uplot_js, uplot_css) = crate::view_http::uplot_assets();
+    // Inlined JSON must not close its script element.
+    let data_text = serde_json::to_string(&data)?.replace("</", "<\\/");
+    let page = include_str!("../assets/report/report.html")
+        .replacen("/*UPLOT_CSS*/", uplot_css, 1)
+        .replacen("/*REPORT_DATA*/", &data_text, 1)
+        .replacen("/*UPLOT_JS*/", uplot_js, 1)
+        .replacen("/*REPORT_JS*/", include_str!("../assets/report/report.js"), 1);
+    let out = dir.join("index.html");
+    std::fs::write(&out, page).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(out)
+}
+
+/// A service's final interval log (`<service>.hlog`, not the `.live.hlog` written while running).
+fn is_final_hlog(path: &Path) -> bool {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    name.ends_with(".hlog") && !name.ends_with(".live.hlog")
+}
+
+/// |F| of the command, the sensor and every method over time from a recording, decimated.
+fn read_ticks(path: &Path) -> anyhow::Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read recording {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).with_context(|| format!("recording {}: no column {name}", path.display()))
+    };
+    let deadline = col("deadline_ns")?;
+    let mut series: Vec<(String, [usize; 3])> = vec![
+        ("command".into(), [col("force_x_n")?, col("force_y_n")?, col("force_z_n")?]),
+        ("sensor".into(), [col("sensor_x_n")?, col("sensor_y_n")?, col("sensor_z_n")?]),
+    ];
+    for m in haptics_runtime::estimation::Method::ALL {
+        let n = m.name();
+        series.push((n.into(), [col(&format!("{n}_x_n"))?, col(&format!("{n}_y_n"))?, col(&format!("{n}_z_n"))?]));
+    }
+    let rows: Vec<&str> = lines.filter(|l| !l.is_empty()).collect();
+    let every = rows.len().div_ceil(MAX_TICK_POINTS).max(1);
+    let mut t_s = Vec::new();
+    let mut values: Vec<Vec<Option<f64>>> = vec![Vec::new(); series.len()];
+    let mut t0 = None;
+    for (n, row) in rows.iter().enumerate().step_by(every) {
+        let cells: Vec<&str> = row.split(',').collect();
+        let cell = |i: usize| cells.get(i).and_then(|c| c.parse::<f64>().ok());
+        let Some(ns) = cell(deadline) else {
+            anyhow::bail!("recording {}: row {} has no deadline_ns", path.display(), n + 2);
+        };
+        let t0 = *t0.get_or_insert(ns);
+        t_s.push((ns - t0) / 1e9);
+        for (v, (_, cols)) in values.iter_mut().zip(&series) {
+            let xyz = cols.map(cell);
+            v.push(match xyz {
+                [Some(x), Some(y), Some(z)] if x.is_finite() && y.is_finite() && z.is_finite() => {
+                    Some((x * x + y * y + z * z).sqrt())
+                }
+                _ => None,
+            });
+        }
+    }
+    Ok(json!({
+        "file": path.display().to_string(),
+        "rows": rows.len(),
+        "every": every,
+        "series": series.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>(),
+        "t_s": t_s,
+        "values": values,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::view::percentile_curve;
+
+    #[test]
+    fn only_final_interval_logs_are_read() {
+        assert!(is_final_hlog(Path::new("r/force-synthesis.hlog")));
+        assert!(!is_final_hlog(Path::new("r/force-synthesis.live.hlog")));
+        assert!(!is_final_hlog(Path::new("r/summary.json")));
+        // The curve helper is shared with the live view.
+        assert!(percentile_curve(&Histogram::<u64>::new(3).unwrap()).is_empty());
+    }
+}
