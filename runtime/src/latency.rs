@@ -546,7 +546,8 @@ mod tests {
         };
         assert_eq!(log.intervals.len(), 2, "live log of {}", path.display());
         assert!(log.start_time_s.is_some(), "the live log starts with the header");
-        assert_eq!(log.intervals.iter().map(|i| i.hist.len()).sum::<u64>(), 2000);
+        // Samples of ms 0..=2000: each is recorded before the rotation of its own ms.
+        assert_eq!(log.intervals.iter().map(|i| i.hist.len()).sum::<u64>(), 2001);
         assert_eq!(log.intervals[1].start, Duration::from_secs(1));
         set.write_reports(&dir, t0 + 2_500_000_000, &[]).unwrap();
         std::fs::remove_dir_all(dir).unwrap();
