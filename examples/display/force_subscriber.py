@@ -38,7 +38,7 @@ RESTART_WINDOW = 1024
 
 
 class ForceCommand(ctypes.Structure):
-    """ctypes mirror of `haptics::ForceCommand` (#[repr(C)], 152 bytes, 8-byte aligned).
+    """ctypes mirror of `haptics::ForceCommand` (#[repr(C)], 304 bytes, 8-byte aligned).
 
     Field order, types and the type name must match runtime/src/contract.rs exactly, or iceoryx2
     refuses to connect (IncompatibleTypes)."""
@@ -58,6 +58,9 @@ class ForceCommand(ctypes.Structure):
         ("kinematics_seq", ctypes.c_uint64),
         ("faults", ctypes.c_uint32),
         ("demo_id", ctypes.c_uint32),
+        ("vision_contact", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("method_force_n", (ctypes.c_double * 3) * 6),
     ]
 
     @staticmethod
@@ -66,7 +69,7 @@ class ForceCommand(ctypes.Structure):
         return "haptics::ForceCommand"
 
 
-assert ctypes.sizeof(ForceCommand) == 152, ctypes.sizeof(ForceCommand)
+assert ctypes.sizeof(ForceCommand) == 304, ctypes.sizeof(ForceCommand)
 assert ctypes.alignment(ForceCommand) == 8
 
 

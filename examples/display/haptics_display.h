@@ -260,13 +260,17 @@ typedef struct haptics_force_command {
     uint64_t kinematics_seq;
     uint32_t faults;                /* HXFC_FAULT_* bits 0..15 */
     uint32_t demo_id;               /* UINT32_MAX: none */
+    uint32_t vision_contact;        /* HXFC_CONTACT_* from vision alone */
+    uint32_t reserved;              /* 0 */
+    double method_force_n[6][3];    /* every method's raw force (NaN: not computable) */
 } haptics_force_command;
 
 _Static_assert(sizeof(double) == 8, "double must be IEEE-754 binary64");
-_Static_assert(sizeof(haptics_force_command) == 152, "haptics_force_command size");
+_Static_assert(sizeof(haptics_force_command) == 304, "haptics_force_command size");
 _Static_assert(offsetof(haptics_force_command, force_n) == 24, "force_n");
 _Static_assert(offsetof(haptics_force_command, contact) == 104, "contact");
 _Static_assert(offsetof(haptics_force_command, frame_capture_ns) == 112, "frame_capture_ns");
 _Static_assert(offsetof(haptics_force_command, faults) == 144, "faults");
+_Static_assert(offsetof(haptics_force_command, method_force_n) == 160, "method_force_n");
 
 #endif /* HAPTICS_DISPLAY_H */

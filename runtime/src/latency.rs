@@ -9,7 +9,9 @@
 //! `<service>.hlog`, an HdrHistogram interval log with the reference writer's header (format
 //! version 1.3, StartTime = the run's start, the column legend) and one tagged interval per stage
 //! per second — a time series HdrHistogram's own tools (HistogramLogAnalyzer, HistogramLogProcessor,
-//! hdr-plot) draw — and `<service>.json`, the whole-run summary.
+//! hdr-plot) draw — and `<service>.json`, the whole-run summary. With
+//! [`StageSet::stream_live`] the writer thread also appends each interval as it finishes to
+//! `<service>.live.hlog` (same format), which the live view reads while the run goes on.
 //!
 //! Stage names are stable; see ARCHITECTURE.md for the list.
 

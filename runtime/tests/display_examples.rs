@@ -420,6 +420,9 @@ fn display_example_c_header_mirrors_the_contract() {
         "kinematics_seq",
         "faults",
         "demo_id",
+        "vision_contact",
+        "reserved",
+        "method_force_n",
     ];
     let mut c = String::from("#include <stdio.h>\n#include \"haptics_display.h\"\nint main(void) {\n");
     c.push_str("    printf(\"size %zu\\n\", sizeof(haptics_force_command));\n");
@@ -447,6 +450,9 @@ fn display_example_c_header_mirrors_the_contract() {
         ("kinematics_seq", std::mem::offset_of!(ForceCommand, kinematics_seq)),
         ("faults", std::mem::offset_of!(ForceCommand, faults)),
         ("demo_id", std::mem::offset_of!(ForceCommand, demo_id)),
+        ("vision_contact", std::mem::offset_of!(ForceCommand, vision_contact)),
+        ("reserved", std::mem::offset_of!(ForceCommand, reserved)),
+        ("method_force_n", std::mem::offset_of!(ForceCommand, method_force_n)),
     ];
     let expected: String = rust.iter().map(|(n, v)| format!("{n} {v}\n")).collect();
     assert_eq!(printed, expected, "C mirror and Rust ForceCommand differ");

@@ -5,6 +5,7 @@ const COLOURS = ["#1565c0", "#2e7d32", "#ef6c00", "#6a1b9a", "#00838f", "#ad1457
 const $ = (id) => document.getElementById(id);
 const fmt = (v) => (v == null ? "" : v >= 100 ? v.toFixed(0) : v.toFixed(1));
 function decadeLabel(t) {
+  if (!(t >= 1)) return "";
   const d = Math.log10(t);
   if (Math.abs(d - Math.round(d)) > 1e-9) return "";
   return d === 0 ? "p0" : "p" + (100 - 100 / t).toFixed(Math.max(0, Math.round(d) - 2));
@@ -28,7 +29,7 @@ for (const s of data.stages) {
     const t = document.createElement("div");
     box.appendChild(t);
     new uPlot({ width: 300, height: 110, legend: { show: false }, series: [{}, { stroke: "#ef6c00" }],
-      scales: { x: { time: false } }, axes: [{ label: "s" }, { size: 65, label: "p99 µs / s" }] },
+      scales: { x: { time: false }, y: { distr: 3 } }, axes: [{ label: "s" }, { size: 65, label: "p99 µs, per s" }] },
       [series.map((p) => p[0]), series.map((p) => p[1])], t);
   }
 }

@@ -221,6 +221,7 @@ function onLatency(d) {
 
 // Percentile labels at the decades of 1/(1 − q) only: 1 → p0, 10 → p90, 100 → p99, …
 function decadeLabel(t) {
+  if (!(t >= 1)) return "";
   const d = Math.log10(t);
   if (Math.abs(d - Math.round(d)) > 1e-9) return "";
   return d === 0 ? "p0" : "p" + (100 - 100 / t).toFixed(Math.max(0, Math.round(d) - 2));
