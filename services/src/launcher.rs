@@ -172,9 +172,11 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
     }
     let epoch_ns = start_on_one_epoch(&mut running)?;
     let view = match args.view {
-        Some(addr) => crate::view::ViewProcess::spawn(&plan.bins, &plan.config_path, &plan.instance, &plan.report_dir, addr)
-            .map_err(|e| eprintln!("[haptics] warning: running without the view: {e:#}"))
-            .ok(),
+        Some(addr) => {
+            crate::view::ViewProcess::spawn(&plan.bins, &plan.config_path, &plan.instance, &plan.report_dir, addr)
+                .map_err(|e| eprintln!("[haptics] warning: running without the view: {e:#}"))
+                .ok()
+        }
         None => None,
     };
     let anchor = WallClockAnchor::of(epoch_ns);

@@ -108,7 +108,10 @@ fn read_ticks(path: &Path) -> anyhow::Result<Value> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |name: &str| {
-        header.iter().position(|h| *h == name).with_context(|| format!("recording {}: no column {name}", path.display()))
+        header
+            .iter()
+            .position(|h| *h == name)
+            .with_context(|| format!("recording {}: no column {name}", path.display()))
     };
     let deadline = col("deadline_ns")?;
     let mut series: Vec<(String, [usize; 3])> = vec![

@@ -13,8 +13,7 @@ use crate::common::{self, ServiceArgs};
 use crate::view_http::{self, Hub};
 use anyhow::Context;
 use haptics_runtime::contract::{
-    ContactCode, FORCE_METHODS, ForceCommand, GroundTruth, STEREO_KEYPOINTS, VisionEstimate, fault_flags,
-    vision_flags,
+    ContactCode, FORCE_METHODS, ForceCommand, GroundTruth, STEREO_KEYPOINTS, VisionEstimate, fault_flags, vision_flags,
 };
 use haptics_runtime::estimation::Method;
 use haptics_runtime::latency::{self, read_hlog_intervals};
@@ -67,8 +66,12 @@ fn stay_out_of_the_way(force_cpu: Option<usize>) -> Vec<String> {
         notes.push("could not lower its priority".to_owned());
     }
     if let Some(cpu) = force_cpu {
-        let others: Vec<usize> =
-            core_affinity::get_core_ids().unwrap_or_default().into_iter().map(|c| c.id).filter(|id| *id != cpu).collect();
+        let others: Vec<usize> = core_affinity::get_core_ids()
+            .unwrap_or_default()
+            .into_iter()
+            .map(|c| c.id)
+            .filter(|id| *id != cpu)
+            .collect();
         if !others.is_empty() {
             let set = cpu_set_of(&others);
             // SAFETY: sched_setaffinity of the calling thread (threads spawned later inherit it)
@@ -137,7 +140,14 @@ struct Thumbnail {
 /// Shrinks both views of a frame side by side to RGB bytes: the mean of 4 pixels near the centre
 /// of each `THUMBNAIL_STEP`² block (a full box filter reads 4× more of the 6 MB frame for a
 /// thumbnail nobody can tell apart).
-pub fn shrink_stereo(pixels: &[u8], left: std::ops::Range<usize>, right: std::ops::Range<usize>, width: usize, height: usize, stride: usize) -> (Vec<u8>, usize, usize) {
+pub fn shrink_stereo(
+    pixels: &[u8],
+    left: std::ops::Range<usize>,
+    right: std::ops::Range<usize>,
+    width: usize,
+    height: usize,
+    stride: usize,
+) -> (Vec<u8>, usize, usize) {
     let (tw, th) = (width / THUMBNAIL_STEP, height / THUMBNAIL_STEP);
     let mut out = vec![0u8; 2 * tw * th * 3];
     for (view, range) in [left, right].into_iter().enumerate() {
@@ -293,7 +303,8 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
     let vision = started.endpoint.subscriber::<VisionEstimate>()?;
     let frames = started.endpoint.frame_subscriber()?;
     let hub = Arc::new(Hub::default());
-    let (listener, local) = view_http::bind(args.listen).with_context(|| format!("--view {}: cannot listen", args.listen))?;
+    let (listener, local) =
+        view_http::bind(args.listen).with_context(|| format!("--view {}: cannot listen", args.listen))?;
     view_http::serve(listener, hub.clone()).context("cannot start the view's HTTP thread")?;
     println!("{SERVING_PREFIX}{local}/");
 
@@ -365,7 +376,8 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
                 }
             }
             selected_method = Method::from_id(c.method).map(|m| m.name());
-            if c.vision_contact == ContactCode::InContact as u32 && last_vision_contact != ContactCode::InContact as u32 {
+            if c.vision_contact == ContactCode::InContact as u32 && last_vision_contact != ContactCode::InContact as u32
+            {
                 counters.contact_onsets += 1;
                 batch.onsets_s.push(t_s(c.deadline_ns));
             }
@@ -437,7 +449,12 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
                                 None => {
                                     stages.insert(
                                         i.tag.clone(),
-                                        StageLatency { service: log.service, whole: i.hist.clone(), last: i.hist, last_end_s: end_s },
+                                        StageLatency {
+                                            service: log.service,
+                                            whole: i.hist.clone(),
+                                            last: i.hist,
+                                            last_end_s: end_s,
+                                        },
                                     );
                                 }
                             }

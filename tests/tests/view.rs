@@ -90,11 +90,8 @@ fn the_live_view_plots_force_and_latency_in_a_headless_browser() {
     assert!(output.contains("[view] stopped:"), "the view stopped with the run:\n{output}");
 
     // The finished run's static page, opened from file:// in the same browser.
-    let (code, output) = haptics_tests::run_bin(
-        "haptics",
-        &["report", "view", report.to_str().unwrap()],
-        Duration::from_secs(60),
-    );
+    let (code, output) =
+        haptics_tests::run_bin("haptics", &["report", "view", report.to_str().unwrap()], Duration::from_secs(60));
     assert_eq!(code, 0, "{output}");
     let page = report.join("index.html");
     let html = std::fs::read_to_string(&page).unwrap();
