@@ -411,7 +411,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
 
         // Thumbnails: take the newest frame now and then, show it once its estimate is in.
         if watched
-            && iteration % (EVENTS_PER_S / THUMBNAILS_PER_S) == 0
+            && iteration.is_multiple_of(EVENTS_PER_S / THUMBNAILS_PER_S)
             && pending.is_none()
             && let Some(frame) = frames.receive()?
         {
@@ -432,7 +432,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
         }
 
         // Latency: once a second, whatever the services appended.
-        if iteration % EVENTS_PER_S == 0 {
+        if iteration.is_multiple_of(EVENTS_PER_S) {
             for log in &mut logs {
                 match log.read_new() {
                     Ok(intervals) => {
@@ -468,7 +468,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
             }
             counters.latency_files = logs.iter().filter(|l| !l.header.is_empty()).count() as u64;
         }
-        if watched && iteration % EVENTS_PER_S == 0 {
+        if watched && iteration.is_multiple_of(EVENTS_PER_S) {
             let rows: Vec<Value> = stages
                 .iter()
                 .map(|(name, s)| {
@@ -480,7 +480,7 @@ pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
                 .collect();
             hub.broadcast_sticky("latency", &json!({ "stages": rows }).to_string());
         }
-        if iteration % (EVENTS_PER_S / COUNTER_EVENTS_PER_S) == 0 {
+        if iteration.is_multiple_of(EVENTS_PER_S / COUNTER_EVENTS_PER_S) {
             hub.broadcast_sticky("counters", &counters_json(&counters, selected_method, &hub).to_string());
         }
     }
@@ -568,48 +568,6 @@ pub fn binary(bin_dir: &Path) -> PathBuf {
     bin_dir.join(SERVICE)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_thumbnail_is_both_views_shrunk_side_by_side() {
-        let (w, h) = (8usize, 4usize);
-        let stride = w * 3;
-        let mut pixels = vec![0u8; 2 * stride * h];
-        // Left view all 40, right view all 200.
-        pixels[..stride * h].fill(40);
-        pixels[stride * h..].fill(200);
-        let (rgb, tw, th) = shrink_stereo(&pixels, 0..stride * h, stride * h..2 * stride * h, w, h, stride);
-        assert_eq!((tw, th), (4, 1));
-        assert_eq!(&rgb[..6], &[40; 6]);
-        assert_eq!(&rgb[6..], &[200; 6]);
-        let png = encode_png(&rgb, tw, th).unwrap();
-        assert_eq!(&png[1..4], b"PNG");
-    }
-
-    #[test]
-    fn the_percentile_curve_rises_to_the_maximum_on_a_log_axis() {
-        let mut h = Histogram::<u64>::new_with_bounds(1, latency::HIGHEST_TRACKABLE_NS, 3).unwrap();
-        for v in 1..=10_000u64 {
-            h.record(v * 1000).unwrap();
-        }
-        let curve = percentile_curve(&h);
-        assert!(curve.windows(2).all(|w| w[0][0] < w[1][0] && w[0][1] <= w[1][1]), "{curve:?}");
-        assert_eq!(curve.first().unwrap()[0], 1.0);
-        let last = curve.last().unwrap();
-        assert_eq!(last[0], 10_000.0);
-        assert!((last[1] - 10_000.0).abs() < 10.0, "max ≈ 10 ms: {last:?}");
-        // x = 100 is p99.
-        let p99 = curve.iter().find(|p| (p[0] - 100.0).abs() < 1e-6).unwrap();
-        assert!((p99[1] - 9_900.0).abs() < 10.0, "{p99:?}");
-        // One pass gives what value_at_quantile gives.
-        let qs = [0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 0.9999, 1.0];
-        let expected: Vec<u64> = qs.iter().map(|q| h.value_at_quantile(*q)).collect();
-        assert_eq!(values_at_quantiles(&h, &qs), expected);
-    }
-}
-
 /// The view as the launcher runs it: a child process outside the supervised five (its end is
 /// no reason to stop the run), stopped after them.
 pub struct ViewProcess {
@@ -685,5 +643,47 @@ impl ViewProcess {
                 Ok(None) => std::thread::sleep(Duration::from_millis(5)),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_thumbnail_is_both_views_shrunk_side_by_side() {
+        let (w, h) = (8usize, 4usize);
+        let stride = w * 3;
+        let mut pixels = vec![0u8; 2 * stride * h];
+        // Left view all 40, right view all 200.
+        pixels[..stride * h].fill(40);
+        pixels[stride * h..].fill(200);
+        let (rgb, tw, th) = shrink_stereo(&pixels, 0..stride * h, stride * h..2 * stride * h, w, h, stride);
+        assert_eq!((tw, th), (4, 1));
+        assert_eq!(&rgb[..6], &[40; 6]);
+        assert_eq!(&rgb[6..], &[200; 6]);
+        let png = encode_png(&rgb, tw, th).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+
+    #[test]
+    fn the_percentile_curve_rises_to_the_maximum_on_a_log_axis() {
+        let mut h = Histogram::<u64>::new_with_bounds(1, latency::HIGHEST_TRACKABLE_NS, 3).unwrap();
+        for v in 1..=10_000u64 {
+            h.record(v * 1000).unwrap();
+        }
+        let curve = percentile_curve(&h);
+        assert!(curve.windows(2).all(|w| w[0][0] < w[1][0] && w[0][1] <= w[1][1]), "{curve:?}");
+        assert_eq!(curve.first().unwrap()[0], 1.0);
+        let last = curve.last().unwrap();
+        assert_eq!(last[0], 10_000.0);
+        assert!((last[1] - 10_000.0).abs() < 10.0, "max ≈ 10 ms: {last:?}");
+        // x = 100 is p99.
+        let p99 = curve.iter().find(|p| (p[0] - 100.0).abs() < 1e-6).unwrap();
+        assert!((p99[1] - 9_900.0).abs() < 10.0, "{p99:?}");
+        // One pass gives what value_at_quantile gives.
+        let qs = [0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 0.9999, 1.0];
+        let expected: Vec<u64> = qs.iter().map(|q| h.value_at_quantile(*q)).collect();
+        assert_eq!(values_at_quantiles(&h, &qs), expected);
     }
 }
