@@ -10,7 +10,11 @@
 //!   delivered `--vision-latency-ms` after capture).
 //!
 //! Contact modes:
-//! - `ground-truth` (default, the benchmark mode): a frame's contact probability is 1/0 from the
+//! - `vision` (default, the live condition): see below; every frame by default
+//!   (`--frame-stride 1`), each delivered after its own measured render + inference time unless
+//!   `--vision-latency-ms` fixes one. The same demonstrations are also scored with ground-truth
+//!   contact (cheap: no rendering), printed next to the vision tables.
+//! - `ground-truth` (the benchmark mode): a frame's contact probability is 1/0 from the
 //!   sensor (‖F‖ > 0.2 N) at capture time, and its normalised position is the true tip position
 //!   min–max normalised per demonstration (paper Eq. 4): an oracle, not a learned estimate. So
 //!   C_V contact equals C_FS contact sampled at 30 Hz.
@@ -23,14 +27,20 @@
 //!   an invalid position is not delivered. Also prints the paper's Table 1 (contact) and Table 2
 //!   (position) on the evaluated frames.
 //!
+//! Also reported: the causal contact onset error against the twin's true onset (`eval/onset.rs`),
+//! and per demonstration the worst online/offline ratio and commanded-force/sensor-peak ratio.
+//!
 //! Output: the tables on stdout, a progress bar on stderr, and with `--report DIR`: `eval.json`
 //! and SVG figures (force over time per method, stiffness fits).
 
+mod onset;
 mod svg;
 mod vision;
 
-use crate::metrics::{ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness};
-use crate::offline::{DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online};
+use crate::metrics::{
+    ForceNrmse, MeanStd, force_nrmse, normalise_min_max, percentile, summarise_nrmse, summarise_stiffness,
+};
+use crate::offline::{DemoRecording, DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online};
 use crate::twin::labels::frame_time_ns;
 use crate::twin::mechanics::{STEP_NS, Simulation};
 use crate::twin::scenario::{DemoKind, DemoSpec, Scenario};
@@ -48,15 +58,14 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 use svg::{PALETTE, Panel, Series, Style};
 
-/// Default simulated vision latency (capture → estimate delivered to the force loop). Not a
-/// measurement yet (the vision models do not exist): an assumed budget of one 30 Hz frame period
-/// (33 ms) plus transport, to be replaced by the capture → estimate p50 of `haptics run --report`
-/// once vision inference runs. Override with `--vision-latency-ms`.
+/// Vision latency of the ground-truth contact mode, where no frame is rendered or inferred so
+/// there is nothing to measure: an assumed budget of one 30 Hz frame period (33 ms) plus
+/// transport. With `--contact vision` each frame's own measured latency is used instead.
 pub const DEFAULT_VISION_LATENCY_MS: f64 = 35.0;
 /// The classifier threshold of the paper's protocol.
 pub const CONTACT_THRESHOLD: f64 = 0.5;
-/// Default `--frame-stride`: vision at 10 Hz.
-pub const DEFAULT_FRAME_STRIDE: u32 = 3;
+/// Default `--frame-stride`: every frame, as live.
+pub const DEFAULT_FRAME_STRIDE: u32 = 1;
 /// Samples kept per plotted point (1 kHz → 100 Hz in the figures).
 const PLOT_STRIDE: usize = 10;
 
@@ -88,15 +97,17 @@ pub struct EvalArgs {
     /// A scenario TOML file (config/suites/README.md).
     #[arg(long)]
     pub scenario: Option<PathBuf>,
-    /// Contact source of the frames.
-    #[arg(long, value_enum, default_value = "ground-truth")]
+    /// Contact source of the frames (vision: the live condition).
+    #[arg(long, value_enum, default_value = "vision")]
     pub contact: ContactMode,
     /// Write eval.json and SVG figures into this directory.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Simulated capture → estimate latency of the vision stream in the causal replay.
-    #[arg(long, default_value_t = DEFAULT_VISION_LATENCY_MS)]
-    pub vision_latency_ms: f64,
+    /// Fixed capture → estimate latency of the vision stream in the causal replay (default:
+    /// each frame's measured render + inference time with `--contact vision`, 35 ms with
+    /// ground-truth contact).
+    #[arg(long)]
+    pub vision_latency_ms: Option<f64>,
     /// Evaluate only the first N test demonstrations.
     #[arg(long)]
     pub demos: Option<usize>,
@@ -107,8 +118,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// With `--contact vision`: render and run the vision models on every Nth 30 Hz frame only
-    /// (3 → 10 Hz); the force tables hold the last estimate in between. Rendering + inference
-    /// cost about 20 ms a frame, so 1 (every frame) triples the wall time.
+    /// (3 → 10 Hz, a fast option); the force tables hold the last estimate in between. Rendering
+    /// + inference cost about 20 ms a frame, so 3 cuts the wall time about threefold.
     #[arg(long, default_value_t = DEFAULT_FRAME_STRIDE, value_parser = clap::value_parser!(u32).range(1..=30))]
     pub frame_stride: u32,
     /// Worker threads, 1 … 1024 (default: available cores, at most the number of demonstrations).
@@ -129,11 +140,14 @@ fn record(
     demo: &DemoSpec,
     mut vision: Option<&mut vision::VisionWorker>,
     stride: usize,
+    fixed_latency: bool,
     progress: &indicatif::ProgressBar,
-) -> anyhow::Result<(DemoSeries, Option<vision::DemoVision>)> {
+) -> anyhow::Result<Recorded> {
     let mut sim = Simulation::new(scenario, &[demo.id])?;
     let n = (demo.duration_ns / STEP_NS) as usize;
     let mut r = DemoSeries::with_capacity(n);
+    let mut true_contact = Vec::with_capacity(n);
+    let mut all_frames: Vec<(u64, usize)> = Vec::new();
     let mut state = KinematicState::default();
     // (capture time, sample index, vision output) of every recorded frame.
     let mut frames: Vec<(u64, usize, Option<vision::FrameVision>)> = Vec::new();
@@ -147,9 +161,11 @@ fn record(
         r.desired_pos_m.push(state.desired_pos_m);
         r.f_psm_n.push(state.f_psm_n);
         r.sensor_force_n.push(s.sensor_force_n);
+        true_contact.push(s.in_contact);
         // This sample is the first at or after every capture time not yet passed.
         while frame_time_ns(next_frame) <= s.demo_t_ns {
             let capture_ns = frame_time_ns(next_frame);
+            all_frames.push((capture_ns, i));
             match vision.as_deref_mut() {
                 None => frames.push((capture_ns, i, None)),
                 Some(worker) if next_frame.is_multiple_of(stride) => {
@@ -169,6 +185,14 @@ fn record(
     // of Table 2.
     let p_hat = normalise_min_max(&r.tip_pos_m);
     let mut dv = vision.is_some().then(|| vision::DemoVision { timing, ..Default::default() });
+    let truth_frame = |capture_ns: u64, i: usize| FrameRecord {
+        capture_ns,
+        contact_probability: if sensor_in_contact(&r.sensor_force_n[i]) { 1.0 } else { 0.0 },
+        normalised_position: Some(p_hat[i]),
+        latency_ns: None,
+    };
+    let ground_truth_frames: Vec<FrameRecord> = all_frames.iter().map(|&(t, i)| truth_frame(t, i)).collect();
+    let mut latencies_ms = Vec::new();
     for (capture_ns, i, out) in frames {
         let truth = sensor_in_contact(&r.sensor_force_n[i]);
         let frame = match (out, dv.as_mut()) {
@@ -182,21 +206,32 @@ fn record(
                     dv.position_est.push(p);
                     dv.position_true.push(p_hat[i]);
                 }
+                latencies_ms.push(out.latency_ns as f64 * 1e-6);
                 FrameRecord {
                     capture_ns,
                     contact_probability: out.contact.unwrap_or(0.0),
                     normalised_position: out.position,
+                    latency_ns: (!fixed_latency).then_some(out.latency_ns),
                 }
             }
-            _ => FrameRecord {
-                capture_ns,
-                contact_probability: if truth { 1.0 } else { 0.0 },
-                normalised_position: Some(p_hat[i]),
-            },
+            _ => truth_frame(capture_ns, i),
         };
         r.frames.push(frame);
     }
-    Ok((r, dv))
+    Ok(Recorded { series: r, vision: dv, true_contact, ground_truth_frames, latencies_ms })
+}
+
+/// One demonstration as recorded for the evaluation.
+struct Recorded {
+    /// Samples and the frames of the contact mode.
+    series: DemoSeries,
+    vision: Option<vision::DemoVision>,
+    /// The twin's geometric contact per sample (the onset reference).
+    true_contact: Vec<bool>,
+    /// Every 30 Hz frame with ground-truth contact and the oracle position.
+    ground_truth_frames: Vec<FrameRecord>,
+    /// Measured latency of every rendered frame (vision mode).
+    latencies_ms: Vec<f64>,
 }
 
 /// Frames `record` runs the vision pipeline on for a demonstration.
@@ -233,6 +268,18 @@ struct DemoEval {
     plot: Option<PlotData>,
     /// With `--contact vision`: the pipeline's results at the evaluated frames.
     vision: Option<vision::DemoVision>,
+    /// With `--contact vision`: the same demonstration with ground-truth contact (offline,
+    /// online).
+    ground_truth: Option<[[Option<ForceNrmse>; Method::COUNT]; 2]>,
+    /// Causal onset errors of the replay.
+    onsets: onset::OnsetErrors,
+    /// Peak ‖commanded raw force‖ of the selected-method candidates over the sensor's peak ‖F‖:
+    /// per method, online.
+    peak_ratio: [f64; Method::COUNT],
+    /// Ticks on which the selected method's fit had fallen back (C_V-K_PSM).
+    fallback_ticks: usize,
+    /// Measured frame latencies (vision mode).
+    latencies_ms: Vec<f64>,
 }
 
 const K_METHODS: [Method; 3] = [Method::CfsKfs, Method::CvKfs, Method::CvKpsm];
@@ -270,9 +317,12 @@ fn evaluate_demo(
     vision: Option<&mut vision::VisionWorker>,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<DemoEval> {
-    let (rec, vision) = record(scenario, demo, vision, args.frame_stride as usize, progress)?;
+    let fixed = args.vision_latency_ms.is_some();
+    let recorded = record(scenario, demo, vision, args.frame_stride as usize, fixed, progress)?;
+    let rec = &recorded.series;
+    let vision = recorded.vision;
     let r = rec.recording();
-    let latency_ns = (args.vision_latency_ms * 1e6).round() as u64;
+    let latency_ns = (args.vision_latency_ms.unwrap_or(DEFAULT_VISION_LATENCY_MS) * 1e6).round() as u64;
     let off = evaluate_offline(&r, CONTACT_THRESHOLD)
         .with_context(|| format!("demonstration {}: paper protocol", demo.id))?;
     let on =
@@ -280,6 +330,22 @@ fn evaluate_demo(
     let score = |series: &[[f64; 3]]| force_nrmse(series, &rec.sensor_force_n).ok();
     let nrmse_offline = Method::ALL.map(|m| score(off.forces.get(m)));
     let nrmse_online = Method::ALL.map(|m| score(on.forces.get(m)));
+    let ground_truth = match vision {
+        Some(_) => {
+            let gt = DemoRecording { frames: &recorded.ground_truth_frames, ..r };
+            let off = evaluate_offline(&gt, CONTACT_THRESHOLD)
+                .with_context(|| format!("demonstration {}: paper protocol, ground-truth contact", demo.id))?;
+            let on = replay_online(&gt, params, latency_ns)
+                .with_context(|| format!("demonstration {}: causal replay, ground-truth contact", demo.id))?;
+            Some([Method::ALL.map(|m| score(off.forces.get(m))), Method::ALL.map(|m| score(on.forces.get(m)))])
+        }
+        None => None,
+    };
+    let onsets = onset::onset_errors(&rec.sample_ns, &rec.tip_pos_m, &recorded.true_contact, &on.ticks);
+    let sensor_peak = rec.sensor_force_n.iter().map(norm3).fold(0.0, f64::max);
+    let peak_ratio =
+        Method::ALL.map(|m| on.forces.get(m).iter().map(norm3).fold(0.0, f64::max) / sensor_peak.max(1e-9));
+    let fallback_ticks = on.ticks.iter().filter(|t| t.method_fallback[Method::CvKpsm.index()]).count();
     let fits = &off.fits;
     let k_offline = [fits.k_fs_sensor_contact.k(), fits.k_fs_vision_contact.k(), fits.k_psm.k()];
     let k_online = K_METHODS.map(|m| on.final_stiffness(m).unwrap_or([f64::NAN; DIRECTIONS]));
@@ -308,6 +374,11 @@ fn evaluate_demo(
         k_online,
         plot,
         vision,
+        ground_truth,
+        onsets,
+        peak_ratio,
+        fallback_ticks,
+        latencies_ms: recorded.latencies_ms,
     })
 }
 
@@ -406,6 +477,15 @@ fn table4_row(demos: &[DemoEval], m: Method, online: bool) -> [Option<MeanStd>; 
 struct Summary {
     offline: [[Option<MeanStd>; 4]; Method::COUNT],
     online: [[Option<MeanStd>; 4]; Method::COUNT],
+    /// With `--contact vision`: the same with ground-truth contact (offline, online).
+    ground_truth: Option<[[[Option<MeanStd>; 4]; Method::COUNT]; 2]>,
+    onsets: onset::OnsetSummary,
+    /// Worst demonstration: (id, online / offline norm NRMSE) of C_V-K_PSM.
+    worst_online_ratio: Option<(u32, f64)>,
+    /// Worst demonstration: (id, peak commanded / sensor peak) of C_V-K_PSM, online.
+    worst_peak_ratio: Option<(u32, f64)>,
+    /// Measured frame latency (ms): p50, p95, p99 (vision mode).
+    latency_ms: Option<[f64; 3]>,
     k_true: [Option<MeanStd>; DIRECTIONS],
     k_offline: [[Option<MeanStd>; DIRECTIONS]; 3],
     k_online: [[Option<MeanStd>; DIRECTIONS]; 3],
@@ -419,9 +499,31 @@ fn summarise(demos: &[DemoEval]) -> Summary {
             [k.x_n_per_m, k.y_n_per_m, k.z_tension_n_per_m, k.z_compression_n_per_m].map(Some)
         })
         .collect();
+    let gt_row = |m: Method, proto: usize| {
+        let per: Vec<ForceNrmse> = demos.iter().filter_map(|d| d.ground_truth.and_then(|g| g[proto][m.index()])).collect();
+        summarise_nrmse(&per).map_or([None; 4], |r| r.map(Some))
+    };
+    let worst = |f: &dyn Fn(&DemoEval) -> Option<f64>| {
+        demos.iter().filter_map(|d| f(d).map(|r| (d.spec.id, r))).max_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let latencies: Vec<f64> = demos.iter().flat_map(|d| d.latencies_ms.iter().copied()).collect();
     Summary {
         offline: Method::ALL.map(|m| table4_row(demos, m, false)),
         online: Method::ALL.map(|m| table4_row(demos, m, true)),
+        ground_truth: demos
+            .iter()
+            .any(|d| d.ground_truth.is_some())
+            .then(|| [0, 1].map(|proto| Method::ALL.map(|m| gt_row(m, proto)))),
+        onsets: onset::summarise(demos.iter().map(|d| &d.onsets)),
+        worst_online_ratio: worst(&|d| {
+            let i = Method::CvKpsm.index();
+            match (d.nrmse_online[i], d.nrmse_offline[i]) {
+                (Some(on), Some(off)) if off.norm > 0.0 => Some(on.norm / off.norm),
+                _ => None,
+            }
+        }),
+        worst_peak_ratio: worst(&|d| Some(d.peak_ratio[Method::CvKpsm.index()])),
+        latency_ms: (!latencies.is_empty()).then(|| [50.0, 95.0, 99.0].map(|p| percentile(&latencies, p).unwrap_or(f64::NAN))),
         k_true: summarise_stiffness(&k_true),
         k_offline: std::array::from_fn(|i| {
             summarise_stiffness(&demos.iter().map(|d| d.k_offline[i]).collect::<Vec<_>>())
@@ -499,6 +601,37 @@ fn checks(s: &Summary) -> Checks {
     le(Method::CvKfs, Method::CvKpsm, true);
     le(Method::CvKpsm, Method::FPsm, true);
     le(Method::CvKpsm, Method::PosDiff, true);
+    // The live condition: the causal online rows.
+    let online = |m: Method| s.online[m.index()][0].map(|v| v.mean);
+    let mut online_le = |a: Method, b: Method, factor: f64, what_b: &str| {
+        if let (Some(x), Some(y)) = (online(a), online(b)) {
+            let scaled = if factor == 1.0 { String::new() } else { format!("{factor} × ") };
+            ordering.push((
+                format!("online {} < {scaled}online {}{what_b} ({x:.4} < {:.4})", a.name(), b.name(), factor * y),
+                x < factor * y,
+            ));
+        }
+    };
+    online_le(Method::CvKpsm, Method::FPsm, 1.0, "");
+    online_le(Method::CvKpsm, Method::PosDiff, 1.0, "");
+    online_le(Method::CvKfs, Method::CfsKfs, 1.10, "");
+    if let Some(gt) = &s.ground_truth {
+        if let (Some(x), Some(y)) = (online(Method::CvKpsm), gt[1][Method::CvKpsm.index()][0].map(|v| v.mean)) {
+            ordering.push((
+                format!("online C_V-K_PSM ≤ 1.15 × the same with ground-truth contact ({x:.4} ≤ {:.4})", 1.15 * y),
+                x <= 1.15 * y,
+            ));
+        }
+    }
+    if let Some((id, r)) = s.worst_online_ratio {
+        ordering.push((format!("every demo: online C_V-K_PSM ≤ 2 × offline (worst: demo {id}, {r:.2}×)"), r <= 2.0));
+    }
+    if let Some((id, r)) = s.worst_peak_ratio {
+        ordering.push((
+            format!("every demo: peak online C_V-K_PSM force ≤ 3 × the sensor's peak (worst: demo {id}, {r:.2}×)"),
+            r <= 3.0,
+        ));
+    }
     let online_ratio = match (s.online[Method::CvKpsm.index()][0], s.offline[Method::CvKpsm.index()][0]) {
         (Some(on), Some(off)) if off.mean > 0.0 => Some(on.mean / off.mean),
         _ => None,
@@ -547,6 +680,12 @@ fn demo_json(d: &DemoEval) -> Value {
         "samples": d.samples,
         "frames": d.frames,
         "nrmse": {"offline": nrmse(&d.nrmse_offline), "online": nrmse(&d.nrmse_online)},
+        "nrmse_ground_truth_contact": d.ground_truth.as_ref().map(|g| json!({"offline": nrmse(&g[0]), "online": nrmse(&g[1])})),
+        "onset_errors": d.onsets.matched.iter().map(|m| json!({"redated_ms": m[0], "redated_mm": m[1], "frame_dated_ms": m[2], "frame_dated_mm": m[3]})).collect::<Vec<_>>(),
+        "onsets_missed": d.onsets.missed,
+        "onsets_spurious": d.onsets.spurious,
+        "peak_force_over_sensor_peak": {"C_V-K_PSM": d.peak_ratio[Method::CvKpsm.index()], "FullVision": d.peak_ratio[Method::FullVision.index()]},
+        "stiffness_fallback_ticks_C_V-K_PSM": d.fallback_ticks,
         "stiffness": Value::Object(stiff),
     })
 }
@@ -600,7 +739,26 @@ fn report_json(
         "paper_dataset": dataset,
         "contact_mode": args.contact.name(),
         "full_vision_position": "oracle: true tip position, min-max normalised per demonstration (benchmark mode)",
-        "vision_latency_ms": args.vision_latency_ms,
+        "vision_latency_ms": args.vision_latency_ms.unwrap_or(DEFAULT_VISION_LATENCY_MS),
+        "vision_latency_source": match (args.vision_latency_ms, s.latency_ms) {
+            (Some(_), _) => "fixed (--vision-latency-ms)",
+            (None, Some(_)) => "measured per frame (render + inference)",
+            (None, None) => "assumed (ground-truth contact: nothing rendered)",
+        },
+        "vision_latency_measured_ms": s.latency_ms.map(|l| json!({"p50": l[0], "p95": l[1], "p99": l[2]})),
+        "onset": onset::report_json(&s.onsets),
+        "ground_truth_contact": s.ground_truth.as_ref().map(|gt| {
+            let mut m = serde_json::Map::new();
+            for method in Method::ALL {
+                m.insert(method.name().to_owned(), json!({
+                    "offline": {"nrmse": {"norm": json_ms(gt[0][method.index()][0])}},
+                    "online": {"nrmse": {"norm": json_ms(gt[1][method.index()][0])}},
+                }));
+            }
+            Value::Object(m)
+        }),
+        "worst_online_over_offline_C_V-K_PSM": s.worst_online_ratio.map(|(id, r)| json!({"demo": id, "ratio": r})),
+        "worst_peak_force_over_sensor_peak_C_V-K_PSM": s.worst_peak_ratio.map(|(id, r)| json!({"demo": id, "ratio": r})),
         "contact_threshold": CONTACT_THRESHOLD,
         "online_stiffness_prior_n_per_m": params.stiffness.prior_k(),
         "estimator_config": args.config.as_ref().map(|p| p.display().to_string()),
@@ -750,12 +908,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<i32> {
 /// Checks the arguments, loads the scenario, the estimator's parameters (the scenario's tissue
 /// as the prior unless the config sets one) and, with `--contact vision`, the models' config.
 fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
-    if !(args.vision_latency_ms.is_finite() && (0.0..=10_000.0).contains(&args.vision_latency_ms)) {
-        return Err(crate::UsageError(format!(
-            "--vision-latency-ms must be within 0..=10000, got {}",
-            args.vision_latency_ms
-        ))
-        .into());
+    if let Some(ms) = args.vision_latency_ms
+        && !(ms.is_finite() && (0.0..=10_000.0).contains(&ms))
+    {
+        return Err(crate::UsageError(format!("--vision-latency-ms must be within 0..=10000, got {ms}")).into());
     }
     let scenario = match (&args.suite, &args.scenario) {
         (_, Some(path)) => Scenario::from_file(path)?,
@@ -857,7 +1013,7 @@ fn evaluate_all(plan: &EvalPlan, args: &EvalArgs) -> anyhow::Result<(Vec<DemoEva
 }
 
 /// The notes under both Table 4s: what the contact and FullVision columns mean in this mode.
-fn mode_notes(plan: &EvalPlan, args: &EvalArgs) -> (Vec<String>, Vec<String>) {
+fn mode_notes(plan: &EvalPlan, args: &EvalArgs, s: &Summary) -> (Vec<String>, Vec<String>) {
     let stride = plan.stride;
     let mut notes = vec![
         "Values: NRMSE = RMSE / (F_max − F_min) of the sensor force, per demonstration; mean ± std over test demonstrations.".to_owned(),
@@ -881,10 +1037,18 @@ fn mode_notes(plan: &EvalPlan, args: &EvalArgs) -> (Vec<String>, Vec<String>) {
     let mut offline_notes = notes.clone();
     offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());
     let mut online_notes = notes;
+    let delivered = match (args.vision_latency_ms, s.latency_ms) {
+        (Some(ms), _) => format!("{ms} ms after capture (fixed)"),
+        (None, Some(l)) => format!(
+            "after each frame's measured render + inference time (p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms on this machine)",
+            l[0], l[1], l[2]
+        ),
+        (None, None) => format!("{DEFAULT_VISION_LATENCY_MS} ms after capture (assumed)"),
+    };
     online_notes.push(format!(
-        "Causal online: the live Estimator at 1 kHz, frames delivered {} ms after capture; RLS stiffness from the prior {:?} N/m; FullVision with its configured gain (not fitted: not comparable to the paper's rescaled row).",
-        args.vision_latency_ms,
-        plan.params.stiffness.prior_k()
+        "Causal online: the live Estimator at 1 kHz, frames delivered {delivered}; onsets re-dated from F_PSM; RLS stiffness from the prior {:?} N/m, bounded; FullVision's scale fitted online from F_PSM (from {:?} N per unit).",
+        plan.params.stiffness.prior_k(),
+        plan.params.full_vision.gain_n
     ));
     (offline_notes, online_notes)
 }
@@ -916,7 +1080,7 @@ fn print_report(
         scenario.origin(),
         demos.len()
     );
-    let (offline_notes, online_notes) = mode_notes(plan, args);
+    let (offline_notes, online_notes) = mode_notes(plan, args, s);
     print_table4(
         &format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {} test set", scenario.spec().name),
         &s.offline,
@@ -929,11 +1093,33 @@ fn print_report(
         dataset,
         &online_notes,
     );
+    if let Some(gt) = &s.ground_truth {
+        println!("\nThe same demonstrations with ground-truth contact (benchmark: sensor contact at 30 Hz, oracle position), Norm:");
+        println!("{:<12} {:>15} {:>15}   {:>15} {:>15}", "method", "vision offline", "gt offline", "vision online", "gt online");
+        for m in Method::ALL {
+            let i = m.index();
+            println!(
+                "{:<12} {:>15} {:>15}   {:>15} {:>15}",
+                m.name(),
+                pm(s.offline[i][0], 3),
+                pm(gt[0][i][0], 3),
+                pm(s.online[i][0], 3),
+                pm(gt[1][i][0], 3)
+            );
+        }
+    }
     print_table3(s, dataset);
     if let Some(vs) = vs {
         vision::print(vs, &scenario.spec().name, dataset, stride, &plan.vision_path);
     }
-    println!("\nChecks (Norm, paper protocol):");
+    onset::print(&s.onsets);
+    let fallback_ticks: usize = demos.iter().map(|d| d.fallback_ticks).sum();
+    let fallback_demos = demos.iter().filter(|d| d.fallback_ticks > 0).count();
+    println!(
+        "  C_V-K_PSM online: {fallback_ticks} ticks with STIFFNESS_FALLBACK on {fallback_demos} of {} demonstrations",
+        demos.len()
+    );
+    println!("\nChecks (Norm; paper protocol unless online):");
     for (what, ok) in &c.ordering {
         println!("  [{}] {what}", if *ok { "ok" } else { "FAIL" });
     }

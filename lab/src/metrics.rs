@@ -206,6 +206,19 @@ pub fn position_rmse(est: &[[f64; 3]], truth: &[[f64; 3]]) -> Result<PositionRms
     Ok(PositionRmse { axis: sum.map(|s| (s / n).sqrt()), overall: ((sum[0] + sum[1] + sum[2]) / (3.0 * n)).sqrt() })
 }
 
+/// The `p`-th percentile (0 … 100) of the finite values, by linear interpolation between
+/// order statistics; `None` when there are none.
+pub fn percentile(values: &[f64], p: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() || !(0.0..=100.0).contains(&p) {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let rank = p / 100.0 * (v.len() - 1) as f64;
+    let (lo, hi) = (rank.floor() as usize, rank.ceil() as usize);
+    Some(v[lo] + (rank - lo as f64) * (v[hi] - v[lo]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -280,5 +293,15 @@ mod tests {
         assert_eq!(r.axis[1], 0.0);
         assert!((r.axis[2] - (0.09f64 / 3.0).sqrt()).abs() < 1e-12);
         assert!((r.overall - (0.10f64 / 9.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn percentile_interpolates_and_skips_non_finite() {
+        let v = [4.0, 1.0, f64::NAN, 3.0, 2.0];
+        assert_eq!(percentile(&v, 0.0), Some(1.0));
+        assert_eq!(percentile(&v, 100.0), Some(4.0));
+        assert_eq!(percentile(&v, 50.0), Some(2.5));
+        assert_eq!(percentile(&[], 50.0), None);
+        assert_eq!(percentile(&v, f64::NAN), None);
     }
 }

@@ -26,6 +26,8 @@ pub struct FrameRecord {
     pub contact_probability: f64,
     /// The position estimator's normalised position p̂, if it produced one.
     pub normalised_position: Option<[f64; 3]>,
+    /// This frame's measured capture → estimate latency; `None`: the replay's default.
+    pub latency_ns: Option<u64>,
 }
 
 /// One demonstration's per-sample arrays (all the same length) and its frames.
@@ -293,7 +295,8 @@ impl OnlineResult {
 
 /// Replays the demonstration through the live [`Estimator`]: sample `i` is pushed (kinematics
 /// and ground truth) and ticked at `sample_ns[i]`; a frame is pushed at the first sample at or
-/// after `capture_ns + vision_latency_ns`.
+/// after `capture_ns` plus its own measured latency (else `vision_latency_ns`), in capture order
+/// (one vision process: a frame is never delivered before the one captured before it).
 pub fn replay_online(
     demo: &DemoRecording<'_>,
     params: &EstimatorParams,
@@ -326,7 +329,10 @@ pub fn replay_online(
             in_contact: sensor_in_contact(&demo.sensor_force_n[i]) as u32,
             ..Default::default()
         });
-        while let Some(f) = demo.frames.get(next_frame).filter(|f| f.capture_ns.saturating_add(vision_latency_ns) <= t)
+        while let Some(f) = demo
+            .frames
+            .get(next_frame)
+            .filter(|f| f.capture_ns.saturating_add(f.latency_ns.unwrap_or(vision_latency_ns)) <= t)
         {
             let mut v = VisionEstimate {
                 frame_seq: next_frame as u64,

@@ -58,6 +58,7 @@ pub(crate) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
             capture_ns: t,
             contact_probability: probability_at(t),
             normalised_position: Some([p[0] / 0.008, p[1] / 0.006, p[2] / 0.015]),
+            latency_ns: None,
         });
         j += 1;
     }

@@ -244,12 +244,16 @@ pub mod fault_flags {
     /// than `kinematics_stale_ms`; the estimator holds the last sample (bounded by
     /// `kinematics_bridge_ms`) instead of fading.
     pub const KINEMATICS_BRIDGED: u32 = 1 << 11;
+    /// Information, not a fault: the selected method's live stiffness fit diverged (left its
+    /// plausible range, or its force exceeded the bound set by the robot's own F_PSM in this
+    /// contact); the estimator fell back to the prior stiffness or to F_PSM.
+    pub const STIFFNESS_FALLBACK: u32 = 1 << 12;
     /// Liveness faults: a producer is gone, never merely late; these take the fast fault fade.
     pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;
     /// Bits that describe the output or the inputs but are no reason to fade.
-    pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED;
+    pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED | STIFFNESS_FALLBACK;
     /// Every bit with its name (the constant's), for recordings' schema and status lines.
-    pub const NAMES: [(u32, &str); 12] = [
+    pub const NAMES: [(u32, &str); 13] = [
         (VISION_STALE, "VISION_STALE"),
         (KINEMATICS_STALE, "KINEMATICS_STALE"),
         (NON_FINITE_INPUT, "NON_FINITE_INPUT"),
@@ -262,6 +266,7 @@ pub mod fault_flags {
         (CAMERA_DEAD, "CAMERA_DEAD"),
         (VISION_DEAD, "VISION_DEAD"),
         (KINEMATICS_BRIDGED, "KINEMATICS_BRIDGED"),
+        (STIFFNESS_FALLBACK, "STIFFNESS_FALLBACK"),
     ];
 
     /// The names of the set bits, `|`-separated (`-` when none).

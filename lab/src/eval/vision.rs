@@ -70,6 +70,9 @@ pub struct FrameVision {
     pub position: Option<[f64; 3]>,
     /// The pipeline returned an error (nothing valid).
     pub failed: bool,
+    /// Measured render (the camera's part) + pipeline time of this frame: its capture →
+    /// estimate latency as the live pipeline would see it on this machine.
+    pub latency_ns: u64,
 }
 
 impl VisionWorker {
@@ -108,10 +111,12 @@ impl VisionWorker {
                 contact: est.has(vision_flags::CONTACT_VALID).then_some(est.contact_probability as f64),
                 position: est.has(vision_flags::POSITION_VALID).then(|| est.normalised_position.map(f64::from)),
                 failed: false,
+                latency_ns: 0,
             },
-            Err(_) => FrameVision { contact: None, position: None, failed: true },
+            Err(_) => FrameVision { contact: None, position: None, failed: true, latency_ns: 0 },
         };
         let t2 = haptics_runtime::clock::now_ns();
+        let out = FrameVision { latency_ns: t2 - t0, ..out };
         times.render_ns += t1 - t0;
         times.pipeline_ns += t2 - t1;
         times.frames += 1;

@@ -225,6 +225,14 @@ impl ContactTracker {
         self.in_contact
     }
 
+    /// Re-dates the current contact's onset (from a better source than the observations, e.g.
+    /// the robot state: `estimation::onset`). Ignored when free.
+    pub fn redate_onset(&mut self, onset_ns: u64) {
+        if self.in_contact {
+            self.onset_ns = onset_ns;
+        }
+    }
+
     /// Onset time of the current (or last) contact.
     pub fn onset_ns(&self) -> u64 {
         self.onset_ns

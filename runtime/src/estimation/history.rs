@@ -113,8 +113,9 @@ impl KinematicHistory {
         Ok(())
     }
 
-    /// Index of the first sample with `sample_ns >= t_ns` (`len` when none): binary search.
-    fn lower_bound(&self, t_ns: u64) -> usize {
+    /// Index (0 = oldest) of the first sample with `sample_ns >= t_ns` (`len` when none):
+    /// binary search.
+    pub fn lower_bound(&self, t_ns: u64) -> usize {
         let (mut lo, mut hi) = (0, self.len);
         while lo < hi {
             let mid = (lo + hi) / 2;

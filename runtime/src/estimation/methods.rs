@@ -8,6 +8,7 @@
 use super::EstimationError;
 use super::contact::{ContactEvent, ContactParams, ContactTracker, ms_to_ns, norm3};
 use super::history::{KinSample, KinematicHistory};
+use super::onset::{OnsetParams, refine_onset};
 use super::stiffness::{DIRECTIONS, OnlineStiffness, OnlineStiffnessParams, Rls2, apply_stiffness};
 use crate::contract::{
     ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
@@ -152,20 +153,83 @@ impl PosDiffParams {
     }
 }
 
-/// Settings of FullVision in live use.
+/// Settings of FullVision in live use: its scale (force per unit of normalised position) is
+/// fitted online from F_PSM while in contact, like the stiffness of C_V-K_PSM, starting at
+/// `gain_n`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FullVisionParams {
-    /// Gain `[x, y, z+, z-]` from normalised displacement (unitless) to force.
+    /// Prior gain `[x, y, z+, z-]` from normalised displacement (unitless) to force.
     #[serde(deserialize_with = "crate::validate::exact")]
     pub gain_n: [f64; DIRECTIONS],
+    /// Fit the gain online from F_PSM (false: `gain_n` fixed).
+    pub adapt: bool,
+    /// Prior standard deviation of the gain (how fast data overrides `gain_n`).
+    pub prior_gain_std_n: f64,
+    /// Updates only when the normalised displacement on that axis exceeds this (position noise).
+    pub displacement_floor: f64,
+    /// Plausible range `[gain / r, gain · r]` per direction; reaching an end falls back to `gain_n`.
+    pub plausible_ratio: f64,
 }
 
 impl Default for FullVisionParams {
     fn default() -> Self {
         // ~10 N per unit: a 0.2 normalised indentation (1 cm of a 5 cm demonstration range)
-        // gives 2 N, the order of the paper's forces.
-        Self { gain_n: [10.0; DIRECTIONS] }
+        // gives 2 N, the order of the paper's forces. The normalisation range of a demonstration
+        // is not known live, hence the wide plausible range.
+        Self { gain_n: [10.0; DIRECTIONS], adapt: true, prior_gain_std_n: 10.0, displacement_floor: 0.02, plausible_ratio: 10.0 }
+    }
+}
+
+impl FullVisionParams {
+    /// Range checks, NaN-proof.
+    pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
+        for (i, g) in self.gain_n.iter().enumerate() {
+            problems.range(&key(key_prefix, &format!("gain_n[{i}]")), *g, 1e-3, 1e6);
+        }
+        problems.positive(&key(key_prefix, "prior_gain_std_n"), self.prior_gain_std_n);
+        problems.range(&key(key_prefix, "displacement_floor"), self.displacement_floor, 0.0, 1.0);
+        problems.range(&key(key_prefix, "plausible_ratio"), self.plausible_ratio, 1.0, 1e6);
+    }
+
+    /// The online fit's settings, in the stiffness estimator's terms (force per normalised unit).
+    fn as_stiffness(&self, stiffness: &OnlineStiffnessParams) -> OnlineStiffnessParams {
+        OnlineStiffnessParams {
+            prior_k_n_per_m: Some(self.gain_n),
+            adapt: self.adapt,
+            displacement_floor_m: self.displacement_floor,
+            k_min_n_per_m: 0.0,
+            k_max_n_per_m: 1e6,
+            prior_k_std_n_per_m: self.prior_gain_std_n,
+            plausible_ratio: self.plausible_ratio,
+            ..stiffness.clone()
+        }
+    }
+}
+
+/// The commanded contact force is checked against the robot's own estimate: beyond
+/// `ratio · (peak ‖F_PSM‖ of this contact) + margin_n` the stiffness model is wrong (a misdated
+/// onset, a diverged fit) and F_PSM itself is output instead, flagged `STIFFNESS_FALLBACK`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForceGuardParams {
+    /// Allowed multiple of the contact's F_PSM peak.
+    pub ratio: f64,
+    /// Allowance above it (F_PSM noise and bias).
+    pub margin_n: f64,
+}
+
+impl Default for ForceGuardParams {
+    fn default() -> Self {
+        Self { ratio: 2.0, margin_n: 0.5 }
+    }
+}
+
+impl ForceGuardParams {
+    /// Range checks, NaN-proof.
+    pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
+        problems.range(&key(key_prefix, "ratio"), self.ratio, 1.0, 1e3);
+        problems.range(&key(key_prefix, "margin_n"), self.margin_n, 0.0, 100.0);
     }
 }
 
@@ -195,6 +259,10 @@ pub struct EstimatorParams {
     pub pos_diff: PosDiffParams,
     /// FullVision live gain.
     pub full_vision: FullVisionParams,
+    /// Onset dating from the robot state.
+    pub onset: OnsetParams,
+    /// Bound of the vision-contact methods' force by F_PSM.
+    pub force_guard: ForceGuardParams,
     /// Reset contact, history and fits when the kinematics' demonstration id changes.
     pub reset_on_demo_change: bool,
 }
@@ -212,6 +280,8 @@ impl Default for EstimatorParams {
             stiffness: OnlineStiffnessParams::default(),
             pos_diff: PosDiffParams::default(),
             full_vision: FullVisionParams::default(),
+            onset: OnsetParams::default(),
+            force_guard: ForceGuardParams::default(),
             reset_on_demo_change: true,
         }
     }
@@ -231,9 +301,9 @@ impl EstimatorParams {
         problems.range(&key(key_prefix, "kinematics_bridge_ms"), self.kinematics_bridge_ms, 0.0, 1000.0);
         self.stiffness.validate(&key(key_prefix, "stiffness"), problems);
         self.pos_diff.validate(&key(key_prefix, "pos_diff"), problems);
-        for (i, g) in self.full_vision.gain_n.iter().enumerate() {
-            problems.range(&key(key_prefix, &format!("full_vision.gain_n[{i}]")), *g, 0.0, 1e6);
-        }
+        self.full_vision.validate(&key(key_prefix, "full_vision"), problems);
+        self.onset.validate(&key(key_prefix, "onset"), problems);
+        self.force_guard.validate(&key(key_prefix, "force_guard"), problems);
     }
 }
 
@@ -259,8 +329,14 @@ pub struct TickOutput {
     pub vision_contact: ContactCode,
     /// Force-sensor contact state.
     pub sensor_contact: ContactCode,
-    /// Onset of the current (or last) vision contact.
+    /// Onset of the current (or last) vision contact (re-dated from the robot state when
+    /// `onset.refine_from_kinematics` found a change point).
     pub vision_onset_ns: u64,
+    /// The same onset as dated from the frames alone.
+    pub vision_frame_onset_ns: u64,
+    /// Per method ([`Method::index`]): its live fit fell back (prior stiffness or F_PSM) in the
+    /// current contact.
+    pub method_fallback: [bool; Method::COUNT],
     /// Vision-contact displacement `p_t − p_τ` (zero when free).
     pub displacement_m: [f64; 3],
     /// Fault bits relevant to the selected method ([`Method::fault_mask`]).
@@ -376,7 +452,9 @@ pub struct Estimator {
     kinematics_stale_ns: u64,
     kinematics_bridge_ns: u64,
     reset_on_demo_change: bool,
-    full_vision_gain: [f64; DIRECTIONS],
+    onset: OnsetParams,
+    guard: ForceGuardParams,
+    vision_on_threshold: f64,
     history: KinematicHistory,
     latest_seq: u64,
     new_kinematics: bool,
@@ -389,14 +467,21 @@ pub struct Estimator {
     /// Newest frame with a valid position: (capture_ns, p̂).
     last_position: Option<(u64, [f64; 3])>,
     vision: ContactSource,
+    /// The vision onset as the frames dated it (before re-dating).
+    vision_frame_onset_ns: u64,
     /// p̂ at the vision onset.
     phat_tau: Option<[f64; 3]>,
+    /// Peak ‖F_PSM‖ since the vision onset (the force guard's reference).
+    psm_peak_n: f64,
+    /// Per method: fell back in the current vision contact.
+    fallback: [bool; Method::COUNT],
     sensor: ContactSource,
     latest_ground_truth: Option<(u64, [f64; 3])>,
     new_ground_truth: bool,
     k_psm: OnlineStiffness,
     k_fs_vision: OnlineStiffness,
     k_fs_sensor: OnlineStiffness,
+    k_full_vision: OnlineStiffness,
     pos_diff: [Rls2; 3],
     pos_diff_prior: [Rls2; 3],
     non_finite_kinematics: bool,
@@ -426,7 +511,9 @@ impl Estimator {
             kinematics_stale_ns: ms_to_ns(params.kinematics_stale_ms),
             kinematics_bridge_ns: ms_to_ns(params.kinematics_bridge_ms),
             reset_on_demo_change: params.reset_on_demo_change,
-            full_vision_gain: params.full_vision.gain_n,
+            onset: params.onset.clone(),
+            guard: params.force_guard.clone(),
+            vision_on_threshold: params.vision_contact.on_threshold,
             history: KinematicHistory::with_capacity(params.history_capacity),
             latest_seq: 0,
             new_kinematics: false,
@@ -437,13 +524,17 @@ impl Estimator {
             last_contact_frame_ns: None,
             last_position: None,
             vision: ContactSource::new(&params.vision_contact),
+            vision_frame_onset_ns: 0,
             phat_tau: None,
+            psm_peak_n: 0.0,
+            fallback: [false; Method::COUNT],
             sensor: ContactSource::new(&params.sensor_contact),
             latest_ground_truth: None,
             new_ground_truth: false,
             k_psm: OnlineStiffness::new(&params.stiffness),
             k_fs_vision: OnlineStiffness::new(&params.stiffness),
             k_fs_sensor: OnlineStiffness::new(&params.stiffness),
+            k_full_vision: OnlineStiffness::new(&params.full_vision.as_stiffness(&params.stiffness)),
             pos_diff: [pos_diff_rls; 3],
             pos_diff_prior: [pos_diff_rls; 3],
             non_finite_kinematics: false,
@@ -489,12 +580,15 @@ impl Estimator {
         self.last_position = None;
         self.vision.reset();
         self.phat_tau = None;
+        self.psm_peak_n = 0.0;
+        self.fallback = [false; Method::COUNT];
         self.sensor.reset();
         self.latest_ground_truth = None;
         self.new_ground_truth = false;
         self.k_psm.reset();
         self.k_fs_vision.reset();
         self.k_fs_sensor.reset();
+        self.k_full_vision.reset();
         self.pos_diff = self.pos_diff_prior;
     }
 
@@ -579,11 +673,41 @@ impl Estimator {
         if f.probability.is_finite() {
             self.last_contact_frame_ns = Some(f.capture_ns);
             if let ContactEvent::Onset { onset_ns } = self.vision.tracker.observe(f.capture_ns, f.probability, now_ns) {
+                self.vision_frame_onset_ns = onset_ns;
+                let onset_ns = self.redate_vision_onset(f.capture_ns).unwrap_or(onset_ns);
                 self.vision.p_tau_m = None;
                 self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
+                self.psm_peak_n = 0.0;
+                self.fallback = [false; Method::COUNT];
+            } else if self.vision.tracker.in_contact() && f.probability > self.vision_on_threshold {
+                self.update_full_vision(&f);
             }
         }
         self.latest_frame = Some(f);
+    }
+
+    /// The vision onset re-dated to the F_PSM change point in the history before and after the
+    /// onset frame (`estimation::onset`); `None` leaves the frame dating.
+    fn redate_vision_onset(&mut self, frame_capture_ns: u64) -> Option<u64> {
+        if !self.onset.refine_from_kinematics {
+            return None;
+        }
+        let from_ns = frame_capture_ns.saturating_sub(ms_to_ns(self.onset.lookback_ms));
+        let refined = refine_onset(&self.history, from_ns, &self.onset)?;
+        self.vision.tracker.redate_onset(refined.onset_ns);
+        Some(refined.onset_ns)
+    }
+
+    /// FullVision's online scale: one update per confidently-in-contact frame with a position,
+    /// against F_PSM at the frame's capture time.
+    fn update_full_vision(&mut self, f: &FrameObs) {
+        let (Some(tau), Some(p)) = (self.phat_tau, f.position) else { return };
+        let Some(k) = self.history.interpolated(f.capture_ns) else { return };
+        if k.flags & kinematic_flags::EFFORT_VALID == 0 || self.history.latest().is_none_or(|l| l.sample_ns < f.capture_ns) {
+            return;
+        }
+        let s = [p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]];
+        self.fallback[Method::FullVision.index()] |= self.k_full_vision.update(&s, &k.f_psm_n);
     }
 
     /// One 1 kHz step at `now_ns`: processes the inputs pushed since the last tick, updates the
@@ -646,19 +770,24 @@ impl Estimator {
         let s_vision = self.vision.displacement(&k.tip_pos_m).filter(|_| gain_vision > 0.0);
         let s_sensor = self.sensor.displacement(&k.tip_pos_m).filter(|_| gain_sensor > 0.0);
 
-        // Live fits learn only from a fresh, new sample, once per sample.
+        // Live fits learn only from a fresh, new sample, once per sample; the vision-contact fits
+        // only while the newest frame is confidently in contact (not inside the hysteresis band).
         if kinematics_fresh && std::mem::take(&mut self.new_kinematics) {
             let effort = k.flags & kinematic_flags::EFFORT_VALID != 0;
-            if let Some(s) = s_vision.filter(|_| self.vision.tracker.in_contact()) {
+            let confident = self.latest_frame.is_some_and(|f| f.probability > self.vision_on_threshold);
+            if self.vision.tracker.in_contact() && effort {
+                self.psm_peak_n = self.psm_peak_n.max(norm3(&k.f_psm_n));
+            }
+            if let Some(s) = s_vision.filter(|_| self.vision.tracker.in_contact() && confident) {
                 if effort {
-                    self.k_psm.update(&s, &k.f_psm_n);
+                    self.fallback[Method::CvKpsm.index()] |= self.k_psm.update(&s, &k.f_psm_n);
                 }
                 if let Some(f) = k.sensor_force_n {
-                    self.k_fs_vision.update(&s, &f);
+                    self.fallback[Method::CvKfs.index()] |= self.k_fs_vision.update(&s, &f);
                 }
             }
             if let (Some(s), Some(f)) = (s_sensor.filter(|_| self.sensor.tracker.in_contact()), k.sensor_force_n) {
-                self.k_fs_sensor.update(&s, &f);
+                self.fallback[Method::CfsKfs.index()] |= self.k_fs_sensor.update(&s, &f);
             }
             if effort && k.flags & kinematic_flags::SETPOINT_VALID != 0 {
                 for axis in 0..3 {
@@ -675,36 +804,53 @@ impl Estimator {
         let k_fs_v = self.k_fs_vision.k_n_per_m();
         let k_fs_s = self.k_fs_sensor.k_n_per_m();
         let d = self.pos_diff.map(|r| r.slope());
+        let k_fv = self.k_full_vision.k_n_per_m();
         let phat_s = match (self.phat_tau, self.last_position) {
             (Some(tau), Some((_, p))) if gain_vision > 0.0 => Some([p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]]),
             _ => None,
         };
+        let f_psm = if latest.is_some() { k.f_psm_n } else { [0.0; 3] };
+        // The robot-state methods command from F_PSM: beyond the guard their model is wrong.
+        let bound_n = self.guard.ratio * self.psm_peak_n + self.guard.margin_n;
+        let fallback = &mut self.fallback;
+        let mut guarded = |m: Method, f: [f64; 3]| {
+            if norm3(&f) > bound_n && gain_vision > 0.0 {
+                fallback[m.index()] = true;
+                f_psm.map(|x| gain_vision * x)
+            } else {
+                f
+            }
+        };
         let forces = [
-            if latest.is_some() { k.f_psm_n } else { [0.0; 3] },
+            f_psm,
             contact_force(gain_sensor, &k_fs_s, s_sensor),
             contact_force(gain_vision, &k_fs_v, s_vision),
-            contact_force(gain_vision, &k_psm, s_vision),
+            guarded(Method::CvKpsm, contact_force(gain_vision, &k_psm, s_vision)),
             if latest.is_some() {
                 std::array::from_fn(|a| d[a] * (k.desired_pos_m[a] - k.tip_pos_m[a]) + self.pos_diff[a].offset())
             } else {
                 [0.0; 3]
             },
-            contact_force(gain_vision, &self.full_vision_gain, phat_s),
+            guarded(Method::FullVision, contact_force(gain_vision, &k_fv, phat_s)),
         ];
         out.now_ns = now_ns;
         out.method = self.method;
         out.method_force_n = forces;
-        out.method_stiffness =
-            [[0.0; DIRECTIONS], k_fs_s, k_fs_v, k_psm, [d[0], d[1], d[2], d[2]], self.full_vision_gain];
+        out.method_stiffness = [[0.0; DIRECTIONS], k_fs_s, k_fs_v, k_psm, [d[0], d[1], d[2], d[2]], k_fv];
         out.force_n = forces[self.method.index()];
         out.stiffness_n_per_m = out.method_stiffness[self.method.index()];
         out.vision_contact = self.vision.tracker.code();
         out.sensor_contact = self.sensor.tracker.code();
         out.contact = if self.method == Method::CfsKfs { out.sensor_contact } else { out.vision_contact };
         out.vision_onset_ns = self.vision.tracker.onset_ns();
+        out.vision_frame_onset_ns = self.vision_frame_onset_ns;
+        out.method_fallback = self.fallback;
         out.displacement_m = s_vision.unwrap_or_default();
         out.all_faults = faults;
         out.faults = faults & self.method.fault_mask();
+        if self.fallback[self.method.index()] {
+            out.faults |= fault_flags::STIFFNESS_FALLBACK;
+        }
         out.frame_capture_ns = self.latest_frame.map_or(0, |f| f.capture_ns);
         out.frame_seq = self.latest_frame.map_or(0, |f| f.seq);
         out.kinematics_sample_ns = latest.map_or(0, |k| k.sample_ns);

@@ -5,6 +5,7 @@
 //! - [`history`]: ring buffer of kinematic samples with lookup by time;
 //! - [`contact`]: 30 Hz / sensor contact into the 1 kHz loop (hysteresis, dwell, onset dating,
 //!   release ramp);
+//! - [`onset`]: the vision onset re-dated from the 1 kHz robot state (F_PSM change point);
 //! - [`stiffness`]: per-direction `F ≈ k·s + c`, offline least squares and live RLS;
 //! - [`methods`]: the paper's methods and the [`Estimator`] that runs them all every tick;
 //! - [`shaping`]: clamp, rate limit, smoothing and fades for displays (never on raw estimates);
@@ -14,12 +15,14 @@ pub mod contact;
 pub mod fade;
 pub mod history;
 pub mod methods;
+pub mod onset;
 pub mod shaping;
 pub mod stiffness;
 
 pub use contact::{ContactParams, ContactTracker};
 pub use history::{KinSample, KinematicHistory};
 pub use methods::{Estimator, EstimatorParams, Method, TickOutput};
+pub use onset::OnsetParams;
 pub use shaping::{Shaper, ShapingParams};
 
 use crate::validate::Problem;

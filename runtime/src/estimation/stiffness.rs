@@ -108,9 +108,30 @@ impl DirectionalFit {
     }
 }
 
+/// A direction's offline fit needs in-contact samples spanning at least this much displacement:
+/// over less, sensor noise (0.02 N) alone moves the slope by ±100 N/m. Kept small: the brief
+/// Z− press of a retraction (under 1 mm) carries real force, and an unfitted direction yields
+/// none.
+pub const MIN_FIT_SPREAD_M: f64 = 0.2e-3;
+/// …and at least this many samples (20 ms at 1 kHz).
+pub const MIN_FIT_SAMPLES: usize = 20;
+
 /// The paper's protocol: per direction, least squares `F ≈ k·s + c` over in-contact samples
-/// (Z split by the sign of `s_z`). Offline only: allocates.
+/// (Z split by the sign of `s_z`); a direction with less than [`MIN_FIT_SPREAD_M`] of spread,
+/// fewer than [`MIN_FIT_SAMPLES`] or a negative slope (not a stiffness) is unfitted. Offline
+/// only: allocates.
 pub fn fit_directional(s: &[[f64; 3]], force_n: &[[f64; 3]], in_contact: &[bool]) -> DirectionalFit {
+    fit_directional_with_spread(s, force_n, in_contact, MIN_FIT_SPREAD_M)
+}
+
+/// [`fit_directional`] with the minimum spread of `s` given in `s`'s own unit (e.g. FullVision's
+/// normalised position).
+pub fn fit_directional_with_spread(
+    s: &[[f64; 3]],
+    force_n: &[[f64; 3]],
+    in_contact: &[bool],
+    min_spread: f64,
+) -> DirectionalFit {
     let n = s.len().min(force_n.len()).min(in_contact.len());
     let mut out = DirectionalFit::default();
     for d in Direction::ALL {
@@ -119,7 +140,11 @@ pub fn fit_directional(s: &[[f64; 3]], force_n: &[[f64; 3]], in_contact: &[bool]
             .filter(|&i| in_contact[i] && Direction::of(axis, s[i][axis]) == Some(d))
             .map(|i| (s[i][axis], force_n[i][axis]))
             .unzip();
-        out.fits[d as usize] = fit_line(&xs, &ys);
+        let (lo, hi) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+        if xs.len() < MIN_FIT_SAMPLES || !(hi - lo >= min_spread) {
+            continue;
+        }
+        out.fits[d as usize] = fit_line(&xs, &ys).filter(|f| f.k >= 0.0);
     }
     out
 }
@@ -209,6 +234,12 @@ pub struct OnlineStiffnessParams {
     pub prior_k_std_n_per_m: f64,
     /// Prior standard deviation of the offset c.
     pub prior_offset_std_n: f64,
+    /// Physically plausible range per direction: `[prior / r, prior · r]` (within
+    /// `[k_min, k_max]`). A fit that reaches either end has diverged (a misdated onset, an
+    /// offset drift turned into slope): that direction falls back to its prior and the command
+    /// carries `STIFFNESS_FALLBACK`. A tissue 4× softer or stiffer than its prior is not the
+    /// tissue the prior describes.
+    pub plausible_ratio: f64,
 }
 
 impl Default for OnlineStiffnessParams {
@@ -222,6 +253,7 @@ impl Default for OnlineStiffnessParams {
             k_max_n_per_m: 5000.0,
             prior_k_std_n_per_m: 100.0,
             prior_offset_std_n: 1.0,
+            plausible_ratio: 4.0,
         }
     }
 }
@@ -241,6 +273,7 @@ impl OnlineStiffnessParams {
         problems.ordered(&key(key_prefix, "[k_min_n_per_m, k_max_n_per_m]"), self.k_min_n_per_m, self.k_max_n_per_m);
         problems.positive(&key(key_prefix, "prior_k_std_n_per_m"), self.prior_k_std_n_per_m);
         problems.positive(&key(key_prefix, "prior_offset_std_n"), self.prior_offset_std_n);
+        problems.range(&key(key_prefix, "plausible_ratio"), self.plausible_ratio, 1.0, 1e6);
         for (d, k) in Direction::ALL.iter().zip(self.prior_k()) {
             let name = format!("prior_k_n_per_m[{}]", d.label());
             problems.range(&key(key_prefix, &name), k, self.k_min_n_per_m, self.k_max_n_per_m);
@@ -249,46 +282,73 @@ impl OnlineStiffnessParams {
 }
 
 /// Causal per-direction stiffness: one [`Rls2`] per direction, updated only in contact and
-/// above the displacement floor. Allocation-free.
+/// above the displacement floor, held within a plausible range around the prior and reset to the
+/// prior when it reaches an end of it. Allocation-free.
 #[derive(Debug, Clone)]
 pub struct OnlineStiffness {
     rls: [Rls2; DIRECTIONS],
     prior: [Rls2; DIRECTIONS],
+    /// `[lo, hi]` per direction: reaching either end is divergence.
+    plausible: [(f64, f64); DIRECTIONS],
     floor_m: f64,
     adapt: bool,
     updates: [u64; DIRECTIONS],
+    fallbacks: [u64; DIRECTIONS],
 }
 
 impl OnlineStiffness {
     /// Starts at the prior.
     pub fn new(p: &OnlineStiffnessParams) -> Self {
         let prior_k = p.prior_k();
-        let range = (p.k_min_n_per_m, p.k_max_n_per_m.max(p.k_min_n_per_m));
+        let hi = p.k_max_n_per_m.max(p.k_min_n_per_m);
+        let ratio = p.plausible_ratio.max(1.0);
+        let plausible = prior_k.map(|k| ((k / ratio).max(p.k_min_n_per_m), (k * ratio).min(hi)));
         let std = [p.prior_k_std_n_per_m, p.prior_offset_std_n];
-        let prior = prior_k.map(|k| Rls2::new([k, 0.0], std, p.forgetting_factor, range));
-        Self { rls: prior, prior, floor_m: p.displacement_floor_m, adapt: p.adapt, updates: [0; DIRECTIONS] }
+        let prior: [Rls2; DIRECTIONS] =
+            std::array::from_fn(|d| Rls2::new([prior_k[d], 0.0], std, p.forgetting_factor, plausible[d]));
+        Self {
+            rls: prior,
+            prior,
+            plausible,
+            floor_m: p.displacement_floor_m,
+            adapt: p.adapt,
+            updates: [0; DIRECTIONS],
+            fallbacks: [0; DIRECTIONS],
+        }
     }
 
     /// Back to the prior (e.g. a new demonstration / tissue).
     pub fn reset(&mut self) {
         self.rls = self.prior;
         self.updates = [0; DIRECTIONS];
+        self.fallbacks = [0; DIRECTIONS];
     }
 
-    /// One in-contact sample: displacement since onset `s`, measured force `f`. Hot path.
-    pub fn update(&mut self, s: &[f64; 3], force_n: &[f64; 3]) {
+    /// One in-contact sample: displacement since onset `s`, measured force `f`. Returns true when
+    /// a direction diverged and fell back to its prior. Hot path.
+    pub fn update(&mut self, s: &[f64; 3], force_n: &[f64; 3]) -> bool {
         if !self.adapt {
-            return;
+            return false;
         }
+        let mut fell_back = false;
         for axis in 0..3 {
-            if s[axis].abs() <= self.floor_m {
+            if !(s[axis].abs() > self.floor_m) {
                 continue;
             }
             if let Some(d) = Direction::of(axis, s[axis]) {
-                self.rls[d as usize].update(s[axis], force_n[axis]);
-                self.updates[d as usize] += 1;
+                let i = d as usize;
+                self.rls[i].update(s[axis], force_n[axis]);
+                self.updates[i] += 1;
+                let k = self.rls[i].slope();
+                let (lo, hi) = self.plausible[i];
+                if k <= lo || k >= hi {
+                    self.rls[i] = self.prior[i];
+                    self.fallbacks[i] += 1;
+                    fell_back = true;
+                }
             }
         }
+        fell_back
     }
 
     /// Current `[x, y, z+, z-]`.
@@ -299,6 +359,11 @@ impl OnlineStiffness {
     /// Updates taken per direction since the last reset.
     pub fn updates(&self) -> [u64; DIRECTIONS] {
         self.updates
+    }
+
+    /// Fallbacks to the prior per direction since the last reset.
+    pub fn fallbacks(&self) -> [u64; DIRECTIONS] {
+        self.fallbacks
     }
 }
 
@@ -404,12 +469,24 @@ mod tests {
         }
         assert_eq!(est.k_n_per_m(), p.prior_k());
         assert_eq!(est.updates(), [0; 4]);
-        // True k_x 1000 N/m exceeds the clamp: held at 400.
+        // True k_x 1000 N/m is beyond the clamp (400): the fit reaches it, is taken as diverged
+        // and falls back to the prior, every time it gets there again.
+        let mut any_fallback = false;
         for i in 0..2000 {
             let x = 0.001 + 0.01 * (i as f64 / 2000.0);
-            est.update(&[x, 0.0, 0.0], &[1000.0 * x, 0.0, 0.0]);
+            any_fallback |= est.update(&[x, 0.0, 0.0], &[1000.0 * x, 0.0, 0.0]);
+            assert!(est.k_n_per_m()[0] < 400.0);
         }
-        assert_eq!(est.k_n_per_m()[0], 400.0);
+        assert!(any_fallback && est.fallbacks()[0] > 0 && est.fallbacks()[1..] == [0; 3]);
+        // Within the plausible range (prior 150 → 37.5 … 600): learned, no fallback.
+        let mut est = OnlineStiffness::new(&OnlineStiffnessParams::default());
+        for _ in 0..3 {
+            for i in 0..2000 {
+                let x = 0.001 + 0.01 * (i as f64 / 2000.0);
+                assert!(!est.update(&[x, 0.0, 0.0], &[450.0 * x + 0.2, 0.0, 0.0]));
+            }
+        }
+        assert!((est.k_n_per_m()[0] - 450.0).abs() < 10.0, "{:?}", est.k_n_per_m());
         // Non-adapting: fixed prior.
         let mut fixed = OnlineStiffness::new(&OnlineStiffnessParams { adapt: false, ..Default::default() });
         fixed.update(&[0.01, 0.01, 0.01], &[9.0, 9.0, 9.0]);
