@@ -244,9 +244,9 @@ pub mod fault_flags {
     /// than `kinematics_stale_ms`; the estimator holds the last sample (bounded by
     /// `kinematics_bridge_ms`) instead of fading.
     pub const KINEMATICS_BRIDGED: u32 = 1 << 11;
-    /// Information, not a fault: the selected method's live stiffness fit diverged (left its
-    /// plausible range, or its force exceeded the bound set by the robot's own F_PSM in this
-    /// contact); the estimator fell back to the prior stiffness or to F_PSM.
+    /// Information, not a fault: the selected method's live stiffness fit diverged in this
+    /// contact (it left its plausible range: back to the prior stiffness; or its force exceeded
+    /// the bound set by F_PSM's rise since the onset: limited to it).
     pub const STIFFNESS_FALLBACK: u32 = 1 << 12;
     /// Liveness faults: a producer is gone, never merely late; these take the fast fault fade.
     pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;

@@ -207,9 +207,11 @@ impl FullVisionParams {
     }
 }
 
-/// The commanded contact force is checked against the robot's own estimate: beyond
-/// `ratio · (peak ‖F_PSM‖ of this contact) + margin_n` the stiffness model is wrong (a misdated
-/// onset, a diverged fit) and F_PSM itself is output instead, flagged `STIFFNESS_FALLBACK`.
+/// The vision-contact methods fitted from F_PSM are checked against the robot's own estimate:
+/// beyond `ratio · (peak ‖F_PSM − F_PSM(τ)‖ of this contact) + margin_n` (F_PSM's rise since
+/// the onset, free of its bias) the stiffness model is wrong (a misdated onset, a diverged fit,
+/// plastic tissue that does not push back), and the force is limited to that bound, flagged
+/// `STIFFNESS_FALLBACK`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ForceGuardParams {
@@ -221,7 +223,7 @@ pub struct ForceGuardParams {
 
 impl Default for ForceGuardParams {
     fn default() -> Self {
-        Self { ratio: 2.0, margin_n: 0.5 }
+        Self { ratio: 2.0, margin_n: 0.2 }
     }
 }
 
@@ -471,7 +473,9 @@ pub struct Estimator {
     vision_frame_onset_ns: u64,
     /// p̂ at the vision onset.
     phat_tau: Option<[f64; 3]>,
-    /// Peak ‖F_PSM‖ since the vision onset (the force guard's reference).
+    /// F_PSM at the vision onset, once the history reaches it.
+    psm_tau_n: Option<[f64; 3]>,
+    /// Peak ‖F_PSM − F_PSM(τ)‖ since the vision onset (the force guard's reference).
     psm_peak_n: f64,
     /// Per method: fell back in the current vision contact.
     fallback: [bool; Method::COUNT],
@@ -526,6 +530,7 @@ impl Estimator {
             vision: ContactSource::new(&params.vision_contact),
             vision_frame_onset_ns: 0,
             phat_tau: None,
+            psm_tau_n: None,
             psm_peak_n: 0.0,
             fallback: [false; Method::COUNT],
             sensor: ContactSource::new(&params.sensor_contact),
@@ -580,6 +585,7 @@ impl Estimator {
         self.last_position = None;
         self.vision.reset();
         self.phat_tau = None;
+        self.psm_tau_n = None;
         self.psm_peak_n = 0.0;
         self.fallback = [false; Method::COUNT];
         self.sensor.reset();
@@ -677,6 +683,7 @@ impl Estimator {
                 let onset_ns = self.redate_vision_onset(f.capture_ns).unwrap_or(onset_ns);
                 self.vision.p_tau_m = None;
                 self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
+                self.psm_tau_n = None;
                 self.psm_peak_n = 0.0;
                 self.fallback = [false; Method::COUNT];
             } else if self.vision.tracker.in_contact() && f.probability > self.vision_on_threshold {
@@ -763,6 +770,9 @@ impl Estimator {
         }
         self.vision.resolve_onset(&self.history);
         self.sensor.resolve_onset(&self.history);
+        if self.psm_tau_n.is_none() && self.vision.p_tau_m.is_some() {
+            self.psm_tau_n = self.history.interpolated(self.vision.tracker.onset_ns()).map(|s| s.f_psm_n);
+        }
         let gain_vision = self.vision.tracker.gain(now_ns);
         let gain_sensor = self.sensor.tracker.gain(now_ns);
 
@@ -775,8 +785,9 @@ impl Estimator {
         if kinematics_fresh && std::mem::take(&mut self.new_kinematics) {
             let effort = k.flags & kinematic_flags::EFFORT_VALID != 0;
             let confident = self.latest_frame.is_some_and(|f| f.probability > self.vision_on_threshold);
-            if self.vision.tracker.in_contact() && effort {
-                self.psm_peak_n = self.psm_peak_n.max(norm3(&k.f_psm_n));
+            if let Some(tau) = self.psm_tau_n.filter(|_| self.vision.tracker.in_contact() && effort) {
+                let rise = [k.f_psm_n[0] - tau[0], k.f_psm_n[1] - tau[1], k.f_psm_n[2] - tau[2]];
+                self.psm_peak_n = self.psm_peak_n.max(norm3(&rise));
             }
             if let Some(s) = s_vision.filter(|_| self.vision.tracker.in_contact() && confident) {
                 if effort {
@@ -810,13 +821,14 @@ impl Estimator {
             _ => None,
         };
         let f_psm = if latest.is_some() { k.f_psm_n } else { [0.0; 3] };
-        // The robot-state methods command from F_PSM: beyond the guard their model is wrong.
+        // Fitted from F_PSM: a force far beyond F_PSM's own rise means the model is wrong.
         let bound_n = self.guard.ratio * self.psm_peak_n + self.guard.margin_n;
         let fallback = &mut self.fallback;
         let mut guarded = |m: Method, f: [f64; 3]| {
-            if norm3(&f) > bound_n && gain_vision > 0.0 {
+            let magnitude = norm3(&f);
+            if magnitude > bound_n {
                 fallback[m.index()] = true;
-                f_psm.map(|x| gain_vision * x)
+                f.map(|x| x * bound_n / magnitude)
             } else {
                 f
             }
