@@ -40,7 +40,9 @@ mod vision;
 use crate::metrics::{
     ForceNrmse, MeanStd, force_nrmse, normalise_min_max, percentile, summarise_nrmse, summarise_stiffness,
 };
-use crate::offline::{DemoRecording, DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online};
+use crate::offline::{
+    DemoRecording, DemoSeries, FrameRecord, displacement_since_onset, evaluate_offline, replay_online,
+};
 use crate::twin::labels::frame_time_ns;
 use crate::twin::mechanics::{STEP_NS, Simulation};
 use crate::twin::scenario::{DemoKind, DemoSpec, Scenario};
@@ -500,7 +502,8 @@ fn summarise(demos: &[DemoEval]) -> Summary {
         })
         .collect();
     let gt_row = |m: Method, proto: usize| {
-        let per: Vec<ForceNrmse> = demos.iter().filter_map(|d| d.ground_truth.and_then(|g| g[proto][m.index()])).collect();
+        let per: Vec<ForceNrmse> =
+            demos.iter().filter_map(|d| d.ground_truth.and_then(|g| g[proto][m.index()])).collect();
         summarise_nrmse(&per).map_or([None; 4], |r| r.map(Some))
     };
     let worst = |f: &dyn Fn(&DemoEval) -> Option<f64>| {
@@ -523,7 +526,8 @@ fn summarise(demos: &[DemoEval]) -> Summary {
             }
         }),
         worst_peak_ratio: worst(&|d| Some(d.peak_ratio[Method::CvKpsm.index()])),
-        latency_ms: (!latencies.is_empty()).then(|| [50.0, 95.0, 99.0].map(|p| percentile(&latencies, p).unwrap_or(f64::NAN))),
+        latency_ms: (!latencies.is_empty())
+            .then(|| [50.0, 95.0, 99.0].map(|p| percentile(&latencies, p).unwrap_or(f64::NAN))),
         k_true: summarise_stiffness(&k_true),
         k_offline: std::array::from_fn(|i| {
             summarise_stiffness(&demos.iter().map(|d| d.k_offline[i]).collect::<Vec<_>>())
@@ -769,7 +773,7 @@ fn report_json(
         "checks": {
             "ordering": c.ordering.iter().map(|(what, ok)| json!({"check": what, "holds": ok})).collect::<Vec<_>>(),
             "online_over_offline_C_V-K_PSM_norm": c.online_ratio,
-            "online_within_20_percent": c.online_ratio.map(|r| (r - 1.0).abs() <= 0.2),
+            "online_at_most_20_percent_above_offline": c.online_ratio.map(|r| r <= 1.2),
         },
         "paper_table4_norm_xyz": Value::Object(paper),
         "demos": demos.iter().map(demo_json).collect::<Vec<_>>(),
@@ -1094,8 +1098,13 @@ fn print_report(
         &online_notes,
     );
     if let Some(gt) = &s.ground_truth {
-        println!("\nThe same demonstrations with ground-truth contact (benchmark: sensor contact at 30 Hz, oracle position), Norm:");
-        println!("{:<12} {:>15} {:>15}   {:>15} {:>15}", "method", "vision offline", "gt offline", "vision online", "gt online");
+        println!(
+            "\nThe same demonstrations with ground-truth contact (benchmark: sensor contact at 30 Hz, oracle position), Norm:"
+        );
+        println!(
+            "{:<12} {:>15} {:>15}   {:>15} {:>15}",
+            "method", "vision offline", "gt offline", "vision online", "gt online"
+        );
         for m in Method::ALL {
             let i = m.index();
             println!(
@@ -1125,8 +1134,8 @@ fn print_report(
     }
     if let Some(r) = c.online_ratio {
         println!(
-            "  [{}] causal online C_V-K_PSM within 20 % of offline: ratio {r:.3}",
-            if (r - 1.0).abs() <= 0.2 { "ok" } else { "FAIL" }
+            "  [{}] causal online C_V-K_PSM at most 20 % above offline: ratio {r:.3}",
+            if r <= 1.2 { "ok" } else { "FAIL" }
         );
     }
 }

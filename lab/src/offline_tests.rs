@@ -159,9 +159,61 @@ fn onset_dated_at_crossing_under_vision_delay() {
 }
 
 #[test]
+fn a_late_vision_onset_is_re_dated_from_the_robot_state() {
+    // Vision misses the first three frames of the contact (probability 0) and is 60 ms late:
+    // the frames date the onset ~100 ms late, the F_PSM change point within a few ms.
+    let demo = sim_demo(2, 0.02);
+    let first_in = demo.frames.iter().position(|f| f.capture_ns >= ONSET_NS).unwrap();
+    let mut onset = None;
+    run(
+        &EstimatorParams::default(),
+        &demo,
+        60 * MS,
+        |i, p| if (first_in..first_in + 3).contains(&i) { 0.0 } else { p },
+        u64::MAX,
+        |o| {
+            if o.vision_contact == ContactCode::InContact && onset.is_none() {
+                onset = Some((o.vision_onset_ns, o.vision_frame_onset_ns));
+            }
+        },
+    );
+    let (redated, frame_dated) = onset.unwrap();
+    assert!(frame_dated >= ONSET_NS + 60 * MS, "frame-dated onset {} ms", frame_dated / MS);
+    assert!(redated.abs_diff(ONSET_NS) <= 5 * MS, "re-dated onset {} ms (truth {})", redated / MS, ONSET_NS / MS);
+}
+
+#[test]
+fn a_stiffness_model_the_robot_effort_does_not_support_is_bounded_and_flagged() {
+    // Plastic tissue: the tool moves in contact but F_PSM does not rise (nearly no force). The
+    // prior stiffness would command k·s of several newtons.
+    let mut demo = sim_demo(3, 0.0);
+    for f in &mut demo.f_psm_n {
+        *f = [0.1, -0.05, 0.1];
+    }
+    let params = EstimatorParams::default();
+    let bound_n = params.force_guard.margin_n;
+    let (mut peak, mut flagged) = (0.0f64, false);
+    run(
+        &params,
+        &demo,
+        40 * MS,
+        |_, p| p,
+        u64::MAX,
+        |o| {
+            let f = o.force_of(Method::CvKpsm);
+            peak = peak.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+            flagged |= o.faults & fault_flags::STIFFNESS_FALLBACK != 0;
+        },
+    );
+    assert!(flagged, "no STIFFNESS_FALLBACK");
+    assert!(peak <= bound_n + 1e-9, "C_V-K_PSM peak {peak} N > {bound_n} N");
+}
+
+#[test]
 fn onset_without_interpolation_is_the_capture_time_not_arrival() {
     let mut params = fixed_k();
     params.vision_contact.interpolate_onset = false;
+    params.onset.refine_from_kinematics = false;
     let demo = sim_demo(1, 0.0);
     let first_frame_in = demo.frames.iter().find(|f| f.contact_probability > 0.6).unwrap().capture_ns;
     let mut onset = None;

@@ -22,7 +22,15 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     let dir = scratch_dir("eval");
     let scenario = small_scenario(&dir);
     let report = dir.join("report");
-    let out = haptics(&["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    let out = haptics(&[
+        "eval",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--contact",
+        "ground-truth",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{stderr}");
@@ -123,6 +131,8 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
         scenario.to_str().unwrap(),
         "--contact",
         "vision",
+        "--frame-stride",
+        "3",
         "--report",
         report.to_str().unwrap(),
     ]);
@@ -140,6 +150,17 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
     let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["contact_mode"], "vision");
     assert_eq!(json["frame_stride"], 3);
+    // Each frame delivered after its own measured render + inference time.
+    assert_eq!(json["vision_latency_source"], "measured per frame (render + inference)");
+    let p50 = finite(&json["vision_latency_measured_ms"]["p50"], "vision_latency_measured_ms.p50");
+    assert!(p50 > 0.0 && p50 <= finite(&json["vision_latency_measured_ms"]["p99"], "p99"), "{p50}");
+    // The same demonstrations with ground-truth contact, alongside.
+    for m in METHODS {
+        finite(
+            &json["ground_truth_contact"][m]["online"]["nrmse"]["norm"]["mean"],
+            &format!("ground_truth_contact.{m}"),
+        );
+    }
     for key in ["accuracy", "precision", "recall", "f1"] {
         let v = finite(&json["contact"][key], &format!("contact.{key}"));
         assert!((0.0..=1.0).contains(&v), "contact.{key} = {v}");
@@ -192,5 +213,46 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("has no [vision.models.contact]") && stderr.contains("no-contact.toml"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The method ordering at a small scale on a scenario of its own (config/suites/
+/// check-stiff-silicone.toml: stiffer tissue and other cameras than the shipped suites), with
+/// ground-truth contact so it does not depend on today's vision models: the causal C_V-K_PSM beats
+/// the robot's own F_PSM and PosDiff, stays within 2× of the paper protocol on every
+/// demonstration and under 3× the sensor's peak; the onsets re-dated from F_PSM are several times
+/// closer to the truth than the frame-dated ones.
+#[test]
+fn online_ordering_and_onset_dating_on_a_check_scenario() {
+    let dir = scratch_dir("eval-ordering");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let report = dir.join("report");
+    let out = haptics(&[
+        "eval",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--contact",
+        "ground-truth",
+        "--demos",
+        "3",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("Contact onset error") && stdout.contains("histogram"), "{stdout}");
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
+    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
+    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
+    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
+    assert!(worst <= 2.0, "online/offline {worst}");
+    let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
+    assert!(peak <= 3.0, "peak force / sensor peak {peak}");
+    let onset = &json["onset"];
+    assert!(onset["matched"].as_u64().is_some_and(|n| n >= 5), "{onset}");
+    let redated = finite(&onset["redated_from_kinematics"]["abs_error_ms"]["p90"], "re-dated p90");
+    let frame = finite(&onset["frame_dated"]["abs_error_ms"]["p90"], "frame-dated p90");
+    assert!(redated * 3.0 < frame, "re-dated p90 {redated} ms vs frame-dated {frame} ms");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -37,7 +37,12 @@ fn dist_mm(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 
 /// Matches the replay's vision onsets (`ticks`, one per sample) to the rising edges of
 /// `true_contact`.
-pub fn onset_errors(sample_ns: &[u64], tip_pos_m: &[[f64; 3]], true_contact: &[bool], ticks: &[TickOutput]) -> OnsetErrors {
+pub fn onset_errors(
+    sample_ns: &[u64],
+    tip_pos_m: &[[f64; 3]],
+    true_contact: &[bool],
+    ticks: &[TickOutput],
+) -> OnsetErrors {
     let truth: Vec<u64> = (0..true_contact.len())
         .filter(|&i| true_contact[i] && (i == 0 || !true_contact[i - 1]))
         .map(|i| sample_ns[i])
@@ -141,7 +146,10 @@ pub fn print(s: &OnsetSummary) {
         "\nContact onset error (causal, vs the twin's true contact onset): {} of {} true onsets matched, {} missed, {} spurious",
         s.matched, s.true_onsets, s.missed, s.spurious
     );
-    println!("{:<36} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8}", "onset dating", "|ms| p50", "p90", "p99", "max", "mean ms", "mm p50", "p90", "p99");
+    println!(
+        "{:<36} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8}",
+        "onset dating", "|ms| p50", "p90", "p99", "max", "mean ms", "mm p50", "p90", "p99"
+    );
     for (name, st) in [("re-dated from F_PSM (1 kHz)", &s.redated), ("frame-dated (30 Hz vision)", &s.frame_dated)] {
         println!(
             "{:<36} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>8.2} {:>8.2} {:>8.2}",

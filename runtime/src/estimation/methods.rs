@@ -177,7 +177,13 @@ impl Default for FullVisionParams {
         // ~10 N per unit: a 0.2 normalised indentation (1 cm of a 5 cm demonstration range)
         // gives 2 N, the order of the paper's forces. The normalisation range of a demonstration
         // is not known live, hence the wide plausible range.
-        Self { gain_n: [10.0; DIRECTIONS], adapt: true, prior_gain_std_n: 10.0, displacement_floor: 0.02, plausible_ratio: 10.0 }
+        Self {
+            gain_n: [10.0; DIRECTIONS],
+            adapt: true,
+            prior_gain_std_n: 10.0,
+            displacement_floor: 0.02,
+            plausible_ratio: 10.0,
+        }
     }
 }
 
@@ -710,7 +716,9 @@ impl Estimator {
     fn update_full_vision(&mut self, f: &FrameObs) {
         let (Some(tau), Some(p)) = (self.phat_tau, f.position) else { return };
         let Some(k) = self.history.interpolated(f.capture_ns) else { return };
-        if k.flags & kinematic_flags::EFFORT_VALID == 0 || self.history.latest().is_none_or(|l| l.sample_ns < f.capture_ns) {
+        if k.flags & kinematic_flags::EFFORT_VALID == 0
+            || self.history.latest().is_none_or(|l| l.sample_ns < f.capture_ns)
+        {
             return;
         }
         let s = [p[0] - tau[0], p[1] - tau[1], p[2] - tau[2]];

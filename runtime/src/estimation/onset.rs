@@ -145,7 +145,11 @@ mod tests {
             let t = i * MS;
             let z = -0.01 * (i as f64 * 1e-3);
             let depth = (t.saturating_sub(touch_ms * MS)) as f64 * 1e-9 * 0.01;
-            let f = [0.05 + noise.sample(&mut rng), -0.03 + noise.sample(&mut rng), 0.1 - 300.0 * depth + noise.sample(&mut rng)];
+            let f = [
+                0.05 + noise.sample(&mut rng),
+                -0.03 + noise.sample(&mut rng),
+                0.1 - 300.0 * depth + noise.sample(&mut rng),
+            ];
             h.push(KinSample {
                 sample_ns: t,
                 tip_pos_m: [0.0, 0.0, z],
