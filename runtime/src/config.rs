@@ -8,6 +8,8 @@ use crate::validate::{Problem, Problems};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
+pub mod gstreamer;
+
 /// Failure to load a config file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigLoadError {
@@ -149,6 +151,9 @@ pub enum CameraSource {
     ImageSequence,
     /// A moving synthetic pattern (for transport and latency checks; no contact information).
     TestPattern,
+    /// GStreamer pipelines (`[camera.gstreamer]`): cameras, capture cards, streams, video files.
+    /// Needs camera-ingest built with the `gstreamer` feature.
+    Gstreamer,
 }
 
 /// `[camera]`: the camera-ingest service.
@@ -162,11 +167,19 @@ pub struct CameraConfig {
     pub cpu: Option<usize>,
     /// `[camera.image_sequence]`, for `source = "image-sequence"`.
     pub image_sequence: ImageSequenceConfig,
+    /// `[camera.gstreamer]`, for `source = "gstreamer"`.
+    pub gstreamer: gstreamer::GstreamerConfig,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        Self { source: CameraSource::Twin, fps: 30.0, cpu: None, image_sequence: ImageSequenceConfig::default() }
+        Self {
+            source: CameraSource::Twin,
+            fps: 30.0,
+            cpu: None,
+            image_sequence: ImageSequenceConfig::default(),
+            gstreamer: gstreamer::GstreamerConfig::default(),
+        }
     }
 }
 
@@ -727,6 +740,13 @@ impl Config {
                     p.push("camera.image_sequence.frames", format!("{} is not a file", f.display()))
                 }
                 _ => {}
+            }
+        }
+        if self.camera.source == CameraSource::Gstreamer {
+            self.camera.gstreamer.validate(&mut p);
+            // The pipelines play in real time: a replayed recording must too, to stay aligned.
+            if self.kinematics.source == KinematicsSource::Replay && self.kinematics.replay.speed != 1.0 {
+                p.push("kinematics.replay.speed", "must be 1 with camera.source = \"gstreamer\" (video plays in real time)");
             }
         }
         // A live robot has no ground truth: without a vision model only the methods that need no
