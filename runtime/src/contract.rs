@@ -52,6 +52,8 @@ pub enum FrameSource {
     TestPattern = 1,
     ImageSequence = 2,
     Twin = 3,
+    /// GStreamer pipelines (cameras, capture cards, streams, video files).
+    Gstreamer = 4,
 }
 
 /// Header of a stereo frame; the pixels are the sample's `[u8]` payload.

@@ -16,6 +16,9 @@ use haptics_runtime::latency::StageSet;
 use haptics_runtime::{clock, lifecycle};
 use std::path::{Path, PathBuf};
 
+/// How long a self-paced source is waited for before the stop flag is checked again.
+const SELF_PACED_POLL_NS: u64 = 50_000_000;
+
 /// Service name (node name, report file name).
 pub const SERVICE: &str = "camera-ingest";
 
@@ -26,6 +29,9 @@ pub enum ProduceError {
     Image { path: PathBuf, message: String },
     #[error("frame source: {0}")]
     Source(String),
+    /// One bad frame of a source that goes on (a malformed buffer).
+    #[error("{0}")]
+    Frame(String),
 }
 
 /// Something that writes one stereo frame into a buffer.
@@ -40,6 +46,24 @@ pub trait FrameProducer {
     /// Writes frame `index` (captured `since_epoch_ns` after the run's epoch) into `pixels` (left
     /// view, then right view, tight RGB rows). Returns the demonstration id shown, or `u32::MAX`.
     fn produce(&mut self, index: u64, since_epoch_ns: u64, pixels: &mut [u8]) -> Result<u32, ProduceError>;
+    /// Whether frames arrive on the source's own clock (a camera, a pipeline): the loop waits in
+    /// `await_frame` instead of sleeping until `capture_offset_ns`.
+    fn self_paced(&self) -> bool {
+        false
+    }
+    /// Called once at the run's epoch, before the first frame.
+    fn start(&mut self, _epoch_ns: u64) -> anyhow::Result<()> {
+        Ok(())
+    }
+    /// A self-paced source: waits up to `timeout_ns` for the next frame and returns its capture
+    /// time (CLOCK_MONOTONIC); `None`: none yet. `produce` then writes that frame.
+    fn await_frame(&mut self, _timeout_ns: u64) -> Result<Option<u64>, ProduceError> {
+        Ok(None)
+    }
+    /// Source-specific counters for the service report.
+    fn counters(&self) -> Vec<(&'static str, u64)> {
+        Vec::new()
+    }
 }
 
 /// Fills the geometry part of a frame header (tight rows, left view then right view).
@@ -267,6 +291,16 @@ pub fn open_source(config: &Config) -> anyhow::Result<Box<dyn FrameProducer>> {
             }
         }
         CameraSource::Twin => Box::new(crate::twin_source::TwinFrames::open(config)?),
+        #[cfg(feature = "gstreamer")]
+        CameraSource::Gstreamer => {
+            let (origin_s, _) = replay_clock(config)?;
+            Box::new(crate::gst_camera::GstFrames::open(&config.camera.gstreamer, origin_s)?)
+        }
+        #[cfg(not(feature = "gstreamer"))]
+        CameraSource::Gstreamer => anyhow::bail!(
+            "camera.source = \"gstreamer\": this build has no GStreamer support; rebuild with \
+             `cargo build --release --features haptics-services/gstreamer` (see README)"
+        ),
     })
 }
 
@@ -300,19 +334,38 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let period_ns = (1e9 / config.camera.fps) as u64;
     let epoch_ns = common::wait_for_epoch(args)?;
+    source.start(epoch_ns)?;
     stages.begin(epoch_ns);
     let (mut published, mut bad_frames, mut late_frames) = (0u64, 0u64, 0u64);
     let mut index = 0u64;
     let mut finished = false;
     while !lifecycle::stop_requested() {
-        let capture_ns = epoch_ns + source.capture_offset_ns(index).unwrap_or(index * period_ns);
-        clock::sleep_until_ns(capture_ns);
+        let capture_ns = if source.self_paced() {
+            match source.await_frame(SELF_PACED_POLL_NS) {
+                Ok(Some(capture_ns)) => capture_ns,
+                Ok(None) => continue,
+                Err(ProduceError::Source(message)) => {
+                    eprintln!("[{SERVICE}] {message}; no more frames");
+                    finished = true;
+                    break;
+                }
+                Err(e) => {
+                    bad_frames += 1;
+                    eprintln!("[{SERVICE}] frame skipped: {e}");
+                    continue;
+                }
+            }
+        } else {
+            let capture_ns = epoch_ns + source.capture_offset_ns(index).unwrap_or(index * period_ns);
+            clock::sleep_until_ns(capture_ns);
+            capture_ns
+        };
         if lifecycle::stop_requested() {
             break;
         }
         let t0 = clock::now_ns();
         let mut loan = publisher.loan()?;
-        match source.produce(index, capture_ns - epoch_ns, loan.pixels_mut()) {
+        match source.produce(index, capture_ns.saturating_sub(epoch_ns), loan.pixels_mut()) {
             Ok(demo_id) => {
                 let header = loan.header_mut();
                 fill_layout(header);
@@ -341,7 +394,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         // A frame that took longer than a period pushes the next capture into the past: skip
         // ahead to the current period instead of bursting, and count what was skipped.
         let now = clock::now_ns();
-        while source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns) {
+        while !source.self_paced()
+            && source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns) {
             late_frames += 1;
             index += 1;
         }
@@ -353,10 +407,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             clock::sleep_until_ns(clock::now_ns() + 10_000_000);
         }
     }
-    common::finish(
-        args,
-        &mut stages,
-        SERVICE,
-        &[("frames_published", published), ("frames_bad", bad_frames), ("frames_not_produced_in_time", late_frames)],
-    )
+    let mut counters =
+        vec![("frames_published", published), ("frames_bad", bad_frames), ("frames_not_produced_in_time", late_frames)];
+    counters.extend(source.counters());
+    common::finish(args, &mut stages, SERVICE, &counters)
 }

@@ -43,7 +43,39 @@ pub enum Command {
 pub enum DatasetCommand {
     /// Write a suite's demonstrations as PNG stereo pairs (labelled frames only), 1 kHz kinematics
     /// tables and per-frame tables, readable without this project's code.
-    Export(ExportArgs),
+    Export(ExportCommand),
+}
+
+/// `haptics dataset export`: the lab's export, plus the video files a GStreamer replay reads.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportCommand {
+    #[command(flatten)]
+    pub dataset: ExportArgs,
+    /// Also write each demonstration's rendered frames as `demo_NNN/video.mkv` (side-by-side
+    /// stereo, MJPEG in Matroska, timestamps = capture times) for `camera.source = "gstreamer"`.
+    /// Needs a build with the `gstreamer` feature.
+    #[arg(long)]
+    pub video: bool,
+    /// JPEG quality of `--video` (1-100).
+    #[arg(long, default_value_t = 95, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub video_quality: u8,
+}
+
+fn export(command: &ExportCommand) -> anyhow::Result<i32> {
+    if command.video && !cfg!(feature = "gstreamer") {
+        return Err(UsageError(
+            "--video needs GStreamer: rebuild with `--features haptics-services/gstreamer` (see README)".into(),
+        )
+        .into());
+    }
+    dataset::export(&command.dataset)?;
+    #[cfg(feature = "gstreamer")]
+    if command.video {
+        for file in crate::gst_video_export::write_videos(&command.dataset.out, command.video_quality)? {
+            eprintln!("wrote {}", file.display());
+        }
+    }
+    Ok(0)
 }
 
 /// The arm, tool and joint positions both `psm` subcommands take.
@@ -122,6 +154,6 @@ fn run_command(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Eval(args) => eval::run(&args),
         Command::Clean(args) => crate::supervise::clean(&args),
-        Command::Dataset { command: DatasetCommand::Export(args) } => dataset::export(&args).map(|_| 0),
+        Command::Dataset { command: DatasetCommand::Export(args) } => export(&args),
     }
 }

@@ -8,6 +8,10 @@ pub mod common;
 pub mod display;
 pub mod display_sinks;
 pub mod force;
+#[cfg(feature = "gstreamer")]
+pub mod gst_camera;
+#[cfg(feature = "gstreamer")]
+pub mod gst_video_export;
 pub mod kinematics;
 pub mod launcher;
 pub mod replay_source;

@@ -20,6 +20,10 @@ pub fn bin_dir() -> &'static Path {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
         cmd.args(["build", "--quiet", "-p", "haptics-services", "--bins"]);
+        // The GStreamer tests (feature `gstreamer`, forwarded) need the services built with it.
+        if cfg!(feature = "gstreamer") {
+            cmd.args(["--features", "haptics-services/gstreamer"]);
+        }
         if release {
             cmd.arg("--release");
         }
