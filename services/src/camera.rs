@@ -395,7 +395,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         // ahead to the current period instead of bursting, and count what was skipped.
         let now = clock::now_ns();
         while !source.self_paced()
-            && source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns) {
+            && source.capture_offset_ns(index).unwrap_or(index * period_ns) + period_ns <= now.saturating_sub(epoch_ns)
+        {
             late_frames += 1;
             index += 1;
         }

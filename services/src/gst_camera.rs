@@ -210,7 +210,10 @@ impl GstFrames {
         let pts = sample.buffer()?.pts()?;
         let running = sample.segment()?.downcast_ref::<gst::ClockTime>()?.to_running_time(pts)?;
         let base = self.pipeline.base_time()?;
-        Some(self.offset.to_monotonic((base + running).nseconds()))
+        // A live source's buffer from before the base time carries a wrapped (negative) PTS:
+        // captured before the run's epoch, like one that maps below it.
+        let pipeline_ns = base.nseconds().checked_add(running.nseconds()).unwrap_or(0);
+        Some(self.offset.to_monotonic(pipeline_ns))
     }
 
     /// Pulls the next buffer of view `i` within `timeout_ns`; `Ok(false)`: none yet.
@@ -265,10 +268,7 @@ fn view_of(key: &str) -> &str {
 /// A system clock on CLOCK_MONOTONIC (GStreamer's default system clock may be changed by other
 /// code in the process; this one is ours).
 fn glib_monotonic_clock() -> gst::Clock {
-    gst::glib::Object::builder::<gst::SystemClock>()
-        .property("clock-type", gst::ClockType::Monotonic)
-        .build()
-        .upcast()
+    gst::glib::Object::builder::<gst::SystemClock>().property("clock-type", gst::ClockType::Monotonic).build().upcast()
 }
 
 /// Parses one view's pipeline with the runtime's tail into a bin named after the view.
@@ -276,7 +276,7 @@ fn parse_view(key: &str, view: &str, description: &str, width_px: u32) -> anyhow
     let full = format!(
         "{description} ! videoconvert name=haptics-{view}-convert ! videoscale name=haptics-{view}-scale ! \
          capsfilter name=haptics-{view}-caps caps=video/x-raw,format=RGB,width={width_px},height={FRAME_HEIGHT_PX} ! \
-         appsink name={} sync=true max-buffers=4 drop=true",
+         appsink name={} sync=true max-buffers=8 drop=true",
         sink_name(view)
     );
     let mut context = gst::ParseContext::new();
@@ -317,6 +317,8 @@ impl FrameProducer for GstFrames {
 
     fn start(&mut self, epoch_ns: u64) -> anyhow::Result<()> {
         self.epoch_ns = epoch_ns;
+        // A live source captures from PLAYING on: start it at the epoch, not before.
+        clock::sleep_until_ns(epoch_ns);
         self.offset = ClockOffset::new(&self.clock);
         let base = self.offset.to_pipeline(epoch_ns.saturating_sub(self.origin_ns));
         self.pipeline.set_base_time(gst::ClockTime::from_nseconds(base));
@@ -377,7 +379,8 @@ impl FrameProducer for GstFrames {
                 Ok((map, stride))
             })
             .collect::<Result<_, ProduceError>>()?;
-        let need = |stride: usize| (FRAME_HEIGHT_PX as usize - 1) * stride + row_bytes * if self.side_by_side { 2 } else { 1 };
+        let need =
+            |stride: usize| (FRAME_HEIGHT_PX as usize - 1) * stride + row_bytes * if self.side_by_side { 2 } else { 1 };
         for (map, stride) in &mapped {
             if map.len() < need(*stride) {
                 return Err(frame_error(&format!("{} bytes, expected at least {}", map.len(), need(*stride))));
