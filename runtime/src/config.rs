@@ -746,7 +746,10 @@ impl Config {
             self.camera.gstreamer.validate(&mut p);
             // The pipelines play in real time: a replayed recording must too, to stay aligned.
             if self.kinematics.source == KinematicsSource::Replay && self.kinematics.replay.speed != 1.0 {
-                p.push("kinematics.replay.speed", "must be 1 with camera.source = \"gstreamer\" (video plays in real time)");
+                p.push(
+                    "kinematics.replay.speed",
+                    "must be 1 with camera.source = \"gstreamer\" (video plays in real time)",
+                );
             }
         }
         // A live robot has no ground truth: without a vision model only the methods that need no

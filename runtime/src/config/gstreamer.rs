@@ -52,7 +52,10 @@ impl GstreamerConfig {
         for (key, value) in fields {
             if value.is_some() && given(value).is_none() {
                 blank = true;
-                p.push(format!("camera.gstreamer.{key}"), "is empty: give a pipeline such as \"videotestsrc is-live=true\"");
+                p.push(
+                    format!("camera.gstreamer.{key}"),
+                    "is empty: give a pipeline such as \"videotestsrc is-live=true\"",
+                );
             }
         }
         if !blank && self.views().is_none() {
@@ -95,7 +98,8 @@ mod tests {
         assert_eq!(keys(&both), ["camera.gstreamer.stereo"]);
         let blank = GstreamerConfig { stereo: s("  "), ..GstreamerConfig::default() };
         assert_eq!(keys(&blank), ["camera.gstreamer.stereo"]);
-        let nan = GstreamerConfig { stereo: s("videotestsrc"), pair_tolerance_ms: f64::NAN, ..GstreamerConfig::default() };
+        let nan =
+            GstreamerConfig { stereo: s("videotestsrc"), pair_tolerance_ms: f64::NAN, ..GstreamerConfig::default() };
         assert_eq!(keys(&nan), ["camera.gstreamer.pair_tolerance_ms"]);
         let ok = GstreamerConfig { left: s("a"), right: s("b"), ..GstreamerConfig::default() };
         assert!(keys(&ok).is_empty());
