@@ -109,10 +109,10 @@ fn predictions(estimates: &[VisionEstimate], epoch_ns: u64, truth: &[(u64, bool)
     for e in estimates {
         let since = e.frame_capture_ns as i64 - epoch_ns as i64;
         let i = truth.partition_point(|(t, _)| (*t as i64) < since - 5_000_000);
-        if let Some((t, _)) = truth.get(i) {
-            if (*t as i64 - since).abs() < 5_000_000 {
-                out[i] = Some(e.has(vision_flags::CONTACT_VALID) && e.contact_probability >= 0.5);
-            }
+        if let Some((t, _)) = truth.get(i)
+            && (*t as i64 - since).abs() < 5_000_000
+        {
+            out[i] = Some(e.has(vision_flags::CONTACT_VALID) && e.contact_probability >= 0.5);
         }
     }
     out
