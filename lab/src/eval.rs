@@ -619,13 +619,13 @@ fn checks(s: &Summary) -> Checks {
     online_le(Method::CvKpsm, Method::FPsm, 1.0, "");
     online_le(Method::CvKpsm, Method::PosDiff, 1.0, "");
     online_le(Method::CvKfs, Method::CfsKfs, 1.10, "");
-    if let Some(gt) = &s.ground_truth {
-        if let (Some(x), Some(y)) = (online(Method::CvKpsm), gt[1][Method::CvKpsm.index()][0].map(|v| v.mean)) {
-            ordering.push((
-                format!("online C_V-K_PSM ≤ 1.15 × the same with ground-truth contact ({x:.4} ≤ {:.4})", 1.15 * y),
-                x <= 1.15 * y,
-            ));
-        }
+    if let Some(gt) = &s.ground_truth
+        && let (Some(x), Some(y)) = (online(Method::CvKpsm), gt[1][Method::CvKpsm.index()][0].map(|v| v.mean))
+    {
+        ordering.push((
+            format!("online C_V-K_PSM ≤ 1.15 × the same with ground-truth contact ({x:.4} ≤ {:.4})", 1.15 * y),
+            x <= 1.15 * y,
+        ));
     }
     if let Some((id, r)) = s.worst_online_ratio {
         ordering.push((format!("every demo: online C_V-K_PSM ≤ 2 × offline (worst: demo {id}, {r:.2}×)"), r <= 2.0));

@@ -141,7 +141,8 @@ pub fn fit_directional_with_spread(
             .map(|i| (s[i][axis], force_n[i][axis]))
             .unzip();
         let (lo, hi) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)));
-        if xs.len() < MIN_FIT_SAMPLES || !(hi - lo >= min_spread) {
+        let spread = hi - lo;
+        if xs.len() < MIN_FIT_SAMPLES || spread.is_nan() || spread < min_spread {
             continue;
         }
         out.fits[d as usize] = fit_line(&xs, &ys).filter(|f| f.k >= 0.0);
@@ -332,7 +333,7 @@ impl OnlineStiffness {
         }
         let mut fell_back = false;
         for axis in 0..3 {
-            if !(s[axis].abs() > self.floor_m) {
+            if s[axis].is_nan() || s[axis].abs() <= self.floor_m {
                 continue;
             }
             if let Some(d) = Direction::of(axis, s[axis]) {
