@@ -160,13 +160,24 @@ pub struct CameraConfig {
     pub fps: f64,
     /// CPU to pin the service to.
     pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (absent: normal scheduling); below the 1 kHz loops' on a 2-core rig.
+    pub realtime_priority: Option<i32>,
+    /// Niceness under normal scheduling (-20 … 19; absent: inherited).
+    pub nice: Option<i32>,
     /// `[camera.image_sequence]`, for `source = "image-sequence"`.
     pub image_sequence: ImageSequenceConfig,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        Self { source: CameraSource::Twin, fps: 30.0, cpu: None, image_sequence: ImageSequenceConfig::default() }
+        Self {
+            source: CameraSource::Twin,
+            fps: 30.0,
+            cpu: None,
+            realtime_priority: None,
+            nice: None,
+            image_sequence: ImageSequenceConfig::default(),
+        }
     }
 }
 
@@ -201,7 +212,12 @@ pub enum ContactSource {
 #[serde(deny_unknown_fields, default)]
 pub struct VisionConfig {
     pub contact_source: ContactSource,
+    /// CPU to pin the service to, ONNX Runtime's threads included (pinned before the models load).
     pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (absent: normal scheduling); below the 1 kHz loops' on a 2-core rig.
+    pub realtime_priority: Option<i32>,
+    /// Niceness under normal scheduling (-20 … 19; absent: inherited).
+    pub nice: Option<i32>,
     /// The ONNX Runtime 1.31 library (`libonnxruntime.so.1.31.x`). Absent: `ORT_DYLIB_PATH`, then
     /// the copy the build fetched from PyPI.
     pub onnxruntime_library: Option<PathBuf>,
@@ -210,6 +226,8 @@ pub struct VisionConfig {
     pub min_keypoint_score: f64,
     /// `[vision.models.*]`: the ONNX models; each is optional.
     pub models: VisionModels,
+    /// `[vision.roi]`: keypoints on a region around the last tool position (absent: every frame whole).
+    pub roi: Option<crate::vision::roi::RoiConfig>,
 }
 
 impl Default for VisionConfig {
@@ -217,9 +235,12 @@ impl Default for VisionConfig {
         Self {
             contact_source: ContactSource::GroundTruthBenchmark,
             cpu: None,
+            realtime_priority: None,
+            nice: None,
             onnxruntime_library: None,
             min_keypoint_score: 0.5,
             models: VisionModels::default(),
+            roi: None,
         }
     }
 }
@@ -488,6 +509,11 @@ impl VisionConfig {
             p.range(&format!("{key}.outputs.stride"), k.outputs.stride, 1.0, 256.0);
             p.range(&format!("{key}.outputs.locref_stdev"), k.outputs.locref_stdev, 0.0, 1e3);
             p.count(&format!("{key}.threads"), k.threads as u64, 1, 64);
+            if let Some(roi) = &self.roi {
+                roi.validate("vision.roi", k.size, k.outputs.stride, crate::contract::KEYPOINTS_PER_VIEW, p);
+            }
+        } else if self.roi.is_some() {
+            p.push("vision.roi", "needs [vision.models.keypoints]: the region is for the keypoint model");
         }
         if let Some(c) = &self.models.contact {
             let key = "vision.models.contact";
@@ -561,6 +587,8 @@ pub struct KinematicsConfig {
     /// Publishing period.
     pub period_us: u64,
     pub cpu: Option<usize>,
+    /// SCHED_FIFO priority for the 1 kHz loop (absent: normal scheduling).
+    pub realtime_priority: Option<i32>,
     pub replay: ReplayConfig,
     pub udp: UdpConfig,
 }
@@ -573,6 +601,7 @@ impl Default for KinematicsConfig {
             tool: Tool::LargeNeedleDriver,
             period_us: 1000,
             cpu: None,
+            realtime_priority: None,
             replay: ReplayConfig::default(),
             udp: UdpConfig::default(),
         }
@@ -766,8 +795,21 @@ impl Config {
         p.count("force.spin_us", self.force.spin_us, 0, self.force.period_us);
         p.count("force.phase_offset_us", self.force.phase_offset_us, 0, self.force.period_us.saturating_sub(1));
         p.count("force.late_tolerance_us", self.force.late_tolerance_us, 1, 1_000_000);
-        if let Some(prio) = self.force.realtime_priority {
-            p.count("force.realtime_priority", prio.max(0) as u64, 1, 99);
+        let priorities = [
+            ("camera.realtime_priority", self.camera.realtime_priority),
+            ("vision.realtime_priority", self.vision.realtime_priority),
+            ("kinematics.realtime_priority", self.kinematics.realtime_priority),
+            ("force.realtime_priority", self.force.realtime_priority),
+        ];
+        for (name, prio) in priorities {
+            if let Some(prio) = prio {
+                p.count(name, prio.max(0) as u64, 1, 99);
+            }
+        }
+        for (name, nice) in [("camera.nice", self.camera.nice), ("vision.nice", self.vision.nice)] {
+            if let Some(nice) = nice {
+                p.range(name, f64::from(nice), -20.0, 19.0);
+            }
         }
         self.force.output.validate("force.output", &mut p);
         let cpus = [

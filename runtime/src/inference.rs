@@ -285,6 +285,7 @@ fn build_session(env: &ort::environment::Environment, file: &Path, threads: usiz
         // Idle workers sleep instead of spinning: on a 2-core rig a spinning pool would steal the
         // force loop's core between frames.
         .with_intra_op_spinning(false)?
+        .with_inter_op_spinning(false)?
         .commit_from_file(file)
 }
 
@@ -543,5 +544,10 @@ pub fn load_pipeline(
     let keypoints = load(&setup.keypoints)?;
     let contact = setup.contact.as_ref().map(&mut load).transpose()?;
     let position = setup.position.as_ref().map(&mut load).transpose()?;
-    Pipeline::new(setup.params, keypoints, contact, position).map_err(PipelineLoadError::Pipeline)
+    let region = setup.roi.as_ref().map(|(m, params)| Ok::<_, ModelLoadError>((load(m)?, *params))).transpose()?;
+    let pipeline = Pipeline::new(setup.params, keypoints, contact, position).map_err(PipelineLoadError::Pipeline)?;
+    Ok(match region {
+        Some((model, params)) => pipeline.with_region_of_interest(model, crate::vision::roi::RoiTracker::new(params)),
+        None => pipeline,
+    })
 }

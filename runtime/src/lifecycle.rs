@@ -97,6 +97,8 @@ pub struct RealtimeOutcome {
     pub pinned_cpu: Option<usize>,
     pub fifo_priority: Option<i32>,
     pub memory_locked: bool,
+    /// Niceness set by [`schedule`].
+    pub nice: Option<i32>,
     /// One line per request that was not granted, for one clear warning.
     pub refused: Vec<String>,
 }
@@ -133,4 +135,49 @@ pub fn make_realtime(cpu: Option<usize>, priority: Option<i32>, lock_memory: boo
         }
     }
     out
+}
+
+/// A best-effort service's scheduling: pin to `cpu`, then SCHED_FIFO at `priority` or, under
+/// normal scheduling, niceness `nice`. The calling thread's settings are inherited by threads it
+/// creates later (ONNX Runtime's pools among them), so call this before creating them. What the
+/// OS refuses is reported, not fatal.
+pub fn schedule(cpu: Option<usize>, priority: Option<i32>, nice: Option<i32>) -> RealtimeOutcome {
+    let mut out = make_realtime(cpu, priority, false);
+    if let Some(nice) = nice {
+        // On Linux, PRIO_PROCESS with who = 0 sets the calling thread's niceness.
+        // SAFETY: plain syscall with no pointer arguments.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+        if rc == 0 {
+            out.nice = Some(nice);
+        } else {
+            out.refused.push(format!("nice {nice} refused ({})", std::io::Error::last_os_error()));
+        }
+    }
+    out
+}
+
+/// Threads of this process now (from `/proc/self/task`), for reports: how many threads ONNX
+/// Runtime added is this count after the models load minus the count before. None if unreadable.
+pub fn thread_count() -> Option<u64> {
+    Some(std::fs::read_dir("/proc/self/task").ok()?.count() as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_sets_the_calling_threads_niceness() {
+        // A new thread, so the test runner's own threads keep their niceness.
+        let seen = std::thread::spawn(|| {
+            let out = schedule(None, None, Some(7));
+            // SAFETY: plain syscall with no pointer arguments.
+            let now = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+            (out, now)
+        })
+        .join()
+        .unwrap();
+        assert_eq!(seen.0.nice, Some(7), "{:?}", seen.0.refused);
+        assert_eq!(seen.1, 7);
+    }
 }

@@ -19,6 +19,9 @@ use std::path::PathBuf;
 pub struct DisplayConfig {
     /// Core to pin display-output to. Absent: any core except `force.cpu` (when that is set).
     pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (absent: normal scheduling); on a 2-core rig, the real-time core's
+    /// lowest, so its 1 ms wake-ups are not held up by vision.
+    pub realtime_priority: Option<i32>,
     /// The loop wakes on absolute deadlines this far apart (≤ 1000 µs, so silence is noticed
     /// within a millisecond), drains every command that arrived and sends.
     pub poll_us: u64,
@@ -30,7 +33,7 @@ pub struct DisplayConfig {
 
 impl Default for DisplayConfig {
     fn default() -> Self {
-        Self { cpu: None, poll_us: 250, watchdog_timeout_ms: 3.0, max_command_age_ms: 50.0 }
+        Self { cpu: None, realtime_priority: None, poll_us: 250, watchdog_timeout_ms: 3.0, max_command_age_ms: 50.0 }
     }
 }
 
@@ -38,6 +41,9 @@ impl DisplayConfig {
     pub fn validate(&self, p: &mut Problems) {
         if let Some(cpu) = self.cpu {
             p.count("display.cpu", cpu as u64, 0, 1023);
+        }
+        if let Some(prio) = self.realtime_priority {
+            p.count("display.realtime_priority", prio.max(0) as u64, 1, 99);
         }
         p.count("display.poll_us", self.poll_us, 50, 1000);
         // Timeout + one wake-up + one send stays within the 5 ms rule at the upper bound only if

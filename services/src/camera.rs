@@ -292,11 +292,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let produce = stages.add("camera.produce");
     let publish = stages.add("camera.publish");
-    if let Some(cpu) = config.camera.cpu {
-        let outcome = lifecycle::make_realtime(Some(cpu), None, false);
-        for r in &outcome.refused {
-            common::warn(SERVICE, r);
-        }
+    let c = &config.camera;
+    for r in lifecycle::schedule(c.cpu, c.realtime_priority, c.nice).refused {
+        common::warn(SERVICE, r);
     }
     let period_ns = (1e9 / config.camera.fps) as u64;
     let epoch_ns = common::wait_for_epoch(args)?;

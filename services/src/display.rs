@@ -143,11 +143,15 @@ fn pin(config: &haptics_runtime::config::Config) {
         let force = config.force.cpu?;
         core_affinity::get_core_ids()?.into_iter().map(|c| c.id).find(|id| *id != force)
     });
-    if config.display.cpu.is_some() && config.display.cpu == config.force.cpu {
+    // Sharing the force core is the 2-core rig's design when both are SCHED_FIFO (display lower).
+    if config.display.cpu.is_some()
+        && config.display.cpu == config.force.cpu
+        && config.display.realtime_priority.is_none()
+    {
         common::warn(SERVICE, "display.cpu is the force loop's core (force.cpu); they will compete");
     }
-    if cpu.is_some() {
-        let rt = lifecycle::make_realtime(cpu, None, false);
+    if cpu.is_some() || config.display.realtime_priority.is_some() {
+        let rt = lifecycle::make_realtime(cpu, config.display.realtime_priority, false);
         if !rt.refused.is_empty() {
             common::warn(SERVICE, format!("not pinned: {}", rt.refused.join("; ")));
         }

@@ -273,10 +273,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let compute = stages.add("kinematics.compute");
     let publish = stages.add("kinematics.publish");
-    if let Some(cpu) = config.kinematics.cpu {
-        for r in lifecycle::make_realtime(Some(cpu), None, false).refused {
-            common::warn(SERVICE, r);
-        }
+    let k = &config.kinematics;
+    for r in lifecycle::schedule(k.cpu, k.realtime_priority, None).refused {
+        common::warn(SERVICE, r);
     }
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);

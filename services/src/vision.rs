@@ -101,12 +101,18 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         (vision_stage::POSITION, stages.add("vision.position")),
     ];
     let total = stages.add("vision.total");
-    let mut pipeline = load_pipeline(&config.vision).context("vision models")?;
-    if let Some(cpu) = config.vision.cpu {
-        for r in lifecycle::make_realtime(Some(cpu), None, false).refused {
-            common::warn(SERVICE, r);
-        }
+    // `[vision.roi]`: keypoints on the region are timed apart from full-frame ones.
+    let keypoints_region = stages.add("vision.keypoints_roi");
+    let (mut region_frames, mut full_frames) = (0u64, 0u64);
+    // Scheduled before the models load: ONNX Runtime's pool threads inherit the pinning.
+    let v = &config.vision;
+    for r in lifecycle::schedule(v.cpu, v.realtime_priority, v.nice).refused {
+        common::warn(SERVICE, r);
     }
+    let threads_before = lifecycle::thread_count().unwrap_or(0);
+    let mut pipeline = load_pipeline(&config.vision).context("vision models")?;
+    let onnxruntime_threads = lifecycle::thread_count().unwrap_or(0).saturating_sub(threads_before);
+    eprintln!("[{SERVICE}] ONNX Runtime added {onnxruntime_threads} thread(s)");
     let mut history = GroundTruthHistory { samples: VecDeque::with_capacity(GROUND_TRUTH_HISTORY) };
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);
@@ -160,7 +166,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                         contact_low += outcome.contact_low_confidence as u64;
                         position_low += outcome.position_low_confidence as u64;
                         non_finite += outcome.non_finite as u64;
-                        for (index, stage) in sub_stages {
+                        if outcome.keypoints_from_region {
+                            region_frames += 1
+                        } else {
+                            full_frames += 1
+                        }
+                        for (index, mut stage) in sub_stages {
+                            if index == vision_stage::KEYPOINTS && outcome.keypoints_from_region {
+                                stage = keypoints_region;
+                            }
                             if estimate.stage_ns[index] > 0 {
                                 stages.record(stage, estimate.stage_ns[index]);
                             }
@@ -217,6 +231,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             ("frames_non_finite_output", non_finite),
             ("frame_read_in_shared_memory", in_shm),
             ("frame_not_in_shared_memory", not_in_shm),
+            ("onnxruntime_threads", onnxruntime_threads),
+            ("frames_keypoints_on_region", region_frames),
+            ("frames_keypoints_on_full_frame", full_frames),
         ],
     )
 }

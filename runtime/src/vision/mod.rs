@@ -14,9 +14,10 @@ pub mod decode;
 pub mod model;
 pub mod pipeline;
 pub mod preprocess;
+pub mod roi;
 
 use crate::config::{ContactActivation, NormalisationConfig, VisionConfig};
-use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
+use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
 use model::{Dim, ModelDesc, TensorDesc};
 use pipeline::{ContactStage, KeypointStage, PipelineParams};
 use preprocess::Normalisation;
@@ -38,6 +39,9 @@ pub struct VisionSetup {
     pub keypoints: ModelSetup,
     pub contact: Option<ModelSetup>,
     pub position: Option<ModelSetup>,
+    /// `[vision.roi]`: the keypoint model again at the region's input size, and the tracker's
+    /// parameters.
+    pub roi: Option<(ModelSetup, roi::RoiParams)>,
 }
 
 fn normalisation(n: &NormalisationConfig) -> Normalisation {
@@ -106,5 +110,21 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
         position: position.is_some(),
         min_keypoint_score: v.min_keypoint_score as f32,
     };
-    Some(VisionSetup { params, keypoints, contact, position })
+    let roi = v.roi.as_ref().map(|r| {
+        let [rh, rw] = r.size;
+        let mut desc = keypoints.desc.clone();
+        desc.role = "keypoints (region of interest)".into();
+        desc.inputs = vec![TensorDesc::fixed(k.input.clone(), &[2, 3, rh, rw])];
+        let downscale = [FRAME_HEIGHT_PX as usize / h.max(1), FRAME_WIDTH_PX as usize / w.max(1)];
+        let stride = k.outputs.stride.max(1.0) as usize;
+        let params = roi::RoiParams {
+            size: r.size,
+            downscale,
+            align_px: downscale.map(|d| d * stride),
+            full_frame_every: r.full_frame_every,
+            min_confident: r.min_confident_keypoints,
+        };
+        (ModelSetup { desc, threads: k.threads }, params)
+    });
+    Some(VisionSetup { params, keypoints, contact, position, roi })
 }

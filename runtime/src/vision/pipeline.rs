@@ -7,6 +7,7 @@
 
 use super::decode::{self, DecodeError, HeatmapDecoding};
 use super::preprocess::{self, Normalisation, PreprocessError, View};
+use super::roi::{self, Rect, RoiTracker};
 use crate::contract::CROP_KEYPOINT;
 use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS, VisionEstimate, vision_flags, vision_stage};
 
@@ -70,6 +71,8 @@ pub struct FrameOutcome {
     pub position_low_confidence: bool,
     /// A model gave a non-finite value.
     pub non_finite: bool,
+    /// The keypoints came from the region of interest (`[vision.roi]`), not the full frame.
+    pub keypoints_from_region: bool,
 }
 
 /// The models and their preallocated buffers.
@@ -81,6 +84,9 @@ pub struct Pipeline<M: Model> {
     image_input: Vec<f32>,
     crop_input: Vec<f32>,
     features: [f32; 2 * STEREO_KEYPOINTS],
+    /// `[vision.roi]`: the keypoint model at the region's input size, its tracker and input.
+    region: Option<(M, RoiTracker)>,
+    region_input: Vec<f32>,
 }
 
 impl<M: Model> Pipeline<M> {
@@ -108,7 +114,25 @@ impl<M: Model> Pipeline<M> {
             image_input: vec![0.0; 2 * 3 * h * w],
             crop_input: vec![0.0; crop],
             features: [0.0; 2 * STEREO_KEYPOINTS],
+            region: None,
+            region_input: Vec::new(),
         })
+    }
+
+    /// Adds keypoints on a region of interest: `model` is the keypoint model at input
+    /// `[2, 3, tracker.params().size]`; frames run on it while `tracker` follows the tool.
+    pub fn with_region_of_interest(mut self, model: M, tracker: RoiTracker) -> Self {
+        let [h, w] = tracker.params().size;
+        self.region_input = vec![0.0; 2 * 3 * h * w];
+        self.region = Some((model, tracker));
+        self
+    }
+
+    /// Forgets the tracked tool (a new scene): the next frame's keypoints run on the full frame.
+    pub fn reset_region_of_interest(&mut self) {
+        if let Some((_, tracker)) = self.region.as_mut() {
+            tracker.reset();
+        }
     }
 
     pub fn params(&self) -> &PipelineParams {
@@ -125,6 +149,22 @@ impl<M: Model> Pipeline<M> {
         Ok(())
     }
 
+    /// Preprocessing of the two regions (left, right) into the region model's input.
+    fn preprocess_regions(
+        &mut self,
+        left: &View<'_>,
+        right: &View<'_>,
+        rects: &[Rect; 2],
+    ) -> Result<(), PipelineError> {
+        let Some((_, tracker)) = self.region.as_ref() else { return Ok(()) };
+        let [h, w] = tracker.params().size;
+        let norm = self.params.keypoints.normalisation;
+        let (a, b) = self.region_input.split_at_mut(3 * h * w);
+        preprocess::downscale_into(&roi::sub_view(left, &rects[0]), w, h, &norm, a)?;
+        preprocess::downscale_into(&roi::sub_view(right, &rects[1]), w, h, &norm, b)?;
+        Ok(())
+    }
+
     /// Processes one stereo frame into `est`: keypoints, contact probability, normalised position,
     /// their validity flags and `stage_ns` (every sub-stage and TOTAL). Values that are not
     /// estimated keep their flag cleared. `now` is the monotonic clock in ns.
@@ -137,16 +177,24 @@ impl<M: Model> Pipeline<M> {
     ) -> Result<FrameOutcome, PipelineError> {
         let mut outcome = FrameOutcome::default();
         let t0 = now();
-        self.preprocess(left, right)?;
+        let regions = self.region.as_ref().and_then(|(_, t)| t.plan(left.width, left.height));
+        match regions {
+            Some(rects) => self.preprocess_regions(left, right, &rects)?,
+            None => self.preprocess(left, right)?,
+        }
+        let kp = self.params.keypoints;
+        let (keypoint_model, input, input_size) = match (regions, self.region.as_mut()) {
+            (Some(_), Some((model, tracker))) => (model, &self.region_input, tracker.params().size),
+            _ => (&mut self.keypoint_model, &self.image_input, kp.size),
+        };
         let t1 = now();
         est.stage_ns[vision_stage::PREPROCESS] = t1 - t0;
 
-        self.keypoint_model
-            .run(&[&self.image_input])
+        keypoint_model
+            .run(&[input])
             .map_err(|e| PipelineError::Inference { stage: "keypoints", message: e.to_string() })?;
-        let kp = self.params.keypoints;
-        let (hshape, heat) = self.keypoint_model.output(0);
-        let (lshape, locref) = self.keypoint_model.output(1);
+        let (hshape, heat) = keypoint_model.output(0);
+        let (lshape, locref) = keypoint_model.output(1);
         let (map_h, map_w) = match (hshape, lshape) {
             ([2, k, h, w], [2, k2, h2, w2])
                 if *k == KEYPOINTS_PER_VIEW && *k2 == 2 * KEYPOINTS_PER_VIEW && (h, w) == (h2, w2) =>
@@ -171,12 +219,14 @@ impl<M: Model> Pipeline<M> {
             }
         };
         let per_view = KEYPOINTS_PER_VIEW * map_h * map_w;
-        for (view, w) in [(0, left.width), (1, right.width)] {
-            let h = if view == 0 { left.height } else { right.height };
+        for (view, full) in [(0, left), (1, right)] {
+            // Decoded in the region's frame pixels, then moved into the view's.
+            let region: Option<Rect> = regions.map(|r| r[view]);
+            let (w, h) = region.map_or((full.width, full.height), |r| (r.width, r.height));
             let decoding = HeatmapDecoding {
                 stride: kp.stride,
                 locref_stdev: kp.locref_stdev,
-                scale: [w as f32 / kp.size[1] as f32, h as f32 / kp.size[0] as f32],
+                scale: [w as f32 / input_size[1] as f32, h as f32 / input_size[0] as f32],
             };
             decode::decode_heatmaps(
                 &heat[view * per_view..][..per_view],
@@ -186,11 +236,18 @@ impl<M: Model> Pipeline<M> {
                 &decoding,
                 &mut est.keypoints[view * KEYPOINTS_PER_VIEW..][..KEYPOINTS_PER_VIEW],
             )?;
+            if let Some(r) = region {
+                roi::shift(&mut est.keypoints[view * KEYPOINTS_PER_VIEW..][..KEYPOINTS_PER_VIEW], &r);
+            }
         }
         let t2 = now();
         est.stage_ns[vision_stage::KEYPOINTS] = t2 - t1;
 
         let floor = self.params.min_keypoint_score;
+        outcome.keypoints_from_region = regions.is_some();
+        if let Some((_, tracker)) = self.region.as_mut() {
+            tracker.update(&est.keypoints, KEYPOINTS_PER_VIEW, floor, regions.is_some());
+        }
         let mean_score = est.keypoints.iter().map(|k| k.score).sum::<f32>() / STEREO_KEYPOINTS as f32;
         if mean_score >= floor {
             est.flags |= vision_flags::KEYPOINTS_VALID;
