@@ -288,14 +288,16 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let started = common::start(args, SERVICE)?;
     let config = &started.config;
     let publisher = started.endpoint.frame_publisher()?;
-    let mut source = open_source(config)?;
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let produce = stages.add("camera.produce");
     let publish = stages.add("camera.publish");
+    // After the latency writer thread exists (it stays best-effort), before the source's set-up
+    // (the twin renders its backgrounds), which on a loaded machine would otherwise wait its turn.
     let c = &config.camera;
     for r in lifecycle::schedule(c.cpu, c.realtime_priority, c.nice).refused {
         common::warn(SERVICE, r);
     }
+    let mut source = open_source(config)?;
     let period_ns = (1e9 / config.camera.fps) as u64;
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);

@@ -269,14 +269,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let states = started.endpoint.publisher::<KinematicState>()?;
     let truths = started.endpoint.publisher::<GroundTruth>()?;
     let psm = psm_of(config)?;
-    let mut source = open_source(config)?;
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let compute = stages.add("kinematics.compute");
     let publish = stages.add("kinematics.publish");
+    // After the latency writer thread exists (it stays best-effort), before the source's set-up.
     let k = &config.kinematics;
     for r in lifecycle::schedule(k.cpu, k.realtime_priority, None).refused {
         common::warn(SERVICE, r);
     }
+    let mut source = open_source(config)?;
     let epoch_ns = common::wait_for_epoch(args)?;
     stages.begin(epoch_ns);
     let period_ns = config.kinematics.period_us * 1000;

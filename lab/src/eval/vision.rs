@@ -60,6 +60,8 @@ pub struct VisionWorker {
     pipeline: Pipeline<OnnxModel>,
     renderers: HashMap<usize, StereoRenderer>,
     frame: Vec<u8>,
+    /// The demonstration of the last frame: a new one starts the `[vision.roi]` tracking over.
+    last_demo: Option<u32>,
 }
 
 /// What the pipeline gave for one rendered frame.
@@ -78,7 +80,7 @@ impl VisionWorker {
     pub fn new(v: &VisionConfig) -> anyhow::Result<Self> {
         let setup = vision::setup(v).context("no [vision.models.keypoints]")?;
         let pipeline = inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |_| {})?;
-        Ok(Self { pipeline, renderers: HashMap::new(), frame: vec![0; STEREO_FRAME_BYTES] })
+        Ok(Self { pipeline, renderers: HashMap::new(), frame: vec![0; STEREO_FRAME_BYTES], last_demo: None })
     }
 
     /// Renders the simulation's current scene (the camera service's renderer and seed for the
@@ -91,6 +93,9 @@ impl VisionWorker {
     ) -> anyhow::Result<FrameVision> {
         let t0 = haptics_runtime::clock::now_ns();
         let vp = sim.demo().viewpoint;
+        if self.last_demo.replace(sim.demo().id) != Some(sim.demo().id) {
+            self.pipeline.reset_region_of_interest();
+        }
         let renderer = match self.renderers.entry(vp) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {

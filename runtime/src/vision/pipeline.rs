@@ -398,6 +398,41 @@ mod tests {
     }
 
     #[test]
+    fn after_a_confident_frame_keypoints_run_on_the_region_and_land_in_frame_pixels() {
+        let tracker = RoiTracker::new(super::roi::RoiParams {
+            size: [1, 1],
+            downscale: [2, 2],
+            align_px: [2, 2],
+            full_frame_every: 0,
+            min_confident: 3,
+        });
+        let mut p = Pipeline::new(
+            params(0.5),
+            keypoint_model(4.0, 4.0),
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap()
+        .with_region_of_interest(keypoint_model(4.0, 4.0), tracker);
+        let (full, first) = run(&mut p);
+        assert!(!first.keypoints_from_region, "the first frame acquires on the full frame");
+        let (region, second) = run(&mut p);
+        assert!(second.keypoints_from_region);
+        let (model, _) = p.region.as_ref().unwrap();
+        assert_eq!((p.keypoint_model.runs, model.runs), (1, 1));
+        // Both views' keypoints lie far right/below the 6×4 view: the 2×2 regions sit at the
+        // highest aligned origins, (4, 2). Same scripted grid and scale, so each keypoint is the
+        // full frame's moved by the origin.
+        for (a, b) in full.keypoints.iter().zip(&region.keypoints) {
+            assert_eq!((b.u_px, b.v_px, b.score), (a.u_px + 4.0, a.v_px + 2.0, a.score));
+        }
+        // The region's input is the left view's 2×2 block at (4, 2), red: bytes 48, 51, 66, 69.
+        assert!((model.last_input[0] - 58.5 / 255.0).abs() < 1e-6, "{}", model.last_input[0]);
+        assert_eq!(model.last_input.len(), 2 * 3);
+        assert!(region.has(vision_flags::CONTACT_VALID) && region.has(vision_flags::POSITION_VALID));
+    }
+
+    #[test]
     fn a_confident_frame_gets_every_value_and_stage_time() {
         let mut p = Pipeline::new(
             params(0.5),
