@@ -34,7 +34,7 @@ fn keypoints_on_the_region_match_the_full_frames_accuracy_on_consecutive_frames(
     let mut region = load("[vision.roi]\nsize = [144, 256]\nfull_frame_every = 0\nmin_confident_keypoints = 3");
 
     let scenario = Scenario::suite("silicone").unwrap();
-    let demo = scenario.demonstrations().iter().find(|d| d.split.as_str() == "test").unwrap();
+    let demo = scenario.demonstrations().into_iter().find(|d| d.split.as_str() == "test").unwrap();
     let mut sim = Simulation::new(&scenario, &[demo.id]).unwrap();
     let mut renderer =
         StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64)
