@@ -269,15 +269,15 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let states = started.endpoint.publisher::<KinematicState>()?;
     let truths = started.endpoint.publisher::<GroundTruth>()?;
     let psm = psm_of(config)?;
-    let mut source = open_source(config)?;
     let mut stages = StageSet::new(SERVICE, clock::now_ns());
     let compute = stages.add("kinematics.compute");
     let publish = stages.add("kinematics.publish");
-    if let Some(cpu) = config.kinematics.cpu {
-        for r in lifecycle::make_realtime(Some(cpu), None, false).refused {
-            common::warn(SERVICE, r);
-        }
+    // After the latency writer thread exists (it stays best-effort), before the source's set-up.
+    let k = &config.kinematics;
+    for r in lifecycle::schedule(k.cpu, k.realtime_priority, None).refused {
+        common::warn(SERVICE, r);
     }
+    let mut source = open_source(config)?;
     let epoch_ns = common::wait_for_epoch(args)?;
     common::begin_stages(args, &mut stages, epoch_ns);
     let period_ns = config.kinematics.period_us * 1000;
