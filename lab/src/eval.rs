@@ -78,6 +78,16 @@ impl ContactMode {
     }
 }
 
+/// Which demonstrations `haptics eval` evaluates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalSplit {
+    Test,
+    Train,
+    Validation,
+    /// Training and validation: what calibration may use (`vision_frames.csv` in `--report`).
+    TrainValidation,
+}
+
 /// `haptics eval` options.
 #[derive(Debug, Clone, clap::Args)]
 #[command(group(clap::ArgGroup::new("source").required(true).args(["suite", "scenario"])))]
@@ -97,7 +107,10 @@ pub struct EvalArgs {
     /// Simulated capture → estimate latency of the vision stream in the causal replay.
     #[arg(long, default_value_t = DEFAULT_VISION_LATENCY_MS)]
     pub vision_latency_ms: f64,
-    /// Evaluate only the first N test demonstrations.
+    /// The demonstrations to evaluate (the paper's tables are on test).
+    #[arg(long, value_enum, default_value = "test")]
+    pub split: EvalSplit,
+    /// Evaluate only the first N demonstrations of the split.
     #[arg(long)]
     pub demos: Option<usize>,
     /// Take the live estimator's parameters from this runtime config's `[force.estimator]`
@@ -154,7 +167,7 @@ fn record(
                 None => frames.push((capture_ns, i, None)),
                 Some(worker) if next_frame.is_multiple_of(stride) => {
                     let out = worker
-                        .process(scenario, &sim, &mut timing)
+                        .process(scenario, &sim, capture_ns, &mut timing)
                         .with_context(|| format!("demonstration {}: frame {next_frame}", demo.id))?;
                     frames.push((capture_ns, i, Some(out)));
                     progress.inc(1);
@@ -168,20 +181,13 @@ fn record(
     // True normalised position (paper Eq. 4, per demonstration): the oracle, and the reference
     // of Table 2.
     let p_hat = normalise_min_max(&r.tip_pos_m);
-    let mut dv = vision.is_some().then(|| vision::DemoVision { timing, ..Default::default() });
+    let seen_viewpoint = scenario.spec().split.seen_viewpoints.contains(&demo.viewpoint);
+    let mut dv = vision.is_some().then(|| vision::DemoVision { timing, seen_viewpoint, ..Default::default() });
     for (capture_ns, i, out) in frames {
         let truth = sensor_in_contact(&r.sensor_force_n[i]);
         let frame = match (out, dv.as_mut()) {
             (Some(out), Some(dv)) => {
-                dv.predicted.push(out.contact.is_some_and(|p| p > CONTACT_THRESHOLD));
-                dv.truth.push(truth);
-                dv.contact_invalid += out.contact.is_none() as usize;
-                dv.position_invalid += out.position.is_none() as usize;
-                dv.failed += out.failed as usize;
-                if let Some(p) = out.position {
-                    dv.position_est.push(p);
-                    dv.position_true.push(p_hat[i]);
-                }
+                dv.push_frame(capture_ns, &out, truth, p_hat[i], r.tip_pos_m[i]);
                 FrameRecord {
                     capture_ns,
                     contact_probability: out.contact.unwrap_or(0.0),
@@ -771,11 +777,23 @@ fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
         eprintln!("eval: warning: {note}");
     }
     let all = scenario.demonstrations();
-    let mut ids = scenario.demo_ids(DemoSplit::Test);
+    let mut ids = match args.split {
+        EvalSplit::Test => scenario.demo_ids(DemoSplit::Test),
+        EvalSplit::Train => scenario.demo_ids(DemoSplit::Train),
+        EvalSplit::Validation => scenario.demo_ids(DemoSplit::Validation),
+        EvalSplit::TrainValidation => {
+            [DemoSplit::Train, DemoSplit::Validation].into_iter().flat_map(|s| scenario.demo_ids(s)).collect()
+        }
+    };
     if let Some(n) = args.demos {
         ids.truncate(n);
     }
-    anyhow::ensure!(!ids.is_empty(), "scenario {} has no test demonstrations to evaluate", scenario.origin());
+    anyhow::ensure!(
+        !ids.is_empty(),
+        "scenario {} has no {:?} demonstrations to evaluate",
+        scenario.origin(),
+        args.split
+    );
     let specs: Vec<DemoSpec> = ids.iter().map(|&id| all[id as usize].clone()).collect();
     // Figures: the first palpation and the first retraction.
     let plot_ids = [DemoKind::Palpation, DemoKind::Retraction]
@@ -965,6 +983,9 @@ fn write_report(
         obj.insert("position".into(), position);
         obj.insert("full_vision_position".into(), "learned: the position model's normalised position".into());
         obj.insert("frame_stride".into(), plan.stride.into());
+        let frames: Vec<(u32, &vision::DemoVision)> =
+            demos.iter().filter_map(|d| d.vision.as_ref().map(|v| (d.spec.id, v))).collect();
+        vision::write_frames_csv(&dir.join("vision_frames.csv"), &frames)?;
     }
     let path = dir.join("eval.json");
     let tmp = dir.join("eval.json.tmp");

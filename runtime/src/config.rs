@@ -210,6 +210,10 @@ pub struct VisionConfig {
     pub min_keypoint_score: f64,
     /// `[vision.models.*]`: the ONNX models; each is optional.
     pub models: VisionModels,
+    /// `[vision.contact_filter]`: the temporal filter over the contact probability.
+    pub contact_filter: crate::vision_config::ContactFilterConfig,
+    /// `[vision.position]`: learned or triangulated normalised position.
+    pub position: crate::vision_config::PositionConfig,
 }
 
 impl Default for VisionConfig {
@@ -220,6 +224,8 @@ impl Default for VisionConfig {
             onnxruntime_library: None,
             min_keypoint_score: 0.5,
             models: VisionModels::default(),
+            contact_filter: Default::default(),
+            position: Default::default(),
         }
     }
 }
@@ -521,6 +527,16 @@ impl VisionConfig {
             && (self.models.keypoints.is_none() || self.models.contact.is_none())
         {
             p.push("vision.contact_source", "\"model\" needs [vision.models.keypoints] and [vision.models.contact]");
+        }
+        self.contact_filter.validate(p);
+        self.position.validate(p);
+        if self.position.source == crate::vision_config::PositionSource::Triangulation
+            && self.models.keypoints.is_none()
+        {
+            p.push(
+                "vision.position.source",
+                "\"triangulation\" needs [vision.models.keypoints]: it triangulates the keypoints",
+            );
         }
     }
 }

@@ -26,3 +26,4 @@ pub mod robot_io;
 pub mod transport;
 pub mod validate;
 pub mod vision;
+pub mod vision_config;

@@ -30,6 +30,20 @@ pub fn estimator_params(config: &Config) -> anyhow::Result<(EstimatorParams, Opt
     Ok((params, note))
 }
 
+/// The stereo calibration of every demonstration the live twin plays (its viewpoint's camera),
+/// by demonstration id: what vision-inference triangulates keypoints with.
+pub fn stereo_calibrations(
+    config: &Config,
+) -> anyhow::Result<HashMap<u32, haptics_runtime::vision::stereo::StereoCalibration>> {
+    let scenario = Scenario::load(&config.twin.scenario).context("twin.scenario")?;
+    let mut out = HashMap::new();
+    for demo in scenario.demos_in(config.twin.split) {
+        let camera = haptics_lab::twin::render::StereoCamera::new(&scenario.spec().viewpoints[demo.viewpoint])?;
+        out.insert(demo.id, camera.calibration());
+    }
+    Ok(out)
+}
+
 fn live_simulation(config: &Config) -> anyhow::Result<(Scenario, Simulation)> {
     let scenario = Scenario::load(&config.twin.scenario).context("twin.scenario")?;
     let schedule = scenario.demo_ids(config.twin.split);

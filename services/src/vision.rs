@@ -20,6 +20,7 @@ use haptics_runtime::config::{ContactSource, VisionConfig};
 use haptics_runtime::contract::{GroundTruth, VisionEstimate, vision_flags, vision_stage};
 use haptics_runtime::inference::{self, OnnxModel};
 use haptics_runtime::latency::StageSet;
+use haptics_runtime::vision::stereo::StereoCalibration;
 use haptics_runtime::vision::{self, Pipeline, View};
 use haptics_runtime::{clock, lifecycle};
 use std::collections::VecDeque;
@@ -84,6 +85,44 @@ pub fn load_pipeline(v: &VisionConfig) -> anyhow::Result<Option<Pipeline<OnnxMod
     Ok(Some(pipeline))
 }
 
+/// The stereo calibration of each demonstration: `[vision.position.calibration]` (a rig: one
+/// calibration for every frame), else with the twin as the camera the scenario's viewpoint of
+/// each demonstration; empty when the position is not triangulated (nothing to look up).
+fn stereo_calibrations(config: &haptics_runtime::config::Config) -> anyhow::Result<Calibrations> {
+    use haptics_runtime::config::CameraSource;
+    use haptics_runtime::vision_config::PositionSource;
+    if let Some(c) = &config.vision.position.calibration {
+        return Ok(Calibrations::Fixed(c.calibration()));
+    }
+    if config.vision.position.source != PositionSource::Triangulation {
+        return Ok(Calibrations::None);
+    }
+    anyhow::ensure!(
+        config.camera.source == CameraSource::Twin,
+        "vision.position.source = \"triangulation\" needs [vision.position.calibration] unless camera.source = \"twin\""
+    );
+    Ok(Calibrations::ByDemo(
+        crate::twin_source::stereo_calibrations(config).context("stereo calibration of the twin's viewpoints")?,
+    ))
+}
+
+/// Where a frame's stereo calibration comes from.
+enum Calibrations {
+    None,
+    Fixed(StereoCalibration),
+    ByDemo(std::collections::HashMap<u32, StereoCalibration>),
+}
+
+impl Calibrations {
+    fn get(&self, demo_id: u32) -> Option<&StereoCalibration> {
+        match self {
+            Calibrations::None => None,
+            Calibrations::Fixed(c) => Some(c),
+            Calibrations::ByDemo(m) => m.get(&demo_id),
+        }
+    }
+}
+
 /// The vision-inference process.
 pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let started = common::start(args, SERVICE)?;
@@ -102,6 +141,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     ];
     let total = stages.add("vision.total");
     let mut pipeline = load_pipeline(&config.vision).context("vision models")?;
+    let mut post = vision::postprocess(&config.vision);
+    let calibrations = stereo_calibrations(config)?;
     if let Some(cpu) = config.vision.cpu {
         for r in lifecycle::make_realtime(Some(cpu), None, false).refused {
             common::warn(SERVICE, r);
@@ -155,7 +196,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                     height: header.height_px as usize,
                     row_stride: header.row_stride_bytes as usize,
                 };
-                match p.process(&view(left), &view(right), &clock::now_ns, &mut estimate) {
+                let outcome = p.process(&view(left), &view(right), &clock::now_ns, &mut estimate);
+                match outcome {
                     Ok(outcome) => {
                         contact_low += outcome.contact_low_confidence as u64;
                         position_low += outcome.position_low_confidence as u64;
@@ -179,6 +221,10 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                         estimate.keypoints = Default::default();
                     }
                 }
+                // The contact filter and the triangulated position (also on a failed frame: time
+                // advances in the filter, nothing becomes valid).
+                let calibration = calibrations.get(estimate.demo_id);
+                post.apply(&mut estimate, calibration);
             }
             match config.vision.contact_source {
                 ContactSource::Model => {}

@@ -6,14 +6,20 @@
 //! - [`decode`]: DeepLabCut heatmap decoding, contact activations, position-model features.
 //! - [`model`]: what each model must look like (the descriptions model files are checked against);
 //! - [`pipeline`]: one stereo frame through keypoints → contact and position, with per-stage times.
+//! - [`contact_filter`]: a causal two-state forward filter over the per-frame contact probability.
+//! - [`stereo`]: the tool tip triangulated from the keypoints with the stereo calibration, and
+//!   its live normalisation.
 //!
 //! [`setup`] turns `[vision]` config into the model descriptions [`crate::inference`] checks
 //! files against and the [`pipeline::PipelineParams`].
 
+pub mod contact_filter;
 pub mod decode;
 pub mod model;
 pub mod pipeline;
+pub mod postprocess;
 pub mod preprocess;
+pub mod stereo;
 
 use crate::config::{ContactActivation, NormalisationConfig, VisionConfig};
 use crate::contract::{KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
@@ -22,6 +28,7 @@ use pipeline::{ContactStage, KeypointStage, PipelineParams};
 use preprocess::Normalisation;
 
 pub use pipeline::{FrameOutcome, Model, Pipeline, PipelineError};
+pub use postprocess::{PostProcess, RawValues};
 pub use preprocess::View;
 
 /// A model to load: its description and intra-op threads.
@@ -107,4 +114,14 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
         min_keypoint_score: v.min_keypoint_score as f32,
     };
     Some(VisionSetup { params, keypoints, contact, position })
+}
+
+/// The steps after the models for a (validated) `[vision]` config.
+pub fn postprocess(v: &VisionConfig) -> PostProcess {
+    PostProcess::new(
+        v.contact_filter.params(),
+        v.position.source == crate::vision_config::PositionSource::Triangulation,
+        v.position.position_box(),
+        v.min_keypoint_score as f32,
+    )
 }

@@ -12,6 +12,7 @@ use super::instrument::{self, Keypoints3};
 use crate::twin::scene::{SceneState, Viewpoint};
 use haptics_runtime::contract::KEYPOINT_NAMES;
 use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
+use haptics_runtime::vision::stereo::{PinholeView, StereoCalibration};
 
 /// Points closer to a camera centre than this (along its optical axis) are not projected.
 pub(crate) const NEAR_M: f64 = 0.005;
@@ -120,6 +121,18 @@ impl StereoCamera {
             cy_px: FRAME_HEIGHT_PX as f64 / 2.0,
         };
         Ok(Self { views: [view(-1.0), view(1.0)] })
+    }
+
+    /// This camera as the runtime's stereo calibration (what a rig's calibration file gives):
+    /// for triangulating keypoints into the base frame.
+    pub fn calibration(&self) -> StereoCalibration {
+        let view = |v: &View| PinholeView {
+            centre_m: [v.centre_m.x, v.centre_m.y, v.centre_m.z],
+            rotation: std::array::from_fn(|i| std::array::from_fn(|j| v.rot[(i, j)])),
+            focal_px: [v.focal_px; 2],
+            principal_px: [v.cx_px, v.cy_px],
+        };
+        StereoCalibration { left: view(&self.views[0]), right: view(&self.views[1]) }
     }
 
     /// The 16 keypoints (left 0..8, right 8..16) of the instrument; score 1.0 when visible inside

@@ -1,0 +1,150 @@
+#!/usr/bin/env python3
+"""Calibrates the vision service's steps after the models from TRAINING/VALIDATION frames only:
+
+- [vision.contact_filter]: onset/release rates from the sensor-contact sequences, the Gaussian
+  emission of the classifier's logit per true state, and max_evidence chosen by F1 on the same
+  frames (a grid; the filter below is the same arithmetic as runtime/src/vision/contact_filter.rs);
+- [vision.position] box_min_m / box_max_m: the mean over demonstrations of the true tip's
+  per-demonstration minimum and maximum (what the paper's Eq. 4 normalises by, estimated before
+  the demonstration is seen).
+
+Input: vision_frames.csv written by
+  haptics eval --suite S --contact vision --split validation --report DIR
+(with the contact filter disabled, so p_raw is the classifier's own output).
+Usage: python3 models/calibrate_vision.py DIR/vision_frames.csv --out models/results/vision_calibration_S.json
+Needs numpy only.
+"""
+import argparse
+import json
+import math
+
+import numpy as np
+
+P_FLOOR = 1e-6
+
+
+def logit(p):
+    p = np.clip(p, P_FLOOR, 1 - P_FLOOR)
+    return np.log(p / (1 - p))
+
+
+def load(path):
+    rows = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8", missing_values="", filling_values=np.nan)
+    return rows
+
+
+def filter_demo(t_ns, p, params):
+    """The runtime's filter over one demonstration; returns the filtered p (nan when p is nan)."""
+    onset, release = params["onset_rate_per_s"], params["release_rate_per_s"]
+    fm, fs = params["free_logit"]
+    cm, cs = params["contact_logit"]
+    bound = params["max_evidence"]
+    lo, hi = float(logit(0.0)), float(logit(1.0))
+    log_odds = float(logit(onset / (onset + release)))
+    last = None
+    out = np.full(len(p), np.nan)
+    for i, (t, pi) in enumerate(zip(t_ns, p)):
+        q = 1 / (1 + math.exp(-log_odds))
+        dt = 0.0 if last is None else max(t - last, 0) * 1e-9
+        last = t if last is None else max(t, last)
+        a = -math.expm1(-onset * dt)
+        b = -math.expm1(-release * dt)
+        prior = q * (1 - b) + (1 - q) * a
+        log_odds = float(logit(prior))
+        if not np.isfinite(pi):
+            continue
+        x = float(logit(pi))
+        ev = (-0.5 * ((x - cm) / cs) ** 2 - math.log(cs)) - (-0.5 * ((x - fm) / fs) ** 2 - math.log(fs))
+        log_odds += min(max(ev, -bound), bound)
+        log_odds = min(max(log_odds, lo), hi)
+        out[i] = 1 / (1 + math.exp(-log_odds))
+    return out
+
+
+def f1(pred, truth):
+    tp = np.sum(pred & truth)
+    fp = np.sum(pred & ~truth)
+    fn = np.sum(~pred & truth)
+    return 0.0 if tp == 0 else 2 * tp / (2 * tp + fp + fn)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("frames_csv")
+    ap.add_argument("--out")
+    args = ap.parse_args()
+    r = load(args.frames_csv)
+    demos = np.unique(r["demo"])
+    truth = r["truth_contact"].astype(bool)
+    p = r["p_raw"].astype(float)
+
+    # Rates: transitions per second spent in the state they leave.
+    onsets = releases = 0
+    t_free = t_contact = 0.0
+    for d in demos:
+        m = r["demo"] == d
+        t = r["capture_ns"][m] * 1e-9
+        c = truth[m]
+        dt = np.diff(t)
+        t_free += float(np.sum(dt[~c[:-1]]))
+        t_contact += float(np.sum(dt[c[:-1]]))
+        onsets += int(np.sum(~c[:-1] & c[1:]))
+        releases += int(np.sum(c[:-1] & ~c[1:]))
+    onset_rate = max(onsets, 1) / max(t_free, 1e-9)
+    release_rate = max(releases, 1) / max(t_contact, 1e-9)
+
+    valid = np.isfinite(p)
+    x = logit(p[valid])
+    tv = truth[valid]
+    free = [float(np.mean(x[~tv])), float(max(np.std(x[~tv]), 0.1))]
+    contact = [float(np.mean(x[tv])), float(max(np.std(x[tv]), 0.1))]
+    params = {
+        "onset_rate_per_s": onset_rate,
+        "release_rate_per_s": release_rate,
+        "free_logit": free,
+        "contact_logit": contact,
+    }
+
+    pred_raw = np.where(valid, p, 0.0) > 0.5
+    scores = {}
+    for bound in [0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0]:
+        params["max_evidence"] = bound
+        out = np.concatenate([filter_demo(r["capture_ns"][r["demo"] == d], p[r["demo"] == d], params) for d in demos])
+        # Frames in file order are grouped by demo already (the eval writes them so).
+        scores[bound] = f1(np.where(np.isfinite(out), out, 0.0) > 0.5, truth)
+    best = max(scores, key=lambda b: (scores[b], -b))
+    params["max_evidence"] = best
+
+    lo, hi = [], []
+    for d in demos:
+        m = r["demo"] == d
+        tip = np.stack([r["tip_true_x_m"][m], r["tip_true_y_m"][m], r["tip_true_z_m"][m]], axis=1)
+        lo.append(tip.min(axis=0))
+        hi.append(tip.max(axis=0))
+    box_min = np.mean(lo, axis=0).tolist()
+    box_max = np.mean(hi, axis=0).tolist()
+
+    result = {
+        "source": args.frames_csv,
+        "demos": [int(d) for d in demos],
+        "frames": int(len(truth)),
+        "contact_filter": params,
+        "f1_on_these_frames": {"classifier_alone": f1(pred_raw, truth), "by_max_evidence": {str(k): v for k, v in scores.items()}},
+        "position_box": {"box_min_m": box_min, "box_max_m": box_max},
+    }
+    print(json.dumps(result, indent=2))
+    print("\n[vision.contact_filter]\nenabled = true")
+    print(f"onset_rate_per_s = {onset_rate:.4g}\nrelease_rate_per_s = {release_rate:.4g}")
+    print(f"free_logit = [{free[0]:.4g}, {free[1]:.4g}]\ncontact_logit = [{contact[0]:.4g}, {contact[1]:.4g}]")
+    print(f"max_evidence = {best}")
+    print("\n[vision.position]\nsource = \"triangulation\"")
+    print("box_min_m = [" + ", ".join(f"{v:.5f}" for v in box_min) + "]")
+    print("box_max_m = [" + ", ".join(f"{v:.5f}" for v in box_max) + "]")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+            f.write("\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+//! `[vision.contact_filter]` and `[vision.position]`: what the vision service does after the
+//! models (config/README.md documents every key). Parsed here, validated with key paths, and
+//! turned into the pure [`crate::vision::contact_filter`] / [`crate::vision::stereo`] types.
+
+use crate::validate::Problems;
+use crate::vision::contact_filter::ContactFilterParams;
+use crate::vision::stereo::{PinholeView, PositionBox, StereoCalibration};
+use serde::Deserialize;
+
+/// `[vision.contact_filter]`: the two-state forward filter over the contact probability.
+/// Absent or `enabled = false`: the classifier's probability is published as it is.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactFilterConfig {
+    pub enabled: bool,
+    pub onset_rate_per_s: f64,
+    pub release_rate_per_s: f64,
+    /// `[mean, std]` of the classifier's logit while free.
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub free_logit: [f64; 2],
+    /// `[mean, std]` of the classifier's logit while in contact.
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub contact_logit: [f64; 2],
+    pub max_evidence: f64,
+}
+
+impl Default for ContactFilterConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            onset_rate_per_s: 0.2,
+            release_rate_per_s: 0.2,
+            free_logit: [-5.0, 3.0],
+            contact_logit: [5.0, 3.0],
+            max_evidence: 4.0,
+        }
+    }
+}
+
+impl ContactFilterConfig {
+    /// The filter's parameters when enabled.
+    pub fn params(&self) -> Option<ContactFilterParams> {
+        self.enabled.then_some(ContactFilterParams {
+            onset_rate_per_s: self.onset_rate_per_s,
+            release_rate_per_s: self.release_rate_per_s,
+            free_logit: self.free_logit,
+            contact_logit: self.contact_logit,
+            max_evidence: self.max_evidence,
+        })
+    }
+
+    pub fn validate(&self, p: &mut Problems) {
+        let key = "vision.contact_filter";
+        p.range(&format!("{key}.onset_rate_per_s"), self.onset_rate_per_s, 1e-6, 1e3);
+        p.range(&format!("{key}.release_rate_per_s"), self.release_rate_per_s, 1e-6, 1e3);
+        for (name, [mean, std]) in [("free_logit", self.free_logit), ("contact_logit", self.contact_logit)] {
+            p.range(&format!("{key}.{name}[0]"), mean, -20.0, 20.0);
+            p.range(&format!("{key}.{name}[1]"), std, 1e-3, 20.0);
+        }
+        p.range(&format!("{key}.max_evidence"), self.max_evidence, 0.0, 50.0);
+    }
+}
+
+/// Where the normalised position comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PositionSource {
+    /// `[vision.models.position]`: the learned net on the 16 keypoints.
+    #[default]
+    Model,
+    /// The keypoints triangulated with the stereo calibration, normalised by the box.
+    Triangulation,
+}
+
+impl PositionSource {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PositionSource::Model => "model",
+            PositionSource::Triangulation => "triangulation",
+        }
+    }
+}
+
+/// One calibrated view: `centre_m` and `rotation` (row-major 3×3; rows are the camera's x, y, z
+/// axes) in the robot base frame, intrinsics in frame pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewCalibrationConfig {
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub centre_m: [f64; 3],
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub rotation: [f64; 9],
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub focal_px: [f64; 2],
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub principal_px: [f64; 2],
+}
+
+impl ViewCalibrationConfig {
+    fn view(&self) -> PinholeView {
+        let r = self.rotation;
+        PinholeView {
+            centre_m: self.centre_m,
+            rotation: [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]],
+            focal_px: self.focal_px,
+            principal_px: self.principal_px,
+        }
+    }
+
+    fn validate(&self, key: &str, p: &mut Problems) {
+        for (i, v) in self.centre_m.iter().enumerate() {
+            p.range(&format!("{key}.centre_m[{i}]"), *v, -10.0, 10.0);
+        }
+        for (i, v) in self.focal_px.iter().enumerate() {
+            p.range(&format!("{key}.focal_px[{i}]"), *v, 1.0, 1e5);
+        }
+        for (i, v) in self.principal_px.iter().enumerate() {
+            p.range(&format!("{key}.principal_px[{i}]"), *v, -1e4, 1e4);
+        }
+        let r = self.rotation;
+        if !r.iter().all(|v| v.is_finite()) {
+            p.push(format!("{key}.rotation"), "must be 9 finite numbers (row-major 3×3)");
+            return;
+        }
+        // Orthonormal rows: R·Rᵀ = I.
+        let worst = (0..3)
+            .flat_map(|i| (0..3).map(move |j| (i, j)))
+            .map(|(i, j)| {
+                let dot: f64 = (0..3).map(|k| r[3 * i + k] * r[3 * j + k]).sum();
+                (dot - f64::from(u8::from(i == j))).abs()
+            })
+            .fold(0.0, f64::max);
+        if worst > 1e-3 {
+            p.push(
+                format!("{key}.rotation"),
+                format!("must be a rotation (rows orthonormal), R·Rᵀ is off I by {worst:.3}"),
+            );
+        }
+    }
+}
+
+/// `[vision.position.calibration]`: the stereo camera in the robot base frame.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StereoCalibrationConfig {
+    pub left: ViewCalibrationConfig,
+    pub right: ViewCalibrationConfig,
+}
+
+impl StereoCalibrationConfig {
+    pub fn calibration(&self) -> StereoCalibration {
+        StereoCalibration { left: self.left.view(), right: self.right.view() }
+    }
+}
+
+/// `[vision.position]`: the published normalised position.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PositionConfig {
+    pub source: PositionSource,
+    /// The normalisation box (robot base frame): `(p − box_min_m) / (box_max_m − box_min_m)`.
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub box_min_m: [f64; 3],
+    #[serde(deserialize_with = "crate::validate::exact")]
+    pub box_max_m: [f64; 3],
+    /// The stereo calibration; absent with the twin as the world: the scenario's viewpoint of
+    /// each demonstration.
+    pub calibration: Option<StereoCalibrationConfig>,
+}
+
+impl Default for PositionConfig {
+    fn default() -> Self {
+        Self {
+            source: PositionSource::Model,
+            box_min_m: [-0.02, -0.02, -0.14],
+            box_max_m: [0.02, 0.02, -0.1],
+            calibration: None,
+        }
+    }
+}
+
+impl PositionConfig {
+    pub fn position_box(&self) -> PositionBox {
+        PositionBox { min_m: self.box_min_m, max_m: self.box_max_m }
+    }
+
+    pub fn validate(&self, p: &mut Problems) {
+        let key = "vision.position";
+        for i in 0..3 {
+            p.ordered(&format!("{key}.box_min_m[{i}]..box_max_m[{i}]"), self.box_min_m[i], self.box_max_m[i]);
+        }
+        if let Some(c) = &self.calibration {
+            c.left.validate(&format!("{key}.calibration.left"), p);
+            c.right.validate(&format!("{key}.calibration.right"), p);
+        }
+    }
+}
