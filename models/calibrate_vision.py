@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Calibrates the vision service's steps after the models from TRAINING/VALIDATION frames only:
 
-- [vision.contact_filter]: onset/release rates from the sensor-contact sequences, the Gaussian
-  emission of the classifier's logit per true state, and max_evidence chosen by F1 on the same
+- [vision.contact_filter]: onset/release rates from the sensor-contact sequences, the evidence
+  `logit_scale·logit + logit_offset` by logistic regression of the true state on the classifier's
+  logit (the fitting set's prior log-odds removed), and max_evidence chosen by F1 on the same
   frames (a grid; the filter below is the same arithmetic as runtime/src/vision/contact_filter.rs);
 - [vision.position] box_min_m / box_max_m: the mean over demonstrations of the true tip's
   per-demonstration minimum and maximum (what the paper's Eq. 4 normalises by, estimated before
@@ -36,8 +37,7 @@ def load(path):
 def filter_demo(t_ns, p, params):
     """The runtime's filter over one demonstration; returns the filtered p (nan when p is nan)."""
     onset, release = params["onset_rate_per_s"], params["release_rate_per_s"]
-    fm, fs = params["free_logit"]
-    cm, cs = params["contact_logit"]
+    scale, offset = params["logit_scale"], params["logit_offset"]
     bound = params["max_evidence"]
     lo, hi = float(logit(0.0)), float(logit(1.0))
     log_odds = float(logit(onset / (onset + release)))
@@ -54,11 +54,23 @@ def filter_demo(t_ns, p, params):
         if not np.isfinite(pi):
             continue
         x = float(logit(pi))
-        ev = (-0.5 * ((x - cm) / cs) ** 2 - math.log(cs)) - (-0.5 * ((x - fm) / fs) ** 2 - math.log(fs))
+        ev = scale * x + offset
         log_odds += min(max(ev, -bound), bound)
         log_odds = min(max(log_odds, lo), hi)
         out[i] = 1 / (1 + math.exp(-log_odds))
     return out
+
+
+def logistic_fit(x, y, iters=50):
+    """p(y=1|x) = sigmoid(a·x + b) by Newton's method (a small ridge keeps it finite when separable)."""
+    w = np.zeros(2)
+    X = np.stack([x, np.ones_like(x)], axis=1)
+    for _ in range(iters):
+        p = 1 / (1 + np.exp(-(X @ w)))
+        g = X.T @ (p - y) + 1e-3 * w
+        H = (X * (p * (1 - p))[:, None]).T @ X + 1e-3 * np.eye(2)
+        w -= np.linalg.solve(H, g)
+    return float(w[0]), float(w[1])
 
 
 def f1(pred, truth):
@@ -96,24 +108,39 @@ def main():
     valid = np.isfinite(p)
     x = logit(p[valid])
     tv = truth[valid]
-    free = [float(np.mean(x[~tv])), float(max(np.std(x[~tv]), 0.1))]
-    contact = [float(np.mean(x[tv])), float(max(np.std(x[tv]), 0.1))]
+    a, b = logistic_fit(x, tv.astype(float))
+    prior = float(np.mean(tv))
+    offset = b - math.log(prior / (1 - prior))
     params = {
         "onset_rate_per_s": onset_rate,
         "release_rate_per_s": release_rate,
-        "free_logit": free,
-        "contact_logit": contact,
+        "logit_scale": a,
+        "logit_offset": offset,
     }
 
     pred_raw = np.where(valid, p, 0.0) > 0.5
+    f1_raw = f1(pred_raw, truth)
+    # The measured rates and the logistic evidence are the model; how sticky the filter may be
+    # (a multiplier on both rates: frames near a transition are not independent given the
+    # state), how sharp the evidence is and its bound are chosen by F1 on these same frames.
     scores = {}
-    for bound in [0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0]:
-        params["max_evidence"] = bound
-        out = np.concatenate([filter_demo(r["capture_ns"][r["demo"] == d], p[r["demo"] == d], params) for d in demos])
-        # Frames in file order are grouped by demo already (the eval writes them so).
-        scores[bound] = f1(np.where(np.isfinite(out), out, 0.0) > 0.5, truth)
-    best = max(scores, key=lambda b: (scores[b], -b))
-    params["max_evidence"] = best
+    for rate_mult in [1.0, 3.0, 10.0, 30.0, 100.0]:
+        for sharpen in [1.0, 2.0]:
+            for bound in [1.0, 2.0, 4.0, 8.0]:
+                trial = {
+                    "onset_rate_per_s": onset_rate * rate_mult,
+                    "release_rate_per_s": release_rate * rate_mult,
+                    "logit_scale": a * sharpen,
+                    "logit_offset": offset * sharpen,
+                    "max_evidence": bound,
+                }
+                out = np.concatenate([filter_demo(r["capture_ns"][r["demo"] == d], p[r["demo"] == d], trial) for d in demos])
+                scores[(rate_mult, sharpen, bound)] = (f1(np.where(np.isfinite(out), out, 0.0) > 0.5, truth), trial)
+    best = max(scores, key=lambda k: scores[k][0])
+    params = scores[best][1]
+    f1_filter = scores[best][0]
+    # Enabled only for a gain above a few frames' worth (ties are noise).
+    enabled = f1_filter > f1_raw + 0.002
 
     lo, hi = [], []
     for d in demos:
@@ -129,15 +156,21 @@ def main():
         "demos": [int(d) for d in demos],
         "frames": int(len(truth)),
         "contact_filter": params,
-        "f1_on_these_frames": {"classifier_alone": f1(pred_raw, truth), "by_max_evidence": {str(k): v for k, v in scores.items()}},
+        "f1_on_these_frames": {
+            "classifier_alone": f1_raw,
+            "filter_best": f1_filter,
+            "grid (rate_mult, sharpen, max_evidence)": {str(k): v[0] for k, v in scores.items()},
+        },
+        "enabled": bool(enabled),
         "position_box": {"box_min_m": box_min, "box_max_m": box_max},
     }
     print(json.dumps(result, indent=2))
-    print("\n[vision.contact_filter]\nenabled = true")
-    print(f"onset_rate_per_s = {onset_rate:.4g}\nrelease_rate_per_s = {release_rate:.4g}")
-    print(f"free_logit = [{free[0]:.4g}, {free[1]:.4g}]\ncontact_logit = [{contact[0]:.4g}, {contact[1]:.4g}]")
-    print(f"max_evidence = {best}")
-    print("\n[vision.position]\nsource = \"triangulation\"")
+    print(f"\n# F1 on these frames: classifier alone {f1_raw:.4f}, with the filter {f1_filter:.4f}")
+    print(f"[vision.contact_filter]\nenabled = {str(enabled).lower()}")
+    print(f"onset_rate_per_s = {params['onset_rate_per_s']:.4g}\nrelease_rate_per_s = {params['release_rate_per_s']:.4g}")
+    print(f"logit_scale = {params['logit_scale']:.4g}\nlogit_offset = {params['logit_offset']:.4g}")
+    print(f"max_evidence = {params['max_evidence']}")
+    print("\n[vision.position]  # source: whichever haptics eval measures more accurate")
     print("box_min_m = [" + ", ".join(f"{v:.5f}" for v in box_min) + "]")
     print("box_max_m = [" + ", ".join(f"{v:.5f}" for v in box_max) + "]")
     if args.out:

@@ -15,12 +15,10 @@ pub struct ContactFilterConfig {
     pub enabled: bool,
     pub onset_rate_per_s: f64,
     pub release_rate_per_s: f64,
-    /// `[mean, std]` of the classifier's logit while free.
-    #[serde(deserialize_with = "crate::validate::exact")]
-    pub free_logit: [f64; 2],
-    /// `[mean, std]` of the classifier's logit while in contact.
-    #[serde(deserialize_with = "crate::validate::exact")]
-    pub contact_logit: [f64; 2],
+    /// Evidence (nats) per unit of the classifier's logit.
+    pub logit_scale: f64,
+    /// Evidence (nats) at logit 0.
+    pub logit_offset: f64,
     pub max_evidence: f64,
 }
 
@@ -30,8 +28,8 @@ impl Default for ContactFilterConfig {
             enabled: false,
             onset_rate_per_s: 0.2,
             release_rate_per_s: 0.2,
-            free_logit: [-5.0, 3.0],
-            contact_logit: [5.0, 3.0],
+            logit_scale: 1.0,
+            logit_offset: 0.0,
             max_evidence: 4.0,
         }
     }
@@ -43,8 +41,8 @@ impl ContactFilterConfig {
         self.enabled.then_some(ContactFilterParams {
             onset_rate_per_s: self.onset_rate_per_s,
             release_rate_per_s: self.release_rate_per_s,
-            free_logit: self.free_logit,
-            contact_logit: self.contact_logit,
+            logit_scale: self.logit_scale,
+            logit_offset: self.logit_offset,
             max_evidence: self.max_evidence,
         })
     }
@@ -53,10 +51,8 @@ impl ContactFilterConfig {
         let key = "vision.contact_filter";
         p.range(&format!("{key}.onset_rate_per_s"), self.onset_rate_per_s, 1e-6, 1e3);
         p.range(&format!("{key}.release_rate_per_s"), self.release_rate_per_s, 1e-6, 1e3);
-        for (name, [mean, std]) in [("free_logit", self.free_logit), ("contact_logit", self.contact_logit)] {
-            p.range(&format!("{key}.{name}[0]"), mean, -20.0, 20.0);
-            p.range(&format!("{key}.{name}[1]"), std, 1e-3, 20.0);
-        }
+        p.range(&format!("{key}.logit_scale"), self.logit_scale, 0.0, 100.0);
+        p.range(&format!("{key}.logit_offset"), self.logit_offset, -100.0, 100.0);
         p.range(&format!("{key}.max_evidence"), self.max_evidence, 0.0, 50.0);
     }
 }
@@ -193,5 +189,48 @@ impl PositionConfig {
             c.left.validate(&format!("{key}.calibration.left"), p);
             c.right.validate(&format!("{key}.calibration.right"), p);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::config::{Config, ConfigLoadError};
+    use std::path::Path;
+
+    fn problems(text: &str) -> Vec<String> {
+        match Config::from_toml_str(text, Path::new("t.toml")) {
+            Ok(_) => vec![],
+            Err(ConfigLoadError::Invalid { problems, .. }) => problems.iter().map(|p| p.to_string()).collect(),
+            Err(e) => vec![e.to_string()],
+        }
+    }
+
+    #[test]
+    fn absent_sections_keep_the_classifier_and_the_model() {
+        let c = Config::from_toml_str("", Path::new("t.toml")).unwrap();
+        assert_eq!(c.vision.contact_filter.params(), None);
+        assert_eq!(c.vision.position.source, super::PositionSource::Model);
+    }
+
+    #[test]
+    fn bad_values_name_their_keys() {
+        let p = problems("[vision.contact_filter]\nenabled = true\nonset_rate_per_s = nan\nmax_evidence = -1.0\n");
+        assert!(p.iter().any(|m| m.contains("vision.contact_filter.onset_rate_per_s")), "{p:?}");
+        assert!(p.iter().any(|m| m.contains("vision.contact_filter.max_evidence")), "{p:?}");
+        let p = problems("[vision.position]\nbox_min_m = [0.0, 0.0, 0.0]\nbox_max_m = [1.0, 0.0, 1.0]\n");
+        assert!(p.iter().any(|m| m.contains("box_min_m[1]")), "{p:?}");
+        let p = problems("[vision.position]\nsource = \"triangulation\"\n");
+        assert!(p.iter().any(|m| m.contains("vision.position.source")), "{p:?}");
+        let view = "{ centre_m = [0.0, 0.0, 0.0], rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0], focal_px = [700.0, 700.0], principal_px = [480.0, 270.0] }";
+        let p = problems(&format!("[vision.position.calibration]\nleft = {view}\nright = {view}\n"));
+        assert!(p.iter().any(|m| m.contains("vision.position.calibration.left.rotation")), "{p:?}");
+    }
+
+    #[test]
+    fn unknown_keys_and_short_arrays_are_refused() {
+        let p = problems("[vision.contact_filter]\nenable = true\n");
+        assert!(p.iter().any(|m| m.contains("enable")), "{p:?}");
+        let p = problems("[vision.position]\nbox_min_m = [0.0, 0.0]\n");
+        assert!(!p.is_empty(), "a 2-element box must be refused");
     }
 }

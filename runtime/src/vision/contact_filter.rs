@@ -1,7 +1,9 @@
 //! A causal two-state (free / in contact) forward filter over the contact classifier's per-frame
 //! probability: an HMM whose state switches as a continuous-time Markov chain (onset and release
-//! rates per second, so the filter is the same at any frame rate or stride) and whose emission is
-//! a Gaussian on the classifier's logit per state. Each frame costs a few flops.
+//! rates per second, so the filter is the same at any frame rate or stride) and whose per-frame
+//! evidence (log-likelihood ratio) is linear in the classifier's logit, `scale·logit + offset`
+//! (logistic calibration: monotone, unlike per-state Gaussians of unequal width). Each frame
+//! costs a few flops.
 //!
 //! Why: a frame-by-frame threshold flips on single-frame errors; contact lasts seconds, so one
 //! confident frame against the current state is weak evidence. The per-frame evidence is bounded
@@ -18,10 +20,10 @@ pub struct ContactFilterParams {
     pub onset_rate_per_s: f64,
     /// Contact → free switching rate (1/s).
     pub release_rate_per_s: f64,
-    /// Logit of the classifier's probability while free: mean, std.
-    pub free_logit: [f64; 2],
-    /// Logit of the classifier's probability while in contact: mean, std.
-    pub contact_logit: [f64; 2],
+    /// Evidence per unit of the classifier's logit.
+    pub logit_scale: f64,
+    /// Evidence at logit 0 (nats).
+    pub logit_offset: f64,
     /// Bound on one frame's log-likelihood ratio (nats).
     pub max_evidence: f64,
 }
@@ -42,11 +44,6 @@ pub struct ContactFilter {
 fn logit(p: f64) -> f64 {
     let p = p.clamp(P_FLOOR, 1.0 - P_FLOOR);
     (p / (1.0 - p)).ln()
-}
-
-fn log_gauss(x: f64, [mean, std]: [f64; 2]) -> f64 {
-    let z = (x - mean) / std;
-    -0.5 * z * z - std.ln()
 }
 
 impl ContactFilter {
@@ -85,7 +82,7 @@ impl ContactFilter {
         self.log_odds = logit(prior);
         let p = probability.filter(|p| p.is_finite())?;
         let x = logit(p);
-        let evidence = log_gauss(x, self.params.contact_logit) - log_gauss(x, self.params.free_logit);
+        let evidence = self.params.logit_scale * x + self.params.logit_offset;
         let bound = self.params.max_evidence;
         self.log_odds += evidence.clamp(-bound, bound);
         // Keeps the state recoverable: a posterior pinned at 0 or 1 would need unbounded evidence.
@@ -104,8 +101,8 @@ mod tests {
         ContactFilterParams {
             onset_rate_per_s: 0.2,
             release_rate_per_s: 0.2,
-            free_logit: [-4.0, 2.0],
-            contact_logit: [4.0, 2.0],
+            logit_scale: 1.0,
+            logit_offset: 0.0,
             max_evidence: 4.0,
         }
     }
@@ -166,7 +163,7 @@ mod tests {
         let mut f = ContactFilter::new(p);
         run(&mut f, &[Some(0.99); 10]);
         f.reset();
-        // Logit 0 is evidence 0 for symmetric emissions: the output is the prior 0.1 / 0.4.
+        // Logit 0 is evidence 0 at offset 0: the output is the prior 0.1 / 0.4.
         let out = f.update(0, Some(0.5)).unwrap();
         assert!((out - 0.25).abs() < 1e-9, "{out}");
     }

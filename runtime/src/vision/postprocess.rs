@@ -86,8 +86,8 @@ mod tests {
         ContactFilterParams {
             onset_rate_per_s: 0.2,
             release_rate_per_s: 0.2,
-            free_logit: [-4.0, 2.0],
-            contact_logit: [4.0, 2.0],
+            logit_scale: 1.0,
+            logit_offset: 0.0,
             max_evidence: 4.0,
         }
     }
