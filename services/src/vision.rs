@@ -92,7 +92,7 @@ fn stereo_calibrations(config: &haptics_runtime::config::Config) -> anyhow::Resu
     use haptics_runtime::config::CameraSource;
     use haptics_runtime::vision_config::PositionSource;
     if let Some(c) = &config.vision.position.calibration {
-        return Ok(Calibrations::Fixed(c.calibration()));
+        return Ok(Calibrations::Fixed(Box::new(c.calibration())));
     }
     if config.vision.position.source != PositionSource::Triangulation {
         return Ok(Calibrations::None);
@@ -109,7 +109,7 @@ fn stereo_calibrations(config: &haptics_runtime::config::Config) -> anyhow::Resu
 /// Where a frame's stereo calibration comes from.
 enum Calibrations {
     None,
-    Fixed(StereoCalibration),
+    Fixed(Box<StereoCalibration>),
     ByDemo(std::collections::HashMap<u32, StereoCalibration>),
 }
 

@@ -350,17 +350,18 @@ fn a_bad_scenario_fails_before_any_service_starts() {
     assert!(!output.contains("started"), "no service may start:\n{output}");
 }
 
-/// The main job (config/default.toml: the twin, real ONNX keypoint, contact and position models,
-/// vision on) for 60 s on the machine's cores: not one fade. 60 s of run time would push this
-/// suite past ~2 min, hence ignored by default. On a machine loaded beyond its cores by other
-/// jobs the frames can age past `force.estimator.vision_stale_ms` (250 ms) and fade on
-/// VISION_STALE (a true stale, not a spurious one): the failure message gives the faulted ticks
-/// by bit and the load average.
+/// The whole pipeline with vision (the twin, real ONNX keypoint, contact and position models) for
+/// 60 s on the machine's 2 cores, scheduled as the rig guide says: not one fade. On a machine
+/// loaded beyond its cores by other real-time work the frames could still age past
+/// `force.estimator.vision_stale_ms` (250 ms) and fade on VISION_STALE (a true stale, not a
+/// spurious one): the failure message gives the faulted ticks by bit and the load average.
 #[test]
-#[ignore = "60 s; run with --ignored"]
 fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let s = start_with("default.toml", "fvision", 60.0);
+    // The rig's schedule (config/two-core-rig.toml): vision and camera at real-time priorities
+    // below the 1 kHz loops, on the other core, so the test machine's other work cannot starve
+    // them into staleness.
+    let s = start_with("two-core-rig.toml", "fvision", 60.0);
     let (code, output) = s.run.finish(Duration::from_secs(150));
     assert_eq!(code, 0, "{output}");
     let ticks = read_recording(&s.record);
