@@ -307,11 +307,16 @@ fn eval_jobs_zero_is_refused() {
 }
 
 #[test]
-fn restart_on_failure_is_refused_with_the_reason() {
-    let (dir, config) = config_with("restart", "[run.supervision]\non_failure = \"restart\"\n");
+fn a_restart_policy_for_force_synthesis_or_an_unknown_service_is_refused_by_key() {
+    let (dir, config) = config_with(
+        "restart",
+        "[run.supervision.services]\nforce-synthesis = \"restart\"\nvison-inference = \"restart\"\n",
+    );
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
-    assert!(output.contains("run.supervision.on_failure") && output.contains("not supported"), "{output}");
+    assert!(output.contains("run.supervision.services.force-synthesis") && output.contains("cannot be restarted"), "{output}");
+    assert!(output.contains("run.supervision.services.vison-inference") && output.contains("unknown service"), "{output}");
+    assert!(!output.contains("started kinematics"), "a service started:\n{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -195,3 +195,39 @@ fn a_twin_video_replays_with_its_kinematics_and_matches_the_png_path() {
     assert!((f1_png - f1_gst).abs() <= 0.02, "F1 png {f1_png} vs gstreamer {f1_gst} on {} frames", both.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A pipeline naming an element no installed plugin provides, and one that fails when it starts
+/// (a file that does not exist): `haptics run` ends before the run with one error naming the
+/// config key and the element.
+#[test]
+fn a_missing_element_and_a_failing_pipeline_are_named_by_key_and_element() {
+    let dir = scratch_dir("gst-errors");
+    let good = "videotestsrc ! video/x-raw,framerate=30/1,width=640,height=480";
+    for (name, left, key, element) in [
+        ("missing", "nosuchelementxyz ! video/x-raw", "camera.gstreamer.left", "nosuchelementxyz"),
+        ("failing", "filesrc location=/nonexistent/haptics.mkv ! matroskademux ! jpegdec", "camera.gstreamer.left", "filesrc"),
+    ] {
+        let instance = unique_instance(&format!("gst-{name}"));
+        let config = write_config(
+            &dir,
+            &format!("{name}.toml"),
+            &format!(
+                "[run]\ninstance = \"{instance}\"\n[camera]\nsource = \"gstreamer\"\n[camera.gstreamer]\nleft = \"{left}\"\nright = \"{good}\"\n\
+                 [vision]\ncontact_source = \"ground-truth-benchmark\"\n"
+            ),
+        );
+        let (code, output) = haptics_tests::run_bin(
+            "haptics",
+            &["run", "--config", config.to_str().unwrap(), "--duration", "5"],
+            Duration::from_secs(120),
+        );
+        assert_ne!(code, 0, "{name}: the run must fail:\n{output}");
+        let line = output
+            .lines()
+            .find(|l| l.contains(key) && l.contains(element))
+            .unwrap_or_else(|| panic!("{name}: no line naming {key} and {element}:\n{output}"));
+        println!("{name}: {line}");
+        assert!(!output.contains("all services ready"), "{name}: the run must not start:\n{output}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
