@@ -23,10 +23,12 @@
 //!   an invalid position is not delivered. Also prints the paper's Table 1 (contact) and Table 2
 //!   (position) on the evaluated frames.
 //!
-//! Output: the tables on stdout, a progress bar on stderr, and with `--report DIR`: `eval.json`
-//! and SVG figures (force over time per method, stiffness fits).
+//! Output: the tables on stdout, a progress bar on stderr, and with `--report DIR`: `eval.json`,
+//! the tables as `tables.json` and the figures' data as `figures.json` (force over time per
+//! method, stiffness fits), drawn by `haptics report view DIR`.
 
-mod svg;
+mod figures;
+mod tables;
 mod vision;
 
 use crate::metrics::{ForceNrmse, MeanStd, force_nrmse, normalise_min_max, summarise_nrmse, summarise_stiffness};
@@ -46,7 +48,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
-use svg::{PALETTE, Panel, Series, Style};
 
 /// Default simulated vision latency (capture → estimate delivered to the force loop). Not a
 /// measurement yet (the vision models do not exist): an assumed budget of one 30 Hz frame period
@@ -91,7 +92,8 @@ pub struct EvalArgs {
     /// Contact source of the frames.
     #[arg(long, value_enum, default_value = "ground-truth")]
     pub contact: ContactMode,
-    /// Write eval.json and SVG figures into this directory.
+    /// Write eval.json, tables.json and figures.json (the figures' data; `haptics report view`
+    /// draws them) into this directory.
     #[arg(long)]
     pub report: Option<PathBuf>,
     /// Simulated capture → estimate latency of the vision stream in the causal replay.
@@ -618,102 +620,6 @@ fn report_json(
     })
 }
 
-fn norm3(v: &[f64; 3]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}
-
-fn write_figures(dir: &Path, demos: &[DemoEval]) -> anyhow::Result<Vec<PathBuf>> {
-    let mut written = Vec::new();
-    for d in demos {
-        let Some(p) = &d.plot else { continue };
-        let kind = match d.spec.kind {
-            DemoKind::Palpation => "palpation",
-            DemoKind::Retraction => "retraction",
-        };
-        for (proto, series) in [("offline", &p.offline), ("online", &p.online)] {
-            let component = |label: &str, f: fn(&[f64; 3]) -> f64| Panel {
-                title: format!("{label}, {proto}"),
-                x_label: "time (s)".into(),
-                y_label: format!("{label} (N)"),
-                series: std::iter::once(Series {
-                    label: "force sensor".into(),
-                    color: PALETTE[0],
-                    style: Style::Line,
-                    points: p.t_s.iter().zip(&p.truth).map(|(t, v)| (*t, f(v))).collect(),
-                })
-                .chain(Method::ALL.iter().map(|m| Series {
-                    label: m.name().into(),
-                    color: PALETTE[1 + m.index()],
-                    style: if *m == Method::CvKpsm { Style::Line } else { Style::Dashed },
-                    points: p.t_s.iter().zip(&series[m.index()]).map(|(t, v)| (*t, f(v))).collect(),
-                }))
-                .collect(),
-            };
-            let svg = svg::figure(
-                &format!("Demonstration {} ({kind}): estimated vs measured force, {proto}", d.spec.id),
-                &[component("‖F‖", norm3), component("F_z", |v| v[2])],
-                1,
-            );
-            let path = dir.join(format!("force_demo{}_{proto}.svg", d.spec.id));
-            std::fs::write(&path, svg).with_context(|| format!("write {}", path.display()))?;
-            written.push(path);
-        }
-        let panels: Vec<Panel> = (0..DIRECTIONS)
-            .map(|dir_i| {
-                let line = |fit: &DirectionalFit, pts: &[(f64, f64)]| -> Vec<(f64, f64)> {
-                    let Some(f) = fit.fits[dir_i] else { return Vec::new() };
-                    let (lo, hi) =
-                        pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
-                    if !lo.is_finite() {
-                        return Vec::new();
-                    }
-                    [lo, hi].iter().map(|s| (*s, f.k * s * 1e-3 + f.c)).collect()
-                };
-                let label = |name: &str, fit: &DirectionalFit| match fit.fits[dir_i] {
-                    Some(f) => format!("{name} k={:.0} N/m", f.k),
-                    None => format!("{name} (no fit)"),
-                };
-                Panel {
-                    title: ["X", "Y", "Z+ (tension)", "Z− (compression)"][dir_i].to_owned(),
-                    x_label: "displacement since onset s (mm)".into(),
-                    y_label: "force (N)".into(),
-                    series: vec![
-                        Series {
-                            label: "F sensor (C_FS)".into(),
-                            color: PALETTE[2],
-                            style: Style::Dots,
-                            points: p.scatter_fs[dir_i].clone(),
-                        },
-                        Series {
-                            label: "F_PSM (C_V)".into(),
-                            color: PALETTE[4],
-                            style: Style::Dots,
-                            points: p.scatter_psm[dir_i].clone(),
-                        },
-                        Series {
-                            label: label("C_FS-K_FS", &p.fit_fs),
-                            color: PALETTE[0],
-                            style: Style::Line,
-                            points: line(&p.fit_fs, &p.scatter_fs[dir_i]),
-                        },
-                        Series {
-                            label: label("C_V-K_PSM", &p.fit_psm),
-                            color: PALETTE[1],
-                            style: Style::Dashed,
-                            points: line(&p.fit_psm, &p.scatter_psm[dir_i]),
-                        },
-                    ],
-                }
-            })
-            .collect();
-        let svg = svg::figure(&format!("Demonstration {} ({kind}): stiffness fits F = k·s + c", d.spec.id), &panels, 2);
-        let path = dir.join(format!("stiffness_demo{}.svg", d.spec.id));
-        std::fs::write(&path, svg).with_context(|| format!("write {}", path.display()))?;
-        written.push(path);
-    }
-    Ok(written)
-}
-
 /// What one `haptics eval` evaluates, resolved from its arguments.
 struct EvalPlan {
     scenario: Scenario,
@@ -966,11 +872,22 @@ fn write_report(
         obj.insert("full_vision_position".into(), "learned: the position model's normalised position".into());
         obj.insert("frame_stride".into(), plan.stride.into());
     }
-    let path = dir.join("eval.json");
-    let tmp = dir.join("eval.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&value)?).with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))?;
-    let figures = write_figures(dir, demos)?;
-    println!("\nwrote {} and {} figures in {}", path.display(), figures.len(), dir.display());
+    write_json_atomically(&dir.join("eval.json"), &value)?;
+    write_json_atomically(&dir.join("tables.json"), &json!({"tables": tables::tables(plan, args, s, c)}))?;
+    let figures = figures::figures(demos);
+    write_json_atomically(&dir.join("figures.json"), &json!({"figures": figures}))?;
+    println!(
+        "\nwrote eval.json, tables.json and figures.json ({} figures) in {}; see them: haptics report view {0}",
+        figures.len(),
+        dir.display()
+    );
     Ok(())
+}
+
+fn write_json_atomically(path: &Path, value: &Value) -> anyhow::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, serde_json::to_string_pretty(value)?).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("rename to {}", path.display()))
 }

@@ -2,7 +2,8 @@
 //! finished run (no server, no network: uPlot, the page's script and the data are inlined):
 //! the per-stage table and HdrHistogram percentile plots from every `<service>.hlog` in DIR,
 //! each stage's p99 per second, the counters of `summary.json`, the recorded ticks (`--record`)
-//! and the SVG figures found in DIR (an eval's).
+//! and an eval's tables (`tables.json`, as HTML tables) and figures (`figures.json`, drawn with
+//! the same uPlot as the live view).
 
 use crate::view::stage_row;
 use anyhow::Context;
@@ -71,16 +72,15 @@ pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
         Err(_) => json!({}),
     };
     let ticks = args.record.as_deref().map(read_ticks).transpose()?;
-    let figures: Vec<String> = entries
-        .iter()
-        .filter(|p| p.extension().is_some_and(|e| e == "svg" || e == "png"))
-        .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
-        .collect();
+    // An eval's tables and figures' data (`haptics eval --report DIR`).
+    let tables = read_json_list(dir, "tables.json", "tables")?;
+    let figures = read_json_list(dir, "figures.json", "figures")?;
     let data = json!({
         "title": format!("haptics report: {}", dir.display()),
         "stages": stages,
         "counters": counters,
         "ticks": ticks,
+        "tables": tables,
         "figures": figures,
     });
     let (uplot_js, uplot_css) = crate::view_http::uplot_assets();
@@ -94,6 +94,21 @@ pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
     let out = dir.join("index.html");
     std::fs::write(&out, page).with_context(|| format!("cannot write {}", out.display()))?;
     Ok(out)
+}
+
+/// The array under `key` of `DIR/file`, or an empty one when the file does not exist.
+fn read_json_list(dir: &Path, file: &str, key: &str) -> anyhow::Result<Value> {
+    let path = dir.join(file);
+    let bytes = match std::fs::read(&path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(json!([])),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    let value: Value = serde_json::from_slice(&bytes).with_context(|| format!("{} does not parse", path.display()))?;
+    match value.get(key) {
+        Some(list @ Value::Array(_)) => Ok(list.clone()),
+        _ => anyhow::bail!("{}: no array `{key}`", path.display()),
+    }
 }
 
 /// A service's final interval log (`<service>.hlog`, not the `.live.hlog` written while running).

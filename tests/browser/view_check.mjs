@@ -2,26 +2,12 @@
 // checks it works: the force plot's data advance, the latency table fills in, a thumbnail is
 // drawn, no console errors. Prints one JSON line with what it saw; exits 1 on a failed check.
 // Usage: node view_check.mjs URL SCREENSHOT.png   (CHROMIUM overrides /usr/bin/chromium)
-import { chromium } from "playwright-core";
-import { mkdtempSync, rmSync } from "node:fs";
-import { tmpdir } from "node:os";
-import { join } from "node:path";
+import { launch } from "./launch.mjs";
 
 const [url, screenshot] = process.argv.slice(2);
-const profile = mkdtempSync(join(tmpdir(), "haptics-chromium-"));
-// A new, empty profile directory (playwright passes it as --user-data-dir).
-const browser = await chromium.launchPersistentContext(profile, {
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  viewport: { width: 1280, height: 1400 },
-  args: [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-  ],
-});
+const { page, close } = await launch({ width: 1280, height: 1400 });
 const result = { url, console_errors: [], checks: {} };
 try {
-  const page = browser.pages()[0] ?? (await browser.newPage());
   page.on("console", (m) => { if (m.type() === "error") result.console_errors.push(m.text()); });
   page.on("pageerror", (e) => result.console_errors.push(String(e)));
   await page.goto(url);
@@ -59,8 +45,7 @@ try {
 } catch (e) {
   result.error = String(e);
 } finally {
-  await browser.close();
-  rmSync(profile, { recursive: true, force: true });
+  await close();
 }
 console.log(JSON.stringify(result));
 process.exit(result.error || result.console_errors.length ? 1 : 0);

@@ -72,20 +72,38 @@ fn eval_on_a_small_scenario_writes_tables_json_and_figures() {
     );
     assert!(json.get("contact").is_none() && json.get("position").is_none(), "no vision, no vision metrics");
 
-    let figures: Vec<_> = std::fs::read_dir(&report)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name().into_string().unwrap())
-        .filter(|n| n.ends_with(".svg"))
-        .collect();
+    // The figures' data (drawn by `haptics report view`) and the tables as printed.
+    let figures: Value = serde_json::from_str(&std::fs::read_to_string(report.join("figures.json")).unwrap()).unwrap();
+    let figures = figures["figures"].as_array().expect("figures");
+    let ids: Vec<&str> = figures.iter().map(|f| f["id"].as_str().unwrap()).collect();
     assert!(
-        figures.iter().any(|n| n.starts_with("force_demo")) && figures.iter().any(|n| n.starts_with("stiffness_demo")),
-        "{figures:?}"
+        ids.iter().any(|n| n.starts_with("force_demo")) && ids.iter().any(|n| n.starts_with("stiffness_demo")),
+        "{ids:?}"
     );
-    for f in &figures {
-        let svg = std::fs::read_to_string(report.join(f)).unwrap();
-        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && !svg.contains("NaN"), "{f}");
+    for f in figures {
+        for p in f["panels"].as_array().unwrap() {
+            for s in p["series"].as_array().unwrap() {
+                assert_eq!(
+                    s["x"].as_array().unwrap().len(),
+                    s["y"].as_array().unwrap().len(),
+                    "{}: {}",
+                    f["id"],
+                    s["label"]
+                );
+            }
+            assert!(p["x_unit"].is_string() && p["y_unit"].is_string(), "{}: units", f["id"]);
+        }
     }
+    let tables: Value = serde_json::from_str(&std::fs::read_to_string(report.join("tables.json")).unwrap()).unwrap();
+    let table4 = &tables["tables"][0];
+    assert_eq!(table4["id"], "table4_offline");
+    let rows = table4["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), METHODS.len());
+    for (row, m) in rows.iter().zip(METHODS) {
+        assert_eq!(row[0], m);
+        assert_eq!(row.as_array().unwrap().len(), table4["columns"].as_array().unwrap().len());
+    }
+    assert!(!std::fs::read_dir(&report).unwrap().any(|e| e.unwrap().path().extension().is_some_and(|x| x == "svg")));
 }
 
 /// The repository's trained models (config/default.toml), or None with a note when absent.

@@ -1,7 +1,9 @@
 //! The live view in a real browser: `haptics run --view 127.0.0.1:0` with the shipped config
 //! (twin, real ONNX models), the page opened in Debian's headless Chromium driven by
 //! playwright-core (`tests/browser/view_check.mjs`): the force plot's data advance, the latency
-//! table fills in, a thumbnail is drawn, no console errors.
+//! table fills in, a thumbnail is drawn, no console errors. And the static report page of a
+//! run and of a small eval (`haptics report view`): every eval figure drawn by uPlot with data,
+//! the eval tables filled (`tests/browser/report_check.mjs`).
 //!
 //! Needs the browser and the driver (`.ci/run` installs both when missing):
 //!   apt-get install -y chromium
@@ -9,7 +11,7 @@
 //! Without them the test says so loudly and skips. `HAPTICS_UPDATE_SCREENSHOT=1` also writes the
 //! screenshot to docs/img/view.png (the README's).
 
-use haptics_tests::{Launched, scratch_dir, unique_instance};
+use haptics_tests::{Launched, scratch_dir, small_scenario, unique_instance};
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
@@ -96,18 +98,82 @@ fn the_live_view_plots_force_and_latency_in_a_headless_browser() {
     let page = report.join("index.html");
     let html = std::fs::read_to_string(&page).unwrap();
     assert!(html.contains("force.tick_lateness") && html.contains("uPlot"), "{}", page.display());
+    let seen = check_report_page(&browser_dir, &page, &dir.join("report.png"));
+    assert!(seen["latency_rows"].as_u64().unwrap() >= 10, "{seen}");
+    assert!(seen["plots"].as_u64().unwrap() >= 10, "an HdrHistogram plot per stage: {seen}");
+    if std::env::var_os("HAPTICS_UPDATE_SCREENSHOT").is_some() {
+        std::fs::copy(dir.join("report.png"), root.join("docs/img/report.png")).unwrap();
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Runs `node report_check.mjs PAGE SCREENSHOT` and returns what the page showed.
+fn check_report_page(browser_dir: &Path, page: &Path, screenshot: &Path) -> serde_json::Value {
     let out = Command::new("node")
         .arg(browser_dir.join("report_check.mjs"))
-        .arg(&page)
-        .arg(dir.join("report.png"))
+        .arg(page)
+        .arg(screenshot)
         .output()
         .expect("run node");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "report page check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    assert!(seen["seen"]["latency_rows"].as_u64().unwrap() >= 10, "{stdout}");
+    assert_eq!(seen["console_errors"], serde_json::json!([]), "{stdout}");
+    assert_eq!(seen["requests"], serde_json::json!([]), "self-contained: {stdout}");
+    seen["seen"].clone()
+}
+
+#[test]
+fn an_eval_report_page_draws_every_figure_and_table_in_a_headless_browser() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let browser_dir = root.join("tests/browser");
+    if let Some(why) = browser_missing(&browser_dir) {
+        eprintln!("\n!!!!!!!! SKIPPED the browser test of the eval report page: {why} !!!!!!!!\n");
+        return;
+    }
+    let dir = scratch_dir("view-eval");
+    let scenario = small_scenario(&dir);
+    let report = dir.join("report");
+    // Ground-truth contact (no rendering): the small scenario's test demonstrations, a palpation
+    // and a retraction among them, so both figure kinds are written.
+    let (code, output) = haptics_tests::run_bin(
+        "haptics",
+        &["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()],
+        Duration::from_secs(120),
+    );
+    assert_eq!(code, 0, "{output}");
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("figures.json")).unwrap()).unwrap();
+    let figure_ids: Vec<&str> =
+        figures["figures"].as_array().unwrap().iter().map(|f| f["id"].as_str().unwrap()).collect();
+    assert!(figure_ids.iter().any(|id| id.starts_with("force_demo")), "{figure_ids:?}");
+    assert!(figure_ids.iter().any(|id| id.starts_with("stiffness_demo")), "{figure_ids:?}");
+    let (code, output) =
+        haptics_tests::run_bin("haptics", &["report", "view", report.to_str().unwrap()], Duration::from_secs(60));
+    assert_eq!(code, 0, "{output}");
+    let page = report.join("index.html");
+    let html = std::fs::read_to_string(&page).unwrap();
+    assert!(html.contains("uPlot") && !html.contains("<img"), "{}", page.display());
+    let seen = check_report_page(&browser_dir, &page, &dir.join("eval-report.png"));
+    // Every table has rows: Tables 4 (offline, online) a row per method, Table 3, the checks.
+    let tables = seen["tables"].as_array().unwrap();
+    let ids: Vec<&str> = tables.iter().map(|t| t["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["table4_offline", "table4_online", "table3", "checks"], "{seen}");
+    for t in tables {
+        assert!(t["rows"].as_u64().unwrap() >= 4, "{t}");
+    }
+    // Every figure is on the page and every panel with data has its series drawn.
+    assert_eq!(seen["figures"].as_u64().unwrap() as usize, figure_ids.len(), "{seen}");
+    let panels = seen["panels"].as_array().unwrap();
+    for id in &figure_ids {
+        let of_figure: Vec<_> = panels.iter().filter(|p| p["figure"] == *id).collect();
+        assert!(!of_figure.is_empty() && of_figure.iter().any(|p| p["values"].as_u64().unwrap() > 0), "{id}: {seen}");
+        for p in of_figure.iter().filter(|p| p["values"].as_u64().unwrap() > 0) {
+            assert!(p["coloured_pixels"].as_u64().unwrap() > 200, "{id}: series drawn: {p}");
+        }
+    }
     if std::env::var_os("HAPTICS_UPDATE_SCREENSHOT").is_some() {
-        std::fs::copy(dir.join("report.png"), root.join("docs/img/report.png")).unwrap();
+        std::fs::copy(dir.join("eval-report.png"), root.join("docs/img/eval-report.png")).unwrap();
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

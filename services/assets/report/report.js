@@ -44,10 +44,51 @@ if (data.ticks) {
 } else {
   $("ticks-section").hidden = true;
 }
-for (const f of data.figures) {
-  const img = document.createElement("img");
-  img.src = f;
-  img.alt = f;
-  $("figures").appendChild(img);
+if (!data.stages.length) $("latency-section").hidden = true;
+if (!Object.keys(data.counters).length) $("counters-section").hidden = true;
+// An eval's tables: header row, formatted cells, notes.
+for (const t of data.tables) {
+  const table = document.createElement("table");
+  table.className = "eval-table";
+  table.dataset.id = t.id;
+  table.createCaption().textContent = t.title;
+  const head = table.createTHead().insertRow();
+  for (const c of t.columns) head.appendChild(document.createElement("th")).textContent = c;
+  const tbody = table.createTBody();
+  for (const r of t.rows) { const row = tbody.insertRow(); for (const c of r) row.insertCell().textContent = c; }
+  $("tables").appendChild(table);
+  if (t.notes.length) {
+    const notes = document.createElement("ul");
+    notes.className = "notes";
+    for (const n of t.notes) notes.appendChild(document.createElement("li")).textContent = n;
+    $("tables").appendChild(notes);
+  }
+}
+if (!data.tables.length) $("tables-section").hidden = true;
+// An eval's figures: one uPlot per panel; series with different x are joined on the union of
+// their x values (gaps spanned by lines, dots drawn as points only).
+const axisLabel = (label, unit) => (unit ? `${label} (${unit})` : label);
+window.evalPlots = [];
+for (const fig of data.figures) {
+  const box = document.createElement("div");
+  box.className = "figure";
+  box.dataset.id = fig.id;
+  box.appendChild(document.createElement("h3")).textContent = fig.title;
+  const grid = box.appendChild(document.createElement("div"));
+  grid.className = "panels";
+  grid.style.gridTemplateColumns = `repeat(${fig.columns}, max-content)`;
+  $("figures").appendChild(box);
+  const width = fig.columns > 1 ? 600 : 1100;
+  for (const p of fig.panels) {
+    const cell = grid.appendChild(document.createElement("div"));
+    const series = [{ label: axisLabel(p.x_label, p.x_unit) }, ...p.series.map((s) => s.style === "dots"
+      ? { label: s.label, stroke: s.color, fill: s.color, width: 0, paths: () => null, points: { show: true, size: 3, stroke: s.color, fill: s.color } }
+      : { label: s.label, stroke: s.color, width: 1.5, dash: s.style === "dashed" ? [6, 3] : undefined, spanGaps: true, points: { show: false } })];
+    const aligned = uPlot.join(p.series.map((s) => [s.x, s.y]));
+    const values = p.series.reduce((n, s) => n + s.y.filter((v) => v != null).length, 0);
+    const u = new uPlot({ title: values ? p.title : `${p.title}: no data`, width, height: 300, series, scales: { x: { time: false } },
+      axes: [{ label: axisLabel(p.x_label, p.x_unit) }, { label: axisLabel(p.y_label, p.y_unit), size: 60 }] }, aligned, cell);
+    window.evalPlots.push({ figure: fig.id, panel: p.title, plot: u, values });
+  }
 }
 if (!data.figures.length) $("figures-section").hidden = true;
