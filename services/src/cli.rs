@@ -48,7 +48,7 @@ pub enum Command {
 /// `haptics report` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum ReportCommand {
-    /// Write DIR/index.html: a static page of a run's latency logs, counters, recorded ticks and figures.
+    /// Write DIR/index.html: a static page of a run (latency logs, counters, recorded ticks) or of an eval (tables, figures).
     View(crate::report_page::ReportViewArgs),
 }
 

@@ -172,9 +172,6 @@ fn an_eval_report_page_draws_every_figure_and_table_in_a_headless_browser() {
             assert!(p["coloured_pixels"].as_u64().unwrap() > 200, "{id}: series drawn: {p}");
         }
     }
-    if std::env::var_os("HAPTICS_UPDATE_SCREENSHOT").is_some() {
-        std::fs::copy(dir.join("eval-report.png"), root.join("docs/img/eval-report.png")).unwrap();
-    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
