@@ -873,7 +873,7 @@ fn write_report(
         obj.insert("frame_stride".into(), plan.stride.into());
     }
     write_json_atomically(&dir.join("eval.json"), &value)?;
-    write_json_atomically(&dir.join("tables.json"), &json!({"tables": tables::tables(plan, args, s, c)}))?;
+    write_json_atomically(&dir.join("tables.json"), &json!({"tables": tables::tables(plan, args, s, c, vs)}))?;
     let figures = figures::figures(demos);
     write_json_atomically(&dir.join("figures.json"), &json!({"figures": figures}))?;
     println!(

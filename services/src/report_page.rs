@@ -176,6 +176,20 @@ mod tests {
     use crate::view::percentile_curve;
 
     #[test]
+    fn eval_files_that_do_not_parse_are_named_and_absent_ones_are_empty() {
+        let dir = std::env::temp_dir().join(format!("haptics-report-page-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(read_json_list(&dir, "figures.json", "figures").unwrap(), json!([]));
+        std::fs::write(dir.join("figures.json"), "{not json").unwrap();
+        let e = format!("{:#}", read_json_list(&dir, "figures.json", "figures").unwrap_err());
+        assert!(e.contains("figures.json does not parse"), "{e}");
+        std::fs::write(dir.join("tables.json"), r#"{"tables": 3}"#).unwrap();
+        let e = format!("{:#}", read_json_list(&dir, "tables.json", "tables").unwrap_err());
+        assert!(e.contains("tables.json: no array `tables`"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn only_final_interval_logs_are_read() {
         assert!(is_final_hlog(Path::new("r/force-synthesis.hlog")));
         assert!(!is_final_hlog(Path::new("r/force-synthesis.live.hlog")));

@@ -157,6 +157,9 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
 
     let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["contact_mode"], "vision");
+    let tables: Value = serde_json::from_str(&std::fs::read_to_string(report.join("tables.json")).unwrap()).unwrap();
+    let ids: Vec<&str> = tables["tables"].as_array().unwrap().iter().map(|t| t["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["table4_offline", "table4_online", "table3", "table1", "table2", "checks"]);
     assert_eq!(json["frame_stride"], 3);
     for key in ["accuracy", "precision", "recall", "f1"] {
         let v = finite(&json["contact"][key], &format!("contact.{key}"));

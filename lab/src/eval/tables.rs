@@ -1,6 +1,7 @@
 //! The `haptics eval` tables as data: `tables.json` in the report directory (the rows printed
 //! on stdout, cells formatted as printed), shown as HTML tables by `haptics report view`.
 
+use super::vision::{PAPER_TABLE1, PAPER_TABLE2_FCN, VisionSummary};
 use super::{Checks, EvalArgs, EvalPlan, K_METHODS, Summary, mode_notes, paper_table3, paper_table4, pick_paper, pm};
 use haptics_runtime::estimation::Method;
 use haptics_runtime::estimation::stiffness::DIRECTIONS;
@@ -91,11 +92,66 @@ fn checks_table(c: &Checks) -> Table {
     }
 }
 
-/// Tables 4 (paper protocol and causal online), 3 and the checks, as `haptics eval` prints them.
-pub fn tables(plan: &EvalPlan, args: &EvalArgs, s: &Summary, c: &Checks) -> Vec<Table> {
+/// With `--contact vision`: Tables 1 (contact) and 2 (position) on the evaluated frames.
+fn vision_tables(vs: &VisionSummary, name: &str, plan: &EvalPlan) -> [Table; 2] {
+    let dataset = plan.dataset;
+    let f = |v: &f64| format!("{v:.3}");
+    let mut contact_rows = Vec::new();
+    if let Some(r) = vs.contact_pooled {
+        contact_rows.push(std::iter::once("this run, all frames".to_owned()).chain(r.iter().map(f)).collect());
+    }
+    contact_rows.push(
+        std::iter::once("this run, per-demo mean ± std".to_owned())
+            .chain(vs.contact_per_demo.iter().map(|m| pm(*m, 3)))
+            .collect(),
+    );
+    for (model, silicone, realistic) in PAPER_TABLE1 {
+        let p = pick_paper((silicone, realistic), dataset);
+        contact_rows
+            .push(std::iter::once(format!("paper {model} (MTurk), {dataset}")).chain(p.iter().map(f)).collect());
+    }
+    let fcn = pick_paper(PAPER_TABLE2_FCN, dataset);
+    [
+        Table {
+            id: "table1",
+            title: format!(
+                "Table 1 — vision contact detection, {name} test set ({} frames evaluated, frame stride {})",
+                vs.frames, plan.stride
+            ),
+            columns: strings(["source", "accuracy", "precision", "recall", "F1"]),
+            rows: contact_rows,
+            notes: vec![
+                "Truth: ‖F_sensor‖ > 0.2 N at the frame's capture time; predicted: probability > 0.5.".into(),
+                format!(
+                    "Invalid contact estimates: {} of {} frames, scored as \"no contact\".",
+                    vs.contact_invalid, vs.frames
+                ),
+            ],
+        },
+        Table {
+            id: "table2",
+            title: format!("Table 2 — normalised position RMSE, {name} test set (mean ± std over demonstrations)"),
+            columns: strings(["source", "overall", "X", "Y", "Z"]),
+            rows: vec![
+                std::iter::once("this run (position model)".to_owned())
+                    .chain(vs.position.iter().map(|m| pm(*m, 3)))
+                    .collect(),
+                std::iter::once(format!("paper FCN, {dataset}")).chain(fcn.iter().map(f)).collect(),
+            ],
+            notes: vec![format!(
+                "Frames without a valid position: {} of {}, left out.",
+                vs.position_invalid, vs.frames
+            )],
+        },
+    ]
+}
+
+/// Tables 4 (paper protocol and causal online), 3, with vision 1 and 2, and the checks, as
+/// `haptics eval` prints them.
+pub fn tables(plan: &EvalPlan, args: &EvalArgs, s: &Summary, c: &Checks, vs: Option<&VisionSummary>) -> Vec<Table> {
     let name = &plan.scenario.spec().name;
     let (offline_notes, online_notes) = mode_notes(plan, args);
-    vec![
+    let mut tables = vec![
         table4(
             "table4_offline",
             format!("Table 4 — force NRMSE, paper protocol (offline per-demo fits), {name} test set"),
@@ -111,6 +167,10 @@ pub fn tables(plan: &EvalPlan, args: &EvalArgs, s: &Summary, c: &Checks) -> Vec<
             online_notes,
         ),
         table3(s, plan.dataset),
-        checks_table(c),
-    ]
+    ];
+    if let Some(vs) = vs {
+        tables.extend(vision_tables(vs, name, plan));
+    }
+    tables.push(checks_table(c));
+    tables
 }

@@ -208,12 +208,12 @@ pub fn summarise(demos: &[&DemoVision]) -> VisionSummary {
 
 /// The paper's Table 1 rows (accuracy, precision, recall, F1; MTurk labels, as our crowd labels):
 /// (model, silicone, realistic).
-const PAPER_TABLE1: [(&str, ContactRow, ContactRow); 2] = [
+pub(super) const PAPER_TABLE1: [(&str, ContactRow, ContactRow); 2] = [
     ("small CNN", [0.916, 0.992, 0.908, 0.948], [0.848, 0.861, 0.909, 0.882]),
     ("EfficientNet", [0.959, 0.990, 0.960, 0.975], [0.899, 0.873, 0.986, 0.925]),
 ];
 /// The paper's Table 2 FCN row (overall, X, Y, Z): silicone, realistic.
-const PAPER_TABLE2_FCN: ([f64; 4], [f64; 4]) = ([0.085, 0.047, 0.122, 0.085], [0.088, 0.043, 0.133, 0.087]);
+pub(super) const PAPER_TABLE2_FCN: ([f64; 4], [f64; 4]) = ([0.085, 0.047, 0.122, 0.085], [0.088, 0.043, 0.133, 0.087]);
 
 fn pm(m: Option<MeanStd>) -> String {
     m.map_or_else(|| "—".to_owned(), |m| format!("{:.3} ± {:.3}", m.mean, m.std))
