@@ -314,8 +314,14 @@ fn a_restart_policy_for_force_synthesis_or_an_unknown_service_is_refused_by_key(
     );
     let (code, output) = haptics(&["run", "--config", config.to_str().unwrap()]);
     assert_clean_failure(code, &output, 2);
-    assert!(output.contains("run.supervision.services.force-synthesis") && output.contains("cannot be restarted"), "{output}");
-    assert!(output.contains("run.supervision.services.vison-inference") && output.contains("unknown service"), "{output}");
+    assert!(
+        output.contains("run.supervision.services.force-synthesis") && output.contains("cannot be restarted"),
+        "{output}"
+    );
+    assert!(
+        output.contains("run.supervision.services.vison-inference") && output.contains("unknown service"),
+        "{output}"
+    );
     assert!(!output.contains("started kinematics"), "a service started:\n{output}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -205,7 +205,12 @@ fn a_missing_element_and_a_failing_pipeline_are_named_by_key_and_element() {
     let good = "videotestsrc ! video/x-raw,framerate=30/1,width=640,height=480";
     for (name, left, key, element) in [
         ("missing", "nosuchelementxyz ! video/x-raw", "camera.gstreamer.left", "nosuchelementxyz"),
-        ("failing", "filesrc location=/nonexistent/haptics.mkv ! matroskademux ! jpegdec", "camera.gstreamer.left", "filesrc"),
+        (
+            "failing",
+            "filesrc location=/nonexistent/haptics.mkv ! matroskademux ! jpegdec",
+            "camera.gstreamer.left",
+            "filesrc",
+        ),
     ] {
         let instance = unique_instance(&format!("gst-{name}"));
         let config = write_config(
