@@ -138,7 +138,17 @@ fn an_eval_report_page_draws_every_figure_and_table_in_a_headless_browser() {
     // and a retraction among them, so both figure kinds are written.
     let (code, output) = haptics_tests::run_bin(
         "haptics",
-        &["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()],
+        // Ground-truth contact: the fast eval (no rendering or inference); Tables 1 and 2 are
+        // the vision mode's.
+        &[
+            "eval",
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--contact",
+            "ground-truth",
+            "--report",
+            report.to_str().unwrap(),
+        ],
         Duration::from_secs(120),
     );
     assert_eq!(code, 0, "{output}");
