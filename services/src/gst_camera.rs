@@ -194,7 +194,11 @@ impl GstFrames {
                 let key = self
                     .views
                     .iter()
-                    .find(|v| element.contains(&format!("/{}/", view_of(v.key))) || element.ends_with(view_of(v.key)))
+                    // The element's path runs through its view's bin: `…/GstBin:left/GstFileSrc:…`.
+                    .find(|v| {
+                        let bin = format!("GstBin:{}", view_of(v.key));
+                        element.contains(&format!("{bin}/")) || element.ends_with(&bin)
+                    })
                     .map(|v| v.key)
                     .unwrap_or("camera.gstreamer");
                 let debug = err.debug().map(|d| format!(" ({d})")).unwrap_or_default();
