@@ -92,12 +92,13 @@ impl ContactFilter {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     const FRAME_NS: u64 = 33_333_333;
 
-    fn params() -> ContactFilterParams {
+    /// Neutral filter parameters the vision tests share.
+    pub(crate) fn params() -> ContactFilterParams {
         ContactFilterParams {
             onset_rate_per_s: 0.2,
             release_rate_per_s: 0.2,

@@ -82,15 +82,7 @@ mod tests {
     use crate::contract::Keypoint;
     use crate::vision::stereo::PinholeView;
 
-    fn params() -> ContactFilterParams {
-        ContactFilterParams {
-            onset_rate_per_s: 0.2,
-            release_rate_per_s: 0.2,
-            logit_scale: 1.0,
-            logit_offset: 0.0,
-            max_evidence: 4.0,
-        }
-    }
+    use crate::vision::contact_filter::tests::params;
 
     fn estimate(demo_id: u32, t_ns: u64, p: f32) -> VisionEstimate {
         VisionEstimate {
