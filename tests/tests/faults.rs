@@ -481,6 +481,8 @@ fn a_stopped_camera_is_replaced_and_the_restart_limit_stops_the_run() {
     let (code, output) = s.run.finish(Duration::from_secs(90));
     assert_eq!(code, 1, "a failure over the restart limit fails the run:\n{output}");
     let ticks = read_recording(&s.record);
-    assert!(resumed_after(&ticks, t_rejoin_ns, fault_flags::CAMERA_DEAD) > 100, "no force after the camera rejoined");
+    // The second kill follows the first commanded force of the new camera at once, so only a
+    // few ticks of it may be recorded: at least one, live (no CAMERA_DEAD) and non-zero.
+    assert!(resumed_after(&ticks, t_rejoin_ns, fault_flags::CAMERA_DEAD) > 0, "no force after the camera rejoined");
     assert_eq!(ticks.last().unwrap().force_n, [0.0; 3]);
 }
