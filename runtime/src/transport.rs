@@ -145,9 +145,21 @@ fn instance_config(instance: &str) -> Result<Config, NodeCreateError> {
     Ok(config)
 }
 
-/// One process's membership of a run instance: an iceoryx2 node.
+/// One process's membership of a run instance: an iceoryx2 node. The last endpoint of an
+/// instance to be dropped (in any process: a service, a test's observer, a bench) also removes
+/// the instance's management file, so a finished run, test or bench leaves nothing in /dev/shm.
 pub struct Endpoint {
-    node: Node<ipc::Service>,
+    node: std::mem::ManuallyDrop<Node<ipc::Service>>,
+    instance: String,
+}
+
+impl Drop for Endpoint {
+    fn drop(&mut self) {
+        // SAFETY: `node` is not used after this; dropped first so the instance's node count
+        // below no longer includes it.
+        unsafe { std::mem::ManuallyDrop::drop(&mut self.node) };
+        let _ = remove_instance_leftovers(&self.instance);
+    }
 }
 
 impl Endpoint {
@@ -164,7 +176,7 @@ impl Endpoint {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| node_err(e.to_string()))?;
-        Ok(Self { node })
+        Ok(Self { node: std::mem::ManuallyDrop::new(node), instance: instance.to_owned() })
     }
 
     fn service_name(service: &str) -> Result<ServiceName, PortCreateError> {

@@ -64,19 +64,19 @@ pub struct TwinFrames {
 }
 
 impl TwinFrames {
-    /// Builds the simulation and a renderer for every viewpoint the schedule visits (textures are
-    /// generated up front, not at a demonstration change).
+    /// Builds the simulation and a renderer for every viewpoint the schedule visits, textures and
+    /// tissue backgrounds drawn up front: a demonstration change switches viewpoint, and drawing
+    /// a background then cost ~8 frame periods (a spurious VISION_STALE in a fault-free run).
     pub fn open(config: &Config) -> anyhow::Result<Self> {
         let (scenario, sim) = live_simulation(config)?;
         let mut renderers = HashMap::new();
         for demo in scenario.demos_in(config.twin.split) {
             if let std::collections::hash_map::Entry::Vacant(slot) = renderers.entry(demo.viewpoint) {
                 let vp = &scenario.spec().viewpoints[demo.viewpoint];
-                slot.insert(StereoRenderer::new(
-                    vp,
-                    scenario.spec().look,
-                    scenario.spec().seed ^ demo.viewpoint as u64,
-                )?);
+                let mut renderer =
+                    StereoRenderer::new(vp, scenario.spec().look, scenario.spec().seed ^ demo.viewpoint as u64)?;
+                renderer.prepare(scenario.spec().surface_z_m)?;
+                slot.insert(renderer);
             }
         }
         Ok(Self { sim, renderers })

@@ -356,15 +356,15 @@ fn a_bad_scenario_fails_before_any_service_starts() {
 /// `force.estimator.vision_stale_ms` (250 ms) and fade on VISION_STALE (a true stale, not a
 /// spurious one): the failure message gives the faulted ticks by bit and the load average.
 ///
-/// Ignored by default (60 s, and not yet reliable): on an idle machine the shipped rig schedule
-/// (config/two-core-rig.toml) once showed one VISION_STALE episode of 96 ms right after a twin
-/// demonstration change, where the twin's camera did not produce 8 frames in time
-/// (`frames_not_produced_in_time`); config/default.toml had 0 episodes in an earlier idle run.
+/// Scheduled by config/two-core-rig.toml (the force loop, kinematics and display at SCHED_FIFO on
+/// one core, camera and vision below them on the other), so other work on the machine cannot
+/// starve the 1 kHz path. This test found the twin camera drawing a viewpoint's tissue
+/// background on its first frame after a demonstration change (~8 frame periods, one
+/// VISION_STALE fade); the backgrounds are now drawn before the run.
 #[test]
-#[ignore = "60 s, and a twin camera stall at a demonstration change can still fade; run with --ignored"]
 fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let s = start_with("default.toml", "fvision", 60.0);
+    let s = start_with("two-core-rig.toml", "fvision", 60.0);
     let (code, output) = s.run.finish(Duration::from_secs(150));
     assert_eq!(code, 0, "{output}");
     let ticks = read_recording(&s.record);

@@ -117,7 +117,6 @@ impl VisionWorker {
         capture_ns: u64,
         times: &mut Timing,
     ) -> anyhow::Result<FrameVision> {
-        let t0 = haptics_runtime::clock::now_ns();
         let vp = sim.demo().viewpoint;
         if self.last_demo.replace(sim.demo().id) != Some(sim.demo().id) {
             self.pipeline.reset_region_of_interest();
@@ -125,11 +124,15 @@ impl VisionWorker {
         let (renderer, calibration) = match self.renderers.entry(vp) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {
-                let r = StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ vp as u64)?;
+                let mut r =
+                    StereoRenderer::new(sim.viewpoint(), scenario.spec().look, scenario.spec().seed ^ vp as u64)?;
+                r.prepare(scenario.spec().surface_z_m)?;
                 let calibration = r.camera().calibration();
                 e.insert((r, calibration))
             }
         };
+        // Timed from here: a live camera builds its renderers before the run (camera-ingest).
+        let t0 = haptics_runtime::clock::now_ns();
         renderer.render_into(&sim.scene(), &mut self.frame)?;
         let t1 = haptics_runtime::clock::now_ns();
         let (l, r) = self.frame.split_at(VIEW_BYTES);

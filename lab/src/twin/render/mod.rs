@@ -125,6 +125,13 @@ impl StereoRenderer {
         &self.camera
     }
 
+    /// Builds the backgrounds for a tissue at `surface_z_m` now, so the first frame of this
+    /// viewpoint costs what every later one does (a live camera switching viewpoint at a
+    /// demonstration change must not spend a few frame periods drawing the tissue).
+    pub fn prepare(&mut self, surface_z_m: f64) -> Result<(), RenderError> {
+        self.ensure_backgrounds(surface_z_m)
+    }
+
     fn ensure_backgrounds(&mut self, surface_z_m: f64) -> Result<(), RenderError> {
         if self.backgrounds.as_ref().is_some_and(|b| b.surface_z_m.to_bits() == surface_z_m.to_bits()) {
             return Ok(());
