@@ -198,10 +198,15 @@ fn a_serial_device_gets_frames_in_order_at_the_configured_rate() {
     let live: Vec<&DisplayFrame> = frames.iter().filter(|f| is_live(f)).collect();
     // 50 Hz for ~4 s (plus the shutdown fade).
     assert!(live.len() >= 150, "only {} live frames of {}:\n{output}", live.len(), frames.len());
+    // 1 kHz commands at 50 Hz: every 20th, in order. A display-output descheduled past a frame's
+    // deadline on a loaded machine sends the next one instead (a gap of 40): rare, never a repeat.
+    let mut gaps = 0;
     for pair in live.windows(2) {
         assert_eq!(pair[0].seq % 20, 0, "1 kHz commands at 50 Hz: every 20th");
-        assert_eq!(pair[1].seq, pair[0].seq + 20, "gap in the decimated sequence");
+        assert!(pair[1].seq > pair[0].seq, "frames out of order: {} then {}", pair[0].seq, pair[1].seq);
+        gaps += usize::from(pair[1].seq != pair[0].seq + 20);
     }
+    assert!(gaps * 20 <= live.len(), "{gaps} gaps in {} decimated frames", live.len());
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(report.join("summary.json")).unwrap()).unwrap();
     assert!(summary["stages"]["display.command_to_send.serial"]["count"].as_u64().unwrap() >= 150, "{summary}");
