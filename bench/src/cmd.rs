@@ -46,6 +46,7 @@ struct Mode {
     fanout_counts: Vec<usize>,
     fanout_s: f64,
     pipeline_s: f64,
+    pipeline_repeats: usize,
     vision_frames: usize,
     micro: micro::Counts,
 }
@@ -63,6 +64,7 @@ impl Mode {
                 fanout_counts: vec![1, 2],
                 fanout_s: 0.2,
                 pipeline_s: 2.0,
+                pipeline_repeats: 1,
                 vision_frames: 4,
                 micro: micro::Counts { per_sample: 2_000, per_frame: 3 },
             }
@@ -77,6 +79,7 @@ impl Mode {
                 fanout_counts: fanout::COUNTS.to_vec(),
                 fanout_s: 0.6,
                 pipeline_s: 5.0,
+                pipeline_repeats: 2,
                 vision_frames: 25,
                 micro: micro::Counts { per_sample: 20_000, per_frame: 20 },
             }
@@ -90,7 +93,8 @@ impl Mode {
                 lateness_s: 4.0,
                 fanout_counts: fanout::COUNTS.to_vec(),
                 fanout_s: 3.0,
-                pipeline_s: 20.0,
+                pipeline_s: 10.0,
+                pipeline_repeats: 3,
                 vision_frames: 150,
                 micro: micro::Counts { per_sample: 100_000, per_frame: 100 },
             }
@@ -127,7 +131,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
     let steps = mode.sizes.len()
         + mode.rates_hz.len() * loads
         + 2 * mode.fanout_counts.len()
-        + runs.len()
+        + runs.len() * mode.pipeline_repeats
         + if vision_config.is_ok() { 2 } else { 0 }
         + 3;
     let bar = indicatif::ProgressBar::new(steps as u64);
@@ -193,8 +197,13 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
     };
     report.sections.push(fanout::run(&fanout_plan, exe, tick)?);
 
-    let pipeline_plan =
-        pipeline::Plan { config: config.clone(), duration_s: mode.pipeline_s, runs, out_dir: args.out.clone() };
+    let pipeline_plan = pipeline::Plan {
+        config: config.clone(),
+        duration_s: mode.pipeline_s,
+        runs,
+        repeats: mode.pipeline_repeats,
+        out_dir: args.out.clone(),
+    };
     report.sections.push(pipeline::run(&pipeline_plan, exe, tick)?);
 
     match &vision_config {
@@ -260,6 +269,17 @@ pub fn checks(sections: &[Section]) -> Vec<Check> {
                 value,
                 target: ">= 300".into(),
                 pass: value >= 300.0,
+            });
+        }
+    }
+    if let Some(p) = find("pipeline") {
+        for c in pipeline::lateness_against_noise(p) {
+            let within = c.ratio <= c.noise_band && c.ratio >= 1.0 / c.noise_band;
+            out.push(Check {
+                name: format!("live force.tick_lateness p99, `{}` ÷ plain (median of alternating runs)", c.condition),
+                value: c.ratio,
+                target: format!("within ×{:.2}", c.noise_band),
+                pass: within,
             });
         }
     }

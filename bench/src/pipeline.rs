@@ -38,9 +38,17 @@ pub struct Plan {
     pub duration_s: f64,
     /// One pipeline run per entry: a condition label and the extra `haptics run` arguments.
     pub runs: Vec<(String, Vec<String>)>,
+    /// Each condition is run this many times, the conditions alternating (A B A B …), so a
+    /// difference between conditions can be read against the spread of one condition's runs
+    /// on this shared machine.
+    pub repeats: usize,
     /// Where each run's report directory goes.
     pub out_dir: PathBuf,
 }
+
+/// One row per run of `force.tick_lateness` (x = the run's index within its condition): what
+/// [`lateness_against_noise`] compares.
+pub const EACH_RUN_SERIES: &str = "force.tick_lateness, each run";
 
 pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::Result<Section> {
     let mut section = Section::new(
@@ -48,36 +56,100 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         "Live pipeline: e2e stage breakdown",
         &format!(
             "`haptics run --config {} --duration {}` (camera, vision with the real models, kinematics, \
-             force, display as five processes; vision loads the cores as in use), its summary.json. \
-             Condition = extra `haptics run` arguments. Ratio: p99 ÷ the first run's p99 of the same stage.",
+             force, display as five processes; vision loads the cores as in use), its summary.json; \
+             {} run(s) per condition, the conditions alternating. Condition = extra `haptics run` \
+             arguments. Stage rows: each condition's run with the median force.tick_lateness p99. \
+             Ratio: p99 ÷ the first condition's p99 of the same stage.",
             plan.config.display(),
-            plan.duration_s
+            plan.duration_s,
+            plan.repeats.max(1)
         ),
     );
-    for (i, (condition, extra)) in plan.runs.iter().enumerate() {
-        let dir = plan.out_dir.join(format!("pipeline-run-{i}"));
-        let summary = run_once(exe, plan, &dir, i, extra).with_context(|| format!("live pipeline ({condition})"))?;
+    let mut by_condition: Vec<Vec<Summary>> = plan.runs.iter().map(|_| Vec::new()).collect();
+    for repeat in 0..plan.repeats.max(1) {
+        for (i, (condition, extra)) in plan.runs.iter().enumerate() {
+            let dir = plan.out_dir.join(format!("pipeline-run-{i}-{repeat}"));
+            let summary = run_once(exe, plan, &dir, i * 100 + repeat, extra)
+                .with_context(|| format!("live pipeline ({condition}, run {})", repeat + 1))?;
+            let counter = |k: &str| summary.counters.get(k).copied().unwrap_or(0);
+            section.notes.push(format!(
+                "{condition}, run {}: force ticks {}, late {}, force.tick_lateness p99 {:.3} ms; reports in {}.",
+                repeat + 1,
+                counter("force_ticks"),
+                counter("late_ticks"),
+                summary.stages.get("force.tick_lateness").map_or(0.0, |s| s.p99_ns as f64 / 1e6),
+                dir.display()
+            ));
+            if let Some(s) = summary.stages.get("force.tick_lateness").filter(|s| s.count > 0) {
+                let mut row = Row::from_summary(EACH_RUN_SERIES, condition, s);
+                row.x = Some(repeat as f64);
+                section.rows.push(row);
+            }
+            by_condition[i].push(summary);
+            progress(&format!("pipeline {condition}"));
+        }
+    }
+    for ((condition, _), mut summaries) in plan.runs.iter().zip(by_condition) {
+        let p99 = |s: &Summary| s.stages.get("force.tick_lateness").map_or(0, |s| s.p99_ns);
+        summaries.sort_by_key(p99);
+        let Some(median) = summaries.get(summaries.len() / 2) else { continue };
         for stage in STAGES {
-            if let Some(s) = summary.stages.get(stage).filter(|s| s.count > 0) {
+            if let Some(s) = median.stages.get(stage).filter(|s| s.count > 0) {
                 section.rows.push(Row::from_summary(stage, condition, s));
             }
         }
-        let counter = |k: &str| summary.counters.get(k).copied().unwrap_or(0);
-        section.notes.push(format!(
-            "{condition}: force ticks {}, late {}; reports in {}.",
-            counter("force_ticks"),
-            counter("late_ticks"),
-            dir.display()
-        ));
-        progress(&format!("pipeline {condition}"));
     }
     let first = plan.runs.first().map(|r| r.0.clone()).unwrap_or_default();
-    let firsts: Vec<Row> = section.rows.iter().filter(|r| r.condition == first).cloned().collect();
-    for row in &mut section.rows {
+    let firsts: Vec<Row> = section.rows.iter().filter(|r| r.condition == first && r.x.is_none()).cloned().collect();
+    for row in section.rows.iter_mut().filter(|r| r.x.is_none()) {
         let base = firsts.iter().find(|b| b.series == row.series).filter(|b| b.p99_ns > 0);
         row.p99_ratio_to_baseline = base.map(|b| row.p99_ns as f64 / b.p99_ns as f64);
     }
     Ok(section)
+}
+
+/// A second condition's cost on the force loop against the noise of the machine: the median
+/// `force.tick_lateness` p99 of its runs ÷ the first condition's, and the band the runs of one
+/// condition already spread over (max ÷ min within a condition, the larger of the two).
+/// `None` without at least two runs of both.
+pub struct LatenessAgainstNoise {
+    pub condition: String,
+    pub ratio: f64,
+    pub noise_band: f64,
+}
+
+pub fn lateness_against_noise(section: &Section) -> Vec<LatenessAgainstNoise> {
+    let runs_of = |condition: &str| -> Vec<f64> {
+        let mut v: Vec<f64> = section
+            .rows
+            .iter()
+            .filter(|r| r.series == EACH_RUN_SERIES && r.condition == condition)
+            .map(|r| r.p99_ns.max(1) as f64)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let mut conditions: Vec<&str> = Vec::new();
+    for r in section.rows.iter().filter(|r| r.series == EACH_RUN_SERIES) {
+        if !conditions.contains(&r.condition.as_str()) {
+            conditions.push(&r.condition);
+        }
+    }
+    let Some((first, rest)) = conditions.split_first() else { return Vec::new() };
+    let base = runs_of(first);
+    let median =
+        |v: &[f64]| if v.len() % 2 == 1 { v[v.len() / 2] } else { (v[v.len() / 2 - 1] + v[v.len() / 2]) / 2.0 };
+    let band = |v: &[f64]| v[v.len() - 1] / v[0];
+    rest.iter()
+        .filter_map(|c| {
+            let other = runs_of(c);
+            (base.len() >= 2 && other.len() >= 2).then(|| LatenessAgainstNoise {
+                condition: (*c).to_owned(),
+                ratio: median(&other) / median(&base),
+                noise_band: band(&base).max(band(&other)),
+            })
+        })
+        .collect()
 }
 
 fn run_once(exe: &Path, plan: &Plan, dir: &Path, index: usize, extra: &[String]) -> anyhow::Result<Summary> {
@@ -120,4 +192,39 @@ fn run_once(exe: &Path, plan: &Plan, dir: &Path, index: usize, extra: &[String])
     let path = dir.join("summary.json");
     let bytes = std::fs::read(&path).with_context(|| format!("read {}", path.display()))?;
     serde_json::from_slice(&bytes).with_context(|| format!("{} does not parse", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn each_run(condition: &str, p99_ms: &[f64]) -> Vec<Row> {
+        let summary =
+            |p99_ns| StageSummary { count: 1000, p50_ns: 1, p90_ns: 1, p99_ns, p999_ns: p99_ns, max_ns: p99_ns };
+        p99_ms
+            .iter()
+            .enumerate()
+            .map(|(i, ms)| {
+                let mut row = Row::from_summary(EACH_RUN_SERIES, condition, &summary((ms * 1e6) as u64));
+                row.x = Some(i as f64);
+                row
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_condition_is_compared_by_medians_against_the_larger_spread_of_runs() {
+        let mut s = Section::new("pipeline", "t", "m");
+        s.rows.extend(each_run("plain", &[3.0, 2.0, 4.0]));
+        s.rows.extend(each_run("--view", &[3.3, 3.0, 9.0]));
+        let c = &lateness_against_noise(&s)[0];
+        assert_eq!(c.condition, "--view");
+        assert!((c.ratio - 3.3 / 3.0).abs() < 1e-9, "{}", c.ratio);
+        assert!((c.noise_band - 3.0).abs() < 1e-9, "{}", c.noise_band);
+        // One run of a condition gives no spread to compare with.
+        let mut one = Section::new("pipeline", "t", "m");
+        one.rows.extend(each_run("plain", &[3.0]));
+        one.rows.extend(each_run("--view", &[3.0]));
+        assert!(lateness_against_noise(&one).is_empty());
+    }
 }

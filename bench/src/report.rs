@@ -189,7 +189,7 @@ impl Report {
             let _ = writeln!(md, "\n**Refused:** {r}");
         }
         if !self.checks.is_empty() {
-            let _ = writeln!(md, "\n## Checks (issue 15)\n\n| check | value | target | |\n|---|---|---|---|");
+            let _ = writeln!(md, "\n## Checks\n\n| check | value | target | |\n|---|---|---|---|");
             for c in &self.checks {
                 let _ = writeln!(
                     md,
@@ -263,11 +263,14 @@ impl Report {
                             .rows
                             .iter()
                             .map(|r| {
-                                let label = if r.condition.is_empty() {
+                                let mut label = if r.condition.is_empty() {
                                     r.series.clone()
                                 } else {
                                     format!("{} ({})", r.series, r.condition)
                                 };
+                                if let Some(x) = r.x {
+                                    label.push_str(&format!(" #{}", x + 1.0));
+                                }
                                 (label, r.p50_ns as f64 / 1e3, r.p99_ns as f64 / 1e3)
                             })
                             .collect();
