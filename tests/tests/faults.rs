@@ -101,6 +101,7 @@ struct Started {
     pids: Vec<i32>,
     record: PathBuf,
     report: PathBuf,
+    instance: String,
     commands: haptics_runtime::transport::Subscriber<ForceCommand>,
     _endpoint: Endpoint,
 }
@@ -137,7 +138,7 @@ fn start_edited(name: &str, tag: &str, duration_s: f64, edit: impl FnOnce(&mut t
     let pids =
         SERVICES.iter().map(|s| pid_in(&run.wait_for(&format!("started {s}"), Duration::from_secs(60)))).collect();
     run.wait_for("all services ready", Duration::from_secs(120));
-    Started { run, pids, record, commands, report: dir.join("report"), _endpoint: endpoint }
+    Started { run, pids, record, instance, commands, report: dir.join("report"), _endpoint: endpoint }
 }
 
 /// Waits until the commanded force is clearly non-zero (so a fade is visible), up to `timeout`.
@@ -253,6 +254,49 @@ fn kill_force_synthesis_is_named_and_stops_the_run() {
     assert!(line.contains("died") && line.contains("signal 9"), "{line}");
     let (code, output) = s.run.finish(Duration::from_secs(60));
     assert_eq!(code, 1, "{output}");
+}
+
+/// Whether `pid` has exited (gone, or a zombie nobody reaped: a dead launcher's orphans are
+/// reaped by init, which in a container may never happen).
+fn exited(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map_or(true, |stat| stat.rsplit_once(") ").is_some_and(|(_, rest)| rest.starts_with('Z')))
+}
+
+/// kill -9 of the launcher alone: every service notices (the launcher's end of its stdin
+/// closes), fades to zero and exits by itself; `haptics clean` then removes what the dead
+/// launcher's node left, and nothing of the instance stays in /dev/shm.
+#[test]
+fn a_killed_launcher_leaves_services_that_fade_to_zero_and_exit_and_clean_removes_the_rest() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let s = start("flauncher", 60.0);
+    wait_for_force(&s, Duration::from_secs(30));
+    let launcher = s.run.child.id() as i32;
+    // SAFETY: a signal to the launcher this test started.
+    unsafe { libc::kill(launcher, libc::SIGKILL) };
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !s.pids.iter().all(|p| exited(*p)) {
+        assert!(Instant::now() < deadline, "services still running 20 s after the launcher died");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut last = None;
+    s.commands.drain(|c| last = Some(*c)).unwrap();
+    let last = last.expect("force-synthesis published nothing after the launcher died");
+    assert_eq!(last.force_n, [0.0; 3], "the last command after the launcher died is not zero: {:?}", last.force_n);
+    assert!(last.faults & fault_flags::SHUTTING_DOWN != 0, "faults {:#x}", last.faults);
+    let Started { instance, commands, _endpoint, .. } = s;
+    drop(commands);
+    drop(_endpoint);
+    let (code, output) = Launched::start(&["clean", "--instance", &instance]).finish(Duration::from_secs(30));
+    assert_eq!(code, 0, "{output}");
+    let prefix = format!("hx_{instance}_");
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter_map(|e| e.file_name().into_string().ok())
+        .filter(|n| n.starts_with(&prefix))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm after `haptics clean`: {left:?}\n{output}");
 }
 
 #[test]
