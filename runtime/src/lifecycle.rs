@@ -118,11 +118,12 @@ pub struct RealtimeOutcome {
 pub fn make_realtime(cpu: Option<usize>, priority: Option<i32>, lock_memory: bool) -> RealtimeOutcome {
     let mut out = RealtimeOutcome::default();
     if let Some(cpu) = cpu {
-        let ids = core_affinity::get_core_ids().unwrap_or_default();
-        match ids.into_iter().find(|c| c.id == cpu) {
-            Some(id) if core_affinity::set_for_current(id) => out.pinned_cpu = Some(cpu),
-            Some(_) => out.refused.push(format!("pinning to cpu {cpu} refused")),
-            None => out.refused.push(format!("cpu {cpu} does not exist on this machine")),
+        if !online_cpus().contains(&cpu) {
+            out.refused.push(format!("cpu {cpu} does not exist on this machine"));
+        } else if core_affinity::set_for_current(core_affinity::CoreId { id: cpu }) {
+            out.pinned_cpu = Some(cpu);
+        } else {
+            out.refused.push(format!("pinning to cpu {cpu} refused"));
         }
     }
     if let Some(priority) = priority {
@@ -145,6 +146,55 @@ pub fn make_realtime(cpu: Option<usize>, priority: Option<i32>, lock_memory: boo
         }
     }
     out
+}
+
+/// The machine's online CPUs (`/sys/devices/system/cpu/online`, e.g. `0-1`), not the calling
+/// thread's affinity mask (which `core_affinity::get_core_ids` reports): a thread moved off a
+/// core by [`keep_off_cpu`] must still be able to pin itself there.
+pub fn online_cpus() -> Vec<usize> {
+    let parsed = std::fs::read_to_string("/sys/devices/system/cpu/online").ok().and_then(|text| parse_cpu_list(&text));
+    parsed.unwrap_or_else(|| {
+        // SAFETY: sysconf has no memory-safety preconditions.
+        let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+        (0..n.max(1) as usize).collect()
+    })
+}
+
+/// A kernel CPU list (`0-3,5,7-8`); `None` when malformed.
+fn parse_cpu_list(text: &str) -> Option<Vec<usize>> {
+    let mut out = Vec::new();
+    for part in text.trim().split(',').filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => out.extend(a.parse::<usize>().ok()?..=b.parse::<usize>().ok()?),
+            None => out.push(part.parse().ok()?),
+        }
+    }
+    (!out.is_empty()).then_some(out)
+}
+
+/// Moves the calling thread off `force_cpu` (the force loop's core), onto every other core;
+/// threads it creates later inherit that. Every service calls it first, so its helper threads
+/// (latency writers, the recorder, status and stdin readers), whose file I/O in the kernel
+/// would delay the real-time loop's wake-up, never run on the force core; a service's own loop
+/// may still be pinned there afterwards ([`make_realtime`], [`schedule`]). Nothing to do
+/// without a force core or on a single-core machine. Returns what the OS refused.
+pub fn keep_off_cpu(force_cpu: Option<usize>) -> Option<String> {
+    let cpu = force_cpu?;
+    let others: Vec<usize> = online_cpus().into_iter().filter(|id| *id != cpu).collect();
+    if others.is_empty() {
+        return None;
+    }
+    // SAFETY: an all-zero cpu_set_t is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for id in &others {
+        // SAFETY: CPU_SET writes one bit of the set we own; ids come from the OS's own list.
+        unsafe { libc::CPU_SET(*id, &mut set) };
+    }
+    // SAFETY: sched_setaffinity of the calling thread with a set we own, of the size we pass.
+    let rc = unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) };
+    (rc != 0).then(|| {
+        format!("could not keep helper threads off cpu {cpu} (force.cpu): {}", std::io::Error::last_os_error())
+    })
 }
 
 /// A best-effort service's scheduling: pin to `cpu`, then SCHED_FIFO at `priority` or, under
@@ -175,6 +225,38 @@ pub fn thread_count() -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kernel_cpu_lists_parse_and_junk_is_refused() {
+        assert_eq!(parse_cpu_list("0-1\n"), Some(vec![0, 1]));
+        assert_eq!(parse_cpu_list("0,2-3,7"), Some(vec![0, 2, 3, 7]));
+        assert_eq!(parse_cpu_list("x"), None);
+        assert_eq!(parse_cpu_list(""), None);
+    }
+
+    /// The bug this guards: a thread moved off the force core could no longer pin itself to it,
+    /// because the core list came from its own affinity mask.
+    #[test]
+    fn a_thread_kept_off_a_core_can_still_pin_itself_to_it() {
+        let cpus = online_cpus();
+        if cpus.len() < 2 {
+            eprintln!("single-CPU machine: nothing to move between");
+            return;
+        }
+        let force = *cpus.last().unwrap();
+        let pinned = std::thread::spawn(move || {
+            assert_eq!(keep_off_cpu(Some(force)), None);
+            // SAFETY: sched_getcpu has no preconditions.
+            assert_ne!(unsafe { libc::sched_getcpu() }, force as i32);
+            let out = make_realtime(Some(force), None, false);
+            // SAFETY: as above.
+            (out.pinned_cpu, out.refused, unsafe { libc::sched_getcpu() })
+        })
+        .join()
+        .unwrap();
+        assert_eq!(pinned.0, Some(force), "{:?}", pinned.1);
+        assert_eq!(pinned.2, force as i32);
+    }
 
     #[test]
     fn schedule_sets_the_calling_threads_niceness() {

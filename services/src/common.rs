@@ -50,6 +50,9 @@ pub struct Started {
 pub fn start(args: &ServiceArgs, service: &str) -> anyhow::Result<Started> {
     lifecycle::install_termination_handlers();
     let config = Config::load(&args.config)?;
+    if let Some(refused) = lifecycle::keep_off_cpu(config.force.cpu) {
+        warn(service, refused);
+    }
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     let endpoint = Endpoint::open(&instance, service)?;
     Ok(Started { config, instance, endpoint })

@@ -141,7 +141,7 @@ pub fn open_outputs(
 fn pin(config: &haptics_runtime::config::Config) {
     let cpu = config.display.cpu.or_else(|| {
         let force = config.force.cpu?;
-        core_affinity::get_core_ids()?.into_iter().map(|c| c.id).find(|id| *id != force)
+        lifecycle::online_cpus().into_iter().find(|id| *id != force)
     });
     // Sharing the force core is the 2-core rig's design when both are SCHED_FIFO (display lower).
     if config.display.cpu.is_some()

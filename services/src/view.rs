@@ -58,40 +58,15 @@ pub struct ViewArgs {
 /// The line the view prints once it serves (the launcher and tests look for it).
 pub const SERVING_PREFIX: &str = "[view] serving http://";
 
-/// Keeps the view off the force loop's core and below every service in priority.
-fn stay_out_of_the_way(force_cpu: Option<usize>) -> Vec<String> {
+/// Keeps the view below every service in priority (`common::start` already keeps it off the
+/// force loop's core).
+fn stay_out_of_the_way() -> Vec<String> {
     let mut notes = Vec::new();
     // SAFETY: setpriority on this process only, with constant arguments.
     if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) } != 0 {
         notes.push("could not lower its priority".to_owned());
     }
-    if let Some(cpu) = force_cpu {
-        let others: Vec<usize> = core_affinity::get_core_ids()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|c| c.id)
-            .filter(|id| *id != cpu)
-            .collect();
-        if !others.is_empty() {
-            let set = cpu_set_of(&others);
-            // SAFETY: sched_setaffinity of the calling thread (threads spawned later inherit it)
-            // with a set we own, of the size we pass.
-            if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } != 0 {
-                notes.push(format!("could not move off cpu {cpu} (force.cpu)"));
-            }
-        }
-    }
     notes
-}
-
-fn cpu_set_of(cpus: &[usize]) -> libc::cpu_set_t {
-    // SAFETY: an all-zero cpu_set_t is the empty set.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    for cpu in cpus {
-        // SAFETY: CPU_SET writes one bit of the set we own; ids come from the OS's own list.
-        unsafe { libc::CPU_SET(*cpu, &mut set) };
-    }
-    set
 }
 
 /// The series of one event, columnar (what uPlot plots).
@@ -295,7 +270,7 @@ pub fn stage_row(name: &str, service: &str, whole: &Histogram<u64>) -> serde_jso
 pub fn run(args: &ViewArgs) -> anyhow::Result<()> {
     let started = common::start(&args.service, SERVICE)?;
     let config = &started.config;
-    for note in stay_out_of_the_way(config.force.cpu) {
+    for note in stay_out_of_the_way() {
         common::warn(SERVICE, note);
     }
     let commands = started.endpoint.subscriber::<ForceCommand>()?;
