@@ -365,10 +365,23 @@ fn spurious_fades(ticks: &[Tick]) -> (usize, usize) {
     (episodes, bridged)
 }
 
+/// The 1 kHz path (kinematics, display-output, force-synthesis) scheduled as on the rig
+/// (config/two-core-rig.toml): SCHED_FIFO on the last core. Under normal scheduling a machine
+/// loaded beyond its cores (a CI box running builds) can deschedule kinematics for longer than
+/// the bridge (55 ms measured at load 9): a true stale, which the rig's schedule prevents.
+fn rig_schedule_for_the_1_khz_path(table: &mut toml::Table) {
+    let cpu = std::thread::available_parallelism().map_or(1, |n| n.get()) as i64 - 1;
+    for (section, priority) in [("kinematics", 70), ("display", 60), ("force", 80)] {
+        let t = table.entry(section).or_insert_with(|| toml::Table::new().into()).as_table_mut().unwrap();
+        t.insert("cpu".into(), cpu.into());
+        t.insert("realtime_priority".into(), priority.into());
+    }
+}
+
 #[test]
 fn fault_free_run_has_no_spurious_fades() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let s = start("fclean", 20.0);
+    let s = start_edited("ground-truth-benchmark.toml", "fclean", 20.0, rig_schedule_for_the_1_khz_path);
     let (code, output) = s.run.finish(Duration::from_secs(90));
     assert_eq!(code, 0, "{output}");
     let ticks = read_recording(&s.record);
