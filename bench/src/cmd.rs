@@ -128,7 +128,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
         + mode.rates_hz.len() * loads
         + 2 * mode.fanout_counts.len()
         + runs.len()
-        + if vision_config.is_ok() { 2 } else { 0 }
+        + if vision_config.is_ok() { vision::STEPS } else { 0 }
         + 3;
     let bar = indicatif::ProgressBar::new(steps as u64);
     bar.set_style(

@@ -13,11 +13,15 @@ use haptics_runtime::config::{Config, ContactModelConfig, VisionConfig};
 use haptics_runtime::contract::{STEREO_FRAME_BYTES, VIEW_BYTES, VisionEstimate, vision_stage};
 use haptics_runtime::inference::{self, OnnxModel};
 use haptics_runtime::vision::{self, Pipeline, View};
+use haptics_runtime::vision_config::OptimizationLevel;
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 pub const BASELINE: &str = "preprocess both views (baseline)";
+/// Progress steps of [`run`]: one per condition (configured models at 1 and 2 threads, the other
+/// optimisation levels at 1 thread, EfficientNet-B3 at 1 and 2 threads).
+pub const STEPS: usize = 2 + (OptimizationLevel::ALL.len() - 1) + 2;
 
 /// `count` stereo frames of the silicone test split, 100 ms of twin time apart: what the service sees.
 pub fn render_frames(count: usize) -> anyhow::Result<Vec<Vec<u8>>> {
@@ -59,13 +63,11 @@ pub fn vision_config(config: &Path) -> anyhow::Result<VisionConfig> {
     Ok(c.vision)
 }
 
+/// The service's pipeline on full frames (no region of interest: every frame costs the same).
 fn build(v: &VisionConfig) -> anyhow::Result<Pipeline<OnnxModel>> {
-    let setup = vision::setup(v).ok_or_else(|| anyhow::anyhow!("the config names no keypoint model"))?;
-    let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads);
-    let kp = load(&setup.keypoints)?;
-    let contact = setup.contact.as_ref().map(load).transpose()?;
-    let position = setup.position.as_ref().map(load).transpose()?;
-    Pipeline::new(setup.params, kp, contact, position).map_err(anyhow::Error::msg)
+    let mut setup = vision::setup(v).ok_or_else(|| anyhow::anyhow!("the config names no keypoint model"))?;
+    setup.roi = None;
+    Ok(inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |_| {})?)
 }
 
 pub fn with_threads(v: &VisionConfig, threads: usize) -> VisionConfig {
@@ -138,11 +140,13 @@ pub fn run(
         "Vision per stereo frame (2×960×540 RGB), ONNX Runtime CPU",
         &format!(
             "The vision service's pipeline over twin frames (silicone, test split); ONNX Runtime {} ({}). \
-             Condition = models and intra-op threads. At 30 Hz the frame period is 33.3 ms.",
+             Condition = models, intra-op threads and, where it differs from the config's, the graph \
+             optimisation level; full frames (no region of interest). At 30 Hz the frame period is 33.3 ms.",
             rt.library().display(),
             rt.origin()
         ),
     );
+    section.notes.push(format!("ONNX Runtime session options ([vision.onnxruntime]): {}", vision_config.onnxruntime));
     section.baseline = Some(BASELINE.into());
     let mut base = build(&with_threads(vision_config, 1))?;
     let mut i = 0;
@@ -161,6 +165,11 @@ pub fn run(
     let mut configs: Vec<(String, VisionConfig)> = Vec::new();
     for threads in [1, 2] {
         configs.push((format!("configured models, {threads} thr"), with_threads(vision_config, threads)));
+    }
+    for level in OptimizationLevel::ALL.into_iter().filter(|l| *l != vision_config.onnxruntime.optimization_level) {
+        let mut v = with_threads(vision_config, 1);
+        v.onnxruntime.optimization_level = level;
+        configs.push((format!("configured models, 1 thr, optimization {}", level.as_str()), v));
     }
     match efficientnet.filter(|p| p.is_file()) {
         Some(path) => {

@@ -299,6 +299,8 @@ pub struct VisionConfig {
     /// Keypoint scores below this make the contact (crop keypoint) or position (mean score)
     /// estimate invalid for that frame.
     pub min_keypoint_score: f64,
+    /// `[vision.onnxruntime]`: the session options of every model.
+    pub onnxruntime: crate::vision_config::OnnxRuntimeConfig,
     /// `[vision.models.*]`: the ONNX models; each is optional.
     pub models: VisionModels,
     /// `[vision.roi]`: keypoints on a region around the last tool position (absent: every frame whole).
@@ -318,6 +320,7 @@ impl Default for VisionConfig {
             nice: None,
             onnxruntime_library: None,
             min_keypoint_score: 0.5,
+            onnxruntime: Default::default(),
             models: VisionModels::default(),
             roi: None,
             contact_filter: Default::default(),
@@ -629,6 +632,7 @@ impl VisionConfig {
         {
             p.push("vision.contact_source", "\"model\" needs [vision.models.keypoints] and [vision.models.contact]");
         }
+        self.onnxruntime.validate(p);
         self.contact_filter.validate(p);
         self.position.validate(p);
         if self.position.source == crate::vision_config::PositionSource::Triangulation

@@ -23,6 +23,7 @@ use std::sync::{Mutex, OnceLock};
 
 pub use crate::vision::model::{Dim, ModelDesc, TensorDesc};
 use crate::vision::{ModelSetup, Pipeline, VisionSetup};
+use crate::vision_config::{ExecutionMode, OnnxRuntimeConfig, OptimizationLevel};
 
 /// The ONNX Runtime release this build is made for (and fetches).
 pub const ORT_VERSION: &str = env!("HAPTICS_ORT_VERSION");
@@ -277,15 +278,30 @@ pub struct OnnxModel {
     outputs: Vec<OutputBuffer>,
 }
 
-fn build_session(env: &ort::environment::Environment, file: &Path, threads: usize) -> ort::Result<Session> {
+fn build_session(
+    env: &ort::environment::Environment,
+    file: &Path,
+    threads: usize,
+    options: &OnnxRuntimeConfig,
+) -> ort::Result<Session> {
+    let level = match options.optimization_level {
+        OptimizationLevel::Disable => GraphOptimizationLevel::Disable,
+        OptimizationLevel::Basic => GraphOptimizationLevel::Level1,
+        OptimizationLevel::Extended => GraphOptimizationLevel::Level2,
+        OptimizationLevel::Layout => GraphOptimizationLevel::Level3,
+        OptimizationLevel::All => GraphOptimizationLevel::All,
+    };
+    // The CPU provider's registration is where ONNX Runtime's C API takes the arena switch.
+    let cpu = ort::ep::CPU::default().with_arena_allocator(options.memory_arena).build().error_on_failure();
     Session::builder(env)?
-        .with_optimization_level(GraphOptimizationLevel::Level3)?
+        .with_execution_providers([cpu])?
+        .with_optimization_level(level)?
         .with_intra_threads(threads)?
-        .with_inter_threads(1)?
-        // Idle workers sleep instead of spinning: on a 2-core rig a spinning pool would steal the
-        // force loop's core between frames.
-        .with_intra_op_spinning(false)?
-        .with_inter_op_spinning(false)?
+        .with_inter_threads(options.inter_op_threads)?
+        .with_parallel_execution(options.execution_mode == ExecutionMode::Parallel)?
+        .with_intra_op_spinning(options.intra_op_spinning)?
+        .with_inter_op_spinning(options.inter_op_spinning)?
+        .with_memory_pattern(options.memory_pattern)?
         .commit_from_file(file)
 }
 
@@ -320,10 +336,10 @@ fn check_tensor(kind: &'static str, desc: &TensorDesc, dtype: &ValueType) -> Res
 }
 
 impl OnnxModel {
-    /// Loads `desc.file` with `threads` intra-op threads (1 = the calling thread only) and checks
-    /// it against `desc`. Initialises ONNX Runtime with the default resolution if
-    /// [`init_runtime`] has not run yet.
-    pub fn load(desc: &ModelDesc, threads: usize) -> Result<Self, ModelLoadError> {
+    /// Loads `desc.file` with `threads` intra-op threads (1 = the calling thread only) and the
+    /// session `options`, and checks it against `desc`. Initialises ONNX Runtime with the default
+    /// resolution if [`init_runtime`] has not run yet.
+    pub fn load(desc: &ModelDesc, threads: usize, options: &OnnxRuntimeConfig) -> Result<Self, ModelLoadError> {
         let role = desc.role.clone();
         let file = desc.file.clone();
         let description =
@@ -348,7 +364,7 @@ impl OnnxModel {
             Ok(_) => {}
         }
         let rt = init_runtime(None)?;
-        let session = build_session(&rt.env, &desc.file, threads).map_err(|e| {
+        let session = build_session(&rt.env, &desc.file, threads, options).map_err(|e| {
             use ort::error::ErrorCode;
             match e.code() {
                 ErrorCode::InvalidProtobuf | ErrorCode::InvalidGraph | ErrorCode::NoModel => {
@@ -537,7 +553,7 @@ pub fn load_pipeline(
 ) -> Result<Pipeline<OnnxModel>, PipelineLoadError> {
     init_runtime(library).map_err(ModelLoadError::from)?;
     let mut load = |m: &ModelSetup| -> Result<OnnxModel, ModelLoadError> {
-        let model = OnnxModel::load(&m.desc, m.threads)?;
+        let model = OnnxModel::load(&m.desc, m.threads, &m.session)?;
         on_loaded(m);
         Ok(model)
     };

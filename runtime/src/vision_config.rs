@@ -1,11 +1,125 @@
-//! `[vision.contact_filter]` and `[vision.position]`: what the vision service does after the
-//! models (config/README.md documents every key). Parsed here, validated with key paths, and
-//! turned into the pure [`crate::vision::contact_filter`] / [`crate::vision::stereo`] types.
+//! `[vision.onnxruntime]` (how ONNX Runtime runs the models), `[vision.contact_filter]` and
+//! `[vision.position]` (what the vision service does after the models); config/README.md
+//! documents every key. Parsed here, validated with key paths, and turned into the pure
+//! [`crate::vision::contact_filter`] / [`crate::vision::stereo`] types.
 
 use crate::validate::Problems;
 use crate::vision::contact_filter::ContactFilterParams;
 use crate::vision::stereo::{PinholeView, PositionBox, StereoCalibration};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// ONNX Runtime's graph optimisation level (`GraphOptimizationLevel`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizationLevel {
+    /// No graph rewrite.
+    Disable,
+    /// Constant folding and redundant-node elimination.
+    Basic,
+    /// Node fusions (conv + activation, …).
+    Extended,
+    /// Also memory layout (NCHWc blocked convolutions on the CPU).
+    #[default]
+    Layout,
+    /// Everything ONNX Runtime has, including levels added after 1.31's layout level.
+    All,
+}
+
+impl OptimizationLevel {
+    pub const ALL: [OptimizationLevel; 5] = [Self::Disable, Self::Basic, Self::Extended, Self::Layout, Self::All];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Disable => "disable",
+            Self::Basic => "basic",
+            Self::Extended => "extended",
+            Self::Layout => "layout",
+            Self::All => "all",
+        }
+    }
+}
+
+/// How ONNX Runtime walks the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExecutionMode {
+    /// One node after another (on the calling thread, plus the intra-op pool).
+    #[default]
+    Sequential,
+    /// Independent branches on an inter-op pool of `inter_op_threads`.
+    Parallel,
+}
+
+/// `[vision.onnxruntime]`: the session options of every vision model. Intra-op threads are per
+/// model (`vision.models.<model>.threads`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnnxRuntimeConfig {
+    pub optimization_level: OptimizationLevel,
+    pub execution_mode: ExecutionMode,
+    /// Threads of the inter-op pool (`execution_mode = "parallel"` only).
+    pub inter_op_threads: usize,
+    /// Idle intra-op workers spin instead of sleeping (lower wake-up latency, a busy core).
+    pub intra_op_spinning: bool,
+    pub inter_op_spinning: bool,
+    /// ONNX Runtime's CPU memory arena (steady-state runs reuse its blocks).
+    pub memory_arena: bool,
+    /// Memory pattern planning: buffers laid out once for a fixed input shape.
+    pub memory_pattern: bool,
+}
+
+impl Default for OnnxRuntimeConfig {
+    fn default() -> Self {
+        Self {
+            optimization_level: OptimizationLevel::Layout,
+            execution_mode: ExecutionMode::Sequential,
+            inter_op_threads: 1,
+            // Off: on a 2-core rig a spinning pool would take the other core between frames.
+            intra_op_spinning: false,
+            inter_op_spinning: false,
+            memory_arena: true,
+            memory_pattern: true,
+        }
+    }
+}
+
+impl OnnxRuntimeConfig {
+    pub fn validate(&self, p: &mut Problems) {
+        let key = "vision.onnxruntime";
+        p.count(&format!("{key}.inter_op_threads"), self.inter_op_threads as u64, 1, 64);
+        if self.execution_mode == ExecutionMode::Sequential && self.inter_op_threads > 1 {
+            p.push(
+                format!("{key}.inter_op_threads"),
+                format!(
+                    "{} has no effect with execution_mode = \"sequential\": set execution_mode = \"parallel\" or 1",
+                    self.inter_op_threads
+                ),
+            );
+        }
+    }
+}
+
+/// One line for logs and reports, e.g. `optimization_level=layout execution_mode=sequential …`.
+impl fmt::Display for OnnxRuntimeConfig {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let on = |b: bool| if b { "on" } else { "off" };
+        write!(
+            f,
+            "optimization_level={} execution_mode={} inter_op_threads={} intra_op_spinning={} inter_op_spinning={} memory_arena={} memory_pattern={}",
+            self.optimization_level.as_str(),
+            match self.execution_mode {
+                ExecutionMode::Sequential => "sequential",
+                ExecutionMode::Parallel => "parallel",
+            },
+            self.inter_op_threads,
+            on(self.intra_op_spinning),
+            on(self.inter_op_spinning),
+            on(self.memory_arena),
+            on(self.memory_pattern)
+        )
+    }
+}
 
 /// `[vision.contact_filter]`: the two-state forward filter over the contact probability.
 /// Absent or `enabled = false`: the classifier's probability is published as it is.
@@ -224,6 +338,31 @@ mod tests {
         let view = "{ centre_m = [0.0, 0.0, 0.0], rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0], focal_px = [700.0, 700.0], principal_px = [480.0, 270.0] }";
         let p = problems(&format!("[vision.position.calibration]\nleft = {view}\nright = {view}\n"));
         assert!(p.iter().any(|m| m.contains("vision.position.calibration.left.rotation")), "{p:?}");
+    }
+
+    #[test]
+    fn onnxruntime_options_parse_and_name_their_keys() {
+        let c = Config::from_toml_str(
+            "[vision.onnxruntime]\noptimization_level = \"extended\"\nexecution_mode = \"parallel\"\ninter_op_threads = 2\nmemory_arena = false\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        let o = c.vision.onnxruntime;
+        assert_eq!(o.optimization_level, super::OptimizationLevel::Extended);
+        assert_eq!(o.execution_mode, super::ExecutionMode::Parallel);
+        assert!(!o.memory_arena && o.memory_pattern && !o.intra_op_spinning);
+        assert!(o.to_string().contains("optimization_level=extended"), "{o}");
+        let p = problems("[vision.onnxruntime]\ninter_op_threads = 4\n");
+        assert!(
+            p.iter().any(|m| m.contains("vision.onnxruntime.inter_op_threads") && m.contains("sequential")),
+            "{p:?}"
+        );
+        let p = problems("[vision.onnxruntime]\nexecution_mode = \"parallel\"\ninter_op_threads = 0\n");
+        assert!(p.iter().any(|m| m.contains("vision.onnxruntime.inter_op_threads")), "{p:?}");
+        let p = problems("[vision.onnxruntime]\noptimization_level = \"max\"\n");
+        assert!(p.iter().any(|m| m.contains("optimization_level") && m.contains("layout")), "{p:?}");
+        let p = problems("[vision.onnxruntime]\nspinning = true\n");
+        assert!(p.iter().any(|m| m.contains("spinning")), "{p:?}");
     }
 
     #[test]

@@ -65,6 +65,9 @@ pub struct RunSummary {
     /// Restarts per service under `[run.supervision]` (absent when none).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub restarts: BTreeMap<String, u32>,
+    /// `[vision.onnxruntime]` when vision models ran (absent without them).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub onnxruntime: Option<haptics_runtime::vision_config::OnnxRuntimeConfig>,
 }
 
 pub(crate) struct Running {
@@ -222,8 +225,11 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         unclean.clear();
     }
     let mut summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor))?;
-    if !restarts.is_empty() {
+    let onnxruntime =
+        haptics_runtime::vision::setup(&plan.config.vision).is_some().then_some(plan.config.vision.onnxruntime);
+    if !restarts.is_empty() || onnxruntime.is_some() {
         summary.restarts = restarts;
+        summary.onnxruntime = onnxruntime;
         write_summary(&plan.report_dir, &summary)?;
     }
     print_table(&summary);
@@ -542,6 +548,7 @@ pub fn collect_reports(
         stages: BTreeMap::new(),
         counters: BTreeMap::new(),
         restarts: BTreeMap::new(),
+        onnxruntime: None,
     };
     for service in SERVICES {
         let path = dir.join(format!("{service}.json"));
@@ -588,6 +595,9 @@ pub fn print_table(summary: &RunSummary) {
     }
     let counters: Vec<String> = summary.counters.iter().map(|(k, v)| format!("{k}={v}")).collect();
     println!("\ncounters: {}", counters.join(" "));
+    if let Some(o) = &summary.onnxruntime {
+        println!("onnxruntime: {o}");
+    }
     if let (Some(ticks), Some(span_us)) = (summary.counters.get("force_ticks"), summary.counters.get("force_span_us"))
         && *span_us > 0
     {

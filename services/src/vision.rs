@@ -78,7 +78,7 @@ pub fn load_pipeline(v: &VisionConfig) -> anyhow::Result<Option<Pipeline<OnnxMod
         setup.params.contact = None;
     }
     let rt = inference::init_runtime(v.onnxruntime_library.as_deref())?;
-    eprintln!("[{SERVICE}] ONNX Runtime {} ({})", rt.library().display(), rt.origin());
+    eprintln!("[{SERVICE}] ONNX Runtime {} ({}): {}", rt.library().display(), rt.origin(), v.onnxruntime);
     let pipeline = inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |m| {
         eprintln!("[{SERVICE}] {} model {} ({} intra-op thread(s))", m.desc.role, m.desc.file.display(), m.threads);
     })?;

@@ -27,7 +27,7 @@ fn contact_desc(file: &str) -> ModelDesc {
 }
 
 fn load_err(desc: &ModelDesc) -> ModelLoadError {
-    OnnxModel::load(desc, 1).expect_err("the model must not load")
+    OnnxModel::load(desc, 1, &Default::default()).expect_err("the model must not load")
 }
 
 #[test]
@@ -114,7 +114,7 @@ fn a_dynamic_batch_accepts_the_described_batch_and_dims_of_any_size_are_read_bac
         inputs: vec![TensorDesc::fixed("image", &[2, 3, 270, 480])],
         outputs: vec![TensorDesc::new("heatmaps", &[Dim::Fixed(2), Dim::Fixed(8), Dim::Any, Dim::Any])],
     };
-    let mut model = OnnxModel::load(&desc, 1).unwrap();
+    let mut model = OnnxModel::load(&desc, 1, &Default::default()).unwrap();
     let input = vec![0.0; 2 * 3 * 270 * 480];
     model.run(&[&input]).unwrap();
     let (shape, values) = model.output(0);
@@ -123,6 +123,40 @@ fn a_dynamic_batch_accepts_the_described_batch_and_dims_of_any_size_are_read_bac
     // Wrong input length: an error, not a panic.
     let err = model.run(&[&input[1..]]).unwrap_err();
     assert!(err.to_string().contains("input `image` holds 777599 values"), "{err}");
+}
+
+#[test]
+fn every_onnxruntime_session_option_loads_and_computes_the_same_contact_logits() {
+    use haptics_runtime::vision_config::{ExecutionMode, OnnxRuntimeConfig, OptimizationLevel};
+    let desc = ModelDesc {
+        file: Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx/contact_small_cnn.onnx"),
+        ..contact_desc("")
+    };
+    let input: Vec<f32> = (0..3 * 234 * 234).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+    let logits = |options: &OnnxRuntimeConfig| {
+        let mut model = OnnxModel::load(&desc, 1, options).unwrap_or_else(|e| panic!("{options}: {e}"));
+        model.run(&[&input]).unwrap();
+        model.output(0).1.to_vec()
+    };
+    let reference = logits(&OnnxRuntimeConfig::default());
+    let mut variants: Vec<OnnxRuntimeConfig> = OptimizationLevel::ALL
+        .into_iter()
+        .map(|optimization_level| OnnxRuntimeConfig { optimization_level, ..Default::default() })
+        .collect();
+    variants.push(OnnxRuntimeConfig {
+        execution_mode: ExecutionMode::Parallel,
+        inter_op_threads: 2,
+        intra_op_spinning: true,
+        inter_op_spinning: true,
+        memory_arena: false,
+        memory_pattern: false,
+        ..Default::default()
+    });
+    for options in &variants {
+        let got = logits(options);
+        let worst = got.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "{options}: logits {got:?} vs {reference:?}");
+    }
 }
 
 #[test]
@@ -155,7 +189,7 @@ fn fixture_config(extra: &str) -> Config {
 
 fn fixture_pipeline(config: &Config) -> Pipeline<OnnxModel> {
     let setup = vision::setup(&config.vision).unwrap();
-    let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads).unwrap();
+    let load = |m: &vision::ModelSetup| OnnxModel::load(&m.desc, m.threads, &m.session).unwrap();
     Pipeline::new(
         setup.params,
         load(&setup.keypoints),
@@ -455,9 +489,10 @@ fn measure_trained(every_nth_frame: usize) -> Option<Accuracy> {
     use haptics_lab::twin::scenario::Scenario;
     let v = trained_vision_config()?;
     let position_setup = vision::setup(&v).unwrap().position.unwrap();
-    let mut contact_model = vision::setup(&v).unwrap().contact.map(|c| OnnxModel::load(&c.desc, 1).unwrap());
+    let mut contact_model =
+        vision::setup(&v).unwrap().contact.map(|c| OnnxModel::load(&c.desc, 1, &c.session).unwrap());
     let mut crop = vec![0.0f32; 3 * 234 * 234];
-    let mut position_model = OnnxModel::load(&position_setup.desc, 1).unwrap();
+    let mut position_model = OnnxModel::load(&position_setup.desc, 1, &position_setup.session).unwrap();
     let mut pipeline = fixture_pipeline(&Config { vision: v, ..Config::default() });
     let scenario = Scenario::suite("silicone").unwrap();
     let mut acc = Accuracy::default();

@@ -32,11 +32,12 @@ pub use pipeline::{FrameOutcome, Model, Pipeline, PipelineError};
 pub use postprocess::{PostProcess, RawValues};
 pub use preprocess::View;
 
-/// A model to load: its description and intra-op threads.
+/// A model to load: its description, intra-op threads and ONNX Runtime session options.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ModelSetup {
     pub desc: ModelDesc,
     pub threads: usize,
+    pub session: crate::vision_config::OnnxRuntimeConfig,
 }
 
 /// Everything the vision models need, from config.
@@ -77,6 +78,7 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
             ],
         },
         threads: k.threads,
+        session: v.onnxruntime,
     };
     let contact = v.models.contact.as_ref().map(|c| {
         let classes = match c.outputs.activation {
@@ -91,6 +93,7 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
                 outputs: vec![TensorDesc::fixed(c.outputs.logits.clone(), &[1, classes])],
             },
             threads: c.threads,
+            session: v.onnxruntime,
         }
     });
     let position = v.models.position.as_ref().map(|m| ModelSetup {
@@ -101,6 +104,7 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
             outputs: vec![TensorDesc::fixed(m.outputs.position.clone(), &[1, 3])],
         },
         threads: m.threads,
+        session: v.onnxruntime,
     });
     let params = PipelineParams {
         keypoints: KeypointStage {
@@ -131,7 +135,7 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
             full_frame_every: r.full_frame_every,
             min_confident: r.min_confident_keypoints,
         };
-        (ModelSetup { desc, threads: k.threads }, params)
+        (ModelSetup { desc, threads: k.threads, session: v.onnxruntime }, params)
     });
     Some(VisionSetup { params, keypoints, contact, position, roi })
 }
