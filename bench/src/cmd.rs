@@ -31,10 +31,17 @@ pub struct BenchArgs {
     /// `--run-arg=--view`: its stages become rows next to the plain run's.
     #[arg(long = "run-arg", allow_hyphen_values = true)]
     pub run_args: Vec<String>,
+    /// Run only these parts (repeat for several): handoff, lateness, fanout, pipeline, vision,
+    /// micro. Default: all. The checks of parts not run are left out.
+    #[arg(long = "part", value_parser = clap::builder::PossibleValuesParser::new(PARTS))]
+    pub parts: Vec<String>,
     /// Internal: the subscriber / load process of a part (started by `haptics bench` itself).
     #[arg(long, hide = true)]
     pub worker: Option<String>,
 }
+
+/// The parts, in the order they run.
+pub const PARTS: [&str; 6] = ["handoff", "lateness", "fanout", "pipeline", "vision", "micro"];
 
 struct Mode {
     name: &'static str,
@@ -123,13 +130,20 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
     let runs: Vec<(String, Vec<String>)> = std::iter::once(("plain".to_owned(), Vec::new()))
         .chain((!args.run_args.is_empty()).then(|| (args.run_args.join(" "), args.run_args.clone())))
         .collect();
+    let want = |part: &str| args.parts.is_empty() || args.parts.iter().any(|p| p == part);
     let loads = if vision_config.is_ok() { 2 } else { 1 };
-    let steps = mode.sizes.len()
-        + mode.rates_hz.len() * loads
-        + 2 * mode.fanout_counts.len()
-        + runs.len()
-        + if vision_config.is_ok() { vision::STEPS } else { 0 }
-        + 3;
+    let steps = [
+        ("handoff", mode.sizes.len()),
+        ("lateness", mode.rates_hz.len() * loads),
+        ("fanout", 2 * mode.fanout_counts.len()),
+        ("pipeline", runs.len()),
+        ("vision", if vision_config.is_ok() { vision::STEPS } else { 0 }),
+        ("micro", 3),
+    ]
+    .iter()
+    .filter(|(part, _)| want(part))
+    .map(|(_, n)| n)
+    .sum::<usize>();
     let bar = indicatif::ProgressBar::new(steps as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
@@ -157,66 +171,81 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
     };
     let prio = args.realtime_priority;
 
-    bar.set_message("hand-off");
-    let handoff_plan = handoff::Plan {
-        sizes: mode.sizes.clone(),
-        messages: mode.handoff_messages,
-        warmup: (mode.handoff_messages / 20).clamp(3, 20),
-        budget: Duration::from_secs_f64(mode.handoff_budget_s),
-        realtime_priority: prio,
-    };
-    let exe_owned = exe.to_owned();
-    let (handoff, refused) =
-        lateness::on_measuring_thread(None, prio, move || handoff::run(&handoff_plan, &exe_owned, |_| {}))?;
-    for _ in &mode.sizes {
-        tick("hand-off");
-    }
-    report.realtime_refused.extend(refused);
-    report.sections.push(handoff);
-
-    bar.set_message("lateness");
-    let lateness_plan = lateness::Plan {
-        rates_hz: mode.rates_hz.clone(),
-        duration: Duration::from_secs_f64(mode.lateness_s),
-        cpu: cpus - 1,
-        realtime_priority: prio,
-        vision_config: vision_config.as_ref().ok().map(|_| config.clone()),
-    };
-    let (late, refused) = lateness::run(&lateness_plan, exe, tick)?;
-    report.realtime_refused.extend(refused);
-    report.sections.push(late);
-
-    let fanout_plan = fanout::Plan {
-        counts: mode.fanout_counts.clone(),
-        duration: Duration::from_secs_f64(mode.fanout_s),
-        realtime_priority: prio,
-    };
-    report.sections.push(fanout::run(&fanout_plan, exe, tick)?);
-
-    let pipeline_plan =
-        pipeline::Plan { config: config.clone(), duration_s: mode.pipeline_s, runs, out_dir: args.out.clone() };
-    report.sections.push(pipeline::run(&pipeline_plan, exe, tick)?);
-
-    match &vision_config {
-        Ok(v) => {
-            bar.set_message("vision: rendering twin frames");
-            let frames = vision::render_frames(if args.smoke { 4 } else { 30 })?;
-            let effnet = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx/contact_efficientnet_b3.onnx");
-            let budget = Duration::from_secs_f64(mode.lateness_s * 3.0);
-            report.sections.push(vision::run(v, Some(&effnet), &frames, mode.vision_frames, budget, tick)?);
+    if want("handoff") {
+        bar.set_message("hand-off");
+        let handoff_plan = handoff::Plan {
+            sizes: mode.sizes.clone(),
+            messages: mode.handoff_messages,
+            warmup: (mode.handoff_messages / 20).clamp(3, 20),
+            budget: Duration::from_secs_f64(mode.handoff_budget_s * mode.sizes.len() as f64),
+            realtime_priority: prio,
+            // Producer on the first core, subscriber on the last: neither waits for the other's core.
+            subscriber_cpu: prio.map(|_| cpus - 1),
+        };
+        let exe_owned = exe.to_owned();
+        let (handoff, refused) = lateness::on_measuring_thread(prio.map(|_| 0), prio, move || {
+            handoff::run(&handoff_plan, &exe_owned, |_| {})
+        })?;
+        for _ in &mode.sizes {
+            tick("hand-off");
         }
-        Err(e) => {
-            let mut s = Section::new("vision", "Vision per stereo frame", "Not measured.");
-            s.notes.push(format!("skipped: {e:#}"));
-            report.sections.push(s);
+        report.realtime_refused.extend(refused);
+        report.sections.push(handoff);
+    }
+
+    if want("lateness") {
+        bar.set_message("lateness");
+        let lateness_plan = lateness::Plan {
+            rates_hz: mode.rates_hz.clone(),
+            duration: Duration::from_secs_f64(mode.lateness_s),
+            cpu: cpus - 1,
+            realtime_priority: prio,
+            vision_config: vision_config.as_ref().ok().map(|_| config.clone()),
+        };
+        let (late, refused) = lateness::run(&lateness_plan, exe, tick)?;
+        report.realtime_refused.extend(refused);
+        report.sections.push(late);
+    }
+
+    if want("fanout") {
+        let fanout_plan = fanout::Plan {
+            counts: mode.fanout_counts.clone(),
+            duration: Duration::from_secs_f64(mode.fanout_s),
+            realtime_priority: prio,
+        };
+        report.sections.push(fanout::run(&fanout_plan, exe, tick)?);
+    }
+
+    if want("pipeline") {
+        let pipeline_plan =
+            pipeline::Plan { config: config.clone(), duration_s: mode.pipeline_s, runs, out_dir: args.out.clone() };
+        report.sections.push(pipeline::run(&pipeline_plan, exe, tick)?);
+    }
+
+    if want("vision") {
+        match &vision_config {
+            Ok(v) => {
+                bar.set_message("vision: rendering twin frames");
+                let frames = vision::render_frames(if args.smoke { 4 } else { 30 })?;
+                let effnet = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx/contact_efficientnet_b3.onnx");
+                let budget = Duration::from_secs_f64(mode.lateness_s * 3.0);
+                report.sections.push(vision::run(v, Some(&effnet), &frames, mode.vision_frames, budget, tick)?);
+            }
+            Err(e) => {
+                let mut s = Section::new("vision", "Vision per stereo frame", "Not measured.");
+                s.notes.push(format!("skipped: {e:#}"));
+                report.sections.push(s);
+            }
         }
     }
-    report.sections.push(micro::kinematics(mode.micro));
-    tick("kinematics");
-    report.sections.push(micro::estimator(mode.micro)?);
-    tick("estimator");
-    report.sections.push(micro::twin(mode.micro)?);
-    tick("twin");
+    if want("micro") {
+        report.sections.push(micro::kinematics(mode.micro));
+        tick("kinematics");
+        report.sections.push(micro::estimator(mode.micro)?);
+        tick("estimator");
+        report.sections.push(micro::twin(mode.micro)?);
+        tick("twin");
+    }
     bar.finish_and_clear();
 
     report.checks = checks(&report.sections);
@@ -282,14 +311,7 @@ pub fn checks(sections: &[Section]) -> Vec<Check> {
 fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> {
     let (kind, rest) = spec.split_once(':').with_context(|| format!("--worker `{spec}`"))?;
     match kind {
-        "handoff" => {
-            if let Some(p) = realtime_priority {
-                for refused in haptics_runtime::lifecycle::make_realtime(None, Some(p), false).refused {
-                    eprintln!("[bench hand-off subscriber] warning: {refused}");
-                }
-            }
-            handoff::worker(rest)
-        }
+        "handoff" => handoff::worker(rest, realtime_priority),
         "fanout" => fanout::worker(rest),
         "vision-load" => {
             let (seconds, config) = rest.split_once(':').with_context(|| format!("--worker `{spec}`"))?;
