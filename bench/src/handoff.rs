@@ -415,9 +415,9 @@ fn produce(
 }
 
 /// The payload of a raw loan as bytes.
-fn raw_bytes<'a>(
-    sample: &'a mut iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, [std::mem::MaybeUninit<u8>], ()>,
-) -> &'a mut [u8] {
+fn raw_bytes(
+    sample: &mut iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, [std::mem::MaybeUninit<u8>], ()>,
+) -> &mut [u8] {
     let payload = sample.payload_mut();
     // SAFETY: u8 has no invalid bit patterns and the shared-memory segment is mapped, zero-filled
     // memory (or an earlier message), never truly uninitialised.
