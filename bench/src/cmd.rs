@@ -2,7 +2,7 @@
 //! (report.json, report.md, one SVG per section).
 
 use crate::report::{Check, Machine, Report, Section};
-use crate::{fanout, handoff, lateness, micro, pipeline, vision};
+use crate::{display, fanout, handoff, lateness, micro, pipeline, vision};
 use anyhow::Context;
 use haptics_runtime::clock::{realtime_unix_ns, utc_date_string};
 use std::path::{Path, PathBuf};
@@ -31,8 +31,8 @@ pub struct BenchArgs {
     /// `--run-arg=--view`: its stages become rows next to the plain run's.
     #[arg(long = "run-arg", allow_hyphen_values = true)]
     pub run_args: Vec<String>,
-    /// Run only these parts (repeat for several): handoff, lateness, fanout, pipeline, vision,
-    /// micro. Default: all. The checks of parts not run are left out.
+    /// Run only these parts (repeat for several): handoff, lateness, fanout, display, pipeline,
+    /// vision, micro. Default: all. The checks of parts not run are left out.
     #[arg(long = "part", value_parser = clap::builder::PossibleValuesParser::new(PARTS))]
     pub parts: Vec<String>,
     /// Internal: the subscriber / load process of a part (started by `haptics bench` itself).
@@ -41,7 +41,7 @@ pub struct BenchArgs {
 }
 
 /// The parts, in the order they run.
-pub const PARTS: [&str; 6] = ["handoff", "lateness", "fanout", "pipeline", "vision", "micro"];
+pub const PARTS: [&str; 7] = ["handoff", "lateness", "fanout", "display", "pipeline", "vision", "micro"];
 
 struct Mode {
     name: &'static str,
@@ -52,6 +52,7 @@ struct Mode {
     lateness_s: f64,
     fanout_counts: Vec<usize>,
     fanout_s: f64,
+    display_commands: u64,
     pipeline_s: f64,
     vision_frames: usize,
     micro: micro::Counts,
@@ -69,6 +70,7 @@ impl Mode {
                 lateness_s: 0.2,
                 fanout_counts: vec![1, 2],
                 fanout_s: 0.2,
+                display_commands: 50,
                 pipeline_s: 2.0,
                 vision_frames: 4,
                 micro: micro::Counts { per_sample: 2_000, per_frame: 3 },
@@ -83,6 +85,7 @@ impl Mode {
                 lateness_s: 0.7,
                 fanout_counts: fanout::COUNTS.to_vec(),
                 fanout_s: 0.6,
+                display_commands: 1000,
                 pipeline_s: 5.0,
                 vision_frames: 25,
                 micro: micro::Counts { per_sample: 20_000, per_frame: 20 },
@@ -97,6 +100,7 @@ impl Mode {
                 lateness_s: 4.0,
                 fanout_counts: fanout::COUNTS.to_vec(),
                 fanout_s: 3.0,
+                display_commands: 5000,
                 pipeline_s: 20.0,
                 vision_frames: 150,
                 micro: micro::Counts { per_sample: 100_000, per_frame: 100 },
@@ -136,6 +140,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
         ("handoff", mode.sizes.len()),
         ("lateness", mode.rates_hz.len() * loads),
         ("fanout", 2 * mode.fanout_counts.len()),
+        ("display", 1),
         ("pipeline", runs.len()),
         ("vision", if vision_config.is_ok() { vision::STEPS } else { 0 }),
         ("micro", 3),
@@ -214,6 +219,14 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             realtime_priority: prio,
         };
         report.sections.push(fanout::run(&fanout_plan, exe, tick)?);
+    }
+
+    if want("display") {
+        bar.set_message("display-output");
+        let plan = display::Plan { commands: mode.display_commands, warmup: (mode.display_commands / 25).max(10) };
+        let bin_dir = exe.parent().context("the haptics executable's directory")?;
+        report.sections.push(display::run(&plan, bin_dir)?);
+        tick("display-output");
     }
 
     if want("pipeline") {

@@ -5,6 +5,7 @@
 //! reports percentiles and the ratio to that baseline, never a single absolute time.
 
 pub mod cmd;
+pub mod display;
 pub mod fanout;
 pub mod handoff;
 pub mod lateness;

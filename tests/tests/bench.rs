@@ -75,6 +75,15 @@ fn bench_smoke_writes_a_complete_sane_report() {
             assert!(has_row(fanout, series, Some(n), ""), "fan-out {series} × {n} missing");
         }
     }
+    let display = section("display");
+    for condition in ["UDP loopback, 204 B", "serial over a pty, 207 B"] {
+        for series in ["display-output (publish → received)", "bare transfer (send → received)"] {
+            assert!(has_row(display, series, None, condition), "display {series} ({condition}) missing");
+        }
+    }
+    for series in ["produce (fill every byte of a runtime loan)", "consume (read every byte of a received frame)"] {
+        assert!(has_row(handoff, series, Some(3_110_400.0), ""), "hand-off {series} missing");
+    }
     // The extra `haptics run` argument made a second run with its own rows.
     let pipeline = section("pipeline");
     let second = format!("--record={}", record.display());
@@ -112,4 +121,20 @@ fn bench_smoke_writes_a_complete_sane_report() {
         .collect();
     assert!(leftovers.is_empty(), "shared memory left behind: {leftovers:?}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bench_part_runs_only_the_named_parts_and_an_unknown_part_is_refused() {
+    let dir = scratch_dir("bench-part");
+    let out = dir.join("report");
+    let run = Launched::start(&["bench", "--smoke", "--part", "handoff", "--out", out.to_str().unwrap()]);
+    let (code, output) = run.finish(Duration::from_secs(120));
+    assert_eq!(code, 0, "haptics bench --part handoff failed:\n{output}");
+    let report: Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let ids: Vec<&str> = report["sections"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["handoff"]);
+    let run = Launched::start(&["bench", "--smoke", "--part", "handof", "--out", out.to_str().unwrap()]);
+    let (code, output) = run.finish(Duration::from_secs(30));
+    assert_eq!(code, 2, "{output}");
+    assert!(output.contains("handof") && output.contains("handoff"), "{output}");
 }

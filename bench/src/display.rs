@@ -1,9 +1,9 @@
 //! Force reaches the hand: `ForceCommand` published → display frame received, through the real
 //! display-output process, against bare transfers of the same bytes measured in the same run.
 //!
-//! - This binary publishes `ForceCommand`s at 1 kHz over iceoryx2 (its own instance) into a
+//! - This part publishes `ForceCommand`s at 1 kHz over iceoryx2 (its own instance) into a
 //!   display-output process started `--standalone` with two outputs: UDP to a socket here on
-//!   127.0.0.1, and serial to a pseudo-terminal whose master this binary reads.
+//!   127.0.0.1, and serial to a pseudo-terminal whose master this part reads.
 //! - One way: receive time − the command's `published_ns` (both `CLOCK_MONOTONIC`). The receive
 //!   stamp is taken right after the datagram (or the frame's last byte) is read, before decoding.
 //! - Baselines, interleaved with the pipeline so machine noise hits both alike: a bare UDP
@@ -12,12 +12,10 @@
 //! - display-output wakes every `display.poll_us` (250 µs by default) rather than on arrival, so
 //!   the pipeline figure includes up to one poll period of waiting; that is the design (the loop
 //!   must notice silence), and the figure says what it costs.
-//!
-//! Run: `cargo build --release -p haptics-services --bin display-output &&
-//! cargo run --release -p haptics-bench --bin bench-display` (about 10 s).
 
+use crate::Series;
+use crate::report::{Row, Section};
 use anyhow::{Context, bail};
-use haptics_bench::{Series, print_table};
 use haptics_runtime::clock::now_ns;
 use haptics_runtime::contract::ForceCommand;
 use haptics_runtime::display::wire::{self, DisplayFrame, FRAME_BYTES, SERIAL_FRAME_BYTES, SerialDeframer};
@@ -25,12 +23,21 @@ use haptics_runtime::transport::Endpoint;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::UdpSocket;
 use std::os::fd::{AsRawFd, FromRawFd};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const COMMANDS: u64 = 5000;
-const WARMUP: u64 = 200;
+pub const DISPLAY: &str = "display-output (publish → received)";
+pub const BASELINE: &str = "bare transfer (send → received)";
+pub const UDP: &str = "UDP loopback, 204 B";
+pub const SERIAL: &str = "serial over a pty, 207 B";
+
+/// Settings of one run of this part.
+pub struct Plan {
+    /// Timed commands (at 1 kHz), after `warmup` untimed ones.
+    pub commands: u64,
+    pub warmup: u64,
+}
 
 /// A pty pair in raw mode: (master, slave) files and the slave's path.
 fn open_pty() -> anyhow::Result<(std::fs::File, std::fs::File, PathBuf)> {
@@ -83,11 +90,27 @@ fn set_nonblocking(file: &std::fs::File) {
     }
 }
 
-fn main() -> anyhow::Result<()> {
-    let exe = std::env::current_exe()?;
-    let bin = exe.parent().context("exe dir")?.join("display-output");
+/// Stops display-output (SIGTERM, then reaps it) and removes the part's directory, on every path out.
+struct StopOnDrop {
+    child: std::process::Child,
+    dir: PathBuf,
+}
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        // SAFETY: SIGTERM to the child we spawned and have not reaped.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Runs the part; `bin_dir` holds the `display-output` binary (next to `haptics`).
+pub fn run(plan: &Plan, bin_dir: &Path) -> anyhow::Result<Section> {
+    let (commands, warmup) = (plan.commands, plan.warmup);
+    let bin = bin_dir.join("display-output");
     if !bin.is_file() {
-        bail!("{} not found: cargo build --release -p haptics-services --bin display-output", bin.display());
+        bail!("{} not found: build the workspace (cargo build --release --workspace)", bin.display());
     }
     let dir = std::env::temp_dir().join(format!("bench-display-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -118,6 +141,7 @@ fn main() -> anyhow::Result<()> {
         .spawn()
         .with_context(|| format!("start {}", bin.display()))?;
     let stderr = child.stderr.take().context("stderr")?;
+    let child = StopOnDrop { child, dir: dir.clone() };
     let mut lines = BufReader::new(stderr).lines();
     let mut ready = 0;
     while ready < 2 {
@@ -137,16 +161,16 @@ fn main() -> anyhow::Result<()> {
     let (mut bare_master, mut bare_slave, _) = open_pty()?;
     set_nonblocking(&bare_master);
 
-    let mut udp = Series::new("display-output UDP (publish → recv)");
-    let mut udp_bare = Series::new("bare UDP 204 B (send → recv)");
-    let mut serial = Series::new("display-output pty (publish → frame)");
-    let mut serial_bare = Series::new("bare pty 207 B (write → frame)");
+    let mut udp = Series::new(DISPLAY);
+    let mut udp_bare = Series::new(BASELINE);
+    let mut serial = Series::new(DISPLAY);
+    let mut serial_bare = Series::new(BASELINE);
     let mut deframer = SerialDeframer::new();
     let mut bare_deframer = SerialDeframer::new();
     let mut buf = [0u8; 4096];
     let mut missing = (0u64, 0u64);
     let start = now_ns() + 10_000_000;
-    for seq in 0..COMMANDS + WARMUP {
+    for seq in 0..commands + warmup {
         haptics_runtime::clock::sleep_until_ns(start + seq * 1_000_000);
         let published_ns = now_ns();
         let command = ForceCommand {
@@ -167,7 +191,7 @@ fn main() -> anyhow::Result<()> {
                     && f.seq == seq
                     && f.published_ns == published_ns
                 {
-                    if seq >= WARMUP {
+                    if seq >= warmup {
                         udp.record_ns(t - published_ns);
                     }
                     got_udp = true;
@@ -175,7 +199,7 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        missing.0 += u64::from(!got_udp && seq >= WARMUP);
+        missing.0 += u64::from(!got_udp && seq >= warmup);
         // Skip older frames (the zero frames sent before the first command, a late one).
         let until = Instant::now() + Duration::from_millis(5);
         let mut got_serial = false;
@@ -183,21 +207,21 @@ fn main() -> anyhow::Result<()> {
             read_serial_frame(&mut master, &mut deframer, until.saturating_duration_since(Instant::now()))
         {
             if f.seq == seq && f.published_ns == published_ns {
-                if seq >= WARMUP {
+                if seq >= warmup {
                     serial.record_ns(t - published_ns);
                 }
                 got_serial = true;
                 break;
             }
         }
-        missing.1 += u64::from(!got_serial && seq >= WARMUP);
+        missing.1 += u64::from(!got_serial && seq >= warmup);
         // Bare baselines of the same sizes.
         let mut frame = [0u8; FRAME_BYTES];
         wire::encode(&DisplayFrame { seq, ..DisplayFrame::default() }, &mut frame);
         let sent = now_ns();
         bare_tx.send(&frame)?;
         while bare_rx.recv(&mut buf).is_err() {}
-        if seq >= WARMUP {
+        if seq >= warmup {
             udp_bare.record_ns(now_ns() - sent);
         }
         let mut serial_frame = [0u8; SERIAL_FRAME_BYTES];
@@ -205,18 +229,33 @@ fn main() -> anyhow::Result<()> {
         let sent = now_ns();
         bare_slave.write_all(&serial_frame[..n])?;
         if let Some((_, t)) = read_serial_frame(&mut bare_master, &mut bare_deframer, Duration::from_millis(5))
-            && seq >= WARMUP
+            && seq >= warmup
         {
             serial_bare.record_ns(t - sent);
         }
     }
-    // SAFETY: SIGTERM to the child we spawned and have not reaped.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
-    let _ = child.wait();
-    let _ = std::fs::remove_dir_all(&dir);
+    drop(child);
 
-    print_table("display-output: UDP loopback", &[&udp, &udp_bare], Some("bare UDP 204 B (send → recv)"));
-    print_table("display-output: serial over a pty", &[&serial, &serial_bare], Some("bare pty 207 B (write → frame)"));
-    println!("\nmissing (not received within 5 ms): udp {} serial {} of {COMMANDS}", missing.0, missing.1);
-    Ok(())
+    let mut section = Section::new(
+        "display",
+        "Force command → device (display-output)",
+        "ForceCommand published at 1 kHz into a display-output process (--standalone) with a UDP \
+         output to a socket here and a serial output to a pty read here; one way = receive − the \
+         command's published_ns. Baseline, interleaved command by command: a bare transfer of the same \
+         frame (UDP send → recv; pty write → last byte read). display-output polls every display.poll_us \
+         (250 µs) so that it notices silence: up to one period of waiting is in its figure.",
+    );
+    section.baseline = Some(BASELINE.into());
+    for (condition, pipeline, bare) in [(UDP, &udp, &udp_bare), (SERIAL, &serial, &serial_bare)] {
+        section.rows.push(Row::of(pipeline, None, condition));
+        section.rows.push(Row::of(bare, None, condition));
+    }
+    section.compute_ratios();
+    if missing != (0, 0) {
+        section.notes.push(format!(
+            "not received within 5 ms: {} UDP datagrams and {} serial frames of {commands}",
+            missing.0, missing.1
+        ));
+    }
+    Ok(section)
 }
