@@ -10,8 +10,9 @@ Writes, next to the fp32 models:
   contact_small_cnn_int8.onnx  the same on 234x234 left-view crops at the labelled keypoint 4
   keypoints_fp16.onnx, contact_small_cnn_fp16.onnx
                                fp16 weights and activations, float32 inputs and outputs (keep_io_types)
-and prints ONNX Runtime's median time of each at 1 intra-op thread against its fp32 model (interleaved,
-so a loaded machine slows both alike). Accuracy is measured through the Rust pipeline
+and prints ONNX Runtime's median CPU time per run of each at 1 intra-op thread against its fp32 model
+(the calling thread's CPU time, runs interleaved: on a shared machine wall time measures the other
+jobs more than the model). Accuracy is measured through the Rust pipeline
 (`haptics eval --contact vision` with `[vision.models.*] file` pointed at a variant), not here.
 
 Calibration uses only the frames of DIR: export training or validation demonstrations, never test ones.
@@ -100,7 +101,8 @@ def fp16(src, dst):
 
 
 def median_ms(paths, name, x, n):
-    """Median ms per run of each model, runs interleaved round-robin, at one intra-op thread."""
+    """Median thread CPU ms per run of each model, runs interleaved round-robin, at one intra-op thread
+    (which is the calling thread: all of the model's work is on it)."""
     sessions = []
     for p in paths:
         o = ort.SessionOptions()
@@ -147,7 +149,7 @@ def main():
             diff = max(float(np.max(np.abs(g - r))) for g, r in zip(got, ref))
             print(f"  {kind}: {outs[kind]} ({os.path.getsize(outs[kind]) / 1e3:.0f} kB), max |diff| vs fp32 "
                   f"on a calibration input {diff:.4f}")
-        print(f"  median ms at 1 thread, input {list(x.shape)}: fp32 {ms[0]:.2f}, int8 {ms[1]:.2f}, fp16 {ms[2]:.2f}"
+        print(f"  median CPU ms at 1 thread, input {list(x.shape)}: fp32 {ms[0]:.2f}, int8 {ms[1]:.2f}, fp16 {ms[2]:.2f}"
               f" (sizes {sizes[0] // 1000} / {sizes[1] // 1000} / {sizes[2] // 1000} kB)", flush=True)
 
 
