@@ -1,16 +1,67 @@
-//! What changes per frame, drawn over a copy of the background: the tissue dent, the tool's
-//! shadow and contact shading, and the instrument itself (painter's order, far parts first).
+//! What changes per frame, drawn over the background: the tissue dent, the tool's shadow and
+//! contact shading, and the instrument itself (painter's order, far parts first). Every draw
+//! adds its bounds to a [`Dirty`] region: pixels outside it are the background's, so the
+//! renderer restores and packs only that region.
 
 use nalgebra::{Point3, Vector2, Vector3};
 use tiny_skia::{
-    BlendMode, FillRule, GradientStop, LinearGradient, Paint, Path, PathBuilder, Pixmap, Point, Shader, SpreadMode,
-    Stroke, Transform,
+    BlendMode, FillRule, GradientStop, IntRect, LinearGradient, Paint, Path, PathBuilder, Pixmap, Point, Shader,
+    SpreadMode, Stroke, Transform,
 };
 
 use super::camera::View;
 use super::instrument::{self as geo, ToolFrame};
 use super::tissue::{Lighting, fill_radial, rgba};
 use crate::twin::scene::SceneState;
+
+/// Device pixels added around every drawn shape's bounds: anti-aliasing touches the pixel a
+/// boundary crosses, and rounding to whole pixels loses less than one.
+const DIRTY_MARGIN_PX: f32 = 2.0;
+
+/// The pixels a frame's drawing may have changed: the union of every drawn path's bounds (local
+/// bounds, grown by a stroke's half width, mapped to the device, grown by [`DIRTY_MARGIN_PX`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Dirty {
+    /// min x, min y, max x, max y in device pixels.
+    bounds: Option<[f32; 4]>,
+}
+
+impl Dirty {
+    /// Adds `path` drawn with transform `t`, its local bounds grown by `local_pad` first.
+    pub(crate) fn add(&mut self, path: &Path, t: Transform, local_pad: f32) {
+        let b = path.bounds();
+        let (x0, y0, x1, y1) =
+            (b.left() - local_pad, b.top() - local_pad, b.right() + local_pad, b.bottom() + local_pad);
+        let mut corners =
+            [Point::from_xy(x0, y0), Point::from_xy(x1, y0), Point::from_xy(x0, y1), Point::from_xy(x1, y1)];
+        t.map_points(&mut corners);
+        for c in corners {
+            if !(c.x.is_finite() && c.y.is_finite()) {
+                // Cannot bound it: the whole image.
+                self.bounds = Some([f32::NEG_INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::INFINITY]);
+                return;
+            }
+            let m = DIRTY_MARGIN_PX;
+            let [a, b, c2, d] =
+                self.bounds.get_or_insert([f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY]);
+            *a = a.min(c.x - m);
+            *b = b.min(c.y - m);
+            *c2 = c2.max(c.x + m);
+            *d = d.max(c.y + m);
+        }
+    }
+
+    /// The region in whole pixels, clipped to a `width`×`height` image; None when nothing was drawn
+    /// inside it.
+    pub(crate) fn rect(&self, width: u32, height: u32) -> Option<IntRect> {
+        let [x0, y0, x1, y1] = self.bounds?;
+        let x0 = x0.floor().max(0.0) as u32;
+        let y0 = y0.floor().max(0.0) as u32;
+        let x1 = (x1.ceil().min(width as f32)) as u32;
+        let y1 = (y1.ceil().min(height as f32)) as u32;
+        (x1 > x0 && y1 > y0).then(|| IntRect::from_xywh(x0 as i32, y0 as i32, x1 - x0, y1 - y0)).flatten()
+    }
+}
 
 /// Points per ring of a drawn cylinder.
 const RING: usize = 12;
@@ -233,13 +284,15 @@ fn part_shader(part: &Part, view: &View, light: &Lighting) -> Option<Shader<'sta
     )
 }
 
-/// Draws everything that changes per frame into `dst` (which holds the view's background).
-pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting) {
+/// Draws everything that changes per frame into `dst` (which holds the view's background) and
+/// returns the region it may have changed.
+pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting) -> Dirty {
+    let mut dirty = Dirty::default();
     let tool = ToolFrame::of(scene);
     let (mut parts, n) = parts(&tool, view);
     let parts = &mut parts[..n];
-    draw_dent(dst, view, scene, light);
-    draw_shadow(dst, view, scene, &tool, parts, light);
+    draw_dent(dst, view, scene, light, &mut dirty);
+    draw_shadow(dst, view, scene, &tool, parts, light, &mut dirty);
     // Painter's order: farthest part first.
     parts.sort_by(|a, b| view.to_camera(&b.depth_ref).z.total_cmp(&view.to_camera(&a.depth_ref).z));
     for part in parts.iter() {
@@ -254,14 +307,16 @@ pub(crate) fn draw_frame(dst: &mut Pixmap, view: &View, scene: &SceneState, ligh
         )));
         let paint = Paint { shader, anti_alias: true, ..Paint::default() };
         dst.fill_path(&path, &paint, FillRule::Winding, Transform::identity(), None);
+        dirty.add(&path, Transform::identity(), 0.0);
         if part.radius_m < geo::WRIST_DIAMETER_M / 2.0 {
-            draw_jaw_groove(dst, view, part);
+            draw_jaw_groove(dst, view, part, &mut dirty);
         }
     }
+    dirty
 }
 
 /// A dark line along a jaw's grasping face (its serration), visible when the jaws open.
-fn draw_jaw_groove(dst: &mut Pixmap, view: &View, jaw: &Part) {
+fn draw_jaw_groove(dst: &mut Pixmap, view: &View, jaw: &Part, dirty: &mut Dirty) {
     let (Some((u0, v0, _)), Some((u1, v1, _))) = (view.project(&jaw.pts[0]), view.project(&jaw.pts[4])) else {
         return;
     };
@@ -271,12 +326,14 @@ fn draw_jaw_groove(dst: &mut Pixmap, view: &View, jaw: &Part) {
     let Some(path) = pb.finish() else { return };
     let mut paint = Paint { anti_alias: true, ..Paint::default() };
     paint.set_color(rgba(0.15, 0.15, 0.16, 0.6));
-    dst.stroke_path(&path, &paint, &Stroke { width: 1.0, ..Stroke::default() }, Transform::identity(), None);
+    let stroke = Stroke { width: 1.0, ..Stroke::default() };
+    dst.stroke_path(&path, &paint, &stroke, Transform::identity(), None);
+    dirty.add(&path, Transform::identity(), stroke.width);
 }
 
 /// The tissue deformation: a dimple with a lit far rim under compression, a lit tent with
 /// stretch lines under a pull. Drawn in tissue-plane coordinates (units of the dent's σ).
-fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting) {
+fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting, dirty: &mut Dirty) {
     let d = scene.dent_depth_m;
     if d.abs() < 2e-5 {
         return;
@@ -300,22 +357,22 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
             GradientStop::new(0.68, white(0.22 * k)),
             GradientStop::new(0.9, white(0.0)),
         ];
-        fill_radial(dst, t, at(-0.45), 2.0, rim, BlendMode::Screen);
+        fill_radial(dst, dirty, t, at(-0.45), 2.0, rim, BlendMode::Screen);
         let dimple = vec![
             GradientStop::new(0.0, black(0.55 * k)),
             GradientStop::new(0.45, black(0.3 * k)),
             GradientStop::new(1.0, black(0.0)),
         ];
-        fill_radial(dst, t, at(0.35), 1.8, dimple, BlendMode::SourceOver);
+        fill_radial(dst, dirty, t, at(0.35), 1.8, dimple, BlendMode::SourceOver);
     } else {
         let lit = vec![GradientStop::new(0.0, white(0.45 * k)), GradientStop::new(1.0, white(0.0))];
-        fill_radial(dst, t, at(0.45), 1.6, lit, BlendMode::Screen);
+        fill_radial(dst, dirty, t, at(0.45), 1.6, lit, BlendMode::Screen);
         let dark = vec![
             GradientStop::new(0.0, black(0.0)),
             GradientStop::new(0.45, black(0.38 * k)),
             GradientStop::new(1.0, black(0.0)),
         ];
-        fill_radial(dst, t, at(-0.5), 2.0, dark, BlendMode::SourceOver);
+        fill_radial(dst, dirty, t, at(-0.5), 2.0, dark, BlendMode::SourceOver);
         // Stretch lines radiating from the grasp.
         let mut pb = PathBuilder::new();
         for i in 0..14 {
@@ -326,14 +383,24 @@ fn draw_dent(dst: &mut Pixmap, view: &View, scene: &SceneState, light: &Lighting
         if let Some(path) = pb.finish() {
             let mut paint = Paint { anti_alias: true, ..Paint::default() };
             paint.set_color(black(0.05 * k));
-            dst.stroke_path(&path, &paint, &Stroke { width: 0.12, ..Stroke::default() }, t, None);
+            let stroke = Stroke { width: 0.12, ..Stroke::default() };
+            dst.stroke_path(&path, &paint, &stroke, t, None);
+            dirty.add(&path, t, stroke.width);
         }
     }
 }
 
 /// The tool's shadow cast by the lamp on the tissue plane (offset grows with height above it;
 /// the penumbra too), plus contact darkening under the tip that deepens as it nears the surface.
-fn draw_shadow(dst: &mut Pixmap, view: &View, scene: &SceneState, tool: &ToolFrame, parts: &[Part], light: &Lighting) {
+fn draw_shadow(
+    dst: &mut Pixmap,
+    view: &View,
+    scene: &SceneState,
+    tool: &ToolFrame,
+    parts: &[Part],
+    light: &Lighting,
+    dirty: &mut Dirty,
+) {
     let s = scene.surface_z_m;
     let penumbra_px = |part: &Part| {
         let height = (part.depth_ref.z - s).max(0.0);
@@ -353,6 +420,7 @@ fn draw_shadow(dst: &mut Pixmap, view: &View, scene: &SceneState, tool: &ToolFra
             let mut paint = Paint { anti_alias: true, ..Paint::default() };
             paint.set_color(rgba(0.08, 0.02, 0.02, alpha));
             dst.fill_path(&path, &paint, FillRule::Winding, Transform::identity(), None);
+            dirty.add(&path, Transform::identity(), 0.0);
         }
     }
     // Contact shading right under the tip.
@@ -364,7 +432,7 @@ fn draw_shadow(dst: &mut Pixmap, view: &View, scene: &SceneState, tool: &ToolFra
         if a > 0.01 {
             let stops =
                 vec![GradientStop::new(0.0, rgba(0.1, 0.0, 0.0, a)), GradientStop::new(1.0, rgba(0.1, 0.0, 0.0, 0.0))];
-            fill_radial(dst, t, Point::zero(), 1.0, stops, BlendMode::SourceOver);
+            fill_radial(dst, dirty, t, Point::zero(), 1.0, stops, BlendMode::SourceOver);
         }
     }
 }

@@ -7,8 +7,11 @@
 //! - Instrument: dimensions and the keypoint order in [`instrument`]; the contact crop centres on
 //!   keypoint [`CROP_KEYPOINT`] (jaw-1 middle).
 //! - Tissue: a texture generated once per renderer from its seed; per view, a background (the
-//!   textured plane, lit) is built once per tissue height and every frame starts from a copy of it.
-//!   Only the dent, the shadow and the tool are drawn per frame.
+//!   textured plane, lit) is built once per tissue height, with its packed RGB copy. Only the
+//!   dent, the shadow and the tool are drawn per frame, and only the region they cover
+//!   ([`draw::Dirty`]) is restored from the background, drawn and packed: the rest of the output
+//!   is the packed background, copied. The output is bit-identical to drawing and packing whole
+//!   frames (checked by a test against that reference).
 //! - Contact: dent shading around `dent_center_m` (compression: a darker dimple with a lit rim;
 //!   pull: a raised tent), a shadow whose offset from the tool is proportional to the height above
 //!   the tissue (so it merges with the tool as the tip reaches the surface), contact darkening.
@@ -27,7 +30,7 @@ mod tests;
 pub use camera::StereoCamera;
 pub use haptics_runtime::contract::{CROP_KEYPOINT, KEYPOINT_NAMES};
 
-use tiny_skia::Pixmap;
+use tiny_skia::{IntRect, Pixmap};
 
 use crate::twin::scene::{SceneState, TissueLook, Viewpoint};
 use haptics_runtime::contract::{
@@ -55,6 +58,8 @@ pub enum RenderError {
 struct Backgrounds {
     surface_z_m: f64,
     views: [Pixmap; 2],
+    /// The same, packed as the output's tight RGB rows.
+    rgb: [Vec<u8>; 2],
 }
 
 /// Renders stereo frames of one viewpoint and tissue look.
@@ -66,7 +71,11 @@ pub struct StereoRenderer {
     texture_origin_m: [f64; 2],
     /// Built on the first frame, rebuilt only when the tissue height changes.
     backgrounds: Option<Backgrounds>,
-    work: Pixmap,
+    /// One drawing pixmap per view; equal to its background outside `stale[view]`.
+    work: [Pixmap; 2],
+    /// The region of each work pixmap the last frame drew (None: equal to the background;
+    /// the whole image after a background rebuild).
+    stale: [Option<IntRect>; 2],
 }
 
 impl StereoRenderer {
@@ -81,14 +90,19 @@ impl StereoRenderer {
             texture: tissue::make_texture(look, seed)?,
             texture_origin_m: [viewpoint.look_at_m[0] - half, viewpoint.look_at_m[1] - half],
             backgrounds: None,
-            work: Pixmap::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX).ok_or(RenderError::Allocation)?,
+            work: [
+                Pixmap::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX).ok_or(RenderError::Allocation)?,
+                Pixmap::new(FRAME_WIDTH_PX, FRAME_HEIGHT_PX).ok_or(RenderError::Allocation)?,
+            ],
+            stale: [None; 2],
         })
     }
 
     /// Renders both views into `out` (STEREO_FRAME_BYTES, left view then right view, tight RGB rows) and returns the 16 projected keypoints (score 1.0; a keypoint outside the image or hidden gets score 0.0).
     ///
-    /// Per view: copy the background, draw dent, shadow and tool, then pack RGBA into `out` — that
-    /// pack is the production step, the only write into `out` (the camera service's loaned sample).
+    /// Per view: the packed background into `out`; in the work pixmap, the last frame's region
+    /// restored from the background, then dent, shadow and tool drawn; their region packed into
+    /// `out`. `out` (the camera service's loaned sample) is written once per byte.
     pub fn render_into(
         &mut self,
         scene: &SceneState,
@@ -103,11 +117,44 @@ impl StereoRenderer {
             return Err(RenderError::Allocation);
         };
         for (vi, view_out) in out.chunks_exact_mut(VIEW_BYTES).enumerate() {
-            self.work.data_mut().copy_from_slice(bg.views[vi].data());
-            draw::draw_frame(&mut self.work, &self.camera.views[vi], scene, &self.light);
-            pack_rgb(self.work.data(), view_out);
+            let work = &mut self.work[vi];
+            if let Some(r) = self.stale[vi].take() {
+                copy_rect_rgba(bg.views[vi].data(), work.data_mut(), r);
+            }
+            let drawn = draw::draw_frame(work, &self.camera.views[vi], scene, &self.light)
+                .rect(FRAME_WIDTH_PX, FRAME_HEIGHT_PX);
+            // Rows of the drawn region come from the work pixmap, every other byte from the
+            // packed background: each output byte is written once.
+            let (y0, y1) = drawn.map_or((FRAME_HEIGHT_PX, FRAME_HEIGHT_PX), |r| (r.y() as u32, r.bottom() as u32));
+            let row_rgb = FRAME_WIDTH_PX as usize * 3;
+            let (above, rest) = view_out.split_at_mut(y0 as usize * row_rgb);
+            above.copy_from_slice(&bg.rgb[vi][..above.len()]);
+            let (middle, below) = rest.split_at_mut((y1 - y0) as usize * row_rgb);
+            below.copy_from_slice(&bg.rgb[vi][y1 as usize * row_rgb..]);
+            if let Some(r) = drawn {
+                pack_rect(work.data(), &bg.rgb[vi], middle, r);
+            }
+            self.stale[vi] = drawn;
         }
         Ok(self.camera.keypoints(scene))
+    }
+
+    /// Draws and packs whole frames, as the renderer did before it tracked regions: the
+    /// reference that [`Self::render_into`] must equal byte for byte.
+    #[cfg(test)]
+    pub(crate) fn render_whole_into(&mut self, scene: &SceneState, out: &mut [u8]) -> Result<(), RenderError> {
+        check_scene(scene)?;
+        self.ensure_backgrounds(scene.surface_z_m)?;
+        let Some(bg) = &self.backgrounds else {
+            return Err(RenderError::Allocation);
+        };
+        let mut work = bg.views[0].clone();
+        for (vi, view_out) in out.chunks_exact_mut(VIEW_BYTES).enumerate() {
+            work.data_mut().copy_from_slice(bg.views[vi].data());
+            draw::draw_frame(&mut work, &self.camera.views[vi], scene, &self.light);
+            pack_rgb(work.data(), view_out);
+        }
+        Ok(())
     }
 
     /// The 16 keypoints of a scene without drawing (for label export); same as [`Self::render_into`] returns.
@@ -144,8 +191,39 @@ impl StereoRenderer {
                 &self.material,
             );
         }
-        self.backgrounds = Some(Backgrounds { surface_z_m, views });
+        let rgb = [0, 1].map(|vi| {
+            let mut packed = vec![0u8; VIEW_BYTES];
+            pack_rgb(views[vi].data(), &mut packed);
+            packed
+        });
+        // The work pixmaps hold another background's pixels: restore them whole next frame.
+        let whole = IntRect::from_xywh(0, 0, FRAME_WIDTH_PX, FRAME_HEIGHT_PX);
+        self.stale = [whole; 2];
+        self.backgrounds = Some(Backgrounds { surface_z_m, views, rgb });
         Ok(())
+    }
+}
+
+/// Copies the rows of `r` from one RGBA image to another (both the frame's size).
+fn copy_rect_rgba(src: &[u8], dst: &mut [u8], r: IntRect) {
+    let row = FRAME_WIDTH_PX as usize * 4;
+    let (x0, x1) = (r.x() as usize * 4, r.right() as usize * 4);
+    for y in r.y() as usize..r.bottom() as usize {
+        dst[y * row + x0..y * row + x1].copy_from_slice(&src[y * row + x0..y * row + x1]);
+    }
+}
+
+/// Fills `out` (the rows of `r`, tight RGB) from the packed background `bg_rgb` left and right
+/// of `r` and from the RGBA `work` inside it.
+fn pack_rect(work: &[u8], bg_rgb: &[u8], out: &mut [u8], r: IntRect) {
+    let (row_rgba, row_rgb) = (FRAME_WIDTH_PX as usize * 4, FRAME_WIDTH_PX as usize * 3);
+    let (x0, x1) = (r.x() as usize, r.right() as usize);
+    for (i, out_row) in out.chunks_exact_mut(row_rgb).enumerate() {
+        let y = r.y() as usize + i;
+        let bg_row = &bg_rgb[y * row_rgb..(y + 1) * row_rgb];
+        out_row[..x0 * 3].copy_from_slice(&bg_row[..x0 * 3]);
+        pack_rgb(&work[y * row_rgba + x0 * 4..y * row_rgba + x1 * 4], &mut out_row[x0 * 3..x1 * 3]);
+        out_row[x1 * 3..].copy_from_slice(&bg_row[x1 * 3..]);
     }
 }
 

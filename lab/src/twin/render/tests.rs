@@ -258,3 +258,42 @@ fn keypoint_geometry_matches_the_documented_dimensions() {
     assert!((open[6] - open[7]).norm() > (closed[6] - closed[7]).norm() + 0.005, "jaws open");
     assert!(((open[4] - open[3]).norm() - (closed[4] - closed[3]).norm()).abs() < 1e-9, "rigid jaws");
 }
+
+#[test]
+fn region_rendering_is_bit_identical_to_whole_frames() {
+    // Frames in sequence (the region of the last frame is restored, a new one drawn): hovering,
+    // pressing (dimple), pulling (tent with stretch lines), out of view and back, a tissue height
+    // change (background rebuilt), jaws open and closed.
+    let mut scenes = Vec::new();
+    for i in 0..24 {
+        let f = i as f64 / 23.0;
+        scenes.push(scene(0.02 * (1.0 - f), 0.0, 0.3 * f));
+    }
+    for i in 0..12 {
+        scenes.push(scene(0.0, 0.004 * i as f64 / 11.0, 0.1));
+        scenes.push(scene(0.0, -0.003 * i as f64 / 11.0, 0.5));
+    }
+    scenes.push(without_tool(&scenes[3]));
+    scenes.push(scenes[30]);
+    let lower = SceneState { surface_z_m: SURFACE_Z_M - 0.002, ..scene(0.001, 0.002, 0.2) };
+    scenes.push(lower);
+    scenes.push(scene(0.005, 0.0, 0.0));
+    let mut regions = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).unwrap();
+    let mut whole = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).unwrap();
+    let mut expected = vec![0u8; STEREO_FRAME_BYTES];
+    for (i, s) in scenes.iter().enumerate() {
+        // A loaned sample holds an older frame: every byte must be written.
+        let mut got = vec![0xA5u8; STEREO_FRAME_BYTES];
+        regions.render_into(s, &mut got).unwrap();
+        whole.render_whole_into(s, &mut expected).unwrap();
+        if let Some(at) = got.iter().zip(&expected).position(|(a, b)| a != b) {
+            let px = (at % VIEW_BYTES) / 3;
+            panic!(
+                "scene {i}: byte {at} differs (view {}, pixel {}, {})",
+                at / VIEW_BYTES,
+                px % FRAME_WIDTH_PX as usize,
+                px / FRAME_WIDTH_PX as usize
+            );
+        }
+    }
+}

@@ -292,7 +292,8 @@ pub(crate) fn draw_background(
             GradientStop::new(0.35, rgba(1.0, 0.97, 0.95, a * 0.45)),
             GradientStop::new(1.0, rgba(1.0, 0.97, 0.95, 0.0)),
         ];
-        fill_radial(dst, t, Point::zero(), 1.0, stops, BlendMode::Screen);
+        // The background is drawn whole: its region is not needed.
+        fill_radial(dst, &mut super::draw::Dirty::default(), t, Point::zero(), 1.0, stops, BlendMode::Screen);
     }
 }
 
@@ -300,6 +301,7 @@ pub(crate) fn draw_background(
 /// gradient from `centre` outwards.
 pub(crate) fn fill_radial(
     dst: &mut Pixmap,
+    dirty: &mut super::draw::Dirty,
     t: Transform,
     centre: Point,
     radius: f32,
@@ -310,12 +312,13 @@ pub(crate) fn fill_radial(
     else {
         return;
     };
-    fill_circle(dst, t, centre, radius, shader, blend_mode);
+    fill_circle(dst, dirty, t, centre, radius, shader, blend_mode);
 }
 
 /// Fills a circle (local coordinates mapped by `t`) with a shader.
 pub(crate) fn fill_circle(
     dst: &mut Pixmap,
+    dirty: &mut super::draw::Dirty,
     t: Transform,
     centre: Point,
     radius: f32,
@@ -327,4 +330,5 @@ pub(crate) fn fill_circle(
     };
     let paint = Paint { shader, blend_mode, anti_alias: true, ..Paint::default() };
     dst.fill_path(&path, &paint, tiny_skia::FillRule::Winding, t, None);
+    dirty.add(&path, t, 0.0);
 }
