@@ -20,9 +20,10 @@
 //!   control socket; the producer wakes it and waits for its "spinning" ack before the hand-off.
 //!   (A process that spins for a whole run on a shared 2-core machine loses the scheduler's
 //!   favour and is preempted for whole time slices, which would show up as hand-off latency.)
-//! - Noise hits every series alike: sizes and transports are interleaved message by message (one
-//!   round = every size × every transport, the sizes in a rotating order), all sizes' services
-//!   open at once. With `--realtime-priority` the producer runs on the first core and the
+//! - Noise hits every series alike: sizes are interleaved message by message (one round = every
+//!   transport × every size, transport by transport, the sizes in a rotating order), all sizes'
+//!   services open at once. Each transport's block starts with an untimed hand-off, so that no
+//!   timed message is the first one after the socket block's copies have evicted the caches. With `--realtime-priority` the producer runs on the first core and the
 //!   subscriber on the last, both SCHED_FIFO.
 
 use crate::Series;
@@ -69,6 +70,8 @@ pub const CONSUME: &str = "consume (read every byte of a received frame)";
 /// raw sample filled and read whole (untimed, pre-faults the raw segment).
 const KIND_TOUCH_RUNTIME: u8 = 3;
 const KIND_TOUCH_RAW: u8 = 4;
+/// A runtime hand-off that is not timed (warms the path at the start of each transport's block).
+const KIND_UNTIMED_RUNTIME: u8 = 5;
 const TOKEN_DONE: u8 = 255;
 /// Stamp and sequence number at the start of raw and socket messages.
 const PREFIX_BYTES: usize = 16;
@@ -368,42 +371,57 @@ fn produce(
     }
     progress("hand-off: touch phase");
 
-    // Timed rounds: every size × transport once per round, sizes in a rotating order.
+    // Timed rounds: every transport × size once per round, transport by transport, sizes in a
+    // rotating order. Each transport's block starts with an untimed runtime hand-off: the socket
+    // copies of the block before (up to 12 MB through the kernel) evict the caches, and the first
+    // timed message after them would carry that cost whatever its size.
     let started = Instant::now();
     for round in 0..(plan.warmup + plan.messages) {
         if round > plan.warmup && started.elapsed() > plan.budget {
             break;
         }
-        for k in 0..ports.len() {
-            let si = (round + k) % ports.len();
-            let p = &mut ports[si];
-            // Runtime transport: stamp, loan, write the header, send (stamps the header, fires
-            // the event).
-            wake(si, 0, seq)?;
-            let t = now_ns();
-            let mut loan = p.frames.loan()?;
+        for kind in 0..3u8 {
+            let warm = round % ports.len();
+            wake(warm, KIND_UNTIMED_RUNTIME, seq)?;
+            let mut loan = ports[warm].frames.loan()?;
             loan.header_mut().seq = seq;
-            loan.send(t)?;
-            wait_ack(acks, seq, 0)?;
+            loan.send(now_ns())?;
+            wait_ack(acks, seq, u64::from(KIND_UNTIMED_RUNTIME))?;
             seq += 1;
-            // Raw iceoryx2: stamp, loan, write stamp and sequence number, send.
-            wake(si, 1, seq)?;
-            let t = now_ns();
-            let mut sample = p.raw.loan_slice_uninit(p.bytes).map_err(|e| anyhow::anyhow!("raw loan: {e}"))?;
-            let out = raw_bytes(&mut sample);
-            out[8..16].copy_from_slice(&seq.to_le_bytes());
-            out[..8].copy_from_slice(&t.to_le_bytes());
-            // SAFETY: the payload was filled in the touch phase; the prefix just now.
-            unsafe { sample.assume_init() }.send().map_err(|e| anyhow::anyhow!("raw send: {e}"))?;
-            wait_ack(acks, seq, 1)?;
-            seq += 1;
-            // Socket: stamp, write the prepared buffer (the kernel copies it twice).
-            wake(si, 2, seq)?;
-            p.buf[8..16].copy_from_slice(&seq.to_le_bytes());
-            p.buf[..8].copy_from_slice(&now_ns().to_le_bytes());
-            stream.write_all(&p.buf)?;
-            wait_ack(acks, seq, 2)?;
-            seq += 1;
+            for k in 0..ports.len() {
+                let si = (round + k) % ports.len();
+                let p = &mut ports[si];
+                wake(si, kind, seq)?;
+                match kind {
+                    // Runtime transport: stamp, loan, write the header, send (stamps the
+                    // header, fires the event).
+                    0 => {
+                        let t = now_ns();
+                        let mut loan = p.frames.loan()?;
+                        loan.header_mut().seq = seq;
+                        loan.send(t)?;
+                    }
+                    // Raw iceoryx2: stamp, loan, write stamp and sequence number, send.
+                    1 => {
+                        let t = now_ns();
+                        let mut sample =
+                            p.raw.loan_slice_uninit(p.bytes).map_err(|e| anyhow::anyhow!("raw loan: {e}"))?;
+                        let out = raw_bytes(&mut sample);
+                        out[8..16].copy_from_slice(&seq.to_le_bytes());
+                        out[..8].copy_from_slice(&t.to_le_bytes());
+                        // SAFETY: the payload was filled in the touch phase; the prefix just now.
+                        unsafe { sample.assume_init() }.send().map_err(|e| anyhow::anyhow!("raw send: {e}"))?;
+                    }
+                    // Socket: stamp, write the prepared buffer (the kernel copies it twice).
+                    _ => {
+                        p.buf[8..16].copy_from_slice(&seq.to_le_bytes());
+                        p.buf[..8].copy_from_slice(&now_ns().to_le_bytes());
+                        stream.write_all(&p.buf)?;
+                    }
+                }
+                wait_ack(acks, seq, u64::from(kind))?;
+                seq += 1;
+            }
         }
         if round + 1 == plan.warmup {
             progress("hand-off: warm-up");
@@ -468,8 +486,22 @@ pub fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> 
     };
     let cpu: Option<usize> =
         if cpu.is_empty() { None } else { Some(cpu.parse().with_context(|| format!("hand-off worker cpu `{cpu}`"))?) };
-    if realtime_priority.is_some() || cpu.is_some() {
-        for refused in haptics_runtime::lifecycle::make_realtime(cpu, realtime_priority, false).refused {
+    if let Some(cpu) = cpu {
+        // Set directly: this process inherited the producer's affinity (its first core only), and
+        // a lookup among the allowed cores would not find the last one.
+        // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes a bit inside it, and
+        // sched_setaffinity reads the set we own.
+        let rc = unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+        };
+        if rc != 0 {
+            bail!("hand-off subscriber: cannot pin to cpu {cpu}: {}", std::io::Error::last_os_error());
+        }
+    }
+    if realtime_priority.is_some() {
+        for refused in haptics_runtime::lifecycle::make_realtime(None, realtime_priority, false).refused {
             eprintln!("[bench hand-off subscriber] warning: {refused}");
         }
     }
@@ -508,7 +540,7 @@ pub fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> 
         let (frames, raw, buf, _) = ports.get_mut(si as usize).with_context(|| format!("bad size index {si}"))?;
         acks.send(Ack { seq, kind: ACK_SPINNING })?;
         let ns = match kind {
-            0 | KIND_TOUCH_RUNTIME => spin_until("runtime frame", || {
+            0 | KIND_TOUCH_RUNTIME | KIND_UNTIMED_RUNTIME => spin_until("runtime frame", || {
                 let Some(frame) = frames.receive()? else { return Ok(None) };
                 let recv = now_ns();
                 if frame.header().seq != seq {
@@ -550,7 +582,7 @@ pub fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> 
             }
             other => bail!("unknown message kind {other}"),
         };
-        if kind != KIND_TOUCH_RAW {
+        if kind != KIND_TOUCH_RAW && kind != KIND_UNTIMED_RUNTIME {
             latencies.push((si, kind, ns));
         }
         acks.send(Ack { seq, kind: u64::from(kind) })?;

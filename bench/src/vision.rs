@@ -20,8 +20,11 @@ use std::time::{Duration, Instant};
 
 pub const BASELINE: &str = "preprocess both views (baseline)";
 /// Progress steps of [`run`]: one per condition (configured models at 1 and 2 threads, the other
-/// optimisation levels at 1 thread, EfficientNet-B3 at 1 and 2 threads).
-pub const STEPS: usize = 2 + (OptimizationLevel::ALL.len() - 1) + 2;
+/// optimisation levels at 1 thread, the quantised models at 1 thread, EfficientNet-B3 at 1 and 2
+/// threads).
+pub const STEPS: usize = 2 + (OptimizationLevel::ALL.len() - 1) + QUANTISED.len() + 2;
+/// Quantised variants timed when their files exist in models/onnx.
+const QUANTISED: [&str; 2] = ["int8", "fp16"];
 
 /// `count` stereo frames of the silicone test split, 100 ms of twin time apart: what the service sees.
 pub fn render_frames(count: usize) -> anyhow::Result<Vec<Vec<u8>>> {
@@ -170,6 +173,24 @@ pub fn run(
         let mut v = with_threads(vision_config, 1);
         v.onnxruntime.optimization_level = level;
         configs.push((format!("configured models, 1 thr, optimization {}", level.as_str()), v));
+    }
+    // The quantised models (models/quantize.py) in place of the configured fp32 ones.
+    let onnx_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/onnx");
+    for kind in QUANTISED {
+        let (kp, contact) =
+            (onnx_dir.join(format!("keypoints_{kind}.onnx")), onnx_dir.join(format!("contact_small_cnn_{kind}.onnx")));
+        if !(kp.is_file() && contact.is_file()) {
+            section.notes.push(format!("{kind} models skipped: no {} / {}", kp.display(), contact.display()));
+            continue;
+        }
+        let mut v = with_threads(vision_config, 1);
+        if let Some(m) = &mut v.models.keypoints {
+            m.file = kp;
+        }
+        if let Some(m) = &mut v.models.contact {
+            m.file = contact;
+        }
+        configs.push((format!("{kind} keypoints + contact, 1 thr"), v));
     }
     match efficientnet.filter(|p| p.is_file()) {
         Some(path) => {
