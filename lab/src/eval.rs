@@ -12,7 +12,8 @@
 //! Contact modes:
 //! - `vision` (default, the live condition): see below; every frame by default
 //!   (`--frame-stride 1`), each delivered after its own measured render + inference time unless
-//!   `--vision-latency-ms` fixes one. The same demonstrations are also scored with ground-truth
+//!   `--vision-latency-ms` fixes one or `--vision-latency-from DIR` takes the live pipeline's
+//!   median capture → force latency from a `haptics run --report DIR` (`eval/latency.rs`). The same demonstrations are also scored with ground-truth
 //!   contact (cheap: no rendering), printed next to the vision tables.
 //! - `ground-truth` (the benchmark mode): a frame's contact probability is 1/0 from the
 //!   sensor (‖F‖ > 0.2 N) at capture time, and its normalised position is the true tip position
@@ -35,6 +36,7 @@
 //! method, stiffness fits), drawn by `haptics report view DIR`.
 
 mod figures;
+mod latency;
 mod onset;
 mod tables;
 mod vision;
@@ -120,8 +122,12 @@ pub struct EvalArgs {
     /// Fixed capture → estimate latency of the vision stream in the causal replay (default:
     /// each frame's measured render + inference time with `--contact vision`, 35 ms with
     /// ground-truth contact).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "vision_latency_from")]
     pub vision_latency_ms: Option<f64>,
+    /// Deliver every frame after the live pipeline's measured latency: the median of
+    /// `e2e.capture_to_force` in `DIR/summary.json` of a `haptics run --report DIR`.
+    #[arg(long, value_name = "DIR")]
+    pub vision_latency_from: Option<PathBuf>,
     /// The demonstrations to evaluate (the paper's tables are on test).
     #[arg(long, value_enum, default_value = "test")]
     pub split: EvalSplit,
@@ -323,16 +329,18 @@ fn evaluate_demo(
     demo: &DemoSpec,
     args: &EvalArgs,
     params: &EstimatorParams,
+    latency: &latency::VisionLatency,
     keep_plot: bool,
     vision: Option<&mut vision::VisionWorker>,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<DemoEval> {
-    let fixed = args.vision_latency_ms.is_some();
-    let recorded = record(scenario, demo, vision, args.frame_stride as usize, fixed, progress)?;
+    let fixed_ms = latency.fixed_ms();
+    let recorded = record(scenario, demo, vision, args.frame_stride as usize, fixed_ms.is_some(), progress)?;
     let rec = &recorded.series;
     let vision = recorded.vision;
     let r = rec.recording();
-    let latency_ns = (args.vision_latency_ms.unwrap_or(DEFAULT_VISION_LATENCY_MS) * 1e6).round() as u64;
+    // Frames without their own latency (fixed, or ground-truth contact) get this one.
+    let latency_ns = (fixed_ms.unwrap_or(DEFAULT_VISION_LATENCY_MS) * 1e6).round() as u64;
     let off = evaluate_offline(&r, CONTACT_THRESHOLD)
         .with_context(|| format!("demonstration {}: paper protocol", demo.id))?;
     let on =
@@ -705,6 +713,7 @@ fn demo_json(d: &DemoEval) -> Value {
 #[allow(clippy::too_many_arguments)]
 fn report_json(
     args: &EvalArgs,
+    latency: &latency::VisionLatency,
     scenario: &Scenario,
     dataset: &str,
     params: &EstimatorParams,
@@ -751,11 +760,15 @@ fn report_json(
         "paper_dataset": dataset,
         "contact_mode": args.contact.name(),
         "full_vision_position": "oracle: true tip position, min-max normalised per demonstration (benchmark mode)",
-        "vision_latency_ms": args.vision_latency_ms.unwrap_or(DEFAULT_VISION_LATENCY_MS),
-        "vision_latency_source": match (args.vision_latency_ms, s.latency_ms) {
-            (Some(_), _) => "fixed (--vision-latency-ms)",
-            (None, Some(_)) => "measured per frame (render + inference)",
-            (None, None) => "assumed (ground-truth contact: nothing rendered)",
+        // The delay of every frame without its own (all of them unless measured per frame).
+        "vision_latency_ms": latency.fixed_ms().unwrap_or(DEFAULT_VISION_LATENCY_MS),
+        "vision_latency_source": latency.source(),
+        "vision_latency_live": match latency {
+            latency::VisionLatency::Live(l) => json!({
+                "stage": latency::LIVE_STAGE, "summary": l.path.display().to_string(), "frames": l.frames,
+                "p50_ms": l.p50_ms, "p90_ms": l.p90_ms, "p99_ms": l.p99_ms,
+            }),
+            _ => Value::Null,
         },
         "vision_latency_measured_ms": s.latency_ms.map(|l| json!({"p50": l[0], "p95": l[1], "p99": l[2]})),
         "onset": onset::report_json(&s.onsets),
@@ -799,6 +812,7 @@ struct EvalPlan {
     vision_path: PathBuf,
     vision_config: Option<haptics_runtime::config::VisionConfig>,
     stride: usize,
+    latency: latency::VisionLatency,
 }
 
 /// Runs `haptics eval` in its steps: plan → evaluate every demonstration → print the tables
@@ -871,6 +885,12 @@ fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
         ContactMode::Vision => Some(vision::load_config(&vision_path)?),
         ContactMode::GroundTruth => None,
     };
+    let latency = match (args.vision_latency_ms, &args.vision_latency_from, args.contact) {
+        (Some(ms), _, _) => latency::VisionLatency::Fixed { ms },
+        (None, Some(dir), _) => latency::VisionLatency::Live(latency::read_run_report(dir)?),
+        (None, None, ContactMode::Vision) => latency::VisionLatency::PerFrame,
+        (None, None, ContactMode::GroundTruth) => latency::VisionLatency::Assumed { ms: DEFAULT_VISION_LATENCY_MS },
+    };
     Ok(EvalPlan {
         scenario,
         dataset,
@@ -880,6 +900,7 @@ fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
         vision_path,
         vision_config,
         stride: args.frame_stride as usize,
+        latency,
     })
 }
 
@@ -914,10 +935,10 @@ fn evaluate_all(plan: &EvalPlan, args: &EvalArgs) -> anyhow::Result<(Vec<DemoEva
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(spec) = specs.get(i) else { break };
                     let keep_plot = keep_plots && plan.plot_ids.contains(&spec.id);
-                    let (scenario, params) = (&plan.scenario, &plan.params);
+                    let (scenario, params, lat) = (&plan.scenario, &plan.params, &plan.latency);
                     let r = match worker.as_mut() {
-                        None => evaluate_demo(scenario, spec, args, params, keep_plot, None, &progress),
-                        Some(Ok(w)) => evaluate_demo(scenario, spec, args, params, keep_plot, Some(w), &progress),
+                        None => evaluate_demo(scenario, spec, args, params, lat, keep_plot, None, &progress),
+                        Some(Ok(w)) => evaluate_demo(scenario, spec, args, params, lat, keep_plot, Some(w), &progress),
                         Some(Err(e)) => Err(anyhow::anyhow!("vision models: {e:#}")),
                     };
                     if plan.vision_config.is_none() {
@@ -965,13 +986,22 @@ fn mode_notes(plan: &EvalPlan, args: &EvalArgs, s: &Summary) -> (Vec<String>, Ve
     let mut offline_notes = notes.clone();
     offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());
     let mut online_notes = notes;
-    let delivered = match (args.vision_latency_ms, s.latency_ms) {
-        (Some(ms), _) => format!("{ms} ms after capture (fixed)"),
-        (None, Some(l)) => format!(
+    let delivered = match (&plan.latency, s.latency_ms) {
+        (latency::VisionLatency::Fixed { ms }, _) => format!("{ms} ms after capture (fixed)"),
+        (latency::VisionLatency::Live(l), _) => format!(
+            "{:.1} ms after capture (the live pipeline's median {} in {}: p90 {:.1} ms, p99 {:.1} ms over {} frames)",
+            l.p50_ms,
+            latency::LIVE_STAGE,
+            l.path.display(),
+            l.p90_ms,
+            l.p99_ms,
+            l.frames
+        ),
+        (_, Some(l)) => format!(
             "after each frame's measured render + inference time (p50 {:.1} ms, p95 {:.1} ms, p99 {:.1} ms on this machine)",
             l[0], l[1], l[2]
         ),
-        (None, None) => format!("{DEFAULT_VISION_LATENCY_MS} ms after capture (assumed)"),
+        (_, None) => format!("{DEFAULT_VISION_LATENCY_MS} ms after capture (assumed)"),
     };
     online_notes.push(format!(
         "Causal online: the live Estimator at 1 kHz, frames delivered {delivered}; onsets re-dated from F_PSM; RLS stiffness from the prior {:?} N/m, bounded; FullVision's scale fitted online from F_PSM (from {:?} N per unit).",
@@ -1077,7 +1107,7 @@ fn write_report(
     wall_s: f64,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-    let mut value = report_json(args, &plan.scenario, plan.dataset, &plan.params, demos, s, c, wall_s);
+    let mut value = report_json(args, &plan.latency, &plan.scenario, plan.dataset, &plan.params, demos, s, c, wall_s);
     if let (Some(vs), Some(obj)) = (vs, value.as_object_mut()) {
         let (contact, position) = vision::report_json(vs, plan.stride, &plan.vision_path);
         obj.insert("contact".into(), contact);

@@ -277,3 +277,42 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
     assert!(redated * 3.0 < frame, "re-dated p90 {redated} ms vs frame-dated {frame} ms");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_replay_takes_its_vision_latency_from_a_live_run_report() {
+    let dir = scratch_dir("eval-latency-from");
+    let scenario = small_scenario(&dir);
+    let run = dir.join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    // What `haptics run --report` writes (README), cut to the stage eval reads.
+    std::fs::write(
+        run.join("summary.json"),
+        r#"{"instance":"i","duration_s":10.0,"pids":{},"counters":{},"stages":{"e2e.capture_to_force":
+           {"count":299,"p50_ns":22020100,"p90_ns":27361300,"p99_ns":41680900,"p999_ns":68419600,"max_ns":68419600}}}"#,
+    )
+    .unwrap();
+    let report = dir.join("report");
+    let args = ["eval", "--scenario", scenario.to_str().unwrap(), "--contact", "ground-truth", "--demos", "1"];
+    let out = haptics(
+        &[&args[..], &["--vision-latency-from", run.to_str().unwrap(), "--report", report.to_str().unwrap()]].concat(),
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("22.0 ms after capture (the live pipeline's median e2e.capture_to_force"), "{stdout}");
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    assert!((finite(&json["vision_latency_ms"], "vision_latency_ms") - 22.0201).abs() < 1e-6);
+    assert!(
+        json["vision_latency_source"].as_str().is_some_and(|s| s.starts_with("live run")),
+        "{}",
+        json["vision_latency_source"]
+    );
+    assert_eq!(json["vision_latency_live"]["frames"], 299);
+    // A report without the stage is refused, naming the file and the stage.
+    std::fs::write(run.join("summary.json"), r#"{"stages":{}}"#).unwrap();
+    let out = haptics(&[&args[..], &["--vision-latency-from", run.to_str().unwrap()]].concat());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("summary.json") && stderr.contains("e2e.capture_to_force"),
+        "{stderr}"
+    );
+}
