@@ -110,7 +110,12 @@ def augment_batch(imgs, centre, idx, rng, jitter=JITTER, geometric=True):
         cu, cv = centre[i] + rng.uniform(-jitter, jitter, 2)
         x0, y0 = C.crop_origin(cu, cv)
         out.append(imgs[i, y0:y0 + C.CROP, x0:x0 + C.CROP])
-    x = torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float() / 255.0
+    return augment_crops(np.stack(out), rng, geometric)
+
+
+def augment_crops(crops_u8, rng, geometric=True):
+    """The augmentations after the crop (flips, rotation, colour, erasing) on uint8 NHWC crops; normalised NCHW."""
+    x = torch.from_numpy(np.ascontiguousarray(crops_u8)).permute(0, 3, 1, 2).float() / 255.0
     b = x.shape[0]
     hf = torch.from_numpy(rng.rand(b) < 0.5)
     x[hf] = x[hf].flip(-1)
