@@ -325,16 +325,15 @@ fn scatter(s: &[[f64; 3]], f: &[[f64; 3]], contact: &[bool]) -> [Vec<(f64, f64)>
 }
 
 fn evaluate_demo(
-    scenario: &Scenario,
+    plan: &EvalPlan,
     demo: &DemoSpec,
     args: &EvalArgs,
-    params: &EstimatorParams,
-    latency: &latency::VisionLatency,
     keep_plot: bool,
     vision: Option<&mut vision::VisionWorker>,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<DemoEval> {
-    let fixed_ms = latency.fixed_ms();
+    let (scenario, params) = (&plan.scenario, &plan.params);
+    let fixed_ms = plan.latency.fixed_ms();
     let recorded = record(scenario, demo, vision, args.frame_stride as usize, fixed_ms.is_some(), progress)?;
     let rec = &recorded.series;
     let vision = recorded.vision;
@@ -935,10 +934,9 @@ fn evaluate_all(plan: &EvalPlan, args: &EvalArgs) -> anyhow::Result<(Vec<DemoEva
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(spec) = specs.get(i) else { break };
                     let keep_plot = keep_plots && plan.plot_ids.contains(&spec.id);
-                    let (scenario, params, lat) = (&plan.scenario, &plan.params, &plan.latency);
                     let r = match worker.as_mut() {
-                        None => evaluate_demo(scenario, spec, args, params, lat, keep_plot, None, &progress),
-                        Some(Ok(w)) => evaluate_demo(scenario, spec, args, params, lat, keep_plot, Some(w), &progress),
+                        None => evaluate_demo(plan, spec, args, keep_plot, None, &progress),
+                        Some(Ok(w)) => evaluate_demo(plan, spec, args, keep_plot, Some(w), &progress),
                         Some(Err(e)) => Err(anyhow::anyhow!("vision models: {e:#}")),
                     };
                     if plan.vision_config.is_none() {

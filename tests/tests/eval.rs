@@ -278,6 +278,49 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The same ordering with vision contact through the shipped models, on a scenario with tissue and
+/// cameras no model was trained on (the first two test demonstrations at 10 Hz, a fixed 35 ms so the
+/// run is deterministic). Measured: C_V-K_PSM 0.079, F_PSM 0.091, PosDiff 0.095; C_V-K_FS 0.067 vs
+/// C_FS-K_FS 0.066 (before the contact model's dense-label fine-tune: C_V-K_PSM 0.142).
+#[test]
+fn online_ordering_with_vision_contact_on_a_check_scenario() {
+    if !trained_models_present() {
+        return;
+    }
+    let dir = scratch_dir("eval-ordering-vision");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let report = dir.join("report");
+    let out = haptics(&[
+        "eval",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--demos",
+        "2",
+        "--frame-stride",
+        "3",
+        "--vision-latency-ms",
+        "35",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["contact_mode"], "vision");
+    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
+    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
+    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
+    assert!(
+        online("C_V-K_FS") <= 1.1 * online("C_FS-K_FS"),
+        "{} vs C_FS-K_FS {}",
+        online("C_V-K_FS"),
+        online("C_FS-K_FS")
+    );
+    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
+    assert!(worst <= 2.0, "online/offline {worst}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn the_replay_takes_its_vision_latency_from_a_live_run_report() {
     let dir = scratch_dir("eval-latency-from");
