@@ -237,6 +237,32 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `haptics eval` on the first demonstrations of config/suites/check-stiff-silicone.toml with
+/// `args`; its eval.json.
+fn eval_check_scenario(name: &str, args: &[&str]) -> Value {
+    let dir = scratch_dir(name);
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let report = dir.join("report");
+    let base = ["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()];
+    let out = haptics(&[&base[..], args].concat());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("Contact onset error") && stdout.contains("histogram"), "{stdout}");
+    let json = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    json
+}
+
+/// Online C_V-K_PSM below F_PSM and PosDiff, and within 2× of the paper protocol on every
+/// demonstration.
+fn assert_online_ordering(json: &Value) {
+    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
+    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
+    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
+    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
+    assert!(worst <= 2.0, "online/offline {worst}");
+}
+
 /// The method ordering at a small scale on a scenario of its own (config/suites/
 /// check-stiff-silicone.toml: stiffer tissue and other cameras than the shipped suites), with
 /// ground-truth contact so it does not depend on today's vision models: the causal C_V-K_PSM beats
@@ -245,29 +271,8 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
 /// closer to the truth than the frame-dated ones.
 #[test]
 fn online_ordering_and_onset_dating_on_a_check_scenario() {
-    let dir = scratch_dir("eval-ordering");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
-    let report = dir.join("report");
-    let out = haptics(&[
-        "eval",
-        "--scenario",
-        scenario.to_str().unwrap(),
-        "--contact",
-        "ground-truth",
-        "--demos",
-        "3",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("Contact onset error") && stdout.contains("histogram"), "{stdout}");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
-    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
-    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
-    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
-    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
-    assert!(worst <= 2.0, "online/offline {worst}");
+    let json = eval_check_scenario("eval-ordering", &["--contact", "ground-truth", "--demos", "3"]);
+    assert_online_ordering(&json);
     let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
     assert!(peak <= 3.0, "peak force / sensor peak {peak}");
     let onset = &json["onset"];
@@ -275,7 +280,6 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
     let redated = finite(&onset["redated_from_kinematics"]["abs_error_ms"]["p90"], "re-dated p90");
     let frame = finite(&onset["frame_dated"]["abs_error_ms"]["p90"], "frame-dated p90");
     assert!(redated * 3.0 < frame, "re-dated p90 {redated} ms vs frame-dated {frame} ms");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The same ordering with vision contact through the shipped models, on a scenario with tissue and
@@ -287,38 +291,17 @@ fn online_ordering_with_vision_contact_on_a_check_scenario() {
     if !trained_models_present() {
         return;
     }
-    let dir = scratch_dir("eval-ordering-vision");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
-    let report = dir.join("report");
-    let out = haptics(&[
-        "eval",
-        "--scenario",
-        scenario.to_str().unwrap(),
-        "--demos",
-        "2",
-        "--frame-stride",
-        "3",
-        "--vision-latency-ms",
-        "35",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let args = ["--demos", "2", "--frame-stride", "3", "--vision-latency-ms", "35"];
+    let json = eval_check_scenario("eval-ordering-vision", &args);
     assert_eq!(json["contact_mode"], "vision");
+    assert_online_ordering(&json);
     let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
-    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
-    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
     assert!(
         online("C_V-K_FS") <= 1.1 * online("C_FS-K_FS"),
         "{} vs C_FS-K_FS {}",
         online("C_V-K_FS"),
         online("C_FS-K_FS")
     );
-    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
-    assert!(worst <= 2.0, "online/offline {worst}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
