@@ -237,6 +237,32 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `haptics eval` on the first demonstrations of config/suites/check-stiff-silicone.toml with
+/// `args`; its eval.json.
+fn eval_check_scenario(name: &str, args: &[&str]) -> Value {
+    let dir = scratch_dir(name);
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let report = dir.join("report");
+    let base = ["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()];
+    let out = haptics(&[&base[..], args].concat());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("Contact onset error") && stdout.contains("histogram"), "{stdout}");
+    let json = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    json
+}
+
+/// Online C_V-K_PSM below F_PSM and PosDiff, and within 2× of the paper protocol on every
+/// demonstration.
+fn assert_online_ordering(json: &Value) {
+    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
+    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
+    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
+    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
+    assert!(worst <= 2.0, "online/offline {worst}");
+}
+
 /// The method ordering at a small scale on a scenario of its own (config/suites/
 /// check-stiff-silicone.toml: stiffer tissue and other cameras than the shipped suites), with
 /// ground-truth contact so it does not depend on today's vision models: the causal C_V-K_PSM beats
@@ -245,29 +271,8 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
 /// closer to the truth than the frame-dated ones.
 #[test]
 fn online_ordering_and_onset_dating_on_a_check_scenario() {
-    let dir = scratch_dir("eval-ordering");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
-    let report = dir.join("report");
-    let out = haptics(&[
-        "eval",
-        "--scenario",
-        scenario.to_str().unwrap(),
-        "--contact",
-        "ground-truth",
-        "--demos",
-        "3",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "haptics eval failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("Contact onset error") && stdout.contains("histogram"), "{stdout}");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
-    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
-    assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
-    assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
-    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
-    assert!(worst <= 2.0, "online/offline {worst}");
+    let json = eval_check_scenario("eval-ordering", &["--contact", "ground-truth", "--demos", "3"]);
+    assert_online_ordering(&json);
     let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
     assert!(peak <= 3.0, "peak force / sensor peak {peak}");
     let onset = &json["onset"];
@@ -275,5 +280,65 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
     let redated = finite(&onset["redated_from_kinematics"]["abs_error_ms"]["p90"], "re-dated p90");
     let frame = finite(&onset["frame_dated"]["abs_error_ms"]["p90"], "frame-dated p90");
     assert!(redated * 3.0 < frame, "re-dated p90 {redated} ms vs frame-dated {frame} ms");
-    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The same ordering with vision contact through the shipped models, on a scenario with tissue and
+/// cameras no model was trained on (the first two test demonstrations at 10 Hz, a fixed 35 ms so the
+/// run is deterministic). Measured: C_V-K_PSM 0.079, F_PSM 0.091, PosDiff 0.095; C_V-K_FS 0.067 vs
+/// C_FS-K_FS 0.066 (before the contact model's dense-label fine-tune: C_V-K_PSM 0.142).
+#[test]
+fn online_ordering_with_vision_contact_on_a_check_scenario() {
+    if !trained_models_present() {
+        return;
+    }
+    let args = ["--demos", "2", "--frame-stride", "3", "--vision-latency-ms", "35"];
+    let json = eval_check_scenario("eval-ordering-vision", &args);
+    assert_eq!(json["contact_mode"], "vision");
+    assert_online_ordering(&json);
+    let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
+    assert!(
+        online("C_V-K_FS") <= 1.1 * online("C_FS-K_FS"),
+        "{} vs C_FS-K_FS {}",
+        online("C_V-K_FS"),
+        online("C_FS-K_FS")
+    );
+}
+
+#[test]
+fn the_replay_takes_its_vision_latency_from_a_live_run_report() {
+    let dir = scratch_dir("eval-latency-from");
+    let scenario = small_scenario(&dir);
+    let run = dir.join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    // What `haptics run --report` writes (README), cut to the stage eval reads.
+    std::fs::write(
+        run.join("summary.json"),
+        r#"{"instance":"i","duration_s":10.0,"pids":{},"counters":{},"stages":{"e2e.capture_to_force":
+           {"count":299,"p50_ns":22020100,"p90_ns":27361300,"p99_ns":41680900,"p999_ns":68419600,"max_ns":68419600}}}"#,
+    )
+    .unwrap();
+    let report = dir.join("report");
+    let args = ["eval", "--scenario", scenario.to_str().unwrap(), "--contact", "ground-truth", "--demos", "1"];
+    let out = haptics(
+        &[&args[..], &["--vision-latency-from", run.to_str().unwrap(), "--report", report.to_str().unwrap()]].concat(),
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("22.0 ms after capture (the live pipeline's median e2e.capture_to_force"), "{stdout}");
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    assert!((finite(&json["vision_latency_ms"], "vision_latency_ms") - 22.0201).abs() < 1e-6);
+    assert!(
+        json["vision_latency_source"].as_str().is_some_and(|s| s.starts_with("live run")),
+        "{}",
+        json["vision_latency_source"]
+    );
+    assert_eq!(json["vision_latency_live"]["frames"], 299);
+    // A report without the stage is refused, naming the file and the stage.
+    std::fs::write(run.join("summary.json"), r#"{"stages":{}}"#).unwrap();
+    let out = haptics(&[&args[..], &["--vision-latency-from", run.to_str().unwrap()]].concat());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("summary.json") && stderr.contains("e2e.capture_to_force"),
+        "{stderr}"
+    );
 }
