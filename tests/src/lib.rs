@@ -40,6 +40,19 @@ pub fn unique_instance(tag: &str) -> String {
     format!("t{}-{}-{}", std::process::id(), tag, N.fetch_add(1, Ordering::Relaxed))
 }
 
+/// The 1 kHz path (kinematics, display-output, force-synthesis) scheduled as on the rig
+/// (config/two-core-rig.toml): SCHED_FIFO on the last core. Under normal scheduling a machine
+/// loaded beyond its cores (a CI box running builds) can deschedule kinematics for longer than
+/// the bridge (55 ms measured at load 9): a true stale, which the rig's schedule prevents.
+pub fn rig_schedule_for_the_1_khz_path(table: &mut toml::Table) {
+    let cpu = std::thread::available_parallelism().map_or(1, |n| n.get()) as i64 - 1;
+    for (section, priority) in [("kinematics", 70), ("display", 60), ("force", 80)] {
+        let t = table.entry(section).or_insert_with(|| toml::Table::new().into()).as_table_mut().unwrap();
+        t.insert("cpu".into(), cpu.into());
+        t.insert("realtime_priority".into(), priority.into());
+    }
+}
+
 /// A fresh scratch directory under the system temp dir.
 pub fn scratch_dir(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("haptics-test-{}", unique_instance(tag)));

@@ -21,6 +21,9 @@ fn config_with_outputs(dir: &Path, instance: &str, outputs: &str) -> PathBuf {
     let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/ground-truth-benchmark.toml");
     let mut table: toml::Table = std::fs::read_to_string(base).unwrap().parse().unwrap();
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
+    // The display's watchdog and decimation are what these tests time: scheduled as on the rig,
+    // so a machine loaded beyond its cores does not deschedule them.
+    haptics_tests::rig_schedule_for_the_1_khz_path(&mut table);
     let text = format!("{}\n{outputs}", toml::to_string(&table).unwrap());
     write_config(dir, "run.toml", &text)
 }

@@ -11,7 +11,7 @@
 
 use haptics_runtime::contract::{ForceCommand, fault_flags};
 use haptics_runtime::transport::Endpoint;
-use haptics_tests::{Launched, pid_in, scratch_dir, unique_instance, write_config};
+use haptics_tests::{Launched, pid_in, rig_schedule_for_the_1_khz_path, scratch_dir, unique_instance, write_config};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -363,19 +363,6 @@ fn spurious_fades(ticks: &[Tick]) -> (usize, usize) {
         bridged += usize::from(t.faults & fault_flags::KINEMATICS_BRIDGED != 0);
     }
     (episodes, bridged)
-}
-
-/// The 1 kHz path (kinematics, display-output, force-synthesis) scheduled as on the rig
-/// (config/two-core-rig.toml): SCHED_FIFO on the last core. Under normal scheduling a machine
-/// loaded beyond its cores (a CI box running builds) can deschedule kinematics for longer than
-/// the bridge (55 ms measured at load 9): a true stale, which the rig's schedule prevents.
-fn rig_schedule_for_the_1_khz_path(table: &mut toml::Table) {
-    let cpu = std::thread::available_parallelism().map_or(1, |n| n.get()) as i64 - 1;
-    for (section, priority) in [("kinematics", 70), ("display", 60), ("force", 80)] {
-        let t = table.entry(section).or_insert_with(|| toml::Table::new().into()).as_table_mut().unwrap();
-        t.insert("cpu".into(), cpu.into());
-        t.insert("realtime_priority".into(), priority.into());
-    }
 }
 
 #[test]
