@@ -2,7 +2,7 @@
 //! (report.json, report.md, one SVG per section).
 
 use crate::report::{Check, Machine, Report, Section};
-use crate::{fanout, handoff, lateness, micro, pipeline, vision};
+use crate::{fanout, handoff, lateness, micro, pipeline, vision, zenoh_hop};
 use anyhow::Context;
 use haptics_runtime::clock::{realtime_unix_ns, utc_date_string};
 use std::path::{Path, PathBuf};
@@ -48,6 +48,7 @@ struct Mode {
     pipeline_s: f64,
     vision_frames: usize,
     micro: micro::Counts,
+    zenoh: zenoh_hop::Plan,
 }
 
 impl Mode {
@@ -65,6 +66,7 @@ impl Mode {
                 pipeline_s: 2.0,
                 vision_frames: 4,
                 micro: micro::Counts { per_sample: 2_000, per_frame: 3 },
+                zenoh: zenoh_hop::Plan { states: 50, frames: 3 },
             }
         } else if args.quick {
             Self {
@@ -79,6 +81,7 @@ impl Mode {
                 pipeline_s: 5.0,
                 vision_frames: 25,
                 micro: micro::Counts { per_sample: 20_000, per_frame: 20 },
+                zenoh: zenoh_hop::Plan { states: 1_000, frames: 30 },
             }
         } else {
             Self {
@@ -93,6 +96,7 @@ impl Mode {
                 pipeline_s: 20.0,
                 vision_frames: 150,
                 micro: micro::Counts { per_sample: 100_000, per_frame: 100 },
+                zenoh: zenoh_hop::Plan { states: 5_000, frames: 150 },
             }
         }
     }
@@ -129,7 +133,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
         + 2 * mode.fanout_counts.len()
         + runs.len()
         + if vision_config.is_ok() { 2 } else { 0 }
-        + 3;
+        + 5;
     let bar = indicatif::ProgressBar::new(steps as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
@@ -211,6 +215,8 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             report.sections.push(s);
         }
     }
+    bar.set_message("zenoh hop");
+    report.sections.push(zenoh_hop::run(&mode.zenoh, tick)?);
     report.sections.push(micro::kinematics(mode.micro));
     tick("kinematics");
     report.sections.push(micro::estimator(mode.micro)?);

@@ -13,6 +13,7 @@ pub mod pipeline;
 pub mod report;
 pub mod svg;
 pub mod vision;
+pub mod zenoh_hop;
 
 use hdrhistogram::Histogram;
 use std::time::Instant;

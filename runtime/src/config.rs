@@ -46,6 +46,12 @@ pub struct Config {
     /// `[[output]]`: the devices display-output drives (none: it idles).
     #[serde(default, rename = "output")]
     pub output: Vec<crate::output_config::OutputConfig>,
+    /// `[bridge]`: the bridge to other hosts over Zenoh (absent: none is started).
+    #[serde(default)]
+    pub bridge: Option<crate::bridge_config::BridgeConfig>,
+    /// `[part.<name>]`: one host's share of a split deployment, chosen with `--part <name>`.
+    #[serde(default)]
+    pub part: BTreeMap<String, crate::bridge_config::PartConfig>,
 }
 
 /// `[run]`: the launcher.
@@ -62,7 +68,14 @@ pub struct RunConfig {
     pub stop_timeout_s: f64,
     /// `[run.supervision]`: what the launcher watches and does when a service fails.
     pub supervision: SupervisionConfig,
+    /// The services this host starts ([`PIPELINE_SERVICES`] by default); the others run on
+    /// another host and reach this one through `[bridge]`.
+    pub services: Vec<String>,
 }
+
+/// Every service of the pipeline, in start order.
+pub const PIPELINE_SERVICES: [&str; 5] =
+    ["kinematics", "camera-ingest", "vision-inference", "display-output", "force-synthesis"];
 
 impl Default for RunConfig {
     fn default() -> Self {
@@ -72,6 +85,7 @@ impl Default for RunConfig {
             ready_timeout_s: 30.0,
             stop_timeout_s: 5.0,
             supervision: SupervisionConfig::default(),
+            services: PIPELINE_SERVICES.map(String::from).to_vec(),
         }
     }
 }
@@ -91,7 +105,8 @@ pub enum OnFailure {
 
 /// The services whose failure may be answered by a restart. force-synthesis is not among them:
 /// it is the force path itself, and its death is what the displays' watchdogs zero on.
-pub const RESTARTABLE_SERVICES: [&str; 4] = ["kinematics", "camera-ingest", "vision-inference", "display-output"];
+pub const RESTARTABLE_SERVICES: [&str; 5] =
+    ["kinematics", "camera-ingest", "vision-inference", "display-output", "bridge"];
 
 /// `[run.supervision]`.
 #[derive(Debug, Clone, Deserialize)]
@@ -782,6 +797,39 @@ impl Config {
         Self::from_toml_str(&text, path)
     }
 
+    /// [`Config::load`], then this host's `[part.<name>]` applied (when a part is given).
+    pub fn load_part(path: &Path, part: Option<&str>) -> Result<Self, ConfigLoadError> {
+        let mut config = Self::load(path)?;
+        if let Some(name) = part {
+            config.select_part(name).map_err(|problems| ConfigLoadError::Invalid { path: path.to_owned(), problems })?;
+        }
+        Ok(config)
+    }
+
+    /// Applies `[part.<name>]`: its `instance`, `services` and `bridge` replace the run's.
+    pub fn select_part(&mut self, name: &str) -> Result<(), Vec<Problem>> {
+        let Some(part) = self.part.get(name).cloned() else {
+            let known: Vec<&str> = self.part.keys().map(String::as_str).collect();
+            return Err(vec![Problem {
+                key: format!("part.{name}"),
+                message: format!(
+                    "no such part; this config has {}",
+                    if known.is_empty() { "none".to_owned() } else { known.join(", ") }
+                ),
+            }]);
+        };
+        if let Some(i) = part.instance {
+            self.run.instance = i;
+        }
+        if let Some(s) = part.services {
+            self.run.services = s;
+        }
+        if let Some(b) = part.bridge {
+            self.bridge = Some(b);
+        }
+        self.validate()
+    }
+
     /// Parses and validates config text; `path` names it in errors and anchors relative paths.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, ConfigLoadError> {
         let mut config: Config = toml::from_str(text)
@@ -821,6 +869,34 @@ impl Config {
         p.range("run.ready_timeout_s", self.run.ready_timeout_s, 0.1, 600.0);
         p.range("run.stop_timeout_s", self.run.stop_timeout_s, 0.1, 60.0);
         self.run.supervision.validate(&mut p);
+        for (i, s) in self.run.services.iter().enumerate() {
+            if !PIPELINE_SERVICES.contains(&s.as_str()) {
+                p.push(format!("run.services[{i}]"), format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")));
+            } else if self.run.services[..i].contains(s) {
+                p.push(format!("run.services[{i}]"), format!("`{s}` is listed twice"));
+            }
+        }
+        if self.run.services.is_empty() {
+            p.push("run.services", "lists no service");
+        }
+        if let Some(b) = &self.bridge {
+            b.validate("bridge", &mut p);
+        }
+        for (name, part) in &self.part {
+            if let Some(b) = &part.bridge {
+                b.validate(&format!("part.{name}.bridge"), &mut p);
+            }
+            if let Some(i) = &part.instance
+                && !crate::transport::is_valid_instance(i)
+            {
+                p.push(format!("part.{name}.instance"), format!("`{i}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"));
+            }
+            for (i, s) in part.services.iter().flatten().enumerate() {
+                if !PIPELINE_SERVICES.contains(&s.as_str()) {
+                    p.push(format!("part.{name}.services[{i}]"), format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")));
+                }
+            }
+        }
         p.range("camera.fps", self.camera.fps, 1.0, 240.0);
         if self.camera.source == CameraSource::ImageSequence {
             let seq = &self.camera.image_sequence;

@@ -8,14 +8,19 @@
 //! - [`clock`], [`cycle`], [`latency`]: time, absolute-deadline loops, per-stage histograms;
 //! - [`transport`]: the one module that names iceoryx2;
 //! - [`inference`]: the one module that names `ort` (ONNX Runtime, loaded at run time);
-//! - [`robot_io`]: parsing of robot datagrams and recordings.
+//! - [`robot_io`]: parsing of robot datagrams and recordings;
+//! - [`zenoh_link`]: the one module that names zenoh (the bridge between hosts); what goes on
+//!   its wire is [`bridge_wire`] (pure) and, for frames, [`frame_codec`].
 
+pub mod bridge_config;
+pub mod bridge_wire;
 pub mod clock;
 pub mod config;
 pub mod contract;
 pub mod cycle;
 pub mod display;
 pub mod estimation;
+pub mod frame_codec;
 pub mod inference;
 pub mod kinematics;
 pub mod latency;
@@ -27,3 +32,4 @@ pub mod transport;
 pub mod validate;
 pub mod vision;
 pub mod vision_config;
+pub mod zenoh_link;

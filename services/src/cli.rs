@@ -1,4 +1,4 @@
-//! The `haptics` command line: `run` (the launcher), `clean` (stale shared memory), `psm` (kinematics for people debugging a
+//! The `haptics` command line: `run` (the launcher), `bridge` (to other hosts over Zenoh), `clean` (stale shared memory), `psm` (kinematics for people debugging a
 //! robot), `dataset export`, `eval` and `bench`.
 
 use crate::launcher::{self, RunArgs};
@@ -22,6 +22,9 @@ pub struct Cli {
 pub enum Command {
     /// Run the pipeline: five service processes over shared memory.
     Run(RunArgs),
+    /// Bridge a running instance to other hosts over Zenoh (`[bridge]` of --config or of
+    /// --part), on its own; `haptics run` starts it when `[bridge]` is set.
+    Bridge(crate::common::ServiceArgs),
     /// PSM kinematics: forward kinematics and the wrench from joint efforts, as JSON.
     Psm {
         #[command(subcommand)]
@@ -162,6 +165,12 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
 fn run_command(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Run(args) => launcher::run(&args),
+        Command::Bridge(mut args) => {
+            // On its own: no launcher handshake.
+            args.standalone = true;
+            crate::bridge::run(&args)?;
+            Ok(0)
+        }
         Command::Psm { command } => {
             println!("{}", psm(&command)?);
             Ok(0)

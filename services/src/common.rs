@@ -15,6 +15,9 @@ pub struct ServiceArgs {
     /// Shared-memory instance (overrides `run.instance`).
     #[arg(long)]
     pub instance: Option<String>,
+    /// This host's `[part.<name>]` of a split deployment.
+    #[arg(long)]
+    pub part: Option<String>,
     /// Directory for this service's latency report (`<service>.hlog`, `<service>.json`).
     #[arg(long)]
     pub report_dir: Option<PathBuf>,
@@ -49,7 +52,7 @@ pub struct Started {
 /// Loads the config, installs signal handlers and opens the service's node.
 pub fn start(args: &ServiceArgs, service: &str) -> anyhow::Result<Started> {
     lifecycle::install_termination_handlers();
-    let config = Config::load(&args.config)?;
+    let config = Config::load_part(&args.config, args.part.as_deref())?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     let endpoint = Endpoint::open(&instance, service)?;
     Ok(Started { config, instance, endpoint })

@@ -14,12 +14,24 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// The service binaries in start order; they are stopped in reverse (force synthesis first, so it
-/// fades out to a zero command while its inputs and display-output are still alive; display-output
-/// then sees that last zero command before it stops). display-output always starts: with no
-/// `[[output]]` it only idles, and one fixed list keeps start-up, supervision and reports uniform.
-pub const SERVICES: [&str; 5] =
-    ["kinematics", "camera-ingest", "vision-inference", "display-output", "force-synthesis"];
+/// Every service binary the launcher may start, in start order; they are stopped in reverse
+/// (force synthesis first, so it fades out to a zero command while its inputs and display-output
+/// are still alive; display-output then sees that last zero command before it stops; the bridge,
+/// first to start, stops last, so imported inputs stay until the consumers are gone).
+/// display-output always starts on a host that runs the pipeline's end (`run.services`): with no
+/// `[[output]]` it only idles. The bridge starts when `[bridge]` is set.
+pub const SERVICES: [&str; 6] =
+    ["bridge", "kinematics", "camera-ingest", "vision-inference", "display-output", "force-synthesis"];
+
+/// The services force-synthesis watches in place of `service` (`service` itself when it is a
+/// producer); the bridge stands in for every producer not started on this host (`local`): a
+/// remote producer's output only arrives here through it, so its loss is the bridge's.
+pub(crate) fn watched_as<'a>(service: &'a str, local: &[&str]) -> Vec<&'a str> {
+    if service == crate::bridge::SERVICE {
+        return ["kinematics", "camera-ingest", "vision-inference"].into_iter().filter(|p| !local.contains(p)).collect();
+    }
+    if crate::force::liveness_bit(service).is_some() { vec![service] } else { Vec::new() }
+}
 
 /// `haptics run` options.
 #[derive(Debug, Clone, clap::Args)]
@@ -37,6 +49,10 @@ pub struct RunArgs {
     /// Shared-memory instance (overrides `run.instance`).
     #[arg(long)]
     pub instance: Option<String>,
+    /// Run only this host's share of a split deployment: `[part.<name>]` of the config (its
+    /// `instance`, `services` and `[bridge]`).
+    #[arg(long)]
+    pub part: Option<String>,
     /// Record every force tick to this CSV file (and its schema to `<file>.schema.json`); its
     /// directory must exist and be writable.
     #[arg(long)]
@@ -142,7 +158,10 @@ fn early(code: i32, message: impl Into<String>) -> anyhow::Error {
 pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     let result = run_pipeline(args);
     let instance = args.instance.clone().or_else(|| {
-        resolve_config(args.config.as_deref()).ok().and_then(|p| Config::load(&p).ok()).map(|c| c.run.instance)
+        resolve_config(args.config.as_deref())
+            .ok()
+            .and_then(|p| Config::load_part(&p, args.part.as_deref()).ok())
+            .map(|c| c.run.instance)
     });
     if let Some(instance) = instance.filter(|i| transport::is_valid_instance(i)) {
         let _ = transport::remove_stale_resources(&instance);
@@ -170,6 +189,8 @@ struct Plan {
     duration_s: Option<f64>,
     report_dir: PathBuf,
     bins: PathBuf,
+    /// What this host starts, in start order.
+    services: Vec<&'static str>,
 }
 
 /// The pipeline in its steps: plan → spawn → await ready → start on one epoch → supervise →
@@ -206,6 +227,7 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         ready_timeout: Duration::from_secs_f64(plan.config.run.ready_timeout_s),
         ready: &ready_rx,
         respawn: &mut |index: usize, running: &[Running]| spawner.spawn(index, running),
+        local: &plan.services,
     };
     let (failure, restarts) = crate::supervise::watch(&mut running, supervision, started, plan.duration_s);
     let elapsed_s = started.elapsed().as_secs_f64();
@@ -221,7 +243,7 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
         // The dead service is already named; the others' exit is a consequence.
         unclean.clear();
     }
-    let mut summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor))?;
+    let mut summary = collect_reports(&plan.report_dir, &plan.instance, elapsed_s, pids, Some(anchor), &plan.services)?;
     if !restarts.is_empty() {
         summary.restarts = restarts;
         write_summary(&plan.report_dir, &summary)?;
@@ -242,7 +264,13 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
 /// the instance, prepares the report directory and finds the binaries.
 fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     let config_path = resolve_config(args.config.as_deref()).map_err(|e| early(2, e))?;
-    let config = Config::load(&config_path).map_err(|e| early(2, e.to_string()))?;
+    let config = Config::load_part(&config_path, args.part.as_deref()).map_err(|e| early(2, e.to_string()))?;
+    let services: Vec<&'static str> = SERVICES
+        .into_iter()
+        .filter(|s| {
+            if *s == crate::bridge::SERVICE { config.bridge.is_some() } else { config.run.services.iter().any(|c| c == s) }
+        })
+        .collect();
     if let Some(record) = &args.record {
         check_record_path(record).map_err(|e| early(2, e))?;
     }
@@ -299,7 +327,7 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     }
     let bins = bin_dir(args)?;
     let view_bin = args.view.map(|_| crate::view::SERVICE);
-    for service in SERVICES.into_iter().chain(view_bin) {
+    for service in services.iter().copied().chain(view_bin) {
         let path = bins.join(service);
         if !path.is_file() {
             bail!(
@@ -308,7 +336,7 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
             );
         }
     }
-    Ok(Plan { config, config_path, instance, duration_s, report_dir, bins })
+    Ok(Plan { config, config_path, instance, duration_s, report_dir, bins, services })
 }
 
 /// The default config, relative to the current directory or to the project.
@@ -385,8 +413,8 @@ impl Spawner<'_> {
     /// before READY (false). `running` are the services started before it (force-synthesis
     /// watches their pids).
     fn spawn(&self, index: usize, running: &[Running]) -> anyhow::Result<Running> {
-        let service = SERVICES[index];
         let (args, plan) = (self.args, self.plan);
+        let service = plan.services[index];
         let mut cmd = Command::new(plan.bins.join(service));
         cmd.arg("--config")
             .arg(&plan.config_path)
@@ -394,6 +422,9 @@ impl Spawner<'_> {
             .arg(&plan.instance)
             .arg("--report-dir")
             .arg(&plan.report_dir);
+        if let Some(part) = &args.part {
+            cmd.arg("--part").arg(part);
+        }
         if args.view.is_some() {
             cmd.arg("--live-latency");
         }
@@ -403,8 +434,10 @@ impl Spawner<'_> {
             }
             // Liveness: force-synthesis watches every producer of its inputs (display-output,
             // downstream of it, has its own watchdog).
-            for r in running.iter().filter(|r| crate::force::liveness_bit(r.name).is_some()) {
-                cmd.arg("--watch").arg(format!("{}={}", r.name, r.child.id()));
+            for r in running {
+                for producer in watched_as(r.name, &plan.services) {
+                    cmd.arg("--watch").arg(format!("{producer}={}", r.child.id()));
+                }
             }
         }
         cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
@@ -424,7 +457,7 @@ impl Spawner<'_> {
 /// Starts every service in order.
 fn spawn_services(spawner: &Spawner) -> anyhow::Result<Vec<Running>> {
     let mut running: Vec<Running> = Vec::new();
-    for i in 0..SERVICES.len() {
+    for i in 0..spawner.plan.services.len() {
         match spawner.spawn(i, &running) {
             Ok(r) => running.push(r),
             Err(e) => {
@@ -462,17 +495,17 @@ fn forward_output(
 /// the run.
 fn await_ready(running: &mut [Running], ready_rx: &ReadyEvents, timeout_s: f64) -> anyhow::Result<()> {
     let ready_deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
-    let mut ready = [false; SERVICES.len()];
+    let mut ready = vec![false; running.len()];
     while !ready.iter().all(|r| *r) {
         let remaining = ready_deadline.saturating_duration_since(Instant::now());
         match ready_rx.recv_timeout(remaining.min(Duration::from_millis(100))) {
             Ok((i, _, true)) => ready[i] = true,
             Ok((i, _, false)) => {
                 let status = running[i].child.wait().ok();
-                return Err(early(1, format!("{} exited before it was ready ({})", SERVICES[i], describe(status))));
+                return Err(early(1, format!("{} exited before it was ready ({})", running[i].name, describe(status))));
             }
             Err(_) if Instant::now() >= ready_deadline => {
-                let late: Vec<_> = SERVICES.iter().zip(ready).filter(|(_, r)| !r).map(|(s, _)| *s).collect();
+                let late: Vec<_> = running.iter().zip(&ready).filter(|(_, r)| !**r).map(|(s, _)| s.name).collect();
                 return Err(early(1, format!("not ready within {timeout_s} s: {}", late.join(", "))));
             }
             Err(_) => {}
@@ -533,6 +566,7 @@ pub fn collect_reports(
     duration_s: f64,
     pids: BTreeMap<String, u32>,
     wall_clock_anchor: Option<WallClockAnchor>,
+    services: &[&str],
 ) -> anyhow::Result<RunSummary> {
     let mut summary = RunSummary {
         instance: instance.to_owned(),
@@ -543,7 +577,7 @@ pub fn collect_reports(
         counters: BTreeMap::new(),
         restarts: BTreeMap::new(),
     };
-    for service in SERVICES {
+    for service in services {
         let path = dir.join(format!("{service}.json"));
         let Ok(bytes) = std::fs::read(&path) else {
             eprintln!("[haptics] no latency report from {service} ({} missing)", path.display());

@@ -2,6 +2,7 @@
 //! can call the same code.
 
 pub mod alloc_count;
+pub mod bridge;
 pub mod camera;
 pub mod cli;
 pub mod common;

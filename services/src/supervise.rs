@@ -11,7 +11,7 @@
 //! force-synthesis its new pid (`WATCH` on its stdin): the force loop never restarts, it fades on
 //! the fault and resumes when the producer publishes again.
 
-use crate::launcher::{ReadyEvents, Running, SERVICES, describe};
+use crate::launcher::{ReadyEvents, Running, describe, watched_as};
 use anyhow::Context;
 use haptics_runtime::config::{CameraSource, Config, KinematicsSource, OnFailure, SupervisionConfig};
 use haptics_runtime::liveness::{self, ProcessState};
@@ -29,6 +29,8 @@ pub(crate) struct Supervision<'a> {
     pub ready: &'a ReadyEvents,
     /// Starts service `index` again (the others given for the command line).
     pub respawn: &'a mut dyn FnMut(usize, &[Running]) -> anyhow::Result<Running>,
+    /// The services started on this host.
+    pub local: &'a [&'static str],
 }
 
 /// Where a service is in its supervision.
@@ -57,7 +59,7 @@ pub(crate) fn watch(
     let mut phase = vec![Phase::Up; running.len()];
     let mut restarts = vec![0u32; running.len()];
     let made = |restarts: &[u32]| -> BTreeMap<String, u32> {
-        SERVICES.iter().zip(restarts).filter(|(_, n)| **n > 0).map(|(s, n)| ((*s).to_owned(), *n)).collect()
+        sup.local.iter().zip(restarts).filter(|(_, n)| **n > 0).map(|(s, n)| ((*s).to_owned(), *n)).collect()
     };
     loop {
         if lifecycle::stop_requested() {
@@ -78,15 +80,15 @@ pub(crate) fn watch(
                 let status = running[i].child.wait().ok();
                 failures.push((
                     i,
-                    format!("restarted service {} exited before it was ready ({})", SERVICES[i], describe(status)),
+                    format!("restarted service {} exited before it was ready ({})", sup.local[i], describe(status)),
                 ));
                 continue;
             }
-            match rejoin(running, i, sup.epoch_ns) {
+            match rejoin(running, i, sup.epoch_ns, sup.local) {
                 Ok(()) => {
                     println!(
                         "[haptics] {} rejoined the run (pid {pid}) {:.0} ms after its restart",
-                        SERVICES[i],
+                        sup.local[i],
                         since.elapsed().as_secs_f64() * 1e3
                     );
                     phase[i] = Phase::Up;
@@ -116,20 +118,20 @@ pub(crate) fn watch(
                             running[i] = r;
                             phase[i] = Phase::Starting { since: Instant::now() };
                         }
-                        Err(e) => return (Some(format!("restarting {}: {e:#}", SERVICES[i])), made(&restarts)),
+                        Err(e) => return (Some(format!("restarting {}: {e:#}", sup.local[i])), made(&restarts)),
                     }
                 }
                 Phase::Starting { since } if since.elapsed() > sup.ready_timeout => {
                     failures.push((
                         i,
-                        format!("restarted service {} was not ready within {:?}", SERVICES[i], sup.ready_timeout),
+                        format!("restarted service {} was not ready within {:?}", sup.local[i], sup.ready_timeout),
                     ));
                 }
                 _ => {}
             }
         }
         for (i, reason) in failures {
-            let name = SERVICES[i];
+            let name = sup.local[i];
             if sup.config.policy(name) == OnFailure::Stop {
                 return (Some(reason), made(&restarts));
             }
@@ -157,13 +159,13 @@ pub(crate) fn watch(
 
 /// Starts a READY restarted service on the run's epoch and tells force-synthesis, which watches
 /// the producers' liveness, the new pid.
-fn rejoin(running: &mut [Running], index: usize, epoch_ns: u64) -> anyhow::Result<()> {
+fn rejoin(running: &mut [Running], index: usize, epoch_ns: u64, local: &[&str]) -> anyhow::Result<()> {
     running[index].send_line(&format!("{}{epoch_ns}", lifecycle::START_PREFIX))?;
     let (name, pid) = (running[index].name, running[index].child.id());
-    if crate::force::liveness_bit(name).is_some()
-        && let Some(force) = running.iter_mut().find(|r| r.name == "force-synthesis")
-    {
-        force.send_line(&format!("{}{name}={pid}", lifecycle::WATCH_PREFIX))?;
+    if let Some(force) = running.iter_mut().find(|r| r.name == "force-synthesis") {
+        for producer in watched_as(name, local) {
+            force.send_line(&format!("{}{producer}={pid}", lifecycle::WATCH_PREFIX))?;
+        }
     }
     Ok(())
 }

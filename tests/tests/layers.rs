@@ -4,7 +4,7 @@
 //! - the pure modules (contract, kinematics, estimation, vision) do no I/O, read no clock, start
 //!   no thread and name neither iceoryx2 nor ort;
 //! - only `transport.rs` names iceoryx2 (and `contract.rs`, for the `ZeroCopySend` derive), only
-//!   `inference.rs` names ort.
+//!   `inference.rs` names ort, and in the whole workspace only `runtime/src/zenoh_link.rs` names zenoh.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -87,7 +87,7 @@ fn violations(files: &[(PathBuf, String)], forbidden: &[&str]) -> Vec<String> {
 fn pure_modules_do_no_io_read_no_clock_and_name_no_transport() {
     let src = workspace_root().join("runtime/src");
     let mut files = Vec::new();
-    for pure in ["contract.rs", "kinematics", "estimation", "vision"] {
+    for pure in ["contract.rs", "kinematics", "estimation", "vision", "bridge_wire.rs", "frame_codec.rs"] {
         files.extend(sources(&src.join(pure)));
     }
     assert!(files.len() >= 15, "found only {} pure source files under {}", files.len(), src.display());
@@ -138,6 +138,22 @@ fn only_transport_names_iceoryx2_and_only_inference_names_ort() {
         let ort = names_crate(code, "ort");
         if ort && name != "inference.rs" {
             found.push(format!("{name} names ort"));
+        }
+    }
+    assert!(found.is_empty(), "layer rule broken:\n{}", found.join("\n"));
+}
+
+#[test]
+fn only_zenoh_link_names_zenoh() {
+    let root = workspace_root();
+    let mut found = Vec::new();
+    for krate in ["runtime/src", "services/src", "bench/src", "lab/src"] {
+        let dir = root.join(krate);
+        for (path, code) in sources(&dir) {
+            let name = path.strip_prefix(&root).unwrap_or(&path).display().to_string();
+            if names_crate(&code, "zenoh") && name != "runtime/src/zenoh_link.rs" {
+                found.push(format!("{name} names zenoh"));
+            }
         }
     }
     assert!(found.is_empty(), "layer rule broken:\n{}", found.join("\n"));
