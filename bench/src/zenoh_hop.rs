@@ -264,7 +264,8 @@ fn frames(n: usize, instance: &str) -> anyhow::Result<FrameSeries> {
             }
         }
     })?;
-    let zpub = b.publisher("haptics/bench/zenoh/frames", PublishQos { block: true, realtime: false, express: false })?;
+    let zpub =
+        b.publisher("haptics/bench/zenoh/frames", PublishQos { block: true, realtime: false, express: false })?;
     let mut out = Vec::new();
     until_connected(&connected, || {
         let probe = StereoFrameHeader { seq: u64::MAX, ..frame };

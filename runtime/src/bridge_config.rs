@@ -198,7 +198,10 @@ impl BridgeConfig {
         }
         for (i, e) in self.export.iter().enumerate() {
             if BridgedService::from_name(e).is_none() {
-                p.push(format!("{prefix}.export[{i}]"), format!("unknown service `{e}`; one of {}", BridgedService::names()));
+                p.push(
+                    format!("{prefix}.export[{i}]"),
+                    format!("unknown service `{e}`; one of {}", BridgedService::names()),
+                );
             }
         }
         for (i, e) in self.import.iter().enumerate() {
@@ -216,7 +219,10 @@ impl BridgeConfig {
         }
         for (name, s) in &self.service {
             if !(1..=100).contains(&s.jpeg_quality) {
-                p.push(format!("{prefix}.service.\"{name}\".jpeg_quality"), format!("{} is out of range 1..=100", s.jpeg_quality));
+                p.push(
+                    format!("{prefix}.service.\"{name}\".jpeg_quality"),
+                    format!("{} is out of range 1..=100", s.jpeg_quality),
+                );
             }
             if s.frames == FrameEncoding::Jpeg && name != BridgedService::StereoFrame.name() {
                 p.push(format!("{prefix}.service.\"{name}\".frames"), "only `camera/stereo` carries frames");
@@ -224,7 +230,9 @@ impl BridgeConfig {
         }
         p.range(&key("link_timeout_ms"), self.link_timeout_ms, 2.0, 60_000.0);
         p.range(&key("heartbeat_ms"), self.heartbeat_ms, 0.1, 1000.0);
-        if self.heartbeat_ms.is_finite() && self.link_timeout_ms.is_finite() && self.heartbeat_ms * 2.0 > self.link_timeout_ms
+        if self.heartbeat_ms.is_finite()
+            && self.link_timeout_ms.is_finite()
+            && self.heartbeat_ms * 2.0 > self.link_timeout_ms
         {
             p.push(key("heartbeat_ms"), format!("must be at most half of link_timeout_ms ({})", self.link_timeout_ms));
         }
@@ -250,7 +258,9 @@ pub fn parse_import(entry: &str) -> Result<Import, String> {
         return Err(format!("`{entry}`: expected `<instance>/<service>`, e.g. `vision-host/vision/estimate`"));
     };
     if !crate::transport::is_valid_instance(instance) {
-        return Err(format!("`{entry}`: instance `{instance}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"));
+        return Err(format!(
+            "`{entry}`: instance `{instance}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"
+        ));
     }
     let service = BridgedService::from_name(service)
         .ok_or_else(|| format!("`{entry}`: unknown service `{service}`; one of {}", BridgedService::names()))?;

@@ -801,7 +801,9 @@ impl Config {
     pub fn load_part(path: &Path, part: Option<&str>) -> Result<Self, ConfigLoadError> {
         let mut config = Self::load(path)?;
         if let Some(name) = part {
-            config.select_part(name).map_err(|problems| ConfigLoadError::Invalid { path: path.to_owned(), problems })?;
+            config
+                .select_part(name)
+                .map_err(|problems| ConfigLoadError::Invalid { path: path.to_owned(), problems })?;
         }
         Ok(config)
     }
@@ -871,7 +873,10 @@ impl Config {
         self.run.supervision.validate(&mut p);
         for (i, s) in self.run.services.iter().enumerate() {
             if !PIPELINE_SERVICES.contains(&s.as_str()) {
-                p.push(format!("run.services[{i}]"), format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")));
+                p.push(
+                    format!("run.services[{i}]"),
+                    format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")),
+                );
             } else if self.run.services[..i].contains(s) {
                 p.push(format!("run.services[{i}]"), format!("`{s}` is listed twice"));
             }
@@ -889,11 +894,17 @@ impl Config {
             if let Some(i) = &part.instance
                 && !crate::transport::is_valid_instance(i)
             {
-                p.push(format!("part.{name}.instance"), format!("`{i}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"));
+                p.push(
+                    format!("part.{name}.instance"),
+                    format!("`{i}` is invalid: use 1-32 characters of a-z, 0-9, '-' or '_'"),
+                );
             }
             for (i, s) in part.services.iter().flatten().enumerate() {
                 if !PIPELINE_SERVICES.contains(&s.as_str()) {
-                    p.push(format!("part.{name}.services[{i}]"), format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")));
+                    p.push(
+                        format!("part.{name}.services[{i}]"),
+                        format!("unknown service `{s}`; one of {}", PIPELINE_SERVICES.join(", ")),
+                    );
                 }
             }
         }

@@ -41,7 +41,8 @@ pub fn encode_frame(
     match encoding {
         BodyEncoding::Raw => {
             let n = usize::try_from(frame.payload_bytes).unwrap_or(usize::MAX);
-            let body = pixels.get(..n).ok_or_else(|| err(format!("payload_bytes {n} > the sample's {}", pixels.len())))?;
+            let body =
+                pixels.get(..n).ok_or_else(|| err(format!("payload_bytes {n} > the sample's {}", pixels.len())))?;
             out.extend_from_slice(body);
         }
         BodyEncoding::Jpeg => {
@@ -134,7 +135,8 @@ pub fn decode_frame(payload: &[u8], pixels: &mut [u8]) -> Result<(WireHeader, St
                     return Err(jerr("missing length".into()));
                 };
                 let len = u32::from_le_bytes(*len) as usize;
-                let jpeg = tail.get(..len).ok_or_else(|| jerr(format!("{len} bytes announced, {} left", tail.len())))?;
+                let jpeg =
+                    tail.get(..len).ok_or_else(|| jerr(format!("{len} bytes announced, {} left", tail.len())))?;
                 at = &tail[len..];
                 let mut decoder = jpeg_decoder::Decoder::new(jpeg);
                 let decoded = decoder.decode().map_err(|e| jerr(e.to_string()))?;

@@ -248,10 +248,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             jpeg_quality: options.jpeg_quality,
         });
     }
-    let heartbeat = link.publisher(
-        &heartbeat_key(&instance),
-        PublishQos { block: false, realtime: true, express: true },
-    )?;
+    let heartbeat =
+        link.publisher(&heartbeat_key(&instance), PublishQos { block: false, realtime: true, express: true })?;
     let _clock_server = link.queryable(&clock_key(&instance), |request| {
         let t2 = clock::now_ns();
         match bridge_wire::decode_stamps::<1>(request) {
@@ -300,7 +298,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         let offset = r.offset_ns.load(Ordering::Relaxed);
         counters.push((format!("bridge_clock_offset_abs_ns.{}", r.instance), offset.unsigned_abs()));
         counters.push((format!("bridge_clock_offset_negative.{}", r.instance), u64::from(offset < 0)));
-        counters.push((format!("bridge_clock_error_bound_ns.{}", r.instance), r.error_bound_ns.load(Ordering::Relaxed)));
+        counters
+            .push((format!("bridge_clock_error_bound_ns.{}", r.instance), r.error_bound_ns.load(Ordering::Relaxed)));
         counters.push((format!("bridge_clock_exchanges.{}", r.instance), r.exchanges.load(Ordering::Relaxed)));
     }
     let refs: Vec<(&str, u64)> = counters.iter().map(|(k, v)| (k.as_str(), *v)).collect();
@@ -449,7 +448,8 @@ fn pump(
                 LocalIn::Message(sub) => {
                     let out = &export.out;
                     let mut errors = 0u64;
-                    let n = sub.drain(&mut export.seq, &mut buf, &mut |bytes| errors += u64::from(out.put(bytes).is_err()));
+                    let n =
+                        sub.drain(&mut export.seq, &mut buf, &mut |bytes| errors += u64::from(out.put(bytes).is_err()));
                     counts.export_errors += errors;
                     n?
                 }
@@ -469,7 +469,7 @@ fn pump(
                             Ok(()) => counts.export_errors += u64::from(export.out.put(&buf).is_err()),
                             Err(e) => {
                                 counts.export_errors += 1;
-                                common::warn(SERVICE, format!("frame not exported: {e}"));
+                                common::warn(SERVICE, format!("{} not exported: {e}", export.service.name()));
                             }
                         }
                         stages.record(export_stage, clock::now_ns() - t0);

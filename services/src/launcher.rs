@@ -28,7 +28,10 @@ pub const SERVICES: [&str; 6] =
 /// remote producer's output only arrives here through it, so its loss is the bridge's.
 pub(crate) fn watched_as<'a>(service: &'a str, local: &[&str]) -> Vec<&'a str> {
     if service == crate::bridge::SERVICE {
-        return ["kinematics", "camera-ingest", "vision-inference"].into_iter().filter(|p| !local.contains(p)).collect();
+        return ["kinematics", "camera-ingest", "vision-inference"]
+            .into_iter()
+            .filter(|p| !local.contains(p))
+            .collect();
     }
     if crate::force::liveness_bit(service).is_some() { vec![service] } else { Vec::new() }
 }
@@ -268,7 +271,11 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     let services: Vec<&'static str> = SERVICES
         .into_iter()
         .filter(|s| {
-            if *s == crate::bridge::SERVICE { config.bridge.is_some() } else { config.run.services.iter().any(|c| c == s) }
+            if *s == crate::bridge::SERVICE {
+                config.bridge.is_some()
+            } else {
+                config.run.services.iter().any(|c| c == s)
+            }
         })
         .collect();
     if let Some(record) = &args.record {

@@ -178,8 +178,7 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     let split_rec = dir.join("split.csv");
     let (vision_report, force_report) = (dir.join("vision-report"), dir.join("force-report"));
     let config = split.config.to_str().unwrap();
-    let mut vision =
-        Launched::start(&run_args(config, Some("vision"), "60", vision_report.to_str().unwrap()));
+    let mut vision = Launched::start(&run_args(config, Some("vision"), "60", vision_report.to_str().unwrap()));
     vision.wait_for("all services ready", Duration::from_secs(120));
     let mut force_args = run_args(config, Some("force"), "60", force_report.to_str().unwrap());
     force_args.extend(["--record", split_rec.to_str().unwrap()]);
@@ -225,9 +224,10 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(vision_report.join("summary.json")).unwrap()).unwrap();
     let counters = &summary["counters"];
-    let force_instance = split_ticks.first().map(|_| ()).and(
-        counters.as_object().unwrap().keys().find_map(|k| k.strip_prefix("bridge_clock_offset_abs_ns.")),
-    );
+    let force_instance = split_ticks
+        .first()
+        .map(|_| ())
+        .and(counters.as_object().unwrap().keys().find_map(|k| k.strip_prefix("bridge_clock_offset_abs_ns.")));
     let force_instance = force_instance.expect("the vision host's bridge estimated the force host's clock");
     let residual = counters[format!("bridge_clock_offset_abs_ns.{force_instance}")].as_u64().unwrap();
     let bound = counters[format!("bridge_clock_error_bound_ns.{force_instance}")].as_u64().unwrap();
