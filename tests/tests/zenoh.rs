@@ -9,7 +9,8 @@
 //! epoch). The vision part (camera + vision) imports the force part's ground truth and exports
 //! its estimates; the force part (kinematics + display + force) does the opposite.
 
-use haptics_runtime::contract::fault_flags;
+use haptics_runtime::contract::{ForceCommand, fault_flags};
+use haptics_runtime::transport::Endpoint;
 use haptics_tests::{Launched, pid_in, scratch_dir, unique_instance, write_config};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -39,12 +40,18 @@ fn base_config(instance: &str) -> toml::Table {
     table["run"].as_table_mut().unwrap().insert("instance".into(), instance.into());
     let force = table.entry("force").or_insert_with(|| toml::Table::new().into());
     force.as_table_mut().unwrap().insert("realtime_priority".into(), 80.into());
+    // Contact from vision (across the bridge), stiffness from the twin's force sensor (local):
+    // the command then depends on the link only through contact. With C_V-K_PSM the online fit
+    // from F_PSM took its fallback in one split run and not in another (STIFFNESS_FALLBACK on
+    // most ticks), which no bound on the link can tell apart.
+    let estimator = force.as_table_mut().unwrap().entry("estimator").or_insert_with(|| toml::Table::new().into());
+    estimator.as_table_mut().unwrap().insert("method".into(), "C_V-K_FS".into());
     table
 }
 
 struct Split {
     config: PathBuf,
-    vision_instance: String,
+    force_instance: String,
 }
 
 /// The base config with `[part.vision]` (listens) and `[part.force]` (connects).
@@ -86,7 +93,7 @@ fn split_config(dir: &Path, tag: &str) -> Split {
     );
     table.insert("part".into(), parts.into());
     let config = write_config(dir, "split.toml", &toml::to_string(&table).unwrap());
-    Split { config, vision_instance }
+    Split { config, force_instance }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -187,6 +194,19 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     force.wait_for("all services ready", Duration::from_secs(120));
     let started = std::time::Instant::now();
     std::thread::sleep(Duration::from_secs_f64(KILL_AFTER_S));
+    // Kill while the commanded force is clearly non-zero, so the fade is visible.
+    let endpoint = Endpoint::open(&split.force_instance, "observer").unwrap();
+    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N");
+        let mut strong = false;
+        commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
+        if strong {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let t_kill_ns = now_ns();
     // SAFETY: a signal to the bridge process the launcher under test started.
     unsafe { libc::kill(bridge_pid, libc::SIGKILL) };
@@ -224,15 +244,10 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(vision_report.join("summary.json")).unwrap()).unwrap();
     let counters = &summary["counters"];
-    let force_instance = split_ticks
-        .first()
-        .map(|_| ())
-        .and(counters.as_object().unwrap().keys().find_map(|k| k.strip_prefix("bridge_clock_offset_abs_ns.")));
-    let force_instance = force_instance.expect("the vision host's bridge estimated the force host's clock");
+    let force_instance = &split.force_instance;
     let residual = counters[format!("bridge_clock_offset_abs_ns.{force_instance}")].as_u64().unwrap();
     let bound = counters[format!("bridge_clock_error_bound_ns.{force_instance}")].as_u64().unwrap();
     println!("ZENOH clock offset on one host (= residual error): {residual} ns, bound {bound} ns");
     assert!(residual <= bound.max(1) * 2, "offset {residual} ns beyond twice its bound {bound} ns");
     assert!(counters["bridge_imported"].as_u64().unwrap() > 1000, "{counters}");
-    let _ = split.vision_instance;
 }
