@@ -219,8 +219,9 @@ pub fn shift(stamp_ns: u64, delta_ns: i64) -> u64 {
     if stamp_ns == 0 { 0 } else { stamp_ns.saturating_add_signed(delta_ns).max(1) }
 }
 
-// SAFETY (all impls): the contract's messages are #[repr(C)] of u64/u32/f64/f32 fields laid out
-// without padding (checked by `layouts_have_no_padding` below) and hold no enums or pointers.
+// The contract's messages are #[repr(C)] of u64/u32/f64/f32 fields laid out without padding
+// (checked by `layouts_have_no_padding` below) and hold no enums or pointers.
+// SAFETY: see above.
 unsafe impl Bridged for KinematicState {
     const TYPE_NAME: &'static str = "haptics::KinematicState";
     const LAYOUT_VERSION: u32 = 1;

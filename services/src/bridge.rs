@@ -101,7 +101,7 @@ struct Inbound {
 /// A local publisher of an imported service.
 enum LocalOut {
     Message(Box<dyn ImportPublish>),
-    Frames(FramePublisher),
+    Frames(Box<FramePublisher>),
 }
 
 trait ImportPublish {
@@ -130,7 +130,7 @@ struct Export {
 
 enum LocalIn {
     Message(Box<dyn ExportDrain>),
-    Frames(FrameSubscriber),
+    Frames(Box<FrameSubscriber>),
 }
 
 trait ExportDrain {
@@ -154,7 +154,7 @@ fn import_publisher(endpoint: &Endpoint, service: BridgedService) -> anyhow::Res
         BridgedService::VisionEstimate => LocalOut::Message(Box::new(endpoint.publisher::<VisionEstimate>()?)),
         BridgedService::ForceCommand => LocalOut::Message(Box::new(endpoint.publisher::<ForceCommand>()?)),
         BridgedService::GroundTruth => LocalOut::Message(Box::new(endpoint.publisher::<GroundTruth>()?)),
-        BridgedService::StereoFrame => LocalOut::Frames(endpoint.frame_publisher()?),
+        BridgedService::StereoFrame => LocalOut::Frames(Box::new(endpoint.frame_publisher()?)),
     })
 }
 
@@ -164,7 +164,7 @@ fn export_subscriber(endpoint: &Endpoint, service: BridgedService) -> anyhow::Re
         BridgedService::VisionEstimate => LocalIn::Message(Box::new(endpoint.subscriber::<VisionEstimate>()?)),
         BridgedService::ForceCommand => LocalIn::Message(Box::new(endpoint.subscriber::<ForceCommand>()?)),
         BridgedService::GroundTruth => LocalIn::Message(Box::new(endpoint.subscriber::<GroundTruth>()?)),
-        BridgedService::StereoFrame => LocalIn::Frames(endpoint.frame_subscriber()?),
+        BridgedService::StereoFrame => LocalIn::Frames(Box::new(endpoint.frame_subscriber()?)),
     })
 }
 
@@ -368,7 +368,7 @@ fn start_clock_sync(link: &Arc<Link>, remotes: &[Arc<Remote>], period_ms: f64) -
 
 /// A warning for the first rejected payload of a service and every 1000th after.
 fn warn_rejected(service: BridgedService, n: u64, e: &anyhow::Error) {
-    if n == 1 || n % 1000 == 0 {
+    if n == 1 || n.is_multiple_of(1000) {
         common::warn(SERVICE, format!("rejected {} payload(s) of {}: {e:#}", n, service.name()));
     }
 }
