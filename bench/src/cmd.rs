@@ -2,7 +2,7 @@
 //! (report.json, report.md, one SVG per section).
 
 use crate::report::{Check, Machine, Report, Section};
-use crate::{display, fanout, handoff, lateness, micro, pipeline, vision};
+use crate::{display, fanout, handoff, lateness, micro, pipeline, vision, zenoh_hop};
 use anyhow::Context;
 use haptics_runtime::clock::{realtime_unix_ns, utc_date_string};
 use std::path::{Path, PathBuf};
@@ -41,7 +41,7 @@ pub struct BenchArgs {
 }
 
 /// The parts, in the order they run.
-pub const PARTS: [&str; 7] = ["handoff", "lateness", "fanout", "display", "pipeline", "vision", "micro"];
+pub const PARTS: [&str; 8] = ["handoff", "lateness", "fanout", "display", "pipeline", "vision", "zenoh", "micro"];
 
 struct Mode {
     name: &'static str,
@@ -57,6 +57,7 @@ struct Mode {
     pipeline_repeats: usize,
     vision_frames: usize,
     micro: micro::Counts,
+    zenoh: zenoh_hop::Plan,
 }
 
 impl Mode {
@@ -76,6 +77,7 @@ impl Mode {
                 pipeline_repeats: 1,
                 vision_frames: 4,
                 micro: micro::Counts { per_sample: 2_000, per_frame: 3 },
+                zenoh: zenoh_hop::Plan { states: 50, frames: 3 },
             }
         } else if args.quick {
             Self {
@@ -92,6 +94,7 @@ impl Mode {
                 pipeline_repeats: 2,
                 vision_frames: 25,
                 micro: micro::Counts { per_sample: 20_000, per_frame: 20 },
+                zenoh: zenoh_hop::Plan { states: 1_000, frames: 30 },
             }
         } else {
             Self {
@@ -108,6 +111,7 @@ impl Mode {
                 pipeline_repeats: 3,
                 vision_frames: 150,
                 micro: micro::Counts { per_sample: 100_000, per_frame: 100 },
+                zenoh: zenoh_hop::Plan { states: 5_000, frames: 150 },
             }
         }
     }
@@ -147,6 +151,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
         ("display", 1),
         ("pipeline", runs.len() * mode.pipeline_repeats),
         ("vision", if vision_config.is_ok() { vision::STEPS } else { 0 }),
+        ("zenoh", zenoh_hop::STEPS),
         ("micro", 3),
     ]
     .iter()
@@ -259,6 +264,10 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
                 report.sections.push(s);
             }
         }
+    }
+    if want("zenoh") {
+        bar.set_message("zenoh hop");
+        report.sections.push(zenoh_hop::run(&mode.zenoh, tick)?);
     }
     if want("micro") {
         report.sections.push(micro::kinematics(mode.micro));
