@@ -248,3 +248,44 @@ pub fn write_palpation_recording(path: &Path, samples: usize, demo_id: Option<u3
     }
     w.finish().expect("finish recording");
 }
+
+/// One row of a force-synthesis recording (`--record`), the columns the end-to-end tests read.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    pub tick_seq: u64,
+    pub published_ns: u64,
+    pub faults: u32,
+    pub force_n: [f64; 3],
+    /// The twin's demonstration (None: empty cell, no demonstration).
+    pub demo_id: Option<u32>,
+}
+
+/// Reads a recording written by `haptics run --record`.
+pub fn read_recording(path: &Path) -> Vec<Tick> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let (seq, published, faults, fx, fy, fz, demo) = (
+        col("tick_seq"),
+        col("published_ns"),
+        col("faults"),
+        col("force_x_n"),
+        col("force_y_n"),
+        col("force_z_n"),
+        col("demo_id"),
+    );
+    lines
+        .filter(|l| !l.is_empty())
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Tick {
+                tick_seq: f[seq].parse().unwrap(),
+                published_ns: f[published].parse().unwrap(),
+                faults: f[faults].parse().unwrap(),
+                force_n: [f[fx].parse().unwrap(), f[fy].parse().unwrap(), f[fz].parse().unwrap()],
+                demo_id: f[demo].parse().ok(),
+            }
+        })
+        .collect()
+}

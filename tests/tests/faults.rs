@@ -66,35 +66,7 @@ fn shipped_config_with(name: &str, dir: &Path, instance: &str, edit: impl FnOnce
 }
 
 /// One recorded tick, the columns this suite reads.
-#[derive(Debug, Clone, Copy)]
-struct Tick {
-    published_ns: u64,
-    faults: u32,
-    force_n: [f64; 3],
-    /// The twin's demonstration (None: empty cell, no demonstration).
-    demo_id: Option<u32>,
-}
-
-fn read_recording(path: &Path) -> Vec<Tick> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
-    let (published, faults, fx, fy, fz, demo) =
-        (col("published_ns"), col("faults"), col("force_x_n"), col("force_y_n"), col("force_z_n"), col("demo_id"));
-    lines
-        .filter(|l| !l.is_empty())
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            Tick {
-                published_ns: f[published].parse().unwrap(),
-                faults: f[faults].parse().unwrap(),
-                force_n: [f[fx].parse().unwrap(), f[fy].parse().unwrap(), f[fz].parse().unwrap()],
-                demo_id: f[demo].parse().ok(),
-            }
-        })
-        .collect()
-}
+use haptics_tests::{Tick, read_recording};
 
 struct Started {
     run: Launched,

@@ -96,34 +96,7 @@ fn split_config(dir: &Path, tag: &str) -> Split {
     Split { config, force_instance }
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Tick {
-    tick_seq: u64,
-    published_ns: u64,
-    faults: u32,
-    force_n: [f64; 3],
-}
-
-fn read_recording(path: &Path) -> Vec<Tick> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
-    let (seq, published, faults, fx, fy, fz) =
-        (col("tick_seq"), col("published_ns"), col("faults"), col("force_x_n"), col("force_y_n"), col("force_z_n"));
-    lines
-        .filter(|l| !l.is_empty())
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            Tick {
-                tick_seq: f[seq].parse().unwrap(),
-                published_ns: f[published].parse().unwrap(),
-                faults: f[faults].parse().unwrap(),
-                force_n: [f[fx].parse().unwrap(), f[fy].parse().unwrap(), f[fz].parse().unwrap()],
-            }
-        })
-        .collect()
-}
+use haptics_tests::{Tick, read_recording};
 
 fn norm(f: &[f64; 3]) -> f64 {
     f.iter().map(|x| x * x).sum::<f64>().sqrt()
