@@ -107,7 +107,7 @@ impl Mode {
                 fanout_counts: fanout::COUNTS.to_vec(),
                 fanout_s: 3.0,
                 display_commands: 5000,
-                pipeline_s: 10.0,
+                pipeline_s: 20.0,
                 pipeline_repeats: 3,
                 vision_frames: 150,
                 micro: micro::Counts { per_sample: 100_000, per_frame: 100 },
@@ -215,6 +215,9 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             cpu: cpus - 1,
             realtime_priority: prio,
             vision_config: vision_config.as_ref().ok().map(|_| config.clone()),
+            cpu_dma_latency_us: haptics_runtime::config::Config::load(&config)
+                .ok()
+                .and_then(|c| c.force.cpu_dma_latency_us),
         };
         let (late, refused) = lateness::run(&lateness_plan, exe, tick)?;
         report.realtime_refused.extend(refused);
@@ -324,6 +327,7 @@ pub fn checks(sections: &[Section]) -> Vec<Check> {
         }
     }
     if let Some(p) = find("pipeline") {
+        out.extend(pipeline::rig_checks(p));
         for c in pipeline::lateness_against_noise(p) {
             let within = c.ratio <= c.noise_band && c.ratio >= 1.0 / c.noise_band;
             out.push(Check {
@@ -337,9 +341,14 @@ pub fn checks(sections: &[Section]) -> Vec<Check> {
     if let Some(l) = find("lateness") {
         for load in [lateness::IDLE, lateness::VISION_LOAD] {
             let x = Some(1000.0);
-            if let Some(r) = l.row(lateness::FORCE_LOOP, x, load).and_then(|r| r.p99_ratio_to_baseline) {
+            // Both loops spin to the deadline, so on-time ticks read tens of ns late, and a p99 of
+            // a few µs is an interrupt during the spin: below 1 % of the period (10 µs) a p99
+            // counts as on time, and a ratio of two such values is noise, not cost.
+            let floored = |series: &str| l.row(series, x, load).map(|r| r.p99_ns.max(10_000) as f64);
+            if let (Some(force), Some(bare)) = (floored(lateness::FORCE_LOOP), floored(lateness::BARE_LOOP)) {
+                let r = force / bare;
                 out.push(Check {
-                    name: format!("force-loop lateness p99 ÷ bare loop p99, 1 kHz, {load}"),
+                    name: format!("force-loop lateness p99 ÷ bare loop p99 (each at least 10 µs), 1 kHz, {load}"),
                     value: r,
                     target: "<= 2".into(),
                     pass: r <= 2.0,

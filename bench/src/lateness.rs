@@ -34,6 +34,10 @@ pub const VISION_LOAD: &str = "vision load";
 
 /// Spin before each deadline: the force service's default (`force.spin_us`), at most half a period.
 const SPIN_NS: u64 = 150_000;
+/// The force and bare loops alternate in up to this many slices per rate and load (each slice at
+/// least 200 ticks): this machine's stalls come in bursts of a second or more, which a few long
+/// slices hand to one loop only.
+const SLICES: u32 = 20;
 
 pub struct Plan {
     pub rates_hz: Vec<u64>,
@@ -43,6 +47,9 @@ pub struct Plan {
     pub realtime_priority: Option<i32>,
     /// Config whose `[vision]` models make the load; `None`: no load condition.
     pub vision_config: Option<std::path::PathBuf>,
+    /// The config's `force.cpu_dma_latency_us`: held for the whole part, so all three loops
+    /// run under the same idle-state limit (cyclictest is told not to set its own).
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 /// Runs `f` on a new thread pinned to `cpu`, at SCHED_FIFO `priority` when given; returns its
@@ -153,7 +160,9 @@ fn cyclictest(period_ns: u64, duration: Duration, cpu: usize, priority: Option<i
     const LIMIT_US: u64 = 20_000;
     let loops = duration.as_nanos() as u64 / period_ns;
     let mut cmd = Command::new("cyclictest");
-    cmd.args(["-t1", "-q", "-m"])
+    // --laptop: cyclictest would otherwise hold /dev/cpu_dma_latency at 0 for itself alone,
+    // which the other loops do not get (see Plan::cpu_dma_latency_us).
+    cmd.args(["-t1", "-q", "-m", "--laptop"])
         .arg(format!("-a{cpu}"))
         .arg(format!("-i{}", period_ns / 1000))
         .arg(format!("-l{loops}"))
@@ -224,7 +233,7 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         "lateness",
         "Periodic-loop wake-up lateness on one core",
         &format!(
-            "All loops on CPU {}, one after another, per rate and load. force loop = the runtime's Cycle \
+            "All loops on CPU {}, per rate and load; the force and bare loops alternate in up to 20 slices each, then cyclictest. force loop = the runtime's Cycle \
              (sleep, then spin {} µs) + estimator tick + shaping + a ForceCommand published over iceoryx2; \
              bare = the same sleep+spin with no work; cyclictest = clock_nanosleep only, 1 µs buckets. \
              vision load = the vision pipeline back to back at 2 threads in another process. \
@@ -240,6 +249,28 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
     if !have_cyclictest {
         section.notes.push("cyclictest is not installed (apt package rt-tests): its rows are missing.".into());
     }
+    let _wakeup_latency = match plan.cpu_dma_latency_us {
+        Some(us) => match haptics_runtime::lifecycle::hold_cpu_dma_latency(us) {
+            Ok(hold) => {
+                section
+                    .notes
+                    .push(format!("/dev/cpu_dma_latency held at {us} µs for every loop (force.cpu_dma_latency_us)."));
+                Some(hold)
+            }
+            Err(refused) => {
+                section.notes.push(format!("{refused}: the loops ran with the CPUs' idle states as they are."));
+                None
+            }
+        },
+        None => {
+            section.notes.push(
+                "/dev/cpu_dma_latency not held (no force.cpu_dma_latency_us in the config): idle CPUs may halt; \
+                 cyclictest runs with --laptop so it does not set it either."
+                    .into(),
+            );
+            None
+        }
+    };
     let mut loads = vec![IDLE];
     if plan.vision_config.is_some() {
         loads.push(VISION_LOAD);
@@ -256,14 +287,23 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         };
         for &rate in &plan.rates_hz {
             let period_ns = 1_000_000_000 / rate;
-            let (cpu, prio, d) = (plan.cpu, plan.realtime_priority, plan.duration);
-            let (force, r) = on_measuring_thread(Some(cpu), prio, move || force_loop(period_ns, d))?;
-            refused.extend(r);
-            let (bare, _) = on_measuring_thread(Some(cpu), prio, move || Ok(bare_loop(period_ns, d)))?;
+            let (cpu, prio) = (plan.cpu, plan.realtime_priority);
+            // The two loops alternate in slices, so a burst of the machine's noise (another
+            // tenant, the hypervisor) lands on both rather than on whichever ran at the time.
+            let slices = SLICES.min(((plan.duration.as_nanos() as u64 / period_ns) / 200).max(1) as u32);
+            let d = plan.duration / slices;
+            let (mut force, mut bare) = (Series::new(FORCE_LOOP), Series::new(BARE_LOOP));
+            for _ in 0..slices {
+                let (f, r) = on_measuring_thread(Some(cpu), prio, move || force_loop(period_ns, d))?;
+                refused.extend(r);
+                force.hist.add(&f.hist).context("merging force-loop slices")?;
+                let (b, _) = on_measuring_thread(Some(cpu), prio, move || Ok(bare_loop(period_ns, d)))?;
+                bare.hist.add(&b.hist).context("merging bare-loop slices")?;
+            }
             section.rows.push(Row::of(&force, Some(rate as f64), load));
             section.rows.push(Row::of(&bare, Some(rate as f64), load));
             if have_cyclictest {
-                match cyclictest(period_ns, d, cpu, prio) {
+                match cyclictest(period_ns, plan.duration, cpu, prio) {
                     Ok(s) => section.rows.push(Row::of(&s, Some(rate as f64), load)),
                     Err(e) => section.notes.push(format!("cyclictest at {rate} Hz ({load}): {e:#}")),
                 }

@@ -2,7 +2,7 @@
 //! `summary.json` read back as the e2e stage breakdown. Extra `haptics run` arguments make a
 //! second run and a second set of rows (e.g. "with and without --view").
 
-use crate::report::{Row, Section};
+use crate::report::{Check, Row, Section};
 use anyhow::{Context, bail};
 use haptics_runtime::latency::StageSummary;
 use serde::Deserialize;
@@ -26,6 +26,18 @@ pub const STAGES: [&str; 12] = [
     "display.command_to_send.udp",
     "display.wake_lateness",
 ];
+
+/// The counters summed over the first condition's runs (`Section::totals`).
+pub const TOTALS: [&str; 6] = [
+    "force_ticks",
+    "late_ticks",
+    "kinematics_published",
+    "kinematics_late_ticks",
+    "frames_skipped",
+    "frames_not_produced_in_time",
+];
+/// `Section::totals` key: seconds of the first condition's runs together.
+pub const RUN_SECONDS: &str = "run_seconds";
 
 #[derive(Deserialize)]
 struct Summary {
@@ -85,6 +97,12 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
                 row.x = Some(repeat as f64);
                 section.rows.push(row);
             }
+            if i == 0 {
+                for key in TOTALS {
+                    *section.totals.entry(key.into()).or_default() += counter(key);
+                }
+                *section.totals.entry(RUN_SECONDS.into()).or_default() += plan.duration_s.round() as u64;
+            }
             by_condition[i].push(summary);
             progress(&format!("pipeline {condition}"));
         }
@@ -106,6 +124,57 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
         row.p99_ratio_to_baseline = base.map(|b| row.p99_ns as f64 / b.p99_ns as f64);
     }
     Ok(section)
+}
+
+/// The 2-core rig's figures of the first condition (plain `haptics run` with the bench's
+/// config): the 1 kHz path's freshness, vision's cost and the frames lost, from the median run's
+/// stage rows and the counters summed over all its runs.
+pub fn rig_checks(section: &Section) -> Vec<Check> {
+    let mut out = Vec::new();
+    let Some(first) = section.rows.iter().find(|r| r.x.is_none()).map(|r| r.condition.clone()) else {
+        return out;
+    };
+    let p99_ms = |stage: &str| section.row(stage, None, &first).map(|r| r.p99_ns as f64 / 1e6);
+    let total = |key: &str| section.totals.get(key).copied().unwrap_or(0);
+    let mut check = |name: String, value: f64, target: &str, pass: bool| {
+        out.push(Check { name, value, target: target.into(), pass });
+    };
+    if let Some(v) = p99_ms("e2e.sample_to_command") {
+        check("live e2e.sample_to_command p99, ms (median run)".into(), v, "<= 1.5", v <= 1.5);
+    }
+    if total("kinematics_published") > 0 {
+        let v = 100.0 * total("kinematics_late_ticks") as f64 / total("kinematics_published") as f64;
+        check(
+            format!("live kinematics late ticks, % of all runs' {}", total("kinematics_published")),
+            v,
+            "< 0.5",
+            v < 0.5,
+        );
+    }
+    if let Some(v) = p99_ms("vision.total") {
+        check("live vision.total p99, ms (median run)".into(), v, "<= 12", v <= 12.0);
+    }
+    if total("force_ticks") > 0 {
+        let lost = total("frames_skipped") + total("frames_not_produced_in_time");
+        check(
+            format!("live frames skipped or not produced in time, {} s of runs", total(RUN_SECONDS)),
+            lost as f64,
+            "= 0",
+            lost == 0,
+        );
+    }
+    if let (Some(e2e), Some(vision), Some(camera)) =
+        (p99_ms("e2e.capture_to_force"), p99_ms("vision.total"), p99_ms("camera.produce"))
+    {
+        let v = e2e - (vision + camera + 1.0);
+        check(
+            "live e2e.capture_to_force p99 − (vision.total p99 + camera.produce p99 + 1 ms), ms".into(),
+            v,
+            "<= 0",
+            v <= 0.0,
+        );
+    }
+    out
 }
 
 /// A second condition's cost on the force loop against the noise of the machine: the median
@@ -226,5 +295,46 @@ mod tests {
         one.rows.extend(each_run("plain", &[3.0]));
         one.rows.extend(each_run("--view", &[3.0]));
         assert!(lateness_against_noise(&one).is_empty());
+    }
+
+    #[test]
+    fn the_rig_checks_read_the_first_conditions_median_rows_and_totals() {
+        let stage = |name: &str, condition: &str, p99_ms: f64| {
+            let ns = (p99_ms * 1e6) as u64;
+            Row::from_summary(
+                name,
+                condition,
+                &StageSummary { count: 100, p50_ns: 1, p90_ns: 1, p99_ns: ns, p999_ns: ns, max_ns: ns },
+            )
+        };
+        let mut s = Section::new("pipeline", "t", "m");
+        s.rows.extend(each_run("plain", &[0.1, 0.2]));
+        for (condition, scale) in [("plain", 1.0), ("--view", 10.0)] {
+            s.rows.push(stage("e2e.sample_to_command", condition, 0.4 * scale));
+            s.rows.push(stage("vision.total", condition, 6.0 * scale));
+            s.rows.push(stage("camera.produce", condition, 4.0 * scale));
+            s.rows.push(stage("e2e.capture_to_force", condition, 12.0 * scale));
+        }
+        for (k, v) in [
+            ("force_ticks", 60_000),
+            ("kinematics_published", 60_000),
+            ("kinematics_late_ticks", 360),
+            ("frames_skipped", 1),
+        ] {
+            s.totals.insert(k.into(), v);
+        }
+        s.totals.insert(RUN_SECONDS.into(), 60);
+        let checks = rig_checks(&s);
+        let get =
+            |prefix: &str| checks.iter().find(|c| c.name.starts_with(prefix)).unwrap_or_else(|| panic!("{prefix}"));
+        assert!(get("live e2e.sample_to_command").pass && (get("live e2e.sample_to_command").value - 0.4).abs() < 1e-9);
+        let late = get("live kinematics late ticks");
+        assert!((late.value - 0.6).abs() < 1e-9 && !late.pass, "{late:?}");
+        assert!(get("live vision.total").pass);
+        let lost = get("live frames skipped");
+        assert!(lost.value == 1.0 && !lost.pass && lost.name.contains("60 s"), "{lost:?}");
+        // 12 − (6 + 4 + 1) = 1 ms over the bound.
+        let bound = get("live e2e.capture_to_force");
+        assert!((bound.value - 1.0).abs() < 1e-9 && !bound.pass, "{bound:?}");
     }
 }

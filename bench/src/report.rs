@@ -72,6 +72,9 @@ pub struct Section {
     pub rows: Vec<Row>,
     /// Lines worth reading next to the table (skipped parts, refused privileges).
     pub notes: Vec<String>,
+    /// Counts summed over a part's runs (the live pipeline's first condition: ticks, late
+    /// ticks, frames skipped), for the checks.
+    pub totals: std::collections::BTreeMap<String, u64>,
 }
 
 impl Section {
@@ -84,6 +87,7 @@ impl Section {
             baseline: None,
             rows: Vec::new(),
             notes: Vec::new(),
+            totals: Default::default(),
         }
     }
 

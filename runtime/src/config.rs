@@ -770,6 +770,10 @@ pub struct ForceConfig {
     pub realtime_priority: Option<i32>,
     /// mlockall the process so page faults never stall the loop.
     pub lock_memory: bool,
+    /// Hold this limit on every CPU's wake-up latency (µs) through `/dev/cpu_dma_latency` while
+    /// the service runs (0: idle CPUs poll instead of halting), as cyclictest does; absent: leave
+    /// the CPUs' idle states alone. Machine-wide and costs power: a rig setting.
+    pub cpu_dma_latency_us: Option<u32>,
     /// `[force.estimator]`: contact, stiffness and the commanded method.
     pub estimator: EstimatorParams,
     /// `[force.output]`: clamp, rate limit and smoothing of the command for displays.
@@ -786,6 +790,7 @@ impl Default for ForceConfig {
             cpu: None,
             realtime_priority: None,
             lock_memory: false,
+            cpu_dma_latency_us: None,
             estimator: EstimatorParams::default(),
             output: ShapingParams::default(),
         }
@@ -979,6 +984,9 @@ impl Config {
         p.count("force.period_us", self.force.period_us, 100, 100_000);
         p.count("force.spin_us", self.force.spin_us, 0, self.force.period_us);
         p.count("force.phase_offset_us", self.force.phase_offset_us, 0, self.force.period_us.saturating_sub(1));
+        if let Some(us) = self.force.cpu_dma_latency_us {
+            p.count("force.cpu_dma_latency_us", u64::from(us), 0, 1_000_000);
+        }
         p.count("force.late_tolerance_us", self.force.late_tolerance_us, 1, 1_000_000);
         let priorities = [
             ("camera.realtime_priority", self.camera.realtime_priority),

@@ -148,6 +148,31 @@ pub fn make_realtime(cpu: Option<usize>, priority: Option<i32>, lock_memory: boo
     out
 }
 
+/// A held limit on the CPUs' wake-up latency (PM QoS `/dev/cpu_dma_latency`): the kernel keeps
+/// it while the file stays open, so it ends with this value or the process, however that ends.
+#[derive(Debug)]
+pub struct CpuLatencyHold {
+    _file: std::fs::File,
+    pub latency_us: u32,
+}
+
+/// Asks the kernel to keep every CPU's idle-state exit latency at or below `latency_us` while
+/// the returned hold lives. On a VM with `haltpoll` (or any C-states), 0 makes idle CPUs poll
+/// instead of halting, so a sleeping real-time loop wakes without a trip through the
+/// hypervisor or a deep C-state; it needs root (or write access to the device).
+pub fn hold_cpu_dma_latency(latency_us: u32) -> Result<CpuLatencyHold, String> {
+    use std::io::Write;
+    const DEVICE: &str = "/dev/cpu_dma_latency";
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(DEVICE)
+        .map_err(|e| format!("cpu_dma_latency {latency_us} µs refused: cannot open {DEVICE} ({e})"))?;
+    // The device takes a binary 32-bit value.
+    file.write_all(&(latency_us as i32).to_ne_bytes())
+        .map_err(|e| format!("cpu_dma_latency {latency_us} µs refused: cannot write {DEVICE} ({e})"))?;
+    Ok(CpuLatencyHold { _file: file, latency_us })
+}
+
 /// The machine's online CPUs (`/sys/devices/system/cpu/online`, e.g. `0-1`), not the calling
 /// thread's affinity mask (which `core_affinity::get_core_ids` reports): a thread moved off a
 /// core by [`keep_off_cpu`] must still be able to pin itself there.

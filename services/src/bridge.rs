@@ -250,7 +250,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let heartbeat =
         link.publisher(&heartbeat_key(&instance), PublishQos { block: false, realtime: true, express: true })?;
-    let _clock_server = link.queryable(&clock_key(&instance), |request| {
+    let clock_server = link.queryable(&clock_key(&instance), |request| {
         let t2 = clock::now_ns();
         match bridge_wire::decode_stamps::<1>(request) {
             Some([t1]) => bridge_wire::encode_stamps(&[t1, t2, clock::now_ns()]),
@@ -284,7 +284,11 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         export_stage,
         &mut counts,
     );
-    drop(clock_thread);
+    if done.is_err() {
+        clock_thread.abandon();
+    } else {
+        drop(clock_thread);
+    }
     let loop_counts = &counts;
     let mut counters: Vec<(String, u64)> = vec![
         ("bridge_exported".into(), loop_counts.exported),
@@ -304,7 +308,16 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     }
     let refs: Vec<(&str, u64)> = counters.iter().map(|(k, v)| (k.as_str(), *v)).collect();
     common::finish(args, &mut stages, SERVICE, &refs)?;
-    drop(subscriptions);
+    if done.is_err() {
+        // The link is lost and this process's exit is what tells force-synthesis: undeclaring
+        // every key and closing the session over a silent link only delays it (~1 ms for the
+        // subscribers alone here), so the Zenoh side is left to the exit
+        // (`service_main_exiting_at_once`). The local iceoryx2 ports are dropped.
+        let links: Vec<LinkPublisher> = exports.into_iter().map(|e| e.out).collect();
+        std::mem::forget((subscriptions, links, heartbeat, clock_server, link));
+    } else {
+        drop(subscriptions);
+    }
     done
 }
 
@@ -322,6 +335,15 @@ fn import_stage(service: BridgedService) -> &'static str {
 struct ClockSync {
     stop: Arc<AtomicBool>,
     handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ClockSync {
+    /// Stops the thread without waiting for it: its query to a silent remote may block for a
+    /// whole `clock_sync_ms`, and on a lost link the bridge's exit is the fault signal.
+    fn abandon(mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        drop(self.handle.take());
+    }
 }
 
 impl Drop for ClockSync {

@@ -445,7 +445,12 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let status = start_status_thread()?;
     let mut frames_used = 0u64;
     // Real-time treatment for this thread only, after the handshake (which blocks on stdin).
-    let rt = lifecycle::make_realtime(config.force.cpu, config.force.realtime_priority, config.force.lock_memory);
+    let mut rt = lifecycle::make_realtime(config.force.cpu, config.force.realtime_priority, config.force.lock_memory);
+    // Held until this function returns (the fd closes with the process in any case).
+    let _wakeup_latency = config
+        .force
+        .cpu_dma_latency_us
+        .and_then(|us| lifecycle::hold_cpu_dma_latency(us).map_err(|refused| rt.refused.push(refused)).ok());
     if !rt.refused.is_empty() {
         common::warn(SERVICE, format!("running without full real-time treatment: {}", rt.refused.join("; ")));
     }

@@ -25,6 +25,30 @@ pub mod vision;
 
 /// Runs a service `main`: parses its arguments, runs it, prints an error chain and exits 1 on failure.
 pub fn service_main(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Result<()>) -> ! {
+    service_main_then(service, run, |code| std::process::exit(code))
+}
+
+/// How a service main ends the process with an exit code.
+type Exit = fn(i32) -> std::convert::Infallible;
+
+/// [`service_main`] for the bridge: on an error it leaves without the exit handlers. Zenoh's
+/// handler shuts its runtime down, which over a lost link took ~10 ms, and this process's death
+/// is what tells force-synthesis that the link (its producer) is gone.
+pub fn service_main_exiting_at_once(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Result<()>) -> ! {
+    service_main_then(service, run, |code| {
+        if code == 0 {
+            std::process::exit(0);
+        }
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        let _ = std::io::stderr().flush();
+        // SAFETY: _exit only ends the process; everything this service must write is written
+        // and flushed above.
+        unsafe { libc::_exit(code) }
+    })
+}
+
+fn service_main_then(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Result<()>, exit: Exit) -> ! {
     use clap::Parser;
     #[derive(Parser)]
     struct Args {
@@ -33,18 +57,18 @@ pub fn service_main(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Resu
     }
     let args = Args::parse();
     match run(&args.service) {
-        Ok(()) => std::process::exit(0),
+        Ok(()) => match exit(0) {},
         // The launcher went away before START (another service failed to start): that service's
         // error is the one to read; this one leaves quietly.
         Err(e)
             if e.downcast_ref::<haptics_runtime::lifecycle::HandshakeError>()
                 .is_some_and(|h| matches!(h, haptics_runtime::lifecycle::HandshakeError::Closed)) =>
         {
-            std::process::exit(3)
+            match exit(3) {}
         }
         Err(e) => {
             eprintln!("[{service}] error: {e:#}");
-            std::process::exit(1);
+            match exit(1) {}
         }
     }
 }

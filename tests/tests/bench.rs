@@ -101,7 +101,12 @@ fn bench_smoke_writes_a_complete_sane_report() {
         assert!(!rows(section(id)).is_empty(), "{id} has rows");
     }
     let checks: Vec<&str> = report["checks"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
-    assert_eq!(checks.len(), 4, "{checks:?}");
+    // hand-off 2, the live pipeline's rig figures 5 (its noise check needs two runs a condition:
+    // smoke makes one), lateness 2.
+    assert_eq!(checks.len(), 9, "{checks:?}");
+    for prefix in ["live e2e.sample_to_command", "live kinematics late ticks", "live frames skipped"] {
+        assert!(checks.iter().any(|c| c.starts_with(prefix)), "no `{prefix}` check: {checks:?}");
+    }
 
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     for s in sections {

@@ -54,10 +54,26 @@ struct Split {
     force_instance: String,
 }
 
+/// How the force part reaches the vision part.
+struct ForceLink {
+    /// `[bridge] mode` of the force part ("peer" or "client").
+    mode: &'static str,
+    /// The vision part listens on this port.
+    listen_port: u16,
+    /// The force part connects to this port (the listen port, or a proxy in front of it).
+    connect_port: u16,
+}
+
+impl ForceLink {
+    fn direct_peer() -> Self {
+        let port = free_port();
+        Self { mode: "peer", listen_port: port, connect_port: port }
+    }
+}
+
 /// The base config with `[part.vision]` (listens) and `[part.force]` (connects).
-fn split_config(dir: &Path, tag: &str) -> Split {
+fn split_config(dir: &Path, tag: &str, link: &ForceLink) -> Split {
     let (vision_instance, force_instance) = (unique_instance(&format!("{tag}v")), unique_instance(&format!("{tag}f")));
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let mut table = base_config(&force_instance);
     let part = |instance: &str, services: &[&str], bridge: toml::Table| {
         let mut p = toml::Table::new();
@@ -68,8 +84,11 @@ fn split_config(dir: &Path, tag: &str) -> Split {
     };
     let bridge = |listen: bool, export: &str, import: String| {
         let mut b = toml::Table::new();
-        let key = if listen { "listen" } else { "connect" };
-        b.insert(key.into(), toml::Value::Array(vec![endpoint.clone().into()]));
+        let (key, port) = if listen { ("listen", link.listen_port) } else { ("connect", link.connect_port) };
+        b.insert(key.into(), toml::Value::Array(vec![format!("tcp/127.0.0.1:{port}").into()]));
+        if !listen {
+            b.insert("mode".into(), link.mode.into());
+        }
         b.insert("export".into(), toml::Value::Array(vec![export.into()]));
         b.insert("import".into(), toml::Value::Array(vec![import.into()]));
         b
@@ -154,7 +173,7 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     assert_eq!(code, 0, "single-instance run:\n{out}");
 
     // Split: the vision host listens, the force host connects and records.
-    let split = split_config(&dir, "zen");
+    let split = split_config(&dir, "zen", &ForceLink::direct_peer());
     let split_rec = dir.join("split.csv");
     let (vision_report, force_report) = (dir.join("vision-report"), dir.join("force-report"));
     let config = split.config.to_str().unwrap();
@@ -223,4 +242,189 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     println!("ZENOH clock offset on one host (= residual error): {residual} ns, bound {bound} ns");
     assert!(residual <= bound.max(1) * 2, "offset {residual} ns beyond twice its bound {bound} ns");
     assert!(counters["bridge_imported"].as_u64().unwrap() > 1000, "{counters}");
+}
+
+/// A TCP proxy on loopback between the two bridges: it holds every chunk for `delay` before
+/// passing it on, and while `stalled` passes nothing (a link that stops carrying bytes: a cable
+/// pulled, a switch down, heavy loss with TCP stuck in retransmission). Stands in for tc netem,
+/// which this machine's kernel lacks ("Specified qdisc kind is unknown").
+struct LinkProxy {
+    port: u16,
+    stalled: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    acceptor: Option<std::thread::JoinHandle<()>>,
+}
+
+impl LinkProxy {
+    fn start(upstream_port: u16, delay: Duration) -> Self {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        listener.set_nonblocking(true).unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let (stalled, stop) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicBool::new(false)));
+        let (s2, t2) = (Arc::clone(&stalled), Arc::clone(&stop));
+        let acceptor = std::thread::spawn(move || {
+            let mut pumps = Vec::new();
+            while !t2.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((down, _)) => {
+                        down.set_nonblocking(false).unwrap();
+                        let Ok(up) = std::net::TcpStream::connect(("127.0.0.1", upstream_port)) else { continue };
+                        for (from, to) in [(down.try_clone().unwrap(), up.try_clone().unwrap()), (up, down)] {
+                            pumps.push(Self::pump(from, to, delay, Arc::clone(&s2), Arc::clone(&t2)));
+                        }
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(2)),
+                }
+            }
+            pumps.into_iter().for_each(|p| p.join().unwrap());
+        });
+        Self { port, stalled, stop, acceptor: Some(acceptor) }
+    }
+
+    /// One direction: a reader thread stamps each chunk; this thread passes it on `delay` later
+    /// unless stalled. Ends when the source closes (or on stop).
+    fn pump(
+        mut from: std::net::TcpStream,
+        mut to: std::net::TcpStream,
+        delay: Duration,
+        stalled: std::sync::Arc<std::sync::atomic::AtomicBool>,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    ) -> std::thread::JoinHandle<()> {
+        use std::io::{Read, Write};
+        use std::sync::atomic::Ordering;
+        std::thread::spawn(move || {
+            let (tx, rx) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
+            let reader = std::thread::spawn(move || {
+                let mut buf = vec![0u8; 64 * 1024];
+                while let Ok(n) = from.read(&mut buf) {
+                    if n == 0 || tx.send((std::time::Instant::now(), buf[..n].to_vec())).is_err() {
+                        break;
+                    }
+                }
+            });
+            'chunks: while let Ok((at, chunk)) = rx.recv() {
+                while stalled.load(Ordering::Relaxed) || at.elapsed() < delay {
+                    if stop.load(Ordering::Relaxed) {
+                        break 'chunks;
+                    }
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+                if to.write_all(&chunk).is_err() {
+                    break;
+                }
+            }
+            let _ = to.shutdown(std::net::Shutdown::Both);
+            drop(rx);
+            let _ = reader.join();
+        })
+    }
+
+    fn stall(&self) {
+        self.stalled.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl Drop for LinkProxy {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(a) = self.acceptor.take() {
+            let _ = a.join();
+        }
+    }
+}
+
+/// The link's added delay (each way) while force must keep flowing.
+const LINK_DELAY_MS: u64 = 10;
+/// From the bridge declaring its link lost to its exit: its latency report is written first.
+const BRIDGE_EXIT_MS: f64 = 15.0;
+
+/// With the force host as a Zenoh *client* of the vision host, through a link that adds
+/// 10 ms each way: vision contact still reaches the force loop (force is commanded, no vision
+/// fault while the link carries bytes). Then the link stalls (the remote goes silent, nothing is
+/// closed): the force host's bridge notices after `link_timeout_ms`, exits, and its death is a
+/// producer loss: force is zero within the fault budget after that timeout.
+#[test]
+fn a_delayed_link_keeps_force_and_a_stalled_one_fades_it_with_the_force_host_as_client() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir("znl");
+    let listen_port = free_port();
+    let proxy = LinkProxy::start(listen_port, Duration::from_millis(LINK_DELAY_MS));
+    let split = split_config(&dir, "znl", &ForceLink { mode: "client", listen_port, connect_port: proxy.port });
+    let config = split.config.to_str().unwrap();
+    let (vision_report, force_report, rec) = (dir.join("vision-report"), dir.join("force-report"), dir.join("rec.csv"));
+    let mut vision = Launched::start(&run_args(config, Some("vision"), "60", vision_report.to_str().unwrap()));
+    vision.wait_for("all services ready", Duration::from_secs(120));
+    let mut force_args = run_args(config, Some("force"), "60", force_report.to_str().unwrap());
+    force_args.extend(["--record", rec.to_str().unwrap()]);
+    let mut force = Launched::start(&force_args);
+    force.wait_for("all services ready", Duration::from_secs(120));
+    let ready_ns = now_ns();
+
+    // Force flows over the delayed link: wait for a clearly non-zero command (vision contact
+    // from across the link is what lets C_V-K_FS command anything).
+    let endpoint = Endpoint::open(&split.force_instance, "observer").unwrap();
+    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N over the delayed link");
+        let mut strong = false;
+        commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
+        if strong {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    let t_stall_ns = now_ns();
+    proxy.stall();
+    let silent = force.wait_for("silent for", Duration::from_secs(10));
+    println!("ZENOH force host: {silent}");
+    let (force_code, force_out) = force.finish(Duration::from_secs(60));
+    assert_eq!(force_code, 1, "the force host's run ends when its bridge exits on the silent link:\n{force_out}");
+    vision.wait_for("silent for", Duration::from_secs(10));
+    let (vision_code, vision_out) = vision.finish(Duration::from_secs(60));
+    assert_eq!(vision_code, 1, "the vision host's run ends on the link's loss:\n{vision_out}");
+    drop(proxy);
+
+    let ticks = read_recording(&rec);
+    // No vision fault while the delayed link carried bytes (after the first estimate arrived).
+    let first_contact = ticks.iter().position(|t| norm(&t.force_n) > 0.0).expect("force was never commanded");
+    let vision_faults = fault_flags::VISION_STALE | fault_flags::VISION_DEAD;
+    let faulted: Vec<&Tick> = ticks[first_contact..]
+        .iter()
+        .filter(|t| t.published_ns >= ready_ns && t.published_ns < t_stall_ns && t.faults & vision_faults != 0)
+        .collect();
+    assert!(
+        faulted.is_empty(),
+        "{} ticks with a vision fault over the delayed link, first {:?}",
+        faulted.len(),
+        faulted[0]
+    );
+    // The stall: the bridge declares the link lost after its timeout, writes its report and
+    // exits (≈ 3–6 ms here); its death is then a producer loss with the usual budget.
+    let timeout_ms = 50.0;
+    let after: Vec<&Tick> = ticks.iter().filter(|t| t.published_ns >= t_stall_ns).collect();
+    let before = ticks.iter().rev().find(|t| t.published_ns < t_stall_ns).expect("ticks before the stall");
+    assert_ne!(before.force_n, [0.0; 3], "force was already zero when the link stalled");
+    let detected = after.iter().find(|t| t.faults & vision_faults != 0).expect("no vision fault after the stall");
+    let zero = match after.iter().rposition(|t| t.force_n != [0.0; 3]) {
+        None => after[0],
+        Some(i) => after.get(i + 1).copied().expect("force never reached zero"),
+    };
+    let ms = |t: &Tick| (t.published_ns - t_stall_ns) as f64 / 1e6;
+    println!(
+        "ZENOH stalled link (client mode, {LINK_DELAY_MS} ms delay each way): detection {:.2} ms (faults {:#x}), zero {:.2} ms after the stall",
+        ms(detected),
+        detected.faults,
+        ms(zero)
+    );
+    assert!(
+        ms(detected) >= timeout_ms - LINK_DELAY_MS as f64,
+        "detected {} ms after the stall: before the timeout",
+        ms(detected)
+    );
+    assert!(ms(detected) <= timeout_ms + BRIDGE_EXIT_MS + DETECT_MS, "detected {} ms after the stall", ms(detected));
+    assert!(ms(zero) <= timeout_ms + BRIDGE_EXIT_MS + ZERO_MS, "force zero {} ms after the stall", ms(zero));
 }

@@ -1,3 +1,3 @@
 fn main() {
-    haptics_services::service_main(haptics_services::bridge::SERVICE, haptics_services::bridge::run)
+    haptics_services::service_main_exiting_at_once(haptics_services::bridge::SERVICE, haptics_services::bridge::run)
 }
