@@ -15,7 +15,7 @@ use crate::report::{Row, Section};
 use anyhow::Context;
 use haptics_runtime::bridge_wire::{self, BodyEncoding, WireHeader};
 use haptics_runtime::clock::now_ns;
-use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, StereoFrameHeader, VIEW_BYTES};
+use haptics_runtime::contract::{STEREO_FRAME_BYTES, StereoFrameHeader};
 use haptics_runtime::frame_codec;
 use haptics_runtime::transport::{Endpoint, Message};
 use haptics_runtime::zenoh_link::{Link, LinkConfig, LinkMode, PublishQos};
@@ -63,26 +63,12 @@ fn link_pair() -> anyhow::Result<(Link, Link)> {
     Ok((a, b))
 }
 
-/// A twin-like frame: smooth gradients (what a camera sees more than noise).
-pub fn test_frame() -> (StereoFrameHeader, Vec<u8>) {
-    let header = StereoFrameHeader {
-        width_px: FRAME_WIDTH_PX,
-        height_px: FRAME_HEIGHT_PX,
-        pixel_format: 1,
-        row_stride_bytes: FRAME_WIDTH_PX * 3,
-        left_offset_bytes: 0,
-        right_offset_bytes: VIEW_BYTES as u64,
-        payload_bytes: STEREO_FRAME_BYTES as u64,
-        ..Default::default()
-    };
-    let mut pixels = vec![0u8; STEREO_FRAME_BYTES];
-    for (i, p) in pixels.chunks_exact_mut(3).enumerate() {
-        let px = i % (VIEW_BYTES / 3);
-        let (x, y) = (px % FRAME_WIDTH_PX as usize, px / FRAME_WIDTH_PX as usize);
-        let r = (((x as f64 / 60.0).sin() + (y as f64 / 45.0).cos()) * 60.0 + 128.0) as u8;
-        p.copy_from_slice(&[r, (x / 4) as u8, (y / 3) as u8]);
-    }
-    (header, pixels)
+/// A frame of the digital twin (silicone, a test demonstration): what the camera host of a split
+/// deployment sends, so JPEG's ratio and cost are those of the pipeline's own frames.
+pub fn test_frame() -> anyhow::Result<(StereoFrameHeader, Vec<u8>)> {
+    let header = StereoFrameHeader::packed();
+    let pixels = crate::vision::render_frames(1)?.pop().context("the twin rendered no frame")?;
+    Ok((header, pixels))
 }
 
 /// Waits until `ready` says the subscriber saw a sample, publishing `probe` meanwhile
@@ -130,7 +116,7 @@ pub fn run(plan: &Plan, mut tick: impl FnMut(&str)) -> anyhow::Result<Section> {
     let mb_s = |bytes: f64| bytes * 30.0 / 1e6;
     section.notes.push(format!(
         "bytes per frame on the wire: raw {} ({:.1} MB/s at 30 Hz), JPEG q85 {} ({:.1} MB/s at 30 Hz, {:.1}× smaller); \
-         the test frame is smooth gradients — a camera image with texture and noise compresses less",
+         the frame is one of the twin's (textured tissue, tool, shadow); a real camera's noise compresses less",
         f.raw_bytes,
         mb_s(f.raw_bytes as f64),
         f.jpeg_bytes,
@@ -231,7 +217,7 @@ struct FrameSeries {
 }
 
 fn frames(n: usize, instance: &str) -> anyhow::Result<FrameSeries> {
-    let (frame, pixels) = test_frame();
+    let (frame, pixels) = test_frame()?;
     // iceoryx2: a subscriber thread woken by the frame-arrival event.
     let stop = Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = mpsc::channel();

@@ -82,6 +82,25 @@ pub struct StereoFrameHeader {
 }
 
 impl StereoFrameHeader {
+    /// The contract's frame geometry: FRAME_WIDTH_PX × FRAME_HEIGHT_PX RGB8 views, tight rows,
+    /// the left view then the right one.
+    pub fn fill_packed_layout(&mut self) {
+        self.width_px = FRAME_WIDTH_PX;
+        self.height_px = FRAME_HEIGHT_PX;
+        self.pixel_format = PixelFormat::Rgb8 as u32;
+        self.row_stride_bytes = FRAME_WIDTH_PX * RGB_BYTES_PER_PX;
+        self.left_offset_bytes = 0;
+        self.right_offset_bytes = VIEW_BYTES as u64;
+        self.payload_bytes = STEREO_FRAME_BYTES as u64;
+    }
+
+    /// A header with [`Self::fill_packed_layout`]'s geometry and every other field default.
+    pub fn packed() -> Self {
+        let mut header = Self::default();
+        header.fill_packed_layout();
+        header
+    }
+
     /// The byte range of one view inside the payload, checked against the payload length.
     pub fn view_range(&self, right: bool, payload_len: usize) -> Option<std::ops::Range<usize>> {
         let start = if right { self.right_offset_bytes } else { self.left_offset_bytes } as usize;

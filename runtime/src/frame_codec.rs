@@ -164,22 +164,10 @@ pub fn decode_frame(payload: &[u8], pixels: &mut [u8]) -> Result<(WireHeader, St
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES};
+    use crate::contract::{FRAME_WIDTH_PX, STEREO_FRAME_BYTES, VIEW_BYTES};
 
     fn test_frame() -> (StereoFrameHeader, Vec<u8>) {
-        let header = StereoFrameHeader {
-            seq: 9,
-            capture_ns: 100,
-            published_ns: 200,
-            width_px: FRAME_WIDTH_PX,
-            height_px: FRAME_HEIGHT_PX,
-            pixel_format: 1,
-            row_stride_bytes: FRAME_WIDTH_PX * 3,
-            left_offset_bytes: 0,
-            right_offset_bytes: VIEW_BYTES as u64,
-            payload_bytes: STEREO_FRAME_BYTES as u64,
-            ..Default::default()
-        };
+        let header = StereoFrameHeader { seq: 9, capture_ns: 100, published_ns: 200, ..StereoFrameHeader::packed() };
         // Smooth gradients (what JPEG is for), different per view.
         let mut pixels = vec![0u8; STEREO_FRAME_BYTES];
         for (i, p) in pixels.chunks_exact_mut(3).enumerate() {

@@ -8,10 +8,7 @@
 use crate::common::{self, ServiceArgs};
 use anyhow::{Context, bail};
 use haptics_runtime::config::{CameraSource, Config};
-use haptics_runtime::contract::{
-    FRAME_HEIGHT_PX, FRAME_WIDTH_PX, FrameSource, PixelFormat, RGB_BYTES_PER_PX, STEREO_FRAME_BYTES, StereoFrameHeader,
-    VIEW_BYTES,
-};
+use haptics_runtime::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, FrameSource, VIEW_BYTES};
 use haptics_runtime::latency::StageSet;
 use haptics_runtime::{clock, lifecycle};
 use std::path::{Path, PathBuf};
@@ -64,17 +61,6 @@ pub trait FrameProducer {
     fn counters(&self) -> Vec<(&'static str, u64)> {
         Vec::new()
     }
-}
-
-/// Fills the geometry part of a frame header (tight rows, left view then right view).
-pub fn fill_layout(header: &mut StereoFrameHeader) {
-    header.width_px = FRAME_WIDTH_PX;
-    header.height_px = FRAME_HEIGHT_PX;
-    header.pixel_format = PixelFormat::Rgb8 as u32;
-    header.row_stride_bytes = FRAME_WIDTH_PX * RGB_BYTES_PER_PX;
-    header.left_offset_bytes = 0;
-    header.right_offset_bytes = VIEW_BYTES as u64;
-    header.payload_bytes = STEREO_FRAME_BYTES as u64;
 }
 
 /// A moving synthetic pattern: a diagonal gradient with a bar that sweeps across, shifted between
@@ -374,7 +360,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         match source.produce(index, capture_ns.saturating_sub(epoch_ns), loan.pixels_mut()) {
             Ok(demo_id) => {
                 let header = loan.header_mut();
-                fill_layout(header);
+                header.fill_packed_layout();
                 header.seq = index;
                 header.capture_ns = capture_ns;
                 header.source = source.kind() as u32;
