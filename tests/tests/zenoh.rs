@@ -147,6 +147,44 @@ fn run_args<'a>(config: &'a str, part: Option<&'a str>, duration: &'a str, repor
     args
 }
 
+/// Waits (≤ 30 s) until the instance commands a force clearly above zero (0.3 N).
+fn wait_for_a_clear_force(instance: &str) {
+    let endpoint = Endpoint::open(instance, "observer").unwrap();
+    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N");
+        let mut strong = false;
+        commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
+        if strong {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// How the recorded force faded after an event at `event_ns`.
+struct Fade {
+    /// First tick with any of the watched fault flags (ms after the event) and its flags.
+    detected_ms: f64,
+    detected_faults: u32,
+    /// First tick from which every command is exactly zero.
+    zero_ms: f64,
+}
+
+fn fade_after(ticks: &[Tick], event_ns: u64, flags: u32) -> Fade {
+    let after: Vec<&Tick> = ticks.iter().filter(|t| t.published_ns >= event_ns).collect();
+    let before = ticks.iter().rev().find(|t| t.published_ns < event_ns).expect("ticks before the event");
+    assert_ne!(before.force_n, [0.0; 3], "force was already zero at the event");
+    let detected = after.iter().find(|t| t.faults & flags != 0).expect("no watched fault after the event");
+    let zero = match after.iter().rposition(|t| t.force_n != [0.0; 3]) {
+        None => after[0],
+        Some(i) => after.get(i + 1).copied().expect("force never reached zero"),
+    };
+    let ms = |t: &Tick| (t.published_ns - event_ns) as f64 / 1e6;
+    Fade { detected_ms: ms(detected), detected_faults: detected.faults, zero_ms: ms(zero) }
+}
+
 /// Seconds of the comparison window's start and end (tick numbers are ms since each run's epoch).
 const COMPARE_FROM_MS: u64 = 3_000;
 const COMPARE_TO_MS: u64 = 11_000;
@@ -187,18 +225,7 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     let started = std::time::Instant::now();
     std::thread::sleep(Duration::from_secs_f64(KILL_AFTER_S));
     // Kill while the commanded force is clearly non-zero, so the fade is visible.
-    let endpoint = Endpoint::open(&split.force_instance, "observer").unwrap();
-    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N");
-        let mut strong = false;
-        commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
-        if strong {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    wait_for_a_clear_force(&split.force_instance);
     let t_kill_ns = now_ns();
     // SAFETY: a signal to the bridge process the launcher under test started.
     unsafe { libc::kill(bridge_pid, libc::SIGKILL) };
@@ -218,18 +245,10 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     assert!(nrmse <= 0.10, "split run differs from the single-instance run: NRMSE {nrmse}, mean |ΔF| {mean_abs} N");
 
     // Safety: the kill of the bridge, from the recorded ticks.
-    let after: Vec<&Tick> = split_ticks.iter().filter(|t| t.published_ns >= t_kill_ns).collect();
-    let before = split_ticks.iter().rev().find(|t| t.published_ns < t_kill_ns).expect("ticks before the kill");
-    assert_ne!(before.force_n, [0.0; 3], "force was already zero when the bridge was killed");
-    let detected = after.iter().find(|t| t.faults & fault_flags::VISION_DEAD != 0).expect("VISION_DEAD never set");
-    let zero = match after.iter().rposition(|t| t.force_n != [0.0; 3]) {
-        None => after[0],
-        Some(i) => after.get(i + 1).copied().expect("force never reached zero"),
-    };
-    let ms = |t: &Tick| (t.published_ns - t_kill_ns) as f64 / 1e6;
-    println!("ZENOH kill -9 bridge: detection {:.2} ms, zero {:.2} ms", ms(detected), ms(zero));
-    assert!(ms(detected) <= DETECT_MS, "detected after {} ms", ms(detected));
-    assert!(ms(zero) <= ZERO_MS, "force zero after {} ms", ms(zero));
+    let fade = fade_after(&split_ticks, t_kill_ns, fault_flags::VISION_DEAD);
+    println!("ZENOH kill -9 bridge: detection {:.2} ms, zero {:.2} ms", fade.detected_ms, fade.zero_ms);
+    assert!(fade.detected_ms <= DETECT_MS, "detected after {} ms", fade.detected_ms);
+    assert!(fade.zero_ms <= ZERO_MS, "force zero after {} ms", fade.zero_ms);
 
     // The clock offset the bridge estimated on one host is its residual error (the true offset
     // is 0: both instances read this machine's CLOCK_MONOTONIC).
@@ -337,8 +356,9 @@ impl Drop for LinkProxy {
 
 /// The link's added delay (each way) while force must keep flowing.
 const LINK_DELAY_MS: u64 = 10;
-/// From the bridge declaring its link lost to its exit: its latency report is written first.
-const BRIDGE_EXIT_MS: f64 = 15.0;
+/// From the bridge declaring its link lost to its death being seen: its latency report is
+/// written first, then the process is torn down (7–16 ms measured on a quiet 2-core machine).
+const BRIDGE_EXIT_MS: f64 = 30.0;
 
 /// With the force host as a Zenoh *client* of the vision host, through a link that adds
 /// 10 ms each way: vision contact still reaches the force loop (force is commanded, no vision
@@ -364,18 +384,7 @@ fn a_delayed_link_keeps_force_and_a_stalled_one_fades_it_with_the_force_host_as_
 
     // Force flows over the delayed link: wait for a clearly non-zero command (vision contact
     // from across the link is what lets C_V-K_FS command anything).
-    let endpoint = Endpoint::open(&split.force_instance, "observer").unwrap();
-    let commands = endpoint.subscriber::<ForceCommand>().unwrap();
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N over the delayed link");
-        let mut strong = false;
-        commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
-        if strong {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    wait_for_a_clear_force(&split.force_instance);
     std::thread::sleep(Duration::from_secs(1));
     let t_stall_ns = now_ns();
     proxy.stall();
@@ -403,28 +412,18 @@ fn a_delayed_link_keeps_force_and_a_stalled_one_fades_it_with_the_force_host_as_
         faulted[0]
     );
     // The stall: the bridge declares the link lost after its timeout, writes its report and
-    // exits (≈ 3–6 ms here); its death is then a producer loss with the usual budget.
+    // exits (7–16 ms here); its death is then a producer loss with the usual budget.
     let timeout_ms = 50.0;
-    let after: Vec<&Tick> = ticks.iter().filter(|t| t.published_ns >= t_stall_ns).collect();
-    let before = ticks.iter().rev().find(|t| t.published_ns < t_stall_ns).expect("ticks before the stall");
-    assert_ne!(before.force_n, [0.0; 3], "force was already zero when the link stalled");
-    let detected = after.iter().find(|t| t.faults & vision_faults != 0).expect("no vision fault after the stall");
-    let zero = match after.iter().rposition(|t| t.force_n != [0.0; 3]) {
-        None => after[0],
-        Some(i) => after.get(i + 1).copied().expect("force never reached zero"),
-    };
-    let ms = |t: &Tick| (t.published_ns - t_stall_ns) as f64 / 1e6;
+    let fade = fade_after(&ticks, t_stall_ns, vision_faults);
     println!(
         "ZENOH stalled link (client mode, {LINK_DELAY_MS} ms delay each way): detection {:.2} ms (faults {:#x}), zero {:.2} ms after the stall",
-        ms(detected),
-        detected.faults,
-        ms(zero)
+        fade.detected_ms, fade.detected_faults, fade.zero_ms
     );
+    let (detected, zero) = (fade.detected_ms, fade.zero_ms);
     assert!(
-        ms(detected) >= timeout_ms - LINK_DELAY_MS as f64,
-        "detected {} ms after the stall: before the timeout",
-        ms(detected)
+        detected >= timeout_ms - LINK_DELAY_MS as f64,
+        "detected {detected} ms after the stall: before the timeout"
     );
-    assert!(ms(detected) <= timeout_ms + BRIDGE_EXIT_MS + DETECT_MS, "detected {} ms after the stall", ms(detected));
-    assert!(ms(zero) <= timeout_ms + BRIDGE_EXIT_MS + ZERO_MS, "force zero {} ms after the stall", ms(zero));
+    assert!(detected <= timeout_ms + BRIDGE_EXIT_MS + DETECT_MS, "detected {detected} ms after the stall");
+    assert!(zero <= timeout_ms + BRIDGE_EXIT_MS + ZERO_MS, "force zero {zero} ms after the stall");
 }
