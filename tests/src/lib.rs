@@ -118,6 +118,13 @@ impl Launched {
         }
     }
 
+    /// Moves every line printed so far into `seen` without waiting.
+    pub fn drain_lines(&mut self) {
+        while let Ok(line) = self.lines.try_recv() {
+            self.seen.push(line);
+        }
+    }
+
     /// Whether the process has exited (reaping it).
     pub fn exited(&mut self) -> bool {
         matches!(self.child.try_wait(), Ok(Some(_)))

@@ -18,6 +18,10 @@ use std::time::Duration;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
+/// `bridge.link_timeout_ms` of both parts. The default (50 ms) is tight for a bridge at normal
+/// priority on a loaded 2-core CI machine: a bridge descheduled that long ends a test's run.
+const LINK_TIMEOUT_MS: f64 = 150.0;
+
 /// Detection and zero bounds after the kill (ms), as for a local producer (tests/tests/faults.rs).
 const DETECT_MS: f64 = 2.0;
 const ZERO_MS: f64 = 5.0;
@@ -91,6 +95,7 @@ fn split_config(dir: &Path, tag: &str, link: &ForceLink) -> Split {
         }
         b.insert("export".into(), toml::Value::Array(vec![export.into()]));
         b.insert("import".into(), toml::Value::Array(vec![import.into()]));
+        b.insert("link_timeout_ms".into(), LINK_TIMEOUT_MS.into());
         b
     };
     let mut parts = toml::Table::new();
@@ -147,13 +152,24 @@ fn run_args<'a>(config: &'a str, part: Option<&'a str>, duration: &'a str, repor
     args
 }
 
-/// Waits (≤ 30 s) until the instance commands a force clearly above zero (0.3 N).
-fn wait_for_a_clear_force(instance: &str) {
+/// Waits (≤ 30 s) until the instance commands a force clearly above zero (0.3 N); on a timeout
+/// stops both runs and fails with what they printed.
+fn wait_for_a_clear_force(instance: &str, vision: &mut Launched, force: &mut Launched) {
     let endpoint = Endpoint::open(instance, "observer").unwrap();
     let commands = endpoint.subscriber::<ForceCommand>().unwrap();
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     loop {
-        assert!(std::time::Instant::now() < deadline, "the commanded force never exceeded 0.3 N");
+        if std::time::Instant::now() >= deadline {
+            let tail = |l: &mut Launched| {
+                l.signal(libc::SIGTERM);
+                std::thread::sleep(Duration::from_secs(2));
+                l.drain_lines();
+                let n = l.seen.len();
+                l.seen[n.saturating_sub(40)..].join("\n")
+            };
+            let (v, f) = (tail(vision), tail(force));
+            panic!("the commanded force never exceeded 0.3 N\n--- vision host:\n{v}\n--- force host:\n{f}");
+        }
         let mut strong = false;
         commands.drain(|c| strong = norm(&c.force_n) > 0.3).unwrap();
         if strong {
@@ -225,7 +241,7 @@ fn a_split_pipeline_over_zenoh_matches_one_instance_and_a_killed_bridge_zeroes_f
     let started = std::time::Instant::now();
     std::thread::sleep(Duration::from_secs_f64(KILL_AFTER_S));
     // Kill while the commanded force is clearly non-zero, so the fade is visible.
-    wait_for_a_clear_force(&split.force_instance);
+    wait_for_a_clear_force(&split.force_instance, &mut vision, &mut force);
     let t_kill_ns = now_ns();
     // SAFETY: a signal to the bridge process the launcher under test started.
     unsafe { libc::kill(bridge_pid, libc::SIGKILL) };
@@ -384,7 +400,7 @@ fn a_delayed_link_keeps_force_and_a_stalled_one_fades_it_with_the_force_host_as_
 
     // Force flows over the delayed link: wait for a clearly non-zero command (vision contact
     // from across the link is what lets C_V-K_FS command anything).
-    wait_for_a_clear_force(&split.force_instance);
+    wait_for_a_clear_force(&split.force_instance, &mut vision, &mut force);
     std::thread::sleep(Duration::from_secs(1));
     let t_stall_ns = now_ns();
     proxy.stall();
@@ -413,7 +429,7 @@ fn a_delayed_link_keeps_force_and_a_stalled_one_fades_it_with_the_force_host_as_
     );
     // The stall: the bridge declares the link lost after its timeout, writes its report and
     // exits (7–16 ms here); its death is then a producer loss with the usual budget.
-    let timeout_ms = 50.0;
+    let timeout_ms = LINK_TIMEOUT_MS;
     let fade = fade_after(&ticks, t_stall_ns, vision_faults);
     println!(
         "ZENOH stalled link (client mode, {LINK_DELAY_MS} ms delay each way): detection {:.2} ms (faults {:#x}), zero {:.2} ms after the stall",
