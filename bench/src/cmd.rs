@@ -184,6 +184,10 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
         sections: Vec::new(),
     };
     let prio = args.realtime_priority;
+    // The rig's idle-state limit, held by each measuring part (hand-off, lateness, fan-out) as
+    // force-synthesis holds it in a live run.
+    let cpu_dma_latency_us =
+        haptics_runtime::config::Config::load(&config).ok().and_then(|c| c.force.cpu_dma_latency_us);
 
     if want("handoff") {
         bar.set_message("hand-off");
@@ -197,9 +201,11 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             subscriber_cpu: prio.map(|_| cpus - 1),
         };
         let exe_owned = exe.to_owned();
-        let (handoff, refused) = lateness::on_measuring_thread(prio.map(|_| 0), prio, move || {
+        let (_wakeup_latency, note) = lateness::hold_wakeup_latency(cpu_dma_latency_us);
+        let (mut handoff, refused) = lateness::on_measuring_thread(prio.map(|_| 0), prio, move || {
             handoff::run(&handoff_plan, &exe_owned, |_| {})
         })?;
+        handoff.notes.push(note);
         for _ in &mode.sizes {
             tick("hand-off");
         }
@@ -215,9 +221,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             cpu: cpus - 1,
             realtime_priority: prio,
             vision_config: vision_config.as_ref().ok().map(|_| config.clone()),
-            cpu_dma_latency_us: haptics_runtime::config::Config::load(&config)
-                .ok()
-                .and_then(|c| c.force.cpu_dma_latency_us),
+            cpu_dma_latency_us,
         };
         let (late, refused) = lateness::run(&lateness_plan, exe, tick)?;
         report.realtime_refused.extend(refused);
@@ -230,7 +234,10 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             duration: Duration::from_secs_f64(mode.fanout_s),
             realtime_priority: prio,
         };
-        report.sections.push(fanout::run(&fanout_plan, exe, tick)?);
+        let (_wakeup_latency, note) = lateness::hold_wakeup_latency(cpu_dma_latency_us);
+        let mut fanout = fanout::run(&fanout_plan, exe, tick)?;
+        fanout.notes.push(note);
+        report.sections.push(fanout);
     }
 
     if want("display") {

@@ -21,9 +21,10 @@
 //!   (A process that spins for a whole run on a shared 2-core machine loses the scheduler's
 //!   favour and is preempted for whole time slices, which would show up as hand-off latency.)
 //! - Noise hits every series alike: sizes are interleaved message by message (one round = every
-//!   transport × every size, transport by transport, the sizes in a rotating order), all sizes'
-//!   services open at once. Each transport's block starts with an untimed hand-off, so that no
-//!   timed message is the first one after the socket block's copies have evicted the caches. With `--realtime-priority` the producer runs on the first core and the
+//!   transport × every size, transport by transport, transports and sizes in a rotating order), all sizes'
+//!   services open at once. Each transport's block starts with an untimed hand-off of every size
+//!   through that transport, so each is timed in its own steady state, not in the caches the
+//!   block before (up to 12 MB of socket copies) left. With `--realtime-priority` the producer runs on the first core and the
 //!   subscriber on the last, both SCHED_FIFO.
 
 use crate::Series;
@@ -70,8 +71,9 @@ pub const CONSUME: &str = "consume (read every byte of a received frame)";
 /// raw sample filled and read whole (untimed, pre-faults the raw segment).
 const KIND_TOUCH_RUNTIME: u8 = 3;
 const KIND_TOUCH_RAW: u8 = 4;
-/// A runtime hand-off that is not timed (warms the path at the start of each transport's block).
-const KIND_UNTIMED_RUNTIME: u8 = 5;
+/// Added to a transport's kind (0, 1, 2): a hand-off that is not timed (the warm-up of every size
+/// at the start of that transport's block).
+const UNTIMED: u8 = 8;
 const TOKEN_DONE: u8 = 255;
 /// Stamp and sequence number at the start of raw and socket messages.
 const PREFIX_BYTES: usize = 16;
@@ -371,56 +373,28 @@ fn produce(
     }
     progress("hand-off: touch phase");
 
-    // Timed rounds: every transport × size once per round, transport by transport, sizes in a
-    // rotating order. Each transport's block starts with an untimed runtime hand-off: the socket
-    // copies of the block before (up to 12 MB through the kernel) evict the caches, and the first
-    // timed message after them would carry that cost whatever its size.
+    // Timed rounds: every transport × size once per round, transport by transport, transports and
+    // sizes in a rotating order. Each transport's block starts with an untimed hand-off of every
+    // size through that transport: the block before (up to 12 MB of socket copies through the
+    // kernel) evicts the caches, and a timed message would otherwise carry the previous
+    // transport's cost. So each transport is timed in its own steady state.
     let started = Instant::now();
     for round in 0..(plan.warmup + plan.messages) {
         if round > plan.warmup && started.elapsed() > plan.budget {
             break;
         }
-        for kind in 0..3u8 {
-            let warm = round % ports.len();
-            wake(warm, KIND_UNTIMED_RUNTIME, seq)?;
-            let mut loan = ports[warm].frames.loan()?;
-            loan.header_mut().seq = seq;
-            loan.send(now_ns())?;
-            wait_ack(acks, seq, u64::from(KIND_UNTIMED_RUNTIME))?;
-            seq += 1;
-            for k in 0..ports.len() {
-                let si = (round + k) % ports.len();
-                let p = &mut ports[si];
-                wake(si, kind, seq)?;
-                match kind {
-                    // Runtime transport: stamp, loan, write the header, send (stamps the
-                    // header, fires the event).
-                    0 => {
-                        let t = now_ns();
-                        let mut loan = p.frames.loan()?;
-                        loan.header_mut().seq = seq;
-                        loan.send(t)?;
-                    }
-                    // Raw iceoryx2: stamp, loan, write stamp and sequence number, send.
-                    1 => {
-                        let t = now_ns();
-                        let mut sample =
-                            p.raw.loan_slice_uninit(p.bytes).map_err(|e| anyhow::anyhow!("raw loan: {e}"))?;
-                        let out = raw_bytes(&mut sample);
-                        out[8..16].copy_from_slice(&seq.to_le_bytes());
-                        out[..8].copy_from_slice(&t.to_le_bytes());
-                        // SAFETY: the payload was filled in the touch phase; the prefix just now.
-                        unsafe { sample.assume_init() }.send().map_err(|e| anyhow::anyhow!("raw send: {e}"))?;
-                    }
-                    // Socket: stamp, write the prepared buffer (the kernel copies it twice).
-                    _ => {
-                        p.buf[8..16].copy_from_slice(&seq.to_le_bytes());
-                        p.buf[..8].copy_from_slice(&now_ns().to_le_bytes());
-                        stream.write_all(&p.buf)?;
-                    }
+        // The transports' order rotates too, so each follows each other equally often.
+        for j in 0..3 {
+            let kind = ((round + j) % 3) as u8;
+            for timed in [false, true] {
+                for k in 0..ports.len() {
+                    let si = (round + k) % ports.len();
+                    let tag = if timed { kind } else { kind + UNTIMED };
+                    wake(si, tag, seq)?;
+                    hand_off(&mut ports[si], kind, seq, &mut stream)?;
+                    wait_ack(acks, seq, u64::from(tag))?;
+                    seq += 1;
                 }
-                wait_ack(acks, seq, u64::from(kind))?;
-                seq += 1;
             }
         }
         if round + 1 == plan.warmup {
@@ -430,6 +404,38 @@ fn produce(
     control.write_all(&[TOKEN_DONE, TOKEN_DONE])?;
     progress("hand-off: timed rounds");
     Ok(produced)
+}
+
+/// One hand-off of size `p` through transport `kind` (0 runtime, 1 raw iceoryx2, 2 socket): the
+/// stamp is taken first, so the window is loan → send (write for the socket).
+fn hand_off(p: &mut SizePorts, kind: u8, seq: u64, stream: &mut UnixStream) -> anyhow::Result<()> {
+    match kind {
+        // Runtime transport: stamp, loan, write the header, send (stamps the header, fires the
+        // event).
+        0 => {
+            let t = now_ns();
+            let mut loan = p.frames.loan()?;
+            loan.header_mut().seq = seq;
+            loan.send(t)?;
+        }
+        // Raw iceoryx2: stamp, loan, write stamp and sequence number, send.
+        1 => {
+            let t = now_ns();
+            let mut sample = p.raw.loan_slice_uninit(p.bytes).map_err(|e| anyhow::anyhow!("raw loan: {e}"))?;
+            let out = raw_bytes(&mut sample);
+            out[8..16].copy_from_slice(&seq.to_le_bytes());
+            out[..8].copy_from_slice(&t.to_le_bytes());
+            // SAFETY: the payload was filled in the touch phase; the prefix just now.
+            unsafe { sample.assume_init() }.send().map_err(|e| anyhow::anyhow!("raw send: {e}"))?;
+        }
+        // Socket: stamp, write the prepared buffer (the kernel copies it twice).
+        _ => {
+            p.buf[8..16].copy_from_slice(&seq.to_le_bytes());
+            p.buf[..8].copy_from_slice(&now_ns().to_le_bytes());
+            stream.write_all(&p.buf)?;
+        }
+    }
+    Ok(())
 }
 
 /// The payload of a raw loan as bytes.
@@ -539,8 +545,9 @@ pub fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> 
         }
         let (frames, raw, buf, _) = ports.get_mut(si as usize).with_context(|| format!("bad size index {si}"))?;
         acks.send(Ack { seq, kind: ACK_SPINNING })?;
-        let ns = match kind {
-            0 | KIND_TOUCH_RUNTIME | KIND_UNTIMED_RUNTIME => spin_until("runtime frame", || {
+        let transport = if kind >= UNTIMED { kind - UNTIMED } else { kind };
+        let ns = match transport {
+            0 | KIND_TOUCH_RUNTIME => spin_until("runtime frame", || {
                 let Some(frame) = frames.receive()? else { return Ok(None) };
                 let recv = now_ns();
                 if frame.header().seq != seq {
@@ -582,7 +589,7 @@ pub fn worker(spec: &str, realtime_priority: Option<i32>) -> anyhow::Result<()> 
             }
             other => bail!("unknown message kind {other}"),
         };
-        if kind != KIND_TOUCH_RAW && kind != KIND_UNTIMED_RUNTIME {
+        if kind != KIND_TOUCH_RAW && kind < UNTIMED {
             latencies.push((si, kind, ns));
         }
         acks.send(Ack { seq, kind: u64::from(kind) })?;

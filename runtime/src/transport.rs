@@ -416,14 +416,14 @@ pub struct FrameSample {
 
 impl FrameSubscriber {
     /// The newest frame, if one arrived since the last call. Never blocks.
+    ///
+    /// One `receive` is enough: the service has one publisher and a subscriber buffer of one with
+    /// safe overflow, so the buffer only ever holds the newest frame (a second, empty `receive`
+    /// would add its cost to every hand-off).
     pub fn receive(&self) -> Result<Option<FrameSample>, ReceiveError> {
-        let mut newest = None;
-        while let Some(s) =
-            self.inner.receive().map_err(|e| ReceiveError { service: FRAME_SERVICE, message: e.to_string() })?
-        {
-            newest = Some(FrameSample { inner: s });
-        }
-        Ok(newest)
+        let sample =
+            self.inner.receive().map_err(|e| ReceiveError { service: FRAME_SERVICE, message: e.to_string() })?;
+        Ok(sample.map(|inner| FrameSample { inner }))
     }
 
     /// The newest frame, waiting up to `timeout` for one to arrive. Sleeps on the arrival event,
