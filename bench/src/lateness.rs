@@ -9,8 +9,9 @@
 //!   of this loop design on this core.
 //! - cyclictest: its own thread on the same core (`-a`), `clock_nanosleep` only (no spin), 1 µs
 //!   histogram buckets; SCHED_FIFO (`-p`) only with `--realtime-priority`.
-//! - vision load: a second process running the vision pipeline back to back at 2 threads,
-//!   unpinned, as the vision service competes for the cores.
+//! - vision load: a second process running the vision pipeline back to back on full frames,
+//!   placed as the config places the vision service (`[vision] cpu`, `nice`, model `threads`):
+//!   unpinned with the default config, on core 0 with the 2-core rig's.
 
 use crate::Series;
 use crate::micro::estimator_inputs;
@@ -38,11 +39,28 @@ const SPIN_NS: u64 = 150_000;
 /// least 200 ticks): this machine's stalls come in bursts of a second or more, which a few long
 /// slices hand to one loop only.
 const SLICES: u32 = 20;
+/// The rate of the force loop, which the report's checks compare with the bare loop.
+pub const CHECKED_RATE_HZ: u64 = 1000;
+
+/// Time the hypervisor gave CPU `cpu` to something else (`steal` in /proc/stat), in ns; `None`
+/// when the kernel does not report it.
+fn steal_ns(cpu: usize) -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = stat.lines().find(|l| l.split_whitespace().next() == Some(&format!("cpu{cpu}")))?;
+    let ticks: u64 = line.split_whitespace().nth(8)?.parse().ok()?;
+    // SAFETY: sysconf has no memory-safety preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| ticks * (1_000_000_000 / hz as u64))
+}
 
 pub struct Plan {
     pub rates_hz: Vec<u64>,
     /// Per loop, rate and load.
     pub duration: Duration,
+    /// Per loop and load at [`CHECKED_RATE_HZ`], the rate the checks compare: longer, because a
+    /// host stall of tens of ms makes tens of late ticks in a row, which in a short loop is
+    /// enough to move its p99 (this machine shows a few per minute).
+    pub checked_duration: Duration,
     pub cpu: usize,
     pub realtime_priority: Option<i32>,
     /// Config whose `[vision]` models make the load; `None`: no load condition.
@@ -258,7 +276,8 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
             "All loops on CPU {}, per rate and load; the force and bare loops alternate in up to 20 slices each, then cyclictest. force loop = the runtime's Cycle \
              (sleep, then spin {} µs) + estimator tick + shaping + a ForceCommand published over iceoryx2; \
              bare = the same sleep+spin with no work; cyclictest = clock_nanosleep only, 1 µs buckets. \
-             vision load = the vision pipeline back to back at 2 threads in another process. \
+             vision load = the vision pipeline back to back on full frames in another process, on the \
+             config's [vision] cpu, nice and model threads. \
              Ratio: p99 ÷ the bare loop's p99 at the same rate and load.",
             plan.cpu,
             SPIN_NS / 1000
@@ -274,15 +293,25 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
     let (_wakeup_latency, note) = hold_wakeup_latency(plan.cpu_dma_latency_us);
     section.notes.push(note);
     let mut loads = vec![IDLE];
-    if plan.vision_config.is_some() {
+    if let Some(config) = &plan.vision_config {
         loads.push(VISION_LOAD);
+        if let Ok(v) = crate::vision::vision_config(config) {
+            let threads = v.models.keypoints.as_ref().map_or(1, |m| m.threads);
+            let cpu = v.cpu.map_or("unpinned".to_owned(), |c| format!("on CPU {c}"));
+            section
+                .notes
+                .push(format!("vision load: {cpu}, keypoint model at {threads} thread(s) ({}).", config.display()));
+        }
     } else {
         section.notes.push("no vision models: the vision-load rows are missing.".into());
     }
     for load in loads {
         let _running = match (load, &plan.vision_config) {
             (VISION_LOAD, Some(config)) => {
-                let seconds = plan.duration.as_secs_f64() * 3.0 * plan.rates_hz.len() as f64 + 30.0;
+                let seconds = (plan.duration.as_secs_f64() * plan.rates_hz.len() as f64
+                    + plan.checked_duration.as_secs_f64())
+                    * 3.0
+                    + 30.0;
                 Some(VisionLoad::start(exe, config, seconds)?)
             }
             _ => None,
@@ -292,20 +321,42 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
             let (cpu, prio) = (plan.cpu, plan.realtime_priority);
             // The two loops alternate in slices, so a burst of the machine's noise (another
             // tenant, the hypervisor) lands on both rather than on whichever ran at the time.
-            let slices = SLICES.min(((plan.duration.as_nanos() as u64 / period_ns) / 200).max(1) as u32);
-            let d = plan.duration / slices;
+            let duration = if rate == CHECKED_RATE_HZ { plan.checked_duration } else { plan.duration };
+            let slices = SLICES.min(((duration.as_nanos() as u64 / period_ns) / 200).max(1) as u32);
+            let d = duration / slices;
             let (mut force, mut bare) = (Series::new(FORCE_LOOP), Series::new(BARE_LOOP));
+            // Steal during each loop's slices: a host stall shows up here, not as the loop's cost.
+            let mut stolen_ns = [Some(0u64); 2];
+            let mut add_steal = |i: usize, before: Option<u64>| {
+                stolen_ns[i] = match (stolen_ns[i], before, steal_ns(cpu)) {
+                    (Some(sum), Some(b), Some(a)) => Some(sum + a.saturating_sub(b)),
+                    _ => None,
+                };
+            };
             for _ in 0..slices {
+                let before = steal_ns(cpu);
                 let (f, r) = on_measuring_thread(Some(cpu), prio, move || force_loop(period_ns, d))?;
+                add_steal(0, before);
                 refused.extend(r);
                 force.hist.add(&f.hist).context("merging force-loop slices")?;
+                let before = steal_ns(cpu);
                 let (b, _) = on_measuring_thread(Some(cpu), prio, move || Ok(bare_loop(period_ns, d)))?;
+                add_steal(1, before);
                 bare.hist.add(&b.hist).context("merging bare-loop slices")?;
+            }
+            if let [Some(f), Some(b)] = stolen_ns {
+                section.notes.push(format!(
+                    "{rate} Hz, {load}: the hypervisor stole {:.0} ms of CPU {cpu} during the force loop's \
+                     {:.1} s and {:.0} ms during the bare loop's (/proc/stat steal, 10 ms resolution).",
+                    f as f64 / 1e6,
+                    duration.as_secs_f64(),
+                    b as f64 / 1e6
+                ));
             }
             section.rows.push(Row::of(&force, Some(rate as f64), load));
             section.rows.push(Row::of(&bare, Some(rate as f64), load));
             if have_cyclictest {
-                match cyclictest(period_ns, plan.duration, cpu, prio) {
+                match cyclictest(period_ns, duration, cpu, prio) {
                     Ok(s) => section.rows.push(Row::of(&s, Some(rate as f64), load)),
                     Err(e) => section.notes.push(format!("cyclictest at {rate} Hz ({load}): {e:#}")),
                 }

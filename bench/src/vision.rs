@@ -221,14 +221,22 @@ pub fn run(
     Ok(section)
 }
 
-/// The vision load of the lateness part: the pipeline at 2 threads, back to back, until stdin
-/// closes or `seconds` pass. Prints `ready` once the first frame is through.
+/// The vision load of the lateness part: the pipeline on full frames, back to back, until stdin
+/// closes or `seconds` pass, placed as the config's `[vision]` places the vision service (`cpu`,
+/// `nice`, each model's `threads`). Prints `ready` once the first frame is through.
+///
+/// Not its `realtime_priority`: a back-to-back loop (the live service runs at the frame rate)
+/// at SCHED_FIFO would starve every other task on its core.
 pub fn load_worker(config: &Path, seconds: f64) -> anyhow::Result<()> {
     use std::io::Write;
     let v = vision_config(config)?;
+    // Before ONNX Runtime starts its threads: they inherit the affinity.
+    for refused in haptics_runtime::lifecycle::schedule(v.cpu, None, v.nice).refused {
+        eprintln!("[bench vision load] warning: {refused}");
+    }
     inference::init_runtime(v.onnxruntime_library.as_deref())?;
     let frames = render_frames(8)?;
-    let mut p = build(&with_threads(&v, 2))?;
+    let mut p = build(&v)?;
     let now = haptics_runtime::clock::now_ns;
     let stdin_closed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flag = stdin_closed.clone();
