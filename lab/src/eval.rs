@@ -211,7 +211,7 @@ fn record(
     let mut dv = vision.is_some().then(|| vision::DemoVision { timing, seen_viewpoint, ..Default::default() });
     let truth_frame = |capture_ns: u64, i: usize| FrameRecord {
         capture_ns,
-        contact_probability: if sensor_in_contact(&r.sensor_force_n[i]) { 1.0 } else { 0.0 },
+        contact_probability: Some(if sensor_in_contact(&r.sensor_force_n[i]) { 1.0 } else { 0.0 }),
         normalised_position: Some(p_hat[i]),
         latency_ns: None,
     };
@@ -225,7 +225,7 @@ fn record(
                 latencies_ms.push(out.latency_ns as f64 * 1e-6);
                 FrameRecord {
                     capture_ns,
-                    contact_probability: out.contact.unwrap_or(0.0),
+                    contact_probability: out.contact,
                     normalised_position: out.position,
                     latency_ns: (!fixed_latency).then_some(out.latency_ns),
                 }

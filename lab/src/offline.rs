@@ -22,8 +22,10 @@ use thiserror::Error;
 pub struct FrameRecord {
     /// When the frame was captured.
     pub capture_ns: u64,
-    /// The contact classifier's probability.
-    pub contact_probability: f64,
+    /// The contact classifier's probability; `None` when the pipeline could not judge the frame
+    /// (an invalid estimate): the paper protocol scores it as no contact (as Table 1 does), the
+    /// online replay delivers it without `CONTACT_VALID`, as vision-inference publishes it.
+    pub contact_probability: Option<f64>,
     /// The position estimator's normalised position p̂, if it produced one.
     pub normalised_position: Option<[f64; 3]>,
     /// This frame's measured capture → estimate latency; `None`: the replay's default.
@@ -139,7 +141,7 @@ impl DemoRecording<'_> {
             return Err(OfflineError::NotIncreasing { field: "frames.capture_ns", index: i + 1 });
         }
         let bad_frame = |f: &FrameRecord| {
-            !f.contact_probability.is_finite()
+            f.contact_probability.is_some_and(|p| !p.is_finite())
                 || f.normalised_position.is_some_and(|p| !p.iter().all(|x| x.is_finite()))
         };
         if let Some(index) = self.frames.iter().position(bad_frame) {
@@ -233,7 +235,7 @@ pub fn evaluate_offline(demo: &DemoRecording<'_>, contact_threshold: f64) -> Res
         demo.frames.iter().copied().filter(|f| f.normalised_position.is_some()).collect();
     for &t in demo.sample_ns {
         let c = latest_frame(demo.frames, &mut cursor, t)
-            .is_some_and(|i| demo.frames[i].contact_probability > contact_threshold);
+            .is_some_and(|i| demo.frames[i].contact_probability.is_some_and(|p| p > contact_threshold));
         vision_contact.push(c);
         phat.push(
             latest_frame(&position_frames, &mut pos_cursor, t).and_then(|i| position_frames[i].normalised_position),
@@ -339,8 +341,8 @@ pub fn replay_online(
                 frame_capture_ns: f.capture_ns,
                 received_ns: t,
                 published_ns: t,
-                contact_probability: f.contact_probability as f32,
-                flags: vision_flags::CONTACT_VALID,
+                contact_probability: f.contact_probability.unwrap_or(0.0) as f32,
+                flags: if f.contact_probability.is_some() { vision_flags::CONTACT_VALID } else { 0 },
                 ..Default::default()
             };
             if let Some(p) = f.normalised_position {

@@ -56,7 +56,7 @@ pub(crate) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
         let p = pos_at(t);
         d.frames.push(FrameRecord {
             capture_ns: t,
-            contact_probability: probability_at(t),
+            contact_probability: Some(probability_at(t)),
             normalised_position: Some([p[0] / 0.008, p[1] / 0.006, p[2] / 0.015]),
             latency_ns: None,
         });
@@ -115,7 +115,7 @@ fn run(
         while next_frame < demo.frames.len() && demo.frames[next_frame].capture_ns + latency_ns <= t {
             let f = &demo.frames[next_frame];
             if f.capture_ns + latency_ns <= vision_until_ns {
-                let p = frame_override(next_frame, f.contact_probability);
+                let p = frame_override(next_frame, f.contact_probability.unwrap_or(0.0));
                 est.push_vision(&vision(next_frame as u64, f.capture_ns, p, f.normalised_position));
             }
             next_frame += 1;
@@ -183,6 +183,40 @@ fn a_late_vision_onset_is_re_dated_from_the_robot_state() {
 }
 
 #[test]
+fn an_early_vision_onset_waits_for_the_effort_and_starts_at_its_change_point() {
+    // Vision calls contact 300 ms before the tool touches (a tool hovering just above the
+    // tissue looks in contact): no force until F_PSM rises, and the contact is dated from F_PSM.
+    let demo = sim_demo(4, 0.02);
+    let early = ONSET_NS - 300 * MS;
+    let frame_in = |i: usize| demo.frames[i].capture_ns >= early && demo.frames[i].capture_ns < ONSET_NS;
+    let (mut onset, mut force_before_touch) = (None, 0.0f64);
+    run(
+        &EstimatorParams::default(),
+        &demo,
+        40 * MS,
+        |i, p| if frame_in(i) { 1.0 } else { p },
+        u64::MAX,
+        |o| {
+            if o.now_ns < ONSET_NS {
+                let f = o.force_of(Method::CvKpsm);
+                force_before_touch = force_before_touch.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+            }
+            if o.vision_contact == ContactCode::InContact && onset.is_none() {
+                onset = Some((o.vision_onset_ns, o.now_ns));
+            }
+        },
+    );
+    let (onset_ns, confirmed_at_ns) = onset.expect("the contact was never confirmed");
+    assert_eq!(force_before_touch, 0.0, "force commanded while the tool only looked in contact");
+    assert!(onset_ns.abs_diff(ONSET_NS) <= 5 * MS, "onset {} ms (truth {})", onset_ns / MS, ONSET_NS / MS);
+    assert!(
+        confirmed_at_ns < ONSET_NS + 150 * MS,
+        "confirmed {} ms after the touch",
+        (confirmed_at_ns - ONSET_NS) / MS
+    );
+}
+
+#[test]
 fn a_stiffness_model_the_robot_effort_does_not_support_is_bounded_and_flagged() {
     // Plastic tissue: the tool moves in contact but F_PSM does not rise (nearly no force). The
     // prior stiffness would command k·s of several newtons.
@@ -190,23 +224,33 @@ fn a_stiffness_model_the_robot_effort_does_not_support_is_bounded_and_flagged() 
     for f in &mut demo.f_psm_n {
         *f = [0.1, -0.05, 0.1];
     }
-    let params = EstimatorParams::default();
+    let peak_and_flag = |params: &EstimatorParams| {
+        let (mut peak, mut flagged, mut confirmed) = (0.0f64, false, false);
+        run(
+            params,
+            &demo,
+            40 * MS,
+            |_, p| p,
+            u64::MAX,
+            |o| {
+                let f = o.force_of(Method::CvKpsm);
+                peak = peak.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+                flagged |= o.faults & fault_flags::STIFFNESS_FALLBACK != 0;
+                confirmed |= o.vision_contact == ContactCode::InContact;
+            },
+        );
+        (peak, flagged, confirmed)
+    };
+    // Taking vision's word for the contact: the force guard bounds the model and flags it.
+    let mut params = EstimatorParams::default();
+    params.onset.confirm_from_effort = false;
     let bound_n = params.force_guard.margin_n;
-    let (mut peak, mut flagged) = (0.0f64, false);
-    run(
-        &params,
-        &demo,
-        40 * MS,
-        |_, p| p,
-        u64::MAX,
-        |o| {
-            let f = o.force_of(Method::CvKpsm);
-            peak = peak.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
-            flagged |= o.faults & fault_flags::STIFFNESS_FALLBACK != 0;
-        },
-    );
+    let (peak, flagged, _) = peak_and_flag(&params);
     assert!(flagged, "no STIFFNESS_FALLBACK");
     assert!(peak <= bound_n + 1e-9, "C_V-K_PSM peak {peak} N > {bound_n} N");
+    // The default waits for the effort to confirm the contact: it never does, so no force.
+    let (peak, _, confirmed) = peak_and_flag(&EstimatorParams::default());
+    assert!(!confirmed && peak == 0.0, "unconfirmed contact commanded {peak} N");
 }
 
 #[test]
@@ -215,7 +259,8 @@ fn onset_without_interpolation_is_the_capture_time_not_arrival() {
     params.vision_contact.interpolate_onset = false;
     params.onset.refine_from_kinematics = false;
     let demo = sim_demo(1, 0.0);
-    let first_frame_in = demo.frames.iter().find(|f| f.contact_probability > 0.6).unwrap().capture_ns;
+    let first_frame_in =
+        demo.frames.iter().find(|f| f.contact_probability.is_some_and(|p| p > 0.6)).unwrap().capture_ns;
     let mut onset = None;
     run(
         &params,

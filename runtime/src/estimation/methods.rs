@@ -8,7 +8,7 @@
 use super::EstimationError;
 use super::contact::{ContactEvent, ContactParams, ContactTracker, ms_to_ns, norm3};
 use super::history::{KinSample, KinematicHistory};
-use super::onset::{OnsetParams, refine_onset};
+use super::onset::{OnsetParams, effort_rise_n, refine_onset};
 use super::stiffness::{DIRECTIONS, OnlineStiffness, OnlineStiffnessParams, Rls2, apply_stiffness};
 use crate::contract::{
     ContactCode, ForceCommand, GroundTruth, KinematicState, VisionEstimate, fault_flags, kinematic_flags, vision_flags,
@@ -490,6 +490,9 @@ pub struct Estimator {
     psm_peak_n: f64,
     /// Per method: fell back in the current vision contact.
     fallback: [bool; Method::COUNT],
+    /// The current vision contact is confirmed by an F_PSM change point (or needs none):
+    /// until then it commands no force and teaches no fit (`OnsetParams::confirm_from_effort`).
+    vision_confirmed: bool,
     sensor: ContactSource,
     latest_ground_truth: Option<(u64, [f64; 3])>,
     new_ground_truth: bool,
@@ -544,6 +547,7 @@ impl Estimator {
             psm_tau_n: None,
             psm_peak_n: 0.0,
             fallback: [false; Method::COUNT],
+            vision_confirmed: true,
             sensor: ContactSource::new(&params.sensor_contact),
             latest_ground_truth: None,
             new_ground_truth: false,
@@ -599,6 +603,7 @@ impl Estimator {
         self.psm_tau_n = None;
         self.psm_peak_n = 0.0;
         self.fallback = [false; Method::COUNT];
+        self.vision_confirmed = true;
         self.sensor.reset();
         self.latest_ground_truth = None;
         self.new_ground_truth = false;
@@ -691,12 +696,13 @@ impl Estimator {
             self.last_contact_frame_ns = Some(f.capture_ns);
             if let ContactEvent::Onset { onset_ns } = self.vision.tracker.observe(f.capture_ns, f.probability, now_ns) {
                 self.vision_frame_onset_ns = onset_ns;
-                let onset_ns = self.redate_vision_onset(f.capture_ns).unwrap_or(onset_ns);
-                self.vision.p_tau_m = None;
-                self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
-                self.psm_tau_n = None;
-                self.psm_peak_n = 0.0;
-                self.fallback = [false; Method::COUNT];
+                let from_ns = f.capture_ns.saturating_sub(ms_to_ns(self.onset.lookback_ms));
+                let refined = self.redate_vision_onset(from_ns);
+                self.vision_confirmed =
+                    !self.can_confirm_from_effort() || refined.is_some_and(|t| self.effort_rose_since(t));
+                self.begin_vision_contact(prev_position, refined.unwrap_or(onset_ns));
+            } else if self.vision.tracker.in_contact() && !self.vision_confirmed {
+                self.try_confirm_vision_onset(prev_position);
             } else if self.vision.tracker.in_contact() && f.probability > self.vision_on_threshold {
                 self.update_full_vision(&f);
             }
@@ -704,16 +710,58 @@ impl Estimator {
         self.latest_frame = Some(f);
     }
 
-    /// The vision onset re-dated to the F_PSM change point in the history before and after the
-    /// onset frame (`estimation::onset`); `None` leaves the frame dating.
-    fn redate_vision_onset(&mut self, frame_capture_ns: u64) -> Option<u64> {
+    /// The vision onset re-dated to the F_PSM change point in the history from `from_ns` to the
+    /// newest sample (`estimation::onset`); `None` leaves the frame dating.
+    fn redate_vision_onset(&mut self, from_ns: u64) -> Option<u64> {
         if !self.onset.refine_from_kinematics {
             return None;
         }
-        let from_ns = frame_capture_ns.saturating_sub(ms_to_ns(self.onset.lookback_ms));
         let refined = refine_onset(&self.history, from_ns, &self.onset)?;
         self.vision.tracker.redate_onset(refined.onset_ns);
         Some(refined.onset_ns)
+    }
+
+    /// Whether a vision onset can wait for the effort's confirmation: enabled, re-dating on, and
+    /// the robot reports its effort (a robot without one could never confirm).
+    fn can_confirm_from_effort(&self) -> bool {
+        self.onset.confirm_from_effort
+            && self.onset.refine_from_kinematics
+            && self.history.latest().is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID != 0)
+    }
+
+    /// References of a vision contact that began (or was confirmed) at `onset_ns`.
+    fn begin_vision_contact(&mut self, prev_position: Option<(u64, [f64; 3])>, onset_ns: u64) {
+        self.vision.p_tau_m = None;
+        self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
+        self.psm_tau_n = None;
+        self.psm_peak_n = 0.0;
+        self.fallback = [false; Method::COUNT];
+    }
+
+    /// An unconfirmed vision contact (one frame later): searches the newest `confirm_window_ms`
+    /// of history, no earlier than the onset frame's lookback, for the F_PSM change point; found,
+    /// the contact starts there. Once per frame, O(window).
+    fn try_confirm_vision_onset(&mut self, prev_position: Option<(u64, [f64; 3])>) {
+        if !self.can_confirm_from_effort() {
+            self.vision_confirmed = true;
+            return;
+        }
+        let Some(newest_ns) = self.history.latest().map(|k| k.sample_ns) else { return };
+        let from_ns = self
+            .vision_frame_onset_ns
+            .saturating_sub(ms_to_ns(self.onset.lookback_ms))
+            .max(newest_ns.saturating_sub(ms_to_ns(self.onset.confirm_window_ms)));
+        if let Some(onset_ns) = self.redate_vision_onset(from_ns)
+            && self.effort_rose_since(onset_ns)
+        {
+            self.vision_confirmed = true;
+            self.begin_vision_contact(prev_position, onset_ns);
+        }
+    }
+
+    /// F_PSM rose at least `confirm_min_rise_n` since `onset_ns`.
+    fn effort_rose_since(&self, onset_ns: u64) -> bool {
+        effort_rise_n(&self.history, onset_ns, &self.onset).is_some_and(|r| r >= self.onset.confirm_min_rise_n)
     }
 
     /// FullVision's online scale: one update per confidently-in-contact frame with a position,
@@ -787,6 +835,7 @@ impl Estimator {
             self.psm_tau_n = self.history.interpolated(self.vision.tracker.onset_ns()).map(|s| s.f_psm_n);
         }
         let gain_vision = self.vision.tracker.gain(now_ns);
+        let gain_vision = if self.vision_confirmed { gain_vision } else { 0.0 };
         let gain_sensor = self.sensor.tracker.gain(now_ns);
 
         let k = latest.unwrap_or_default();
@@ -864,7 +913,7 @@ impl Estimator {
         out.method_stiffness = [[0.0; DIRECTIONS], k_fs_s, k_fs_v, k_psm, [d[0], d[1], d[2], d[2]], k_fv];
         out.force_n = forces[self.method.index()];
         out.stiffness_n_per_m = out.method_stiffness[self.method.index()];
-        out.vision_contact = self.vision.tracker.code();
+        out.vision_contact = if self.vision_confirmed { self.vision.tracker.code() } else { ContactCode::Free };
         out.sensor_contact = self.sensor.tracker.code();
         out.contact = if self.method == Method::CfsKfs { out.sensor_contact } else { out.vision_contact };
         out.vision_onset_ns = self.vision.tracker.onset_ns();

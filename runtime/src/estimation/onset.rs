@@ -30,11 +30,34 @@ pub struct OnsetParams {
     /// The hinge must explain F_PSM this much better than no change: the drop in squared error
     /// over the hinge's residual variance (an F-like statistic, ~3 degrees of freedom).
     pub min_significance: f64,
+    /// A vision onset with no significant F_PSM change point is held unconfirmed (no force, no
+    /// learning) until one appears: a tool that only looks in contact (hovering close above
+    /// the tissue, the tissue still deformed after a release) has a flat effort. Needs the
+    /// robot's effort; without it every vision onset is taken as dated by the frames.
+    pub confirm_from_effort: bool,
+    /// While unconfirmed, the change point is searched over at most this much of the newest
+    /// history at each frame (the hinge model is local: F_PSM in free motion is not constant
+    /// over seconds).
+    pub confirm_window_ms: f64,
+    /// …and confirmed only once F_PSM has risen this much since the change point (the mean of
+    /// the newest `min_segment_ms` against the mean of the same span before it): the paper's
+    /// contact threshold, on the robot's own estimate. A change point alone is not enough: over
+    /// hundreds of samples, free-motion dynamics correlate with position well enough to be
+    /// "significant".
+    pub confirm_min_rise_n: f64,
 }
 
 impl Default for OnsetParams {
     fn default() -> Self {
-        Self { refine_from_kinematics: true, lookback_ms: 150.0, min_segment_ms: 8.0, min_significance: 30.0 }
+        Self {
+            refine_from_kinematics: true,
+            lookback_ms: 150.0,
+            min_segment_ms: 8.0,
+            min_significance: 30.0,
+            confirm_from_effort: true,
+            confirm_window_ms: 300.0,
+            confirm_min_rise_n: 0.2,
+        }
     }
 }
 
@@ -44,6 +67,8 @@ impl OnsetParams {
         problems.range(&key(key_prefix, "lookback_ms"), self.lookback_ms, 10.0, 1000.0);
         problems.range(&key(key_prefix, "min_segment_ms"), self.min_segment_ms, 1.0, 100.0);
         problems.range(&key(key_prefix, "min_significance"), self.min_significance, 0.0, 1e9);
+        problems.range(&key(key_prefix, "confirm_window_ms"), self.confirm_window_ms, 50.0, 5000.0);
+        problems.range(&key(key_prefix, "confirm_min_rise_n"), self.confirm_min_rise_n, 0.0, 100.0);
     }
 }
 
@@ -123,6 +148,32 @@ pub fn refine_onset(history: &KinematicHistory, from_ns: u64, p: &OnsetParams) -
     let residual_var = ((sse_const - reduction) / dof).max(1e-12);
     let significance = reduction / residual_var;
     (significance >= p.min_significance).then_some(RefinedOnset { onset_ns, significance })
+}
+
+/// ‖mean F_PSM over the newest `min_segment_ms` − mean F_PSM over the `min_segment_ms` before
+/// `onset_ns`‖: how much the robot's effort rose since a change point. `None` when either span
+/// holds no sample. Hot-path safe: no allocation, O(span).
+pub fn effort_rise_n(history: &KinematicHistory, onset_ns: u64, p: &OnsetParams) -> Option<f64> {
+    let span_ns = (p.min_segment_ms * 1e6) as u64;
+    let mean = |from_ns: u64, to_ns: u64| -> Option<[f64; 3]> {
+        let (mut sum, mut n) = ([0.0f64; 3], 0usize);
+        for i in history.lower_bound(from_ns)..history.len() {
+            let s = history.get(i)?;
+            if s.sample_ns > to_ns {
+                break;
+            }
+            for a in 0..3 {
+                sum[a] += s.f_psm_n[a];
+            }
+            n += 1;
+        }
+        (n > 0).then(|| sum.map(|x| x / n as f64))
+    };
+    let newest_ns = history.latest()?.sample_ns;
+    let before = mean(onset_ns.saturating_sub(span_ns), onset_ns)?;
+    let after = mean(newest_ns.saturating_sub(span_ns), newest_ns)?;
+    let d: [f64; 3] = std::array::from_fn(|a| after[a] - before[a]);
+    Some((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt())
 }
 
 #[cfg(test)]
