@@ -162,8 +162,8 @@ pub fn effort_rise_n(history: &KinematicHistory, onset_ns: u64, p: &OnsetParams)
             if s.sample_ns > to_ns {
                 break;
             }
-            for a in 0..3 {
-                sum[a] += s.f_psm_n[a];
+            for (acc, f) in sum.iter_mut().zip(s.f_psm_n) {
+                *acc += f;
             }
             n += 1;
         }
