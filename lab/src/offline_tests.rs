@@ -77,12 +77,14 @@ pub(crate) fn kin(t_ns: u64, p: [f64; 3], p_des: [f64; 3], f_psm: [f64; 3]) -> K
     }
 }
 
+/// A vision estimate; a NaN `probability` is an invalid contact estimate (no `CONTACT_VALID`), as
+/// vision-inference publishes a frame it cannot judge.
 pub(crate) fn vision(seq: u64, capture_ns: u64, probability: f64, position: Option<[f64; 3]>) -> VisionEstimate {
     let mut v = VisionEstimate {
         frame_seq: seq,
         frame_capture_ns: capture_ns,
-        contact_probability: probability as f32,
-        flags: vision_flags::CONTACT_VALID,
+        contact_probability: if probability.is_nan() { 0.0 } else { probability as f32 },
+        flags: if probability.is_nan() { 0 } else { vision_flags::CONTACT_VALID },
         ..Default::default()
     };
     if let Some(p) = position {
@@ -214,6 +216,50 @@ fn an_early_vision_onset_waits_for_the_effort_and_starts_at_its_change_point() {
         "confirmed {} ms after the touch",
         (confirmed_at_ns - ONSET_NS) / MS
     );
+}
+
+#[test]
+fn a_loaded_contact_is_held_over_invalid_frames_and_an_unloaded_one_is_released() {
+    // 600 ms of frames the classifier cannot judge, in the middle of the press (longer than
+    // vision_stale_ms, shorter than hold_invalid_ms).
+    let (from, to) = (1200 * MS, 1800 * MS);
+    let observe = |demo: &DemoSeries| {
+        let invalid = |i: usize| (from..to).contains(&demo.frames[i].capture_ns);
+        let (mut held, mut stale, mut onsets, mut was_in, mut force_in_gap) = (0, 0, 0, false, 0.0f64);
+        run(
+            &EstimatorParams::default(),
+            demo,
+            40 * MS,
+            |i, p| if invalid(i) { f64::NAN } else { p },
+            u64::MAX,
+            |o| {
+                held += usize::from(o.faults & fault_flags::CONTACT_HELD != 0);
+                stale += usize::from(o.faults & fault_flags::VISION_STALE != 0);
+                let now_in = o.vision_contact == ContactCode::InContact;
+                onsets += usize::from(now_in && !was_in);
+                was_in = now_in;
+                if (from + 300 * MS..to).contains(&o.now_ns) {
+                    let f = o.force_of(Method::CvKpsm);
+                    force_in_gap = force_in_gap.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+                }
+            },
+        );
+        (held, stale, onsets, force_in_gap)
+    };
+    // The effort shows the load: held, no stale fault, one contact, force throughout.
+    let (held, stale, onsets, force) = observe(&sim_demo(5, 0.02));
+    assert!(held > 300 && stale == 0, "held {held} ticks, stale {stale}");
+    assert_eq!(onsets, 1, "the contact was released and began again");
+    assert!(force > 0.2, "force in the gap {force} N");
+    // The effort shows no load (F_PSM flat after the onset): released as stale, as before.
+    let mut flat = sim_demo(5, 0.02);
+    for (i, f) in flat.f_psm_n.iter_mut().enumerate() {
+        if flat.sample_ns[i] >= from - 100 * MS {
+            *f = [0.0; 3];
+        }
+    }
+    let (held, stale, _, _) = observe(&flat);
+    assert!(held == 0 && stale > 0, "held {held} ticks, stale {stale}");
 }
 
 #[test]

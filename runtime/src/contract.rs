@@ -269,12 +269,16 @@ pub mod fault_flags {
     /// contact (it left its plausible range: back to the prior stiffness; or its force exceeded
     /// the bound set by F_PSM's rise since the onset: limited to it).
     pub const STIFFNESS_FALLBACK: u32 = 1 << 12;
+    /// Information, not a fault: vision frames arrive but their contact estimates are invalid
+    /// (the classifier cannot judge them), and the robot's effort still shows the load, so the
+    /// current contact is held (bounded by `onset.hold_invalid_ms`) instead of released.
+    pub const CONTACT_HELD: u32 = 1 << 13;
     /// Liveness faults: a producer is gone, never merely late; these take the fast fault fade.
     pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;
     /// Bits that describe the output or the inputs but are no reason to fade.
-    pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED | STIFFNESS_FALLBACK;
+    pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED | STIFFNESS_FALLBACK | CONTACT_HELD;
     /// Every bit with its name (the constant's), for recordings' schema and status lines.
-    pub const NAMES: [(u32, &str); 13] = [
+    pub const NAMES: [(u32, &str); 14] = [
         (VISION_STALE, "VISION_STALE"),
         (KINEMATICS_STALE, "KINEMATICS_STALE"),
         (NON_FINITE_INPUT, "NON_FINITE_INPUT"),
@@ -288,6 +292,7 @@ pub mod fault_flags {
         (VISION_DEAD, "VISION_DEAD"),
         (KINEMATICS_BRIDGED, "KINEMATICS_BRIDGED"),
         (STIFFNESS_FALLBACK, "STIFFNESS_FALLBACK"),
+        (CONTACT_HELD, "CONTACT_HELD"),
     ];
 
     /// The names of the set bits, `|`-separated (`-` when none).

@@ -389,6 +389,7 @@ fn display_example_c_header_mirrors_the_contract() {
         ("VISION_DEAD", fault_flags::VISION_DEAD),
         ("KINEMATICS_BRIDGED", fault_flags::KINEMATICS_BRIDGED),
         ("STIFFNESS_FALLBACK", fault_flags::STIFFNESS_FALLBACK),
+        ("CONTACT_HELD", fault_flags::CONTACT_HELD),
         ("WATCHDOG_ZEROED", display_faults::WATCHDOG_ZEROED),
         ("SATURATED", display_faults::SATURATED),
         ("NON_FINITE_FORCE", display_faults::NON_FINITE_FORCE),

@@ -79,7 +79,7 @@ impl Method {
     pub fn fault_mask(self) -> u32 {
         use fault_flags::*;
         let kin = KINEMATICS_STALE | NO_KINEMATICS_YET | NON_FINITE_INPUT | KINEMATICS_DEAD | KINEMATICS_BRIDGED;
-        let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT | CAMERA_DEAD | VISION_DEAD;
+        let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT | CAMERA_DEAD | VISION_DEAD | CONTACT_HELD;
         match self {
             Method::FPsm | Method::PosDiff | Method::CfsKfs => kin,
             Method::CvKfs | Method::CvKpsm => kin | vision,
@@ -759,6 +759,21 @@ impl Estimator {
         }
     }
 
+    /// No valid contact estimate since `last_valid_ns`, but the stream is alive (frames keep
+    /// arriving, invalid), the contact is confirmed, F_PSM still shows the load, and the hold
+    /// is within `hold_invalid_ms`: hold the contact (`OnsetParams::hold_invalid_ms`).
+    fn contact_held_by_effort(&self, now_ns: u64, last_valid_ns: u64) -> bool {
+        let stream_alive =
+            self.latest_frame.is_some_and(|f| now_ns.saturating_sub(f.capture_ns) <= self.vision_stale_ns);
+        let effort_now = self.history.latest().is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID != 0);
+        stream_alive
+            && effort_now
+            && self.vision_confirmed
+            && self.vision.tracker.in_contact()
+            && now_ns.saturating_sub(last_valid_ns) <= ms_to_ns(self.onset.hold_invalid_ms)
+            && self.effort_rose_since(self.vision.tracker.onset_ns())
+    }
+
     /// F_PSM rose at least `confirm_min_rise_n` since `onset_ns`.
     fn effort_rose_since(&self, onset_ns: u64) -> bool {
         effort_rise_n(&self.history, onset_ns, &self.onset).is_some_and(|r| r >= self.onset.confirm_min_rise_n)
@@ -791,8 +806,12 @@ impl Estimator {
         match self.last_contact_frame_ns {
             None => faults |= fault_flags::NO_VISION_YET,
             Some(t) if now_ns.saturating_sub(t) > self.vision_stale_ns => {
-                faults |= fault_flags::VISION_STALE;
-                self.vision.tracker.force_release(now_ns);
+                if self.contact_held_by_effort(now_ns, t) {
+                    faults |= fault_flags::CONTACT_HELD;
+                } else {
+                    faults |= fault_flags::VISION_STALE;
+                    self.vision.tracker.force_release(now_ns);
+                }
             }
             Some(_) => {}
         }

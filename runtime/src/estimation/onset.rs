@@ -45,6 +45,12 @@ pub struct OnsetParams {
     /// hundreds of samples, free-motion dynamics correlate with position well enough to be
     /// "significant".
     pub confirm_min_rise_n: f64,
+    /// A confirmed contact whose frames keep arriving but cannot be judged (invalid contact
+    /// estimates: low keypoint confidence) is held, instead of released as stale after
+    /// `vision_stale_ms`, while F_PSM stays `confirm_min_rise_n` above its level at the onset,
+    /// for at most this long since the last valid estimate (0: never held). The command
+    /// carries `CONTACT_HELD`.
+    pub hold_invalid_ms: f64,
 }
 
 impl Default for OnsetParams {
@@ -57,6 +63,7 @@ impl Default for OnsetParams {
             confirm_from_effort: true,
             confirm_window_ms: 300.0,
             confirm_min_rise_n: 0.2,
+            hold_invalid_ms: 1000.0,
         }
     }
 }
@@ -69,6 +76,7 @@ impl OnsetParams {
         problems.range(&key(key_prefix, "min_significance"), self.min_significance, 0.0, 1e9);
         problems.range(&key(key_prefix, "confirm_window_ms"), self.confirm_window_ms, 50.0, 5000.0);
         problems.range(&key(key_prefix, "confirm_min_rise_n"), self.confirm_min_rise_n, 0.0, 100.0);
+        problems.range(&key(key_prefix, "hold_invalid_ms"), self.hold_invalid_ms, 0.0, 10_000.0);
     }
 }
 
