@@ -206,7 +206,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             subscriber_cpu: prio.map(|_| cpus - 1),
         };
         let exe_owned = exe.to_owned();
-        let (_wakeup_latency, note) = lateness::hold_wakeup_latency(cpu_dma_latency_us);
+        let (_wakeup_latency, note) = crate::hold_wakeup_latency(cpu_dma_latency_us);
         let (mut handoff, refused) = lateness::on_measuring_thread(prio.map(|_| 0), prio, move || {
             handoff::run(&handoff_plan, &exe_owned, |_| {})
         })?;
@@ -240,7 +240,7 @@ pub fn run(args: &BenchArgs, exe: &Path) -> anyhow::Result<i32> {
             duration: Duration::from_secs_f64(mode.fanout_s),
             realtime_priority: prio,
         };
-        let (_wakeup_latency, note) = lateness::hold_wakeup_latency(cpu_dma_latency_us);
+        let (_wakeup_latency, note) = crate::hold_wakeup_latency(cpu_dma_latency_us);
         let mut fanout = fanout::run(&fanout_plan, exe, tick)?;
         fanout.notes.push(note);
         report.sections.push(fanout);

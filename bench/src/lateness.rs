@@ -246,28 +246,6 @@ impl Drop for VisionLoad {
     }
 }
 
-/// Holds `/dev/cpu_dma_latency` at the config's `force.cpu_dma_latency_us` (the rig's setting)
-/// while a measuring part runs, so the bench measures the machine as the live force loop sees it;
-/// returns the hold (released on drop) and a note for the section saying what was held.
-pub fn hold_wakeup_latency(
-    cpu_dma_latency_us: Option<u32>,
-) -> (Option<haptics_runtime::lifecycle::CpuLatencyHold>, String) {
-    match cpu_dma_latency_us {
-        Some(us) => match haptics_runtime::lifecycle::hold_cpu_dma_latency(us) {
-            Ok(hold) => {
-                (Some(hold), format!("/dev/cpu_dma_latency held at {us} µs for this part (force.cpu_dma_latency_us)."))
-            }
-            Err(refused) => (None, format!("{refused}: this part ran with the CPUs' idle states as they are.")),
-        },
-        None => (
-            None,
-            "/dev/cpu_dma_latency not held (no force.cpu_dma_latency_us in the config): idle CPUs may halt; \
-             cyclictest runs with --laptop so it does not set it either."
-                .into(),
-        ),
-    }
-}
-
 pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::Result<(Section, Vec<String>)> {
     let mut section = Section::new(
         "lateness",
@@ -290,7 +268,7 @@ pub fn run(plan: &Plan, exe: &Path, mut progress: impl FnMut(&str)) -> anyhow::R
     if !have_cyclictest {
         section.notes.push("cyclictest is not installed (apt package rt-tests): its rows are missing.".into());
     }
-    let (_wakeup_latency, note) = hold_wakeup_latency(plan.cpu_dma_latency_us);
+    let (_wakeup_latency, note) = crate::hold_wakeup_latency(plan.cpu_dma_latency_us);
     section.notes.push(note);
     let mut loads = vec![IDLE];
     if let Some(config) = &plan.vision_config {

@@ -94,3 +94,25 @@ pub fn print_table(title: &str, rows: &[&Series], baseline: Option<&str>) {
         println!("(ratios against `{b}`, measured in this run)");
     }
 }
+
+/// Holds `/dev/cpu_dma_latency` at the config's `force.cpu_dma_latency_us` (the rig's setting)
+/// while a measuring part runs, so the bench measures the machine as the live force loop sees it;
+/// returns the hold (released on drop) and a note for the section saying what was held.
+pub fn hold_wakeup_latency(
+    cpu_dma_latency_us: Option<u32>,
+) -> (Option<haptics_runtime::lifecycle::CpuLatencyHold>, String) {
+    match cpu_dma_latency_us {
+        Some(us) => match haptics_runtime::lifecycle::hold_cpu_dma_latency(us) {
+            Ok(hold) => {
+                (Some(hold), format!("/dev/cpu_dma_latency held at {us} µs for this part (force.cpu_dma_latency_us)."))
+            }
+            Err(refused) => (None, format!("{refused}: this part ran with the CPUs' idle states as they are.")),
+        },
+        None => (
+            None,
+            "/dev/cpu_dma_latency not held (no force.cpu_dma_latency_us in the config): idle CPUs may halt; \
+             cyclictest runs with --laptop so it does not set it either."
+                .into(),
+        ),
+    }
+}

@@ -724,9 +724,12 @@ impl Estimator {
     /// Whether a vision onset can wait for the effort's confirmation: enabled, re-dating on, and
     /// the robot reports its effort (a robot without one could never confirm).
     fn can_confirm_from_effort(&self) -> bool {
-        self.onset.confirm_from_effort
-            && self.onset.refine_from_kinematics
-            && self.history.latest().is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID != 0)
+        self.onset.confirm_from_effort && self.onset.refine_from_kinematics && self.latest_has_effort()
+    }
+
+    /// The newest kinematic sample carries the robot's effort estimate.
+    fn latest_has_effort(&self) -> bool {
+        self.history.latest().is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID != 0)
     }
 
     /// References of a vision contact that began (or was confirmed) at `onset_ns`.
@@ -765,9 +768,8 @@ impl Estimator {
     fn contact_held_by_effort(&self, now_ns: u64, last_valid_ns: u64) -> bool {
         let stream_alive =
             self.latest_frame.is_some_and(|f| now_ns.saturating_sub(f.capture_ns) <= self.vision_stale_ns);
-        let effort_now = self.history.latest().is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID != 0);
         stream_alive
-            && effort_now
+            && self.latest_has_effort()
             && self.vision_confirmed
             && self.vision.tracker.in_contact()
             && now_ns.saturating_sub(last_valid_ns) <= ms_to_ns(self.onset.hold_invalid_ms)
