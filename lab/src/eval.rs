@@ -979,7 +979,7 @@ fn mode_notes(plan: &EvalPlan, args: &EvalArgs, s: &Summary) -> (Vec<String>, Ve
             "Vision contact: C_V-* use the contact model's probability > {CONTACT_THRESHOLD} on twin frames rendered at {:.0} Hz (frame stride {stride}, the last estimate held in between); invalid (low-confidence) frames count as no contact.",
             30.0 / stride as f64
         ));
-        notes.push("FullVision uses the LEARNED normalised position of the position model (invalid frames: the last valid estimate held).".to_owned());
+        notes.push("FullVision uses the vision pipeline's published normalised position ([vision.position] source; invalid frames: the last valid estimate held).".to_owned());
     }
     let mut offline_notes = notes.clone();
     offline_notes.push("Paper protocol: k (and PosDiff d, e; FullVision scale) fitted per demonstration over the whole demonstration (not causal).".to_owned());

@@ -324,6 +324,8 @@ pub struct VisionConfig {
     pub contact_filter: crate::vision_config::ContactFilterConfig,
     /// `[vision.position]`: learned or triangulated normalised position.
     pub position: crate::vision_config::PositionConfig,
+    /// `[vision.contact_geometry]`: no contact onset while the tip is above the tissue.
+    pub contact_geometry: crate::vision_config::ContactGeometryConfig,
 }
 
 impl Default for VisionConfig {
@@ -340,6 +342,7 @@ impl Default for VisionConfig {
             roi: None,
             contact_filter: Default::default(),
             position: Default::default(),
+            contact_geometry: Default::default(),
         }
     }
 }
@@ -650,6 +653,7 @@ impl VisionConfig {
         self.onnxruntime.validate(p);
         self.contact_filter.validate(p);
         self.position.validate(p);
+        self.contact_geometry.validate(p);
         if self.position.source == crate::vision_config::PositionSource::Triangulation
             && self.models.keypoints.is_none()
         {

@@ -273,9 +273,82 @@ pub struct PositionConfig {
     pub box_min_m: [f64; 3],
     #[serde(deserialize_with = "crate::validate::exact")]
     pub box_max_m: [f64; 3],
+    /// Triangulation with `widen_to_session`: the box is offsets from the session's first
+    /// position (where a demonstration starts), not base-frame coordinates.
+    pub box_relative_to_start: bool,
     /// The stereo calibration; absent with the twin as the world: the scenario's viewpoint of
     /// each demonstration.
     pub calibration: Option<StereoCalibrationConfig>,
+    /// Triangulation: widen the box to the extremes of the tip seen in the session
+    /// ([`crate::vision::stereo::SessionRange`]); false: the box alone.
+    pub widen_to_session: bool,
+    /// The session's extremes are of the per-axis median over this many frames.
+    pub session_median_frames: usize,
+    /// Triangulation: each keypoint's right-view point refined by window matching.
+    pub matching: MatchingConfig,
+}
+
+/// `[vision.contact_geometry]`: the tip's height above the tissue from stereo
+/// ([`crate::vision::clearance`]) vetoes contact onsets.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactGeometryConfig {
+    pub enabled: bool,
+    /// While no contact is held, a frame whose tip is higher than this above the tissue (m) is
+    /// published as no contact.
+    pub free_height_m: f64,
+}
+
+impl Default for ContactGeometryConfig {
+    fn default() -> Self {
+        Self { enabled: false, free_height_m: 0.004 }
+    }
+}
+
+impl ContactGeometryConfig {
+    /// The veto's height; None when disabled.
+    pub fn free_height_m(&self) -> Option<f64> {
+        self.enabled.then_some(self.free_height_m)
+    }
+
+    pub fn validate(&self, p: &mut Problems) {
+        p.range("vision.contact_geometry.free_height_m", self.free_height_m, 0.0, 0.1);
+    }
+}
+
+/// `[vision.position.matching]`: sub-pixel stereo correspondence for the triangulated keypoints
+/// ([`crate::vision::stereo_match`]).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MatchingConfig {
+    pub enabled: bool,
+    pub half_window_px: usize,
+    pub search_px: usize,
+    pub min_correlation: f64,
+}
+
+impl Default for MatchingConfig {
+    fn default() -> Self {
+        Self { enabled: true, half_window_px: 12, search_px: 8, min_correlation: 0.8 }
+    }
+}
+
+impl MatchingConfig {
+    /// The matcher's parameters; None when disabled.
+    pub fn params(&self) -> Option<crate::vision::stereo_match::MatchParams> {
+        self.enabled.then_some(crate::vision::stereo_match::MatchParams {
+            half_window_px: self.half_window_px,
+            search_px: self.search_px,
+            min_correlation: self.min_correlation,
+        })
+    }
+
+    fn validate(&self, p: &mut Problems) {
+        let key = "vision.position.matching";
+        p.count(&format!("{key}.half_window_px"), self.half_window_px as u64, 1, 64);
+        p.count(&format!("{key}.search_px"), self.search_px as u64, 1, 64);
+        p.range(&format!("{key}.min_correlation"), self.min_correlation, -1.0, 1.0);
+    }
 }
 
 impl Default for PositionConfig {
@@ -285,6 +358,10 @@ impl Default for PositionConfig {
             box_min_m: [-0.02, -0.02, -0.14],
             box_max_m: [0.02, 0.02, -0.1],
             calibration: None,
+            box_relative_to_start: false,
+            widen_to_session: true,
+            session_median_frames: 5,
+            matching: MatchingConfig::default(),
         }
     }
 }
@@ -299,6 +376,13 @@ impl PositionConfig {
         for i in 0..3 {
             p.ordered(&format!("{key}.box_min_m[{i}]..box_max_m[{i}]"), self.box_min_m[i], self.box_max_m[i]);
         }
+        p.count(
+            &format!("{key}.session_median_frames"),
+            self.session_median_frames as u64,
+            1,
+            crate::vision::stereo::MAX_SESSION_MEDIAN_FRAMES as u64,
+        );
+        self.matching.validate(p);
         if let Some(c) = &self.calibration {
             c.left.validate(&format!("{key}.calibration.left"), p);
             c.right.validate(&format!("{key}.calibration.right"), p);
@@ -333,6 +417,13 @@ mod tests {
         assert!(p.iter().any(|m| m.contains("vision.contact_filter.max_evidence")), "{p:?}");
         let p = problems("[vision.position]\nbox_min_m = [0.0, 0.0, 0.0]\nbox_max_m = [1.0, 0.0, 1.0]\n");
         assert!(p.iter().any(|m| m.contains("box_min_m[1]")), "{p:?}");
+        let p = problems("[vision.contact_geometry]\nfree_height_m = nan\n");
+        assert!(p.iter().any(|m| m.contains("vision.contact_geometry.free_height_m")), "{p:?}");
+        let p = problems("[vision.position]\nsession_median_frames = 0\n");
+        assert!(p.iter().any(|m| m.contains("vision.position.session_median_frames")), "{p:?}");
+        let p = problems("[vision.position.matching]\nhalf_window_px = 0\nmin_correlation = 2.0\n");
+        assert!(p.iter().any(|m| m.contains("vision.position.matching.half_window_px")), "{p:?}");
+        assert!(p.iter().any(|m| m.contains("vision.position.matching.min_correlation")), "{p:?}");
         let p = problems("[vision.position]\nsource = \"triangulation\"\n");
         assert!(p.iter().any(|m| m.contains("vision.position.source")), "{p:?}");
         let view = "{ centre_m = [0.0, 0.0, 0.0], rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0], focal_px = [700.0, 700.0], principal_px = [480.0, 270.0] }";

@@ -202,7 +202,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                     height: header.height_px as usize,
                     row_stride: header.row_stride_bytes as usize,
                 };
-                let outcome = p.process(&view(left), &view(right), &clock::now_ns, &mut estimate);
+                let views = vision::StereoViews { left: view(left), right: view(right) };
+                let outcome = p.process(&views.left, &views.right, &clock::now_ns, &mut estimate);
                 match outcome {
                     Ok(outcome) => {
                         contact_low += outcome.contact_low_confidence as u64;
@@ -238,7 +239,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                 // The contact filter and the triangulated position (also on a failed frame: time
                 // advances in the filter, nothing becomes valid).
                 let calibration = calibrations.get(estimate.demo_id);
-                post.apply(&mut estimate, calibration);
+                post.apply(&mut estimate, calibration, Some(views));
             }
             match config.vision.contact_source {
                 ContactSource::Model => {}

@@ -133,7 +133,7 @@ fn vision_tables(vs: &VisionSummary, name: &str, plan: &EvalPlan) -> [Table; 2] 
             title: format!("Table 2 — normalised position RMSE, {name} test set (mean ± std over demonstrations)"),
             columns: strings(["source", "overall", "X", "Y", "Z"]),
             rows: vec![
-                std::iter::once("this run (position model)".to_owned())
+                std::iter::once("this run (published position)".to_owned())
                     .chain(vs.position.iter().map(|m| pm(*m, 3)))
                     .collect(),
                 std::iter::once(format!("paper FCN, {dataset}")).chain(fcn.iter().map(f)).collect(),

@@ -66,6 +66,9 @@ pub struct VisionWorker {
     frame: Vec<u8>,
     /// The demonstration of the last frame: a new one starts the `[vision.roi]` tracking over.
     last_demo: Option<u32>,
+    /// The live normalisation of the triangulated tip (`[vision.position]`), whatever the
+    /// published source.
+    session: Option<vision::stereo::SessionRange>,
     box_: vision::stereo::PositionBox,
 }
 
@@ -83,6 +86,8 @@ pub struct FrameVision {
     /// The triangulated tip (base frame, m) and its box-normalised value.
     pub tip_m: Option<[f64; 3]>,
     pub position_triangulated: Option<[f64; 3]>,
+    /// The tip's height above the tissue from stereo (m).
+    pub tip_height_m: Option<f64>,
     /// The pipeline returned an error (nothing valid).
     pub failed: bool,
     /// Measured render (the camera's part) + pipeline time of this frame: its capture →
@@ -102,6 +107,13 @@ impl VisionWorker {
             post,
             renderers: HashMap::new(),
             frame: vec![0; STEREO_FRAME_BYTES],
+            session: v.position.widen_to_session.then(|| {
+                vision::stereo::SessionRange::new(
+                    v.position.position_box(),
+                    v.position.box_relative_to_start,
+                    v.position.session_median_frames,
+                )
+            }),
             box_: v.position.position_box(),
             last_demo: None,
         })
@@ -120,6 +132,9 @@ impl VisionWorker {
         let vp = sim.demo().viewpoint;
         if self.last_demo.replace(sim.demo().id) != Some(sim.demo().id) {
             self.pipeline.reset_region_of_interest();
+            if let Some(r) = self.session.as_mut() {
+                r.reset();
+            }
         }
         let (renderer, calibration) = match self.renderers.entry(vp) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
@@ -139,7 +154,8 @@ impl VisionWorker {
         let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
         let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
         let mut est = VisionEstimate { frame_capture_ns: capture_ns, demo_id: sim.demo().id, ..Default::default() };
-        let failed = match self.pipeline.process(&view(l), &view(r), &haptics_runtime::clock::now_ns, &mut est) {
+        let views = vision::StereoViews { left: view(l), right: view(r) };
+        let failed = match self.pipeline.process(&views.left, &views.right, &haptics_runtime::clock::now_ns, &mut est) {
             Ok(_) => false,
             Err(_) => {
                 // As the service: a failed frame is published with nothing valid.
@@ -148,14 +164,18 @@ impl VisionWorker {
                 true
             }
         };
-        let raw = self.post.apply(&mut est, Some(calibration));
+        let raw = self.post.apply(&mut est, Some(calibration), Some(views));
         let out = FrameVision {
             contact: est.has(vision_flags::CONTACT_VALID).then_some(est.contact_probability as f64),
             position: est.has(vision_flags::POSITION_VALID).then(|| est.normalised_position.map(f64::from)),
             contact_raw: raw.contact_probability,
             position_model: raw.model_position,
             tip_m: raw.tip_m,
-            position_triangulated: raw.tip_m.map(|t| self.box_.normalise(t)),
+            position_triangulated: raw.tip_m.map(|t| match self.session.as_mut() {
+                Some(r) => r.normalise(t),
+                None => self.box_.normalise(t),
+            }),
+            tip_height_m: raw.tip_height_m,
             failed,
             latency_ns: 0,
         };
@@ -185,6 +205,7 @@ pub struct FrameRow {
     pub contact: Option<f64>,
     pub tip_true_m: [f64; 3],
     pub tip_m: Option<[f64; 3]>,
+    pub tip_height_m: Option<f64>,
 }
 
 /// Estimates and the truth at the same frames.
@@ -278,6 +299,7 @@ impl DemoVision {
             contact: out.contact,
             tip_true_m,
             tip_m: out.tip_m,
+            tip_height_m: out.tip_height_m,
         });
     }
 
@@ -365,7 +387,7 @@ pub fn summarise(demos: &[&DemoVision]) -> VisionSummary {
         position_rows: [
             ("published (configured source)", configured),
             ("position model", position_row(demos, |d| d.by_model.rmse())),
-            ("triangulation, live box", position_row(demos, |d| d.by_triangulation.rmse())),
+            ("triangulation, live", position_row(demos, |d| d.by_triangulation.rmse())),
             ("triangulation, per-demo min-max", position_row(demos, DemoVision::triangulation_offline)),
         ],
         render_ms: per_frame_ms(timing.render_ns),
@@ -378,7 +400,7 @@ pub fn summarise(demos: &[&DemoVision]) -> VisionSummary {
 pub fn write_frames_csv(path: &Path, demos: &[(u32, &DemoVision)]) -> anyhow::Result<()> {
     use std::fmt::Write as _;
     let mut out = String::from(
-        "demo,seen_viewpoint,capture_ns,truth_contact,p_raw,p_filtered,tip_true_x_m,tip_true_y_m,tip_true_z_m,tip_x_m,tip_y_m,tip_z_m\n",
+        "demo,seen_viewpoint,capture_ns,truth_contact,p_raw,p_filtered,tip_true_x_m,tip_true_y_m,tip_true_z_m,tip_x_m,tip_y_m,tip_z_m,tip_height_m\n",
     );
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
     for (id, d) in demos {
@@ -386,7 +408,7 @@ pub fn write_frames_csv(path: &Path, demos: &[(u32, &DemoVision)]) -> anyhow::Re
             let t = r.tip_m.map(|t| t.map(Some)).unwrap_or([None; 3]);
             let _ = writeln!(
                 out,
-                "{id},{},{},{},{},{},{:.6},{:.6},{:.6},{},{},{}",
+                "{id},{},{},{},{},{},{:.6},{:.6},{:.6},{},{},{},{}",
                 u8::from(d.seen_viewpoint),
                 r.capture_ns,
                 u8::from(r.truth),
@@ -398,6 +420,7 @@ pub fn write_frames_csv(path: &Path, demos: &[(u32, &DemoVision)]) -> anyhow::Re
                 opt(t[0]),
                 opt(t[1]),
                 opt(t[2]),
+                opt(r.tip_height_m),
             );
         }
     }
@@ -471,7 +494,14 @@ pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, confi
     println!("\nTable 2 — normalised position RMSE, {suite} test set (mean ± std over demonstrations)");
     println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "overall", "X", "Y", "Z");
     let p = &s.position;
-    println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run (position model)", pm(p[0]), pm(p[1]), pm(p[2]), pm(p[3]));
+    println!(
+        "{:<38} {:>15} {:>15} {:>15} {:>15}",
+        "this run (published position)",
+        pm(p[0]),
+        pm(p[1]),
+        pm(p[2]),
+        pm(p[3])
+    );
     let with_position = p[0].map_or(0, |m| m.n);
     if with_position < s.demos {
         println!(

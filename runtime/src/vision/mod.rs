@@ -13,6 +13,7 @@
 //! [`setup`] turns `[vision]` config into the model descriptions [`crate::inference`] checks
 //! files against and the [`pipeline::PipelineParams`].
 
+pub mod clearance;
 pub mod contact_filter;
 pub mod decode;
 pub mod model;
@@ -21,6 +22,7 @@ pub mod postprocess;
 pub mod preprocess;
 pub mod roi;
 pub mod stereo;
+pub mod stereo_match;
 
 use crate::config::{ContactActivation, NormalisationConfig, VisionConfig};
 use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX, KEYPOINTS_PER_VIEW, STEREO_KEYPOINTS};
@@ -29,7 +31,7 @@ use pipeline::{ContactStage, KeypointStage, PipelineParams};
 use preprocess::Normalisation;
 
 pub use pipeline::{FrameOutcome, Model, Pipeline, PipelineError};
-pub use postprocess::{PostProcess, RawValues};
+pub use postprocess::{PostProcess, RawValues, StereoViews};
 pub use preprocess::View;
 
 /// A model to load: its description, intra-op threads and ONNX Runtime session options.
@@ -142,10 +144,18 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
 
 /// The steps after the models for a (validated) `[vision]` config.
 pub fn postprocess(v: &VisionConfig) -> PostProcess {
+    let p = &v.position;
+    let position = postprocess::PositionSettings {
+        triangulate: p.source == crate::vision_config::PositionSource::Triangulation,
+        position_box: p.position_box(),
+        session_median_frames: p.widen_to_session.then_some(p.session_median_frames),
+        box_relative_to_start: p.box_relative_to_start,
+        matching: p.matching.params(),
+    };
     PostProcess::new(
         v.contact_filter.params(),
-        v.position.source == crate::vision_config::PositionSource::Triangulation,
-        v.position.position_box(),
+        position,
         v.min_keypoint_score as f32,
+        v.contact_geometry.free_height_m(),
     )
 }

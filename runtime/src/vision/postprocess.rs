@@ -1,11 +1,21 @@
 //! The per-frame steps after the models, in the vision service and in `haptics eval` alike:
 //! the contact filter over the classifier's probability and, with `[vision.position] source =
-//! "triangulation"`, the triangulated, box-normalised tip in place of the learned position.
-//! Pure; no allocation.
+//! "triangulation"`, the triangulated tip (its keypoints' right-view points refined by window
+//! matching, [`super::stereo_match`]), normalised by the box widened to the session's extremes,
+//! in place of the learned position. Pure; no allocation per frame.
 
 use super::contact_filter::{ContactFilter, ContactFilterParams};
-use super::stereo::{PositionBox, StereoCalibration};
+use super::preprocess::View;
+use super::stereo::{PositionBox, SessionRange, StereoCalibration};
+use super::stereo_match::{MatchParams, StereoMatcher, match_tip_keypoints};
 use crate::contract::{VisionEstimate, vision_flags};
+
+/// The probability at which a frame says contact (the eval's cut; the estimator's hysteresis
+/// band 0.4–0.6 is around it).
+const CONTACT_CUT: f32 = 0.5;
+
+/// The wrist pivot: with the tip, the tool's image axis.
+const PIVOT_KEYPOINT: usize = 3;
 
 /// What the configured sources replaced (for the eval's side-by-side scores).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -16,6 +26,35 @@ pub struct RawValues {
     pub model_position: Option<[f64; 3]>,
     /// The triangulated tip in the base frame (m), when a calibration was given.
     pub tip_m: Option<[f64; 3]>,
+    /// Of the tip's keypoints confident in both views, how many window matching refined and how
+    /// many kept their detected right-view point (no match).
+    pub keypoints_matched: u8,
+    pub keypoints_unmatched: u8,
+    /// The triangulated tip's height above the tissue (m, [`super::clearance`]), with window
+    /// matching and a confident pivot.
+    pub tip_height_m: Option<f64>,
+    /// `[vision.contact_geometry]` published this frame as no contact.
+    pub contact_vetoed: bool,
+}
+
+/// The stereo pair the estimate came from, for window matching.
+#[derive(Debug, Clone, Copy)]
+pub struct StereoViews<'a> {
+    pub left: View<'a>,
+    pub right: View<'a>,
+}
+
+/// How the published triangulated position is made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionSettings {
+    /// Publish the triangulated position (else the model's).
+    pub triangulate: bool,
+    pub position_box: PositionBox,
+    /// Slide and widen the box to the session's positions, medians over this many frames.
+    pub session_median_frames: Option<usize>,
+    /// The box is offsets from the session's first position.
+    pub box_relative_to_start: bool,
+    pub matching: Option<MatchParams>,
 }
 
 /// The filter's state and the position settings.
@@ -25,34 +64,62 @@ pub struct PostProcess {
     demo_id: Option<u32>,
     triangulate: bool,
     position_box: PositionBox,
+    session_range: Option<SessionRange>,
+    matcher: Option<StereoMatcher>,
     min_keypoint_score: f32,
+    /// `[vision.contact_geometry] free_height_m`.
+    free_height_m: Option<f64>,
+    /// The last published valid contact said contact (the veto acts only on onsets).
+    in_contact: bool,
 }
 
 impl PostProcess {
-    /// `triangulate`: publish the triangulated position (else the model's).
+    /// `free_height_m`: `[vision.contact_geometry]` (None: off).
     pub fn new(
         filter: Option<ContactFilterParams>,
-        triangulate: bool,
-        position_box: PositionBox,
+        position: PositionSettings,
         min_keypoint_score: f32,
+        free_height_m: Option<f64>,
     ) -> Self {
-        Self { filter: filter.map(ContactFilter::new), demo_id: None, triangulate, position_box, min_keypoint_score }
+        Self {
+            filter: filter.map(ContactFilter::new),
+            demo_id: None,
+            triangulate: position.triangulate,
+            position_box: position.position_box,
+            session_range: position
+                .session_median_frames
+                .map(|n| SessionRange::new(position.position_box, position.box_relative_to_start, n)),
+            matcher: position.matching.map(StereoMatcher::new),
+            min_keypoint_score,
+            free_height_m,
+            in_contact: false,
+        }
     }
 
     /// Applies the steps to an estimate the pipeline filled. A new `demo_id` (the twin's next
     /// demonstration, a new replay) restarts the filter. `calibration` is the current stereo
-    /// calibration (None: no triangulation; with `triangulate` the position is then invalid).
-    pub fn apply(&mut self, est: &mut VisionEstimate, calibration: Option<&StereoCalibration>) -> RawValues {
+    /// calibration (None: no triangulation; with `triangulate` the position is then invalid);
+    /// `views` the frame, for window matching (None: the detected keypoints are triangulated).
+    pub fn apply(
+        &mut self,
+        est: &mut VisionEstimate,
+        calibration: Option<&StereoCalibration>,
+        views: Option<StereoViews>,
+    ) -> RawValues {
         let mut raw = RawValues {
             contact_probability: est.has(vision_flags::CONTACT_VALID).then_some(est.contact_probability as f64),
             model_position: est.has(vision_flags::POSITION_VALID).then(|| est.normalised_position.map(f64::from)),
-            tip_m: None,
+            ..RawValues::default()
         };
         if self.demo_id != Some(est.demo_id) {
             self.demo_id = Some(est.demo_id);
             if let Some(f) = self.filter.as_mut() {
                 f.reset();
             }
+            if let Some(r) = self.session_range.as_mut() {
+                r.reset();
+            }
+            self.in_contact = false;
         }
         if let Some(f) = self.filter.as_mut() {
             match f.update(est.frame_capture_ns, raw.contact_probability) {
@@ -60,12 +127,43 @@ impl PostProcess {
                 None => est.flags &= !vision_flags::CONTACT_VALID,
             }
         }
-        raw.tip_m = calibration.and_then(|c| c.tip_m(&est.keypoints, self.min_keypoint_score));
+        if let Some(c) = calibration {
+            let keypoints = match (self.matcher.as_mut(), views) {
+                (Some(matcher), Some(v)) => {
+                    let m = match_tip_keypoints(matcher, c, &v.left, &v.right, &est.keypoints, self.min_keypoint_score);
+                    (raw.keypoints_matched, raw.keypoints_unmatched) = (m.matched, m.unmatched);
+                    m.keypoints
+                }
+                _ => est.keypoints,
+            };
+            raw.tip_m = c.tip_m(&keypoints, self.min_keypoint_score);
+            let pivot = keypoints[PIVOT_KEYPOINT];
+            if let (Some(tip), Some(matcher), Some(v)) = (raw.tip_m, self.matcher.as_mut(), views)
+                && pivot.score >= self.min_keypoint_score
+            {
+                let pivot_px = [f64::from(pivot.u_px), f64::from(pivot.v_px)];
+                raw.tip_height_m = super::clearance::tip_height_m(matcher, c, &v.left, &v.right, tip, pivot_px);
+            }
+        }
+        // The veto: a tool clearly above the tissue cannot start touching it, whatever the crop
+        // looks like (the classifier's errors on some camera poses). Only onsets: in a pull the
+        // tip is above the undeformed surface while in contact.
+        if est.has(vision_flags::CONTACT_VALID) {
+            let above = matches!((self.free_height_m, raw.tip_height_m), (Some(limit), Some(h)) if h > limit);
+            if !self.in_contact && above && est.contact_probability >= CONTACT_CUT {
+                est.contact_probability = 0.0;
+                raw.contact_vetoed = true;
+            }
+            self.in_contact = est.contact_probability >= CONTACT_CUT;
+        }
         if self.triangulate {
             est.flags &= !vision_flags::POSITION_VALID;
             est.normalised_position = [0.0; 3];
             if let Some(tip) = raw.tip_m {
-                let n = self.position_box.normalise(tip);
+                let n = match self.session_range.as_mut() {
+                    Some(r) => r.normalise(tip),
+                    None => self.position_box.normalise(tip),
+                };
                 if n.iter().all(|v| v.is_finite()) {
                     est.normalised_position = n.map(|v| v as f32);
                     est.flags |= vision_flags::POSITION_VALID;
@@ -96,20 +194,30 @@ mod tests {
 
     const BOX: PositionBox = PositionBox { min_m: [-0.01, -0.01, -0.01], max_m: [0.01, 0.01, 0.01] };
 
+    fn settings(triangulate: bool) -> PositionSettings {
+        PositionSettings {
+            triangulate,
+            position_box: BOX,
+            session_median_frames: Some(5),
+            box_relative_to_start: false,
+            matching: None,
+        }
+    }
+
     #[test]
     fn the_filter_restarts_at_a_new_demonstration() {
-        let mut post = PostProcess::new(Some(params()), false, BOX, 0.5);
+        let mut post = PostProcess::new(Some(params()), settings(false), 0.5, None);
         for i in 0..30 {
             let mut e = estimate(1, i * 33_333_333, 0.99);
-            post.apply(&mut e, None);
+            post.apply(&mut e, None, None);
         }
         // Mid-contact in demo 1, one low frame stays "in contact" …
         let mut e = estimate(1, 30 * 33_333_333, 0.2);
-        assert_eq!(post.apply(&mut e, None).contact_probability, Some(0.2f32 as f64));
+        assert_eq!(post.apply(&mut e, None, None).contact_probability, Some(0.2f32 as f64));
         assert!(e.contact_probability > 0.5);
         // … but the same frame opening demo 2 starts from the prior.
         let mut e = estimate(2, 0, 0.2);
-        post.apply(&mut e, None);
+        post.apply(&mut e, None, None);
         assert!(e.contact_probability < 0.5);
     }
 
@@ -130,9 +238,9 @@ mod tests {
             e.keypoints[k] = Keypoint { u_px: 498.0, v_px: 270.0, score: 0.9 };
             e.keypoints[8 + k] = Keypoint { u_px: 462.0, v_px: 270.0, score: 0.9 };
         }
-        let mut post = PostProcess::new(None, true, BOX, 0.5);
+        let mut post = PostProcess::new(None, settings(true), 0.5, None);
         let mut with_cal = e;
-        let raw = post.apply(&mut with_cal, Some(&cal));
+        let raw = post.apply(&mut with_cal, Some(&cal), None);
         assert_eq!(raw.model_position, Some([0.3f32 as f64; 3]));
         assert!(with_cal.has(vision_flags::POSITION_VALID));
         assert!(
@@ -141,7 +249,7 @@ mod tests {
             with_cal.normalised_position
         );
         let mut without = e;
-        post.apply(&mut without, None);
+        post.apply(&mut without, None, None);
         assert!(!without.has(vision_flags::POSITION_VALID));
     }
 }

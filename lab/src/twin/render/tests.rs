@@ -297,3 +297,88 @@ fn region_rendering_is_bit_identical_to_whole_frames() {
         }
     }
 }
+
+/// The runtime's stereo steps on rendered frames: window matching places the triangulated tip
+/// within 2 mm (9–11 mm without it) from right-view detections 3 px off,
+/// and the tip's height above the tissue comes out of the tissue windows around it.
+#[test]
+fn window_matching_and_the_tip_height_hold_on_rendered_frames() {
+    use haptics_runtime::vision::View;
+    use haptics_runtime::vision::clearance::tip_height_m;
+    use haptics_runtime::vision::stereo_match::{MatchParams, StereoMatcher, match_tip_keypoints};
+    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
+    r.prepare(SURFACE_Z_M).expect("background");
+    let cal = r.camera().calibration();
+    let mut matcher = StereoMatcher::new(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 });
+    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    for (height_m, dent_m) in [(0.012, 0.0), (0.006, 0.0), (0.003, 0.0), (0.0, 0.002), (0.0, 0.004)] {
+        let s = scene(height_m, dent_m, 0.2);
+        let frame = render(&mut r, &s);
+        let (lp, rp) = frame.split_at(VIEW_BYTES);
+        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let (left, right) = (view(lp), view(rp));
+        let exact = r.project(&s);
+        let mut detected = exact;
+        for k in &mut detected[KEYPOINTS_PER_VIEW..] {
+            k.u_px += 3.0;
+            k.v_px -= 2.0;
+        }
+        let m = match_tip_keypoints(&mut matcher, &cal, &left, &right, &detected, 0.5);
+        assert_eq!((m.matched, m.unmatched), (5, 0));
+        let err_mm = |kp| {
+            let t = cal.tip_m(kp, 0.5).expect("a tip");
+            (0..3).map(|i| (t[i] - s.tip_pos_m[i]).powi(2)).sum::<f64>().sqrt() * 1e3
+        };
+        let (before, after) = (err_mm(&detected), err_mm(&m.keypoints));
+        eprintln!("height {height_m}, dent {dent_m}: tip error {before:.2} → {after:.2} mm");
+        assert!(before > 5.0 && after < 2.0, "height {height_m}, dent {dent_m}: tip error {before:.2} → {after:.2} mm");
+        let pivot = [f64::from(exact[3].u_px), f64::from(exact[3].v_px)];
+        let got = tip_height_m(&mut matcher, &cal, &left, &right, s.tip_pos_m, pivot).expect("a tissue plane");
+        let truth = s.tip_pos_m[2] - SURFACE_Z_M;
+        assert!((got - truth).abs() < 0.0015, "height {truth:.4}: measured {got:.4}");
+    }
+}
+
+/// `[vision.contact_geometry]` on rendered frames: a confident contact estimate with the tool
+/// 12 mm above the tissue is published as no contact; at the surface it passes, and once in
+/// contact the tool lifted (a pull) keeps it.
+#[test]
+fn a_contact_onset_above_the_tissue_is_vetoed_but_a_held_contact_is_not() {
+    use haptics_runtime::contract::{VisionEstimate, vision_flags};
+    use haptics_runtime::vision::postprocess::PositionSettings;
+    use haptics_runtime::vision::stereo::PositionBox;
+    use haptics_runtime::vision::stereo_match::MatchParams;
+    use haptics_runtime::vision::{PostProcess, StereoViews, View};
+    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
+    r.prepare(SURFACE_Z_M).expect("background");
+    let cal = r.camera().calibration();
+    let settings = PositionSettings {
+        triangulate: true,
+        position_box: PositionBox { min_m: [-0.01, -0.01, -0.14], max_m: [0.01, 0.01, -0.11] },
+        session_median_frames: Some(5),
+        box_relative_to_start: false,
+        matching: Some(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 }),
+    };
+    let mut post = PostProcess::new(None, settings, 0.5, Some(0.004));
+    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    let mut published = |s: &SceneState, t: u64| {
+        let frame = render(&mut r, s);
+        let (lp, rp) = frame.split_at(VIEW_BYTES);
+        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let mut est = VisionEstimate {
+            frame_capture_ns: t,
+            contact_probability: 0.9,
+            flags: vision_flags::CONTACT_VALID,
+            keypoints: r.project(s),
+            ..Default::default()
+        };
+        let raw = post.apply(&mut est, Some(&cal), Some(StereoViews { left: view(lp), right: view(rp) }));
+        (est.contact_probability, raw.contact_vetoed, raw.tip_height_m)
+    };
+    let (p, vetoed, height) = published(&scene(0.012, 0.0, 0.2), 0);
+    assert!(vetoed && p == 0.0, "12 mm above: {p} {vetoed} {height:?}");
+    let (p, vetoed, _) = published(&scene(0.0, 0.002, 0.2), 33_000_000);
+    assert!(!vetoed && p == 0.9, "pressing: {p}");
+    let (p, vetoed, height) = published(&scene(0.008, -0.003, 0.2), 66_000_000);
+    assert!(!vetoed && p == 0.9 && height.is_some_and(|h| h > 0.004), "pulled up, held: {p} {height:?}");
+}
