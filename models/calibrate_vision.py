@@ -7,7 +7,11 @@
   frames (a grid; the filter below is the same arithmetic as runtime/src/vision/contact_filter.rs);
 - [vision.position] box_min_m / box_max_m: the mean over demonstrations of the true tip's
   per-demonstration minimum and maximum (what the paper's Eq. 4 normalises by, estimated before
-  the demonstration is seen).
+  the demonstration is seen), in the base frame and (box_relative_to_start) as offsets from the
+  median of each demonstration's first 5 tips;
+- [vision.contact_geometry] free_height_m: the measured tip height above the tissue at true
+  contact onsets (the first 5 frames of each contact), 99th percentile + 1 mm: a veto above it
+  would delay almost no onset.
 
 Input: vision_frames.csv written by
   haptics eval --suite S --contact vision --split validation --report DIR
@@ -22,6 +26,11 @@ import math
 import numpy as np
 
 P_FLOOR = 1e-6
+# The runtime's session start: the median of the first 5 tips ([vision.position] session_median_frames).
+START_FRAMES = 5
+# A contact onset's frames: the first 5 of each true contact.
+ONSET_FRAMES = 5
+HEIGHT_MARGIN_M = 0.001
 
 
 def logit(p):
@@ -150,6 +159,34 @@ def main():
         hi.append(tip.max(axis=0))
     box_min = np.mean(lo, axis=0).tolist()
     box_max = np.mean(hi, axis=0).tolist()
+    rel_lo, rel_hi, onset_h, free_h = [], [], [], []
+    for d in demos:
+        m = r["demo"] == d
+        tip = np.stack([r["tip_true_x_m"][m], r["tip_true_y_m"][m], r["tip_true_z_m"][m]], axis=1)
+        start = np.median(tip[:START_FRAMES], axis=0)
+        rel_lo.append(tip.min(axis=0) - start)
+        rel_hi.append(tip.max(axis=0) - start)
+        if "tip_height_m" in r.dtype.names:
+            t, h = r["truth_contact"][m].astype(bool), r["tip_height_m"][m]
+            onsets = np.flatnonzero(t & ~np.r_[False, t[:-1]])
+            for i in onsets:
+                onset_h.extend(h[i : i + ONSET_FRAMES][t[i : i + ONSET_FRAMES]])
+            free_h.extend(h[~t])
+    rel_min = np.mean(rel_lo, axis=0).tolist()
+    rel_max = np.mean(rel_hi, axis=0).tolist()
+    onset_h = np.array(onset_h, dtype=float)
+    onset_h = onset_h[np.isfinite(onset_h)]
+    free_h = np.array(free_h, dtype=float)
+    free_h = free_h[np.isfinite(free_h)]
+    geometry = None
+    if len(onset_h):
+        limit = float(np.percentile(onset_h, 99) + HEIGHT_MARGIN_M)
+        geometry = {
+            "free_height_m": limit,
+            "onset_frames_measured": int(len(onset_h)),
+            "onset_height_p50_p99_max_m": [float(np.percentile(onset_h, q)) for q in (50, 99, 100)],
+            "free_frames_above_limit": float(np.mean(free_h > limit)) if len(free_h) else None,
+        }
 
     result = {
         "source": args.frames_csv,
@@ -163,6 +200,8 @@ def main():
         },
         "enabled": bool(enabled),
         "position_box": {"box_min_m": box_min, "box_max_m": box_max},
+        "position_box_relative_to_start": {"box_min_m": rel_min, "box_max_m": rel_max},
+        "contact_geometry": geometry,
     }
     print(json.dumps(result, indent=2))
     print(f"\n# F1 on these frames: classifier alone {f1_raw:.4f}, with the filter {f1_filter:.4f}")
@@ -171,8 +210,11 @@ def main():
     print(f"logit_scale = {params['logit_scale']:.4g}\nlogit_offset = {params['logit_offset']:.4g}")
     print(f"max_evidence = {params['max_evidence']}")
     print("\n[vision.position]  # source: whichever haptics eval measures more accurate")
-    print("box_min_m = [" + ", ".join(f"{v:.5f}" for v in box_min) + "]")
-    print("box_max_m = [" + ", ".join(f"{v:.5f}" for v in box_max) + "]")
+    print("box_relative_to_start = true")
+    print("box_min_m = [" + ", ".join(f"{v:.5f}" for v in rel_min) + "]")
+    print("box_max_m = [" + ", ".join(f"{v:.5f}" for v in rel_max) + "]")
+    if geometry:
+        print(f"\n[vision.contact_geometry]\nenabled = true\nfree_height_m = {geometry['free_height_m']:.4f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)

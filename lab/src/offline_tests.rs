@@ -263,6 +263,41 @@ fn a_loaded_contact_is_held_over_invalid_frames_and_an_unloaded_one_is_released(
 }
 
 #[test]
+fn a_contact_whose_effort_has_unloaded_is_released_though_vision_still_says_contact() {
+    // Vision keeps saying contact for the last 500 ms, after the true release (the tissue still
+    // looks touched): once F_PSM has been back at its onset level for release_unloaded_ms, no
+    // force; with the rule off, the stiffness model keeps commanding force.
+    let demo = sim_demo(6, 0.02);
+    let observe = |params: &EstimatorParams| {
+        let (mut force_late, mut contacts, mut was_in) = (0.0f64, 0, false);
+        run(
+            params,
+            &demo,
+            40 * MS,
+            |i, p| if demo.frames[i].capture_ns >= RELEASE_NS { 1.0 } else { p },
+            u64::MAX,
+            |o| {
+                let now_in = o.vision_contact == ContactCode::InContact;
+                contacts += usize::from(now_in && !was_in && o.now_ns < RELEASE_NS);
+                was_in = now_in;
+                if o.now_ns >= RELEASE_NS + 400 * MS {
+                    let f = o.force_of(Method::CvKpsm);
+                    force_late = force_late.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+                }
+            },
+        );
+        (force_late, contacts)
+    };
+    let (force, contacts) = observe(&EstimatorParams::default());
+    assert_eq!(contacts, 1, "the press itself was released and taken again");
+    assert_eq!(force, 0.0, "force {force} N 400 ms after the effort unloaded");
+    let mut off = EstimatorParams::default();
+    off.onset.release_unloaded_ms = 0.0;
+    let (force, _) = observe(&off);
+    assert!(force > 0.5, "without the rule the model keeps {force} N");
+}
+
+#[test]
 fn a_stiffness_model_the_robot_effort_does_not_support_is_bounded_and_flagged() {
     // Plastic tissue: the tool moves in contact but F_PSM does not rise (nearly no force). The
     // prior stiffness would command k·s of several newtons.

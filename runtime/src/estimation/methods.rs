@@ -493,6 +493,8 @@ pub struct Estimator {
     /// The current vision contact is confirmed by an F_PSM change point (or needs none):
     /// until then it commands no force and teaches no fit (`OnsetParams::confirm_from_effort`).
     vision_confirmed: bool,
+    /// Since when a confirmed contact's F_PSM has been back near its onset level.
+    effort_unloaded_since_ns: Option<u64>,
     sensor: ContactSource,
     latest_ground_truth: Option<(u64, [f64; 3])>,
     new_ground_truth: bool,
@@ -548,6 +550,7 @@ impl Estimator {
             psm_peak_n: 0.0,
             fallback: [false; Method::COUNT],
             vision_confirmed: true,
+            effort_unloaded_since_ns: None,
             sensor: ContactSource::new(&params.sensor_contact),
             latest_ground_truth: None,
             new_ground_truth: false,
@@ -738,6 +741,7 @@ impl Estimator {
         self.phat_tau = position_at(prev_position, self.last_position, onset_ns);
         self.psm_tau_n = None;
         self.psm_peak_n = 0.0;
+        self.effort_unloaded_since_ns = None;
         self.fallback = [false; Method::COUNT];
     }
 
@@ -774,6 +778,24 @@ impl Estimator {
             && self.vision.tracker.in_contact()
             && now_ns.saturating_sub(last_valid_ns) <= ms_to_ns(self.onset.hold_invalid_ms)
             && self.effort_rose_since(self.vision.tracker.onset_ns())
+    }
+
+    /// A confirmed contact whose F_PSM rise has stayed below `confirm_min_rise_n` for
+    /// `release_unloaded_ms` goes back to unconfirmed (`OnsetParams::release_unloaded_ms`).
+    fn release_if_unloaded(&mut self, sample_ns: u64, rise_n: f64) {
+        if self.onset.release_unloaded_ms <= 0.0 || !self.vision_confirmed || !self.can_confirm_from_effort() {
+            self.effort_unloaded_since_ns = None;
+            return;
+        }
+        if rise_n >= self.onset.confirm_min_rise_n {
+            self.effort_unloaded_since_ns = None;
+            return;
+        }
+        let since = *self.effort_unloaded_since_ns.get_or_insert(sample_ns);
+        if sample_ns.saturating_sub(since) >= ms_to_ns(self.onset.release_unloaded_ms) {
+            self.vision_confirmed = false;
+            self.effort_unloaded_since_ns = None;
+        }
     }
 
     /// F_PSM rose at least `confirm_min_rise_n` since `onset_ns`.
@@ -871,6 +893,7 @@ impl Estimator {
             if let Some(tau) = self.psm_tau_n.filter(|_| self.vision.tracker.in_contact() && effort) {
                 let rise = [k.f_psm_n[0] - tau[0], k.f_psm_n[1] - tau[1], k.f_psm_n[2] - tau[2]];
                 self.psm_peak_n = self.psm_peak_n.max(norm3(&rise));
+                self.release_if_unloaded(k.sample_ns, norm3(&rise));
             }
             if let Some(s) = s_vision.filter(|_| self.vision.tracker.in_contact() && confident) {
                 if effort {

@@ -51,6 +51,12 @@ pub struct OnsetParams {
     /// for at most this long since the last valid estimate (0: never held). The command
     /// carries `CONTACT_HELD`.
     pub hold_invalid_ms: f64,
+    /// A confirmed contact whose F_PSM has been back within `confirm_min_rise_n` of its level
+    /// at the onset for this long is taken as released, whatever the frames say (the mirror of
+    /// the confirmation: after a release the tissue can keep looking touched, or the classifier
+    /// lag behind); it goes back to unconfirmed: no force, no learning, until the effort rises
+    /// again. 0: off. Needs the robot's effort.
+    pub release_unloaded_ms: f64,
 }
 
 impl Default for OnsetParams {
@@ -64,6 +70,7 @@ impl Default for OnsetParams {
             confirm_window_ms: 300.0,
             confirm_min_rise_n: 0.2,
             hold_invalid_ms: 1000.0,
+            release_unloaded_ms: 300.0,
         }
     }
 }
@@ -77,6 +84,7 @@ impl OnsetParams {
         problems.range(&key(key_prefix, "confirm_window_ms"), self.confirm_window_ms, 50.0, 5000.0);
         problems.range(&key(key_prefix, "confirm_min_rise_n"), self.confirm_min_rise_n, 0.0, 100.0);
         problems.range(&key(key_prefix, "hold_invalid_ms"), self.hold_invalid_ms, 0.0, 10_000.0);
+        problems.range(&key(key_prefix, "release_unloaded_ms"), self.release_unloaded_ms, 0.0, 10_000.0);
     }
 }
 
