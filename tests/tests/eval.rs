@@ -127,13 +127,13 @@ fn trained_models_present() -> bool {
     missing.is_empty()
 }
 
-// Measured on this small scenario (3 test demonstrations, 274 frames at stride 3) with the
-// committed models (keypoints a0c354c, position_fcn 735246f, contact_small_cnn d12220e): position
-// RMSE overall 0.657 (x 0.62, y 0.42, z 0.93); contact F1 0.000 (the committed classifier never
-// reaches p = 0.5; it is being retrained), accuracy 0.87. The bound is loose on purpose: it only
-// catches a pipeline that breaks further (e.g. garbage keypoints). Note that it does not prove the
-// position model useful: a constant p̂ = 0.5 would score about 0.3 on uniformly spread positions.
-const SMALL_POSITION_RMSE_MAX: f64 = 0.8;
+// Measured on this small scenario (3 test demonstrations of 8–10 s at stride 3) with the shipped
+// config (the triangulated position, [vision.position]): position RMSE overall 0.38 (x 0.32,
+// y 0.37, z 0.46; with the learned position model it was 0.66), contact F1 1.00. Short
+// demonstrations explore little of their range, so the live normalisation box dominates here; the
+// full test sets score 0.085 / 0.134 (README "Accuracy"). The bound only catches a pipeline that
+// breaks further (e.g. garbage keypoints or a wrong calibration).
+const SMALL_POSITION_RMSE_MAX: f64 = 0.5;
 
 #[test]
 fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
@@ -157,9 +157,15 @@ fn vision_contact_renders_frames_runs_the_models_and_writes_tables_1_and_2() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "haptics eval --contact vision failed:\n{stdout}\n{stderr}");
-    for needle in
-        ["Table 1", "Table 2", "contact: vision", "LEARNED", "scored as \"no contact\"", "paper small CNN", "paper FCN"]
-    {
+    for needle in [
+        "Table 1",
+        "Table 2",
+        "contact: vision",
+        "published normalised position",
+        "scored as \"no contact\"",
+        "paper small CNN",
+        "paper FCN",
+    ] {
         assert!(stdout.contains(needle), "no `{needle}` in:\n{stdout}");
     }
     assert!(!stdout.contains("ORACLE"), "{stdout}");
@@ -240,8 +246,13 @@ fn vision_contact_needs_a_contact_model_in_the_config() {
 /// `haptics eval` on the first demonstrations of config/suites/check-stiff-silicone.toml with
 /// `args`; its eval.json.
 fn eval_check_scenario(name: &str, args: &[&str]) -> Value {
+    eval_scenario_file("check-stiff-silicone.toml", name, args)
+}
+
+/// The same for any scenario of config/suites/.
+fn eval_scenario_file(file: &str, name: &str, args: &[&str]) -> Value {
     let dir = scratch_dir(name);
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites").join(file);
     let report = dir.join("report");
     let base = ["eval", "--scenario", scenario.to_str().unwrap(), "--report", report.to_str().unwrap()];
     let out = haptics(&[&base[..], args].concat());
@@ -256,11 +267,16 @@ fn eval_check_scenario(name: &str, args: &[&str]) -> Value {
 /// Online C_V-K_PSM below F_PSM and PosDiff, and within 2× of the paper protocol on every
 /// demonstration.
 fn assert_online_ordering(json: &Value) {
+    assert_online_below_the_baselines(json);
+    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
+    assert!(worst <= 2.0, "online/offline {worst}");
+}
+
+/// Online C_V-K_PSM below F_PSM and PosDiff.
+fn assert_online_below_the_baselines(json: &Value) {
     let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
     assert!(online("C_V-K_PSM") < online("F_PSM"), "{} ≥ F_PSM {}", online("C_V-K_PSM"), online("F_PSM"));
     assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
-    let worst = finite(&json["worst_online_over_offline_C_V-K_PSM"]["ratio"], "worst online/offline");
-    assert!(worst <= 2.0, "online/offline {worst}");
 }
 
 /// The method ordering at a small scale on a scenario of its own (config/suites/
@@ -284,8 +300,9 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
 
 /// The same ordering with vision contact through the shipped models, on a scenario with tissue and
 /// cameras no model was trained on (the first two test demonstrations at 10 Hz, a fixed 35 ms so the
-/// run is deterministic). Measured: C_V-K_PSM 0.079, F_PSM 0.091, PosDiff 0.095; C_V-K_FS 0.067 vs
-/// C_FS-K_FS 0.066 (before the contact model's dense-label fine-tune: C_V-K_PSM 0.142).
+/// run is deterministic). Measured: C_V-K_PSM 0.084, F_PSM 0.091, PosDiff 0.094; C_V-K_FS 0.072 vs
+/// C_FS-K_FS 0.066; contact F1 0.963; triangulated position RMSE 0.075 (before the contact
+/// model's dense-label fine-tune: C_V-K_PSM 0.142).
 #[test]
 fn online_ordering_with_vision_contact_on_a_check_scenario() {
     if !trained_models_present() {
@@ -302,6 +319,28 @@ fn online_ordering_with_vision_contact_on_a_check_scenario() {
         online("C_V-K_FS"),
         online("C_FS-K_FS")
     );
+    let position = finite(&json["position"]["rmse"]["overall"], "position.rmse.overall");
+    assert!(position <= 0.15, "normalised position RMSE {position}");
+}
+
+/// The ordering with vision contact on the second scenario of its own: softer, realistic-looking
+/// tissue and other cameras (config/suites/check-soft-tissue.toml with config/realistic.toml's
+/// models; 2 test demonstrations at 10 Hz, a fixed 35 ms). Measured: C_V-K_PSM 0.165, F_PSM 0.311,
+/// PosDiff 0.255; contact F1 0.938; position RMSE 0.087. Not asserted: online within 2× of
+/// offline on every demonstration (demo 4: 2.15×, issue 14).
+#[test]
+fn online_ordering_with_vision_contact_on_the_soft_tissue_check_scenario() {
+    if !trained_models_present() {
+        return;
+    }
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/realistic.toml");
+    let args =
+        ["--config", config.to_str().unwrap(), "--demos", "2", "--frame-stride", "3", "--vision-latency-ms", "35"];
+    let json = eval_scenario_file("check-soft-tissue.toml", "eval-ordering-soft", &args);
+    assert_eq!(json["contact_mode"], "vision");
+    assert_online_below_the_baselines(&json);
+    let position = finite(&json["position"]["rmse"]["overall"], "position.rmse.overall");
+    assert!(position <= 0.15, "normalised position RMSE {position}");
 }
 
 #[test]

@@ -444,6 +444,11 @@ fn paper_pick<T: Copy>(silicone: T, realistic: T, dataset: &str) -> T {
     if dataset == "realistic" { realistic } else { silicone }
 }
 
+/// One table row: a label and four right-aligned cells.
+fn print_row(label: &str, cells: [String; 4]) {
+    println!("{label:<38} {:>15} {:>15} {:>15} {:>15}", cells[0], cells[1], cells[2], cells[3]);
+}
+
 pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, config: &Path) {
     println!(
         "\nTable 1 — vision contact detection, {suite} test set ({} frames evaluated, frame stride {stride})",
@@ -452,27 +457,12 @@ pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, confi
     println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "accuracy", "precision", "recall", "F1");
     let f = |v: f64| format!("{v:.3}");
     if let Some(r) = s.contact_pooled {
-        println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "this run, all frames", f(r[0]), f(r[1]), f(r[2]), f(r[3]));
+        print_row("this run, all frames", r.map(f));
     }
     if let Some(r) = s.contact_raw_pooled {
-        println!(
-            "{:<38} {:>15} {:>15} {:>15} {:>15}",
-            "this run, classifier alone (no filter)",
-            f(r[0]),
-            f(r[1]),
-            f(r[2]),
-            f(r[3])
-        );
+        print_row("this run, classifier alone (no filter)", r.map(f));
     }
-    let c = &s.contact_per_demo;
-    println!(
-        "{:<38} {:>15} {:>15} {:>15} {:>15}",
-        "this run, per-demo mean ± std",
-        pm(c[0]),
-        pm(c[1]),
-        pm(c[2]),
-        pm(c[3])
-    );
+    print_row("this run, per-demo mean ± std", s.contact_per_demo.map(pm));
     for (model, sil, real) in PAPER_TABLE1 {
         let p = paper_pick(sil, real, dataset);
         println!(
@@ -494,14 +484,7 @@ pub fn print(s: &VisionSummary, suite: &str, dataset: &str, stride: usize, confi
     println!("\nTable 2 — normalised position RMSE, {suite} test set (mean ± std over demonstrations)");
     println!("{:<38} {:>15} {:>15} {:>15} {:>15}", "source", "overall", "X", "Y", "Z");
     let p = &s.position;
-    println!(
-        "{:<38} {:>15} {:>15} {:>15} {:>15}",
-        "this run (published position)",
-        pm(p[0]),
-        pm(p[1]),
-        pm(p[2]),
-        pm(p[3])
-    );
+    print_row("this run (published position)", p.map(pm));
     let with_position = p[0].map_or(0, |m| m.n);
     if with_position < s.demos {
         println!(

@@ -245,11 +245,11 @@ impl StereoCalibration {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A camera 0.1 m in front of the origin looking along +y (base), x right, z up; 5 mm baseline.
-    fn rig() -> StereoCalibration {
+    pub(crate) fn rig() -> StereoCalibration {
         let rotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]];
         let view = |x: f64| PinholeView {
             centre_m: [x, -0.1, 0.0],

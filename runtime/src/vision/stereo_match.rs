@@ -110,6 +110,8 @@ pub struct StereoMatcher {
     window: Vec<f64>,
     /// Correlation per search step.
     scores: Vec<f64>,
+    /// The right view's grey levels around the search (row-major, sized for any line direction).
+    region: Vec<f64>,
 }
 
 /// Windows whose grey-level spread (root of the summed squared deviations) is below this are
@@ -124,20 +126,16 @@ fn grey(view: &View, x: usize, y: usize) -> f64 {
     }
 }
 
-/// Bilinear grey at a sub-pixel position (caller keeps it inside the view).
-fn grey_at(view: &View, x: f64, y: f64) -> f64 {
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let (x0, y0) = (x0 as usize, y0 as usize);
-    let top = grey(view, x0, y0) * (1.0 - fx) + grey(view, x0 + 1, y0) * fx;
-    let bottom = grey(view, x0, y0 + 1) * (1.0 - fx) + grey(view, x0 + 1, y0 + 1) * fx;
-    top * (1.0 - fy) + bottom * fy
-}
-
 impl StereoMatcher {
     pub fn new(params: MatchParams) -> Self {
         let side = 2 * params.half_window_px + 1;
-        Self { params, window: vec![0.0; side * side], scores: vec![0.0; 2 * params.search_px + 1] }
+        let region_side = side + 2 * params.search_px + 4;
+        Self {
+            params,
+            window: vec![0.0; side * side],
+            scores: vec![0.0; 2 * params.search_px + 1],
+            region: vec![0.0; region_side * region_side],
+        }
     }
 
     /// The right-view point seen at `left_px`, searched within ± `search_px` of `right_guess_px`
@@ -184,16 +182,40 @@ impl StereoMatcher {
         }
         let at = |s: f64| [origin[0] + dir[0] * s, origin[1] + dir[1] * s];
         let search = self.params.search_px as isize;
+        // The right view's grey levels over every candidate window, converted once.
+        let (first, last) = (at(s0 - search as f64), at(s0 + search as f64));
+        let x0 = first[0].min(last[0]).floor() - h;
+        let y0 = first[1].min(last[1]).floor() - h;
+        let x1 = first[0].max(last[0]).ceil() + h + 1.0;
+        let y1 = first[1].max(last[1]).ceil() + h + 1.0;
+        if !(x0 >= 0.0 && y0 >= 0.0 && x1 < right.width as f64 && y1 < right.height as f64) {
+            return None;
+        }
+        let (rx, ry) = (x0 as usize, y0 as usize);
+        let (rw, rh) = (x1 as usize - rx + 1, y1 as usize - ry + 1);
+        if rw * rh > self.region.len() {
+            return None;
+        }
+        for y in 0..rh {
+            for x in 0..rw {
+                self.region[y * rw + x] = grey(right, rx + x, ry + y);
+            }
+        }
+        let region = &self.region;
+        let grey_at = |x: f64, y: f64| {
+            let (fx, fy) = (x - x.floor(), y - y.floor());
+            let i = (y.floor() as usize - ry) * rw + (x.floor() as usize - rx);
+            let top = region[i] * (1.0 - fx) + region[i + 1] * fx;
+            let bottom = region[i + rw] * (1.0 - fx) + region[i + rw + 1] * fx;
+            top * (1.0 - fy) + bottom * fy
+        };
         for (k, step) in (-search..=search).enumerate() {
             let [u, v] = at(s0 + step as f64);
-            if !inside(right, u.floor(), v.floor()) || !inside(right, u.ceil(), v.ceil()) {
-                return None;
-            }
             let (mut sum, mut sum_sq, mut cross) = (0.0, 0.0, 0.0);
             let mut i = 0;
             for dy in -half..=half {
                 for dx in -half..=half {
-                    let g = grey_at(right, u + dx as f64, v + dy as f64);
+                    let g = grey_at(u + dx as f64, v + dy as f64);
                     sum += g;
                     sum_sq += g * g;
                     cross += g * self.window[i];
@@ -221,18 +243,7 @@ impl StereoMatcher {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::stereo::PinholeView;
-
-    fn rig() -> StereoCalibration {
-        let rotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]];
-        let view = |x: f64| PinholeView {
-            centre_m: [x, -0.15, 0.0],
-            rotation,
-            focal_px: [720.0, 720.0],
-            principal_px: [480.0, 270.0],
-        };
-        StereoCalibration { left: view(-0.0025), right: view(0.0025) }
-    }
+    use crate::vision::stereo::tests::rig;
 
     /// A textured background (smooth stripes) with a dark bar whose left edge is at `edge_u`
     /// (sub-pixel, area-antialiased).
