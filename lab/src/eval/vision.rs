@@ -66,10 +66,6 @@ pub struct VisionWorker {
     frame: Vec<u8>,
     /// The demonstration of the last frame: a new one starts the `[vision.roi]` tracking over.
     last_demo: Option<u32>,
-    /// The live normalisation of the triangulated tip (`[vision.position]`), whatever the
-    /// published source.
-    session: Option<vision::stereo::SessionRange>,
-    box_: vision::stereo::PositionBox,
 }
 
 /// What the pipeline gave for one rendered frame.
@@ -102,21 +98,7 @@ impl VisionWorker {
         let setup = vision::setup(v).context("no [vision.models.keypoints]")?;
         let pipeline = inference::load_pipeline(setup, v.onnxruntime_library.as_deref(), &mut |_| {})?;
         let post = vision::postprocess(v);
-        Ok(Self {
-            pipeline,
-            post,
-            renderers: HashMap::new(),
-            frame: vec![0; STEREO_FRAME_BYTES],
-            session: v.position.widen_to_session.then(|| {
-                vision::stereo::SessionRange::new(
-                    v.position.position_box(),
-                    v.position.box_relative_to_start,
-                    v.position.session_median_frames,
-                )
-            }),
-            box_: v.position.position_box(),
-            last_demo: None,
-        })
+        Ok(Self { pipeline, post, renderers: HashMap::new(), frame: vec![0; STEREO_FRAME_BYTES], last_demo: None })
     }
 
     /// Renders the simulation's current scene (the camera service's renderer and seed for the
@@ -132,9 +114,6 @@ impl VisionWorker {
         let vp = sim.demo().viewpoint;
         if self.last_demo.replace(sim.demo().id) != Some(sim.demo().id) {
             self.pipeline.reset_region_of_interest();
-            if let Some(r) = self.session.as_mut() {
-                r.reset();
-            }
         }
         let (renderer, calibration) = match self.renderers.entry(vp) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
@@ -171,10 +150,7 @@ impl VisionWorker {
             contact_raw: raw.contact_probability,
             position_model: raw.model_position,
             tip_m: raw.tip_m,
-            position_triangulated: raw.tip_m.map(|t| match self.session.as_mut() {
-                Some(r) => r.normalise(t),
-                None => self.box_.normalise(t),
-            }),
+            position_triangulated: raw.tip_normalised,
             tip_height_m: raw.tip_height_m,
             failed,
             latency_ns: 0,

@@ -1,8 +1,9 @@
 //! The per-frame steps after the models, in the vision service and in `haptics eval` alike:
 //! the contact filter over the classifier's probability and, with `[vision.position] source =
 //! "triangulation"`, the triangulated tip (its keypoints' right-view points refined by window
-//! matching, [`super::stereo_match`]), normalised by the box widened to the session's extremes,
-//! in place of the learned position. Pure; no allocation per frame.
+//! matching, [`super::stereo_match`]), normalised by the session's range ([`SessionRange`]), in
+//! place of the learned position; and, with `[vision.contact_geometry]`, the tip's height above
+//! the tissue vetoing contact onsets. Pure; no allocation per frame.
 
 use super::contact_filter::{ContactFilter, ContactFilterParams};
 use super::preprocess::View;
@@ -26,12 +27,10 @@ pub struct RawValues {
     pub model_position: Option<[f64; 3]>,
     /// The triangulated tip in the base frame (m), when a calibration was given.
     pub tip_m: Option<[f64; 3]>,
-    /// Of the tip's keypoints confident in both views, how many window matching refined and how
-    /// many kept their detected right-view point (no match).
-    pub keypoints_matched: u8,
-    pub keypoints_unmatched: u8,
-    /// The triangulated tip's height above the tissue (m, [`super::clearance`]), with window
-    /// matching and a confident pivot.
+    /// The triangulated tip normalised live (what `triangulate` publishes), whatever the source.
+    pub tip_normalised: Option<[f64; 3]>,
+    /// The triangulated tip's height above the tissue (m, [`super::clearance`]), with
+    /// `[vision.contact_geometry]` on, window matching and a confident pivot.
     pub tip_height_m: Option<f64>,
     /// `[vision.contact_geometry]` published this frame as no contact.
     pub contact_vetoed: bool,
@@ -130,15 +129,15 @@ impl PostProcess {
         if let Some(c) = calibration {
             let keypoints = match (self.matcher.as_mut(), views) {
                 (Some(matcher), Some(v)) => {
-                    let m = match_tip_keypoints(matcher, c, &v.left, &v.right, &est.keypoints, self.min_keypoint_score);
-                    (raw.keypoints_matched, raw.keypoints_unmatched) = (m.matched, m.unmatched);
-                    m.keypoints
+                    match_tip_keypoints(matcher, c, &v.left, &v.right, &est.keypoints, self.min_keypoint_score)
+                        .keypoints
                 }
                 _ => est.keypoints,
             };
             raw.tip_m = c.tip_m(&keypoints, self.min_keypoint_score);
             let pivot = keypoints[PIVOT_KEYPOINT];
             if let (Some(tip), Some(matcher), Some(v)) = (raw.tip_m, self.matcher.as_mut(), views)
+                && self.free_height_m.is_some()
                 && pivot.score >= self.min_keypoint_score
             {
                 let pivot_px = [f64::from(pivot.u_px), f64::from(pivot.v_px)];
@@ -156,18 +155,16 @@ impl PostProcess {
             }
             self.in_contact = est.contact_probability >= CONTACT_CUT;
         }
+        raw.tip_normalised = raw.tip_m.map(|tip| match self.session_range.as_mut() {
+            Some(r) => r.normalise(tip),
+            None => self.position_box.normalise(tip),
+        });
         if self.triangulate {
             est.flags &= !vision_flags::POSITION_VALID;
             est.normalised_position = [0.0; 3];
-            if let Some(tip) = raw.tip_m {
-                let n = match self.session_range.as_mut() {
-                    Some(r) => r.normalise(tip),
-                    None => self.position_box.normalise(tip),
-                };
-                if n.iter().all(|v| v.is_finite()) {
-                    est.normalised_position = n.map(|v| v as f32);
-                    est.flags |= vision_flags::POSITION_VALID;
-                }
+            if let Some(n) = raw.tip_normalised.filter(|n| n.iter().all(|v| v.is_finite())) {
+                est.normalised_position = n.map(|v| v as f32);
+                est.flags |= vision_flags::POSITION_VALID;
             }
         }
         raw

@@ -90,7 +90,7 @@ pub struct MatchParams {
     pub half_window_px: usize,
     /// Searched ± this many pixels along the epipolar line around the right view's detection.
     pub search_px: usize,
-    /// Below this correlation the match is refused (the detection is kept).
+    /// Below this correlation the match is refused.
     pub min_correlation: f64,
 }
 
