@@ -31,6 +31,8 @@ START_FRAMES = 5
 # A contact onset's frames: the first 5 of each true contact.
 ONSET_FRAMES = 5
 HEIGHT_MARGIN_M = 0.001
+# Frame strides the contact filter is scored at (30, 15 and 10 Hz).
+STRIDES = (1, 2, 3)
 
 
 def logit(p):
@@ -56,9 +58,8 @@ def filter_demo(t_ns, p, params):
         q = 1 / (1 + math.exp(-log_odds))
         dt = 0.0 if last is None else max(t - last, 0) * 1e-9
         last = t if last is None else max(t, last)
-        a = -math.expm1(-onset * dt)
-        b = -math.expm1(-release * dt)
-        prior = q * (1 - b) + (1 - q) * a
+        stationary = onset / (onset + release)
+        prior = stationary + (q - stationary) * math.exp(-(onset + release) * dt)
         log_odds = float(logit(prior))
         if not np.isfinite(pi):
             continue
@@ -127,14 +128,26 @@ def main():
         "logit_offset": offset,
     }
 
-    pred_raw = np.where(valid, p, 0.0) > 0.5
-    f1_raw = f1(pred_raw, truth)
+    # The filter must hold at the camera's rate and when frames are dropped: every score is the
+    # mean F1 over frame strides 1, 2 and 3 (30, 15, 10 Hz) of these frames.
+    def strided(d, stride):
+        return np.flatnonzero(r["demo"] == d)[::stride]
+
+    def mean_f1(filtered):
+        scores = []
+        for stride in STRIDES:
+            idx = np.concatenate([strided(d, stride) for d in demos])
+            out = np.concatenate([filtered(strided(d, stride)) for d in demos])
+            scores.append(f1(np.where(np.isfinite(out), out, 0.0) > 0.5, truth[idx]))
+        return float(np.mean(scores)), [round(float(f), 4) for f in scores]
+
+    f1_raw, f1_raw_by_stride = mean_f1(lambda i: np.where(np.isfinite(p[i]), p[i], 0.0))
     # The measured rates and the logistic evidence are the model; how sticky the filter may be
     # (a multiplier on both rates: frames near a transition are not independent given the
     # state), how sharp the evidence is and its bound are chosen by F1 on these same frames.
     scores = {}
     for rate_mult in [1.0, 3.0, 10.0, 30.0, 100.0]:
-        for sharpen in [1.0, 2.0]:
+        for sharpen in [0.5, 1.0, 2.0]:
             for bound in [1.0, 2.0, 4.0, 8.0]:
                 trial = {
                     "onset_rate_per_s": onset_rate * rate_mult,
@@ -143,13 +156,15 @@ def main():
                     "logit_offset": offset * sharpen,
                     "max_evidence": bound,
                 }
-                out = np.concatenate([filter_demo(r["capture_ns"][r["demo"] == d], p[r["demo"] == d], trial) for d in demos])
-                scores[(rate_mult, sharpen, bound)] = (f1(np.where(np.isfinite(out), out, 0.0) > 0.5, truth), trial)
-    best = max(scores, key=lambda k: scores[k][0])
+                scores[(rate_mult, sharpen, bound)] = (
+                    mean_f1(lambda i, trial=trial: filter_demo(r["capture_ns"][i], p[i], trial)),
+                    trial,
+                )
+    best = max(scores, key=lambda k: scores[k][0][0])
     params = scores[best][1]
-    f1_filter = scores[best][0]
-    # Enabled only for a gain above a few frames' worth (ties are noise).
-    enabled = f1_filter > f1_raw + 0.002
+    f1_filter, f1_filter_by_stride = scores[best][0]
+    # Enabled only for a gain above a few frames' worth (ties are noise) at every stride.
+    enabled = all(f > r_ + 0.002 for f, r_ in zip(f1_filter_by_stride, f1_raw_by_stride))
 
     lo, hi = [], []
     for d in demos:
@@ -194,9 +209,10 @@ def main():
         "frames": int(len(truth)),
         "contact_filter": params,
         "f1_on_these_frames": {
-            "classifier_alone": f1_raw,
-            "filter_best": f1_filter,
-            "grid (rate_mult, sharpen, max_evidence)": {str(k): v[0] for k, v in scores.items()},
+            "strides": list(STRIDES),
+            "classifier_alone": f1_raw_by_stride,
+            "filter_best": f1_filter_by_stride,
+            "grid (rate_mult, sharpen, max_evidence): mean over strides": {str(k): v[0][0] for k, v in scores.items()},
         },
         "enabled": bool(enabled),
         "position_box": {"box_min_m": box_min, "box_max_m": box_max},
@@ -204,7 +220,7 @@ def main():
         "contact_geometry": geometry,
     }
     print(json.dumps(result, indent=2))
-    print(f"\n# F1 on these frames: classifier alone {f1_raw:.4f}, with the filter {f1_filter:.4f}")
+    print(f"\n# F1 on these frames (strides {STRIDES}): classifier alone {f1_raw_by_stride}, with the filter {f1_filter_by_stride}")
     print(f"[vision.contact_filter]\nenabled = {str(enabled).lower()}")
     print(f"onset_rate_per_s = {params['onset_rate_per_s']:.4g}\nrelease_rate_per_s = {params['release_rate_per_s']:.4g}")
     print(f"logit_scale = {params['logit_scale']:.4g}\nlogit_offset = {params['logit_offset']:.4g}")

@@ -132,8 +132,12 @@ pub struct EvalArgs {
     #[arg(long, value_enum, default_value = "test")]
     pub split: EvalSplit,
     /// Evaluate only the first N demonstrations of the split.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "demo_ids")]
     pub demos: Option<usize>,
+    /// Evaluate only these demonstrations of the split (comma-separated ids, as `eval.json`'s
+    /// `demos[].id`), and keep every one's series for the figures.
+    #[arg(long, value_delimiter = ',')]
+    pub demo_ids: Option<Vec<u32>>,
     /// Take the live estimator's parameters from this runtime config's `[force.estimator]`
     /// (default: the built-in defaults with the stiffness prior of the scenario's tissue), and
     /// with `--contact vision` the models and parameters of its `[vision]` (default: the
@@ -867,6 +871,17 @@ fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
     if let Some(n) = args.demos {
         ids.truncate(n);
     }
+    if let Some(wanted) = &args.demo_ids {
+        if let Some(missing) = wanted.iter().find(|id| !ids.contains(id)) {
+            return Err(crate::UsageError(format!(
+                "--demo-ids: demonstration {missing} is not in the {:?} split of {} (it holds {ids:?})",
+                args.split,
+                scenario.origin()
+            ))
+            .into());
+        }
+        ids.retain(|id| wanted.contains(id));
+    }
     anyhow::ensure!(
         !ids.is_empty(),
         "scenario {} has no {:?} demonstrations to evaluate",
@@ -874,11 +889,14 @@ fn plan(args: &EvalArgs) -> anyhow::Result<EvalPlan> {
         args.split
     );
     let specs: Vec<DemoSpec> = ids.iter().map(|&id| all[id as usize].clone()).collect();
-    // Figures: the first palpation and the first retraction.
-    let plot_ids = [DemoKind::Palpation, DemoKind::Retraction]
-        .iter()
-        .filter_map(|kind| specs.iter().find(|d| d.kind == *kind).map(|d| d.id))
-        .collect();
+    // Figures: the demonstrations asked for by id, else the first palpation and the first retraction.
+    let plot_ids = match &args.demo_ids {
+        Some(_) => ids.clone(),
+        None => [DemoKind::Palpation, DemoKind::Retraction]
+            .iter()
+            .filter_map(|kind| specs.iter().find(|d| d.kind == *kind).map(|d| d.id))
+            .collect(),
+    };
     let vision_path = args.config.clone().unwrap_or_else(vision::default_config_path);
     let vision_config = match args.contact {
         ContactMode::Vision => Some(vision::load_config(&vision_path)?),

@@ -381,3 +381,36 @@ fn the_replay_takes_its_vision_latency_from_a_live_run_report() {
         "{stderr}"
     );
 }
+
+/// `--demo-ids` evaluates and plots exactly the demonstrations asked for, and names a
+/// demonstration that is not in the split.
+#[test]
+fn demo_ids_evaluate_and_plot_the_named_demonstrations() {
+    let dir = scratch_dir("eval-demo-ids");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/suites/check-stiff-silicone.toml");
+    let report = dir.join("report");
+    let base = ["eval", "--scenario", scenario.to_str().unwrap(), "--contact", "ground-truth"];
+    let all = haptics(&[&base[..], &["--report", report.to_str().unwrap()]].concat());
+    assert!(all.status.success(), "{}", String::from_utf8_lossy(&all.stderr));
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let ids: Vec<u64> = json["demo_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert!(ids.len() >= 3, "{ids:?}");
+    let wanted = [ids[2], ids[0]];
+    let picked = haptics(
+        &[&base[..], &["--demo-ids", &format!("{},{}", wanted[0], wanted[1]), "--report", report.to_str().unwrap()]]
+            .concat(),
+    );
+    assert!(picked.status.success(), "{}", String::from_utf8_lossy(&picked.stderr));
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(report.join("eval.json")).unwrap()).unwrap();
+    let got: Vec<u64> = json["demos"].as_array().unwrap().iter().map(|d| d["id"].as_u64().unwrap()).collect();
+    assert_eq!(got, vec![ids[0], ids[2]], "in split order");
+    let figures = std::fs::read_to_string(report.join("figures.json")).unwrap();
+    for id in wanted {
+        assert!(figures.contains(&format!("force_demo{id}_online")), "no figure of demo {id}");
+    }
+    let missing = haptics(&[&base[..], &["--demo-ids", "100000"]].concat());
+    assert!(!missing.status.success());
+    let stderr = String::from_utf8_lossy(&missing.stderr);
+    assert!(stderr.contains("--demo-ids") && stderr.contains("100000"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -168,7 +168,8 @@ pub struct FullVisionParams {
     pub prior_gain_std_n: f64,
     /// Updates only when the normalised displacement on that axis exceeds this (position noise).
     pub displacement_floor: f64,
-    /// Plausible range `[gain / r, gain · r]` per direction; reaching an end falls back to `gain_n`.
+    /// Plausible range `[gain / r_soft, gain · r]` per direction, `r_soft` the wider of this and
+    /// `stiffness.plausible_ratio_soft`; reaching an end falls back to `gain_n`.
     pub plausible_ratio: f64,
 }
 
@@ -208,6 +209,7 @@ impl FullVisionParams {
             k_max_n_per_m: 1e6,
             prior_k_std_n_per_m: self.prior_gain_std_n,
             plausible_ratio: self.plausible_ratio,
+            plausible_ratio_soft: self.plausible_ratio.max(stiffness.plausible_ratio_soft),
             ..stiffness.clone()
         }
     }

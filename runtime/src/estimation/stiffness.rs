@@ -235,12 +235,20 @@ pub struct OnlineStiffnessParams {
     pub prior_k_std_n_per_m: f64,
     /// Prior standard deviation of the offset c.
     pub prior_offset_std_n: f64,
-    /// Physically plausible range per direction: `[prior / r, prior · r]` (within
-    /// `[k_min, k_max]`). A fit that reaches either end has diverged (a misdated onset, an
-    /// offset drift turned into slope): that direction falls back to its prior and the command
-    /// carries `STIFFNESS_FALLBACK`. A tissue 4× softer or stiffer than its prior is not the
-    /// tissue the prior describes.
+    /// Physically plausible range per direction: `[prior / plausible_ratio_soft, prior ·
+    /// plausible_ratio]` (within `[k_min, k_max]`). A fit that reaches either end has diverged (a
+    /// misdated onset, an offset drift turned into slope): that direction falls back to its
+    /// prior and the command carries `STIFFNESS_FALLBACK`. The stiff side is the unsafe one (too
+    /// much force on the display): a tissue 4× stiffer than its prior is not the tissue the prior
+    /// describes.
     pub plausible_ratio: f64,
+    /// The soft side of the plausible range (see `plausible_ratio`). Wider: tissue that yields
+    /// (plastic creep, a thin layer over a cavity) reads far softer than its elastic prior, and
+    /// falling back from there to the prior commands several times the real force. On the
+    /// twin's realistic suite (35 % plastic demonstrations; apparent Z− stiffness down to 1/8 of
+    /// the prior) 4 put online C_V-K_PSM at 0.140, 12 at 0.127 with ground-truth contact, no
+    /// change on the silicone suites (`haptics eval --contact ground-truth`).
+    pub plausible_ratio_soft: f64,
 }
 
 impl Default for OnlineStiffnessParams {
@@ -255,6 +263,7 @@ impl Default for OnlineStiffnessParams {
             prior_k_std_n_per_m: 100.0,
             prior_offset_std_n: 1.0,
             plausible_ratio: 4.0,
+            plausible_ratio_soft: 12.0,
         }
     }
 }
@@ -275,6 +284,7 @@ impl OnlineStiffnessParams {
         problems.positive(&key(key_prefix, "prior_k_std_n_per_m"), self.prior_k_std_n_per_m);
         problems.positive(&key(key_prefix, "prior_offset_std_n"), self.prior_offset_std_n);
         problems.range(&key(key_prefix, "plausible_ratio"), self.plausible_ratio, 1.0, 1e6);
+        problems.range(&key(key_prefix, "plausible_ratio_soft"), self.plausible_ratio_soft, 1.0, 1e6);
         for (d, k) in Direction::ALL.iter().zip(self.prior_k()) {
             let name = format!("prior_k_n_per_m[{}]", d.label());
             problems.range(&key(key_prefix, &name), k, self.k_min_n_per_m, self.k_max_n_per_m);
@@ -302,8 +312,8 @@ impl OnlineStiffness {
     pub fn new(p: &OnlineStiffnessParams) -> Self {
         let prior_k = p.prior_k();
         let hi = p.k_max_n_per_m.max(p.k_min_n_per_m);
-        let ratio = p.plausible_ratio.max(1.0);
-        let plausible = prior_k.map(|k| ((k / ratio).max(p.k_min_n_per_m), (k * ratio).min(hi)));
+        let (stiff, soft) = (p.plausible_ratio.max(1.0), p.plausible_ratio_soft.max(1.0));
+        let plausible = prior_k.map(|k| ((k / soft).max(p.k_min_n_per_m), (k * stiff).min(hi)));
         let std = [p.prior_k_std_n_per_m, p.prior_offset_std_n];
         let prior: [Rls2; DIRECTIONS] =
             std::array::from_fn(|d| Rls2::new([prior_k[d], 0.0], std, p.forgetting_factor, plausible[d]));
@@ -479,7 +489,7 @@ mod tests {
             assert!(est.k_n_per_m()[0] < 400.0);
         }
         assert!(any_fallback && est.fallbacks()[0] > 0 && est.fallbacks()[1..] == [0; 3]);
-        // Within the plausible range (prior 150 → 37.5 … 600): learned, no fallback.
+        // Within the plausible range (prior 150 → 12.5 … 600): learned, no fallback.
         let mut est = OnlineStiffness::new(&OnlineStiffnessParams::default());
         for _ in 0..3 {
             for i in 0..2000 {
@@ -488,6 +498,16 @@ mod tests {
             }
         }
         assert!((est.k_n_per_m()[0] - 450.0).abs() < 10.0, "{:?}", est.k_n_per_m());
+        // Yielding tissue 8× softer than the prior (150 → 19 N/m) is followed down, not reset to
+        // the prior: that would command 8× the real force.
+        let mut est = OnlineStiffness::new(&OnlineStiffnessParams::default());
+        for _ in 0..3 {
+            for i in 0..2000 {
+                let x = 0.001 + 0.01 * (i as f64 / 2000.0);
+                assert!(!est.update(&[x, 0.0, 0.0], &[19.0 * x + 0.1, 0.0, 0.0]));
+            }
+        }
+        assert!((est.k_n_per_m()[0] - 19.0).abs() < 3.0 && est.fallbacks() == [0; 4], "{:?}", est.k_n_per_m());
         // Non-adapting: fixed prior.
         let mut fixed = OnlineStiffness::new(&OnlineStiffnessParams { adapt: false, ..Default::default() });
         fixed.update(&[0.01, 0.01, 0.01], &[9.0, 9.0, 9.0]);

@@ -9,7 +9,7 @@
 //! confident frame against the current state is weak evidence. The per-frame evidence is bounded
 //! (`max_evidence`) so that one outlier never outweighs the prior, and a run of consistent frames
 //! switches the state within a frame or two. All parameters come from training/validation frames
-//! (`models/calibrate_contact_filter.py`), never from test data.
+//! (`models/calibrate_vision.py`, at several frame rates), never from test data.
 //!
 //! Pure: time is the frame's capture stamp, passed in.
 
@@ -69,9 +69,13 @@ impl ContactFilter {
             None => 0.0,
         };
         self.last_capture_ns = Some(capture_ns.max(self.last_capture_ns.unwrap_or(0)));
-        let onset = -(-self.params.onset_rate_per_s * dt_s).exp_m1();
-        let release = -(-self.params.release_rate_per_s * dt_s).exp_m1();
-        p * (1.0 - release) + (1.0 - p) * onset
+        // The two-state chain's exact transition over dt: the belief relaxes towards the
+        // stationary probability at the summed rate. (Per-direction switching probabilities
+        // `1 − e^{−λ·dt}` instead let fast rates over a long step flip the belief's side, and the
+        // filter alternated frame to frame at 10 Hz.)
+        let (on, off) = (self.params.onset_rate_per_s, self.params.release_rate_per_s);
+        let stationary = on / (on + off);
+        stationary + (p - stationary) * (-(on + off) * dt_s).exp()
     }
 
     /// One frame: `probability` is the classifier's output, or None when the frame had no valid
@@ -147,6 +151,22 @@ pub(crate) mod tests {
         // and an uninformative frame (logit 0, between the emission means) keeps it there.
         let last = out[320].unwrap();
         assert!((last - 0.5).abs() < 0.05, "{last}");
+    }
+
+    #[test]
+    fn a_steady_classifier_gives_a_steady_output_at_any_frame_rate() {
+        // Fast rates (as a calibration may choose) and frames 100 ms apart (10 Hz, a dropped-frame
+        // camera): the belief relaxes towards the stationary probability but never crosses it, so
+        // a steady input settles, with no frame-to-frame alternation.
+        let p = ContactFilterParams { onset_rate_per_s: 10.0, release_rate_per_s: 15.0, max_evidence: 1.0, ..params() };
+        for step_ns in [FRAME_NS, 3 * FRAME_NS, 10 * FRAME_NS] {
+            let mut f = ContactFilter::new(p);
+            let out: Vec<f64> = (0..40).map(|i| f.update(i * step_ns, Some(0.99)).unwrap()).collect();
+            let tail = &out[20..];
+            let (lo, hi) = tail.iter().fold((1.0f64, 0.0f64), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            assert!(hi - lo < 1e-9, "step {step_ns} ns: {tail:?}");
+            assert!(tail[0] > 0.5, "step {step_ns} ns: steady contact evidence reads as contact ({})", tail[0]);
+        }
     }
 
     #[test]
