@@ -35,11 +35,17 @@ pub struct ContactParams {
 }
 
 impl ContactParams {
-    /// Vision defaults: a 0.6 / 0.4 band around the classifier's 0.5, a 50 ms dwell (longer than
-    /// one 33 ms frame, so a single-frame dropout is ignored) and a 100 ms release ramp.
+    /// Vision defaults: onset above 0.45, release at or below 0.4, a 50 ms dwell (longer than
+    /// one 33 ms frame, so a single-frame dropout is ignored) and a 100 ms release ramp. The
+    /// onset threshold sits just below the classifier's calibrated 0.5, not above it: a vision
+    /// onset commands no force until the robot's effort confirms it (`onset.confirm_from_effort`),
+    /// so a weak onset costs nothing, while a camera pose on which the classifier is unsure
+    /// (p 0.5–0.6 through a whole press) lost every press at 0.6. Measured (`haptics eval`, 35 ms):
+    /// online C_V-K_PSM on check-stiff-silicone 0.085 → 0.072, on 8 realistic demonstrations
+    /// 0.185 → 0.163, the first 8 silicone test demonstrations 0.071 → 0.069.
     pub fn vision_default() -> Self {
         Self {
-            on_threshold: 0.6,
+            on_threshold: 0.45,
             off_threshold: 0.4,
             min_dwell_ms: 50.0,
             release_ramp_ms: 100.0,
