@@ -341,12 +341,12 @@ fn onset_without_interpolation_is_the_capture_time_not_arrival() {
     params.vision_contact.interpolate_onset = false;
     params.onset.refine_from_kinematics = false;
     let demo = sim_demo(1, 0.0);
-    let first_frame_in =
-        demo.frames
-            .iter()
-            .find(|f| f.contact_probability.is_some_and(|p| p > params.vision_contact.on_threshold))
-            .unwrap()
-            .capture_ns;
+    let first_frame_in = demo
+        .frames
+        .iter()
+        .find(|f| f.contact_probability.is_some_and(|p| p > params.vision_contact.on_threshold))
+        .unwrap()
+        .capture_ns;
     let mut onset = None;
     run(
         &params,
