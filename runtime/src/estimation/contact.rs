@@ -262,9 +262,15 @@ mod tests {
 
     const FRAME_NS: u64 = 33_333_333;
 
+    /// The vision defaults with a 0.6 / 0.4 band, so the band tests do not depend on the shipped
+    /// threshold.
+    fn band() -> ContactParams {
+        ContactParams { on_threshold: 0.6, off_threshold: 0.4, ..ContactParams::vision_default() }
+    }
+
     #[test]
     fn hysteresis_band_keeps_contact() {
-        let mut c = ContactTracker::new(&ContactParams { min_dwell_ms: 0.0, ..ContactParams::vision_default() });
+        let mut c = ContactTracker::new(&ContactParams { min_dwell_ms: 0.0, ..band() });
         assert_eq!(c.observe(0, 0.5, 0), ContactEvent::None);
         assert!(matches!(c.observe(FRAME_NS, 0.7, FRAME_NS), ContactEvent::Onset { .. }));
         // 0.45 is inside the band: stays in contact.
@@ -276,7 +282,7 @@ mod tests {
 
     #[test]
     fn onset_at_linear_crossing_between_frames() {
-        let mut c = ContactTracker::new(&ContactParams::vision_default());
+        let mut c = ContactTracker::new(&band());
         c.observe(1_000_000_000, 0.2, 0);
         // 0.2 → 1.0 crosses 0.6 half way.
         let ContactEvent::Onset { onset_ns } = c.observe(1_000_000_000 + FRAME_NS, 1.0, 0) else {
