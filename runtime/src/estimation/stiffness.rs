@@ -246,7 +246,7 @@ pub struct OnlineStiffnessParams {
     /// (plastic creep, a thin layer over a cavity) reads far softer than its elastic prior, and
     /// falling back from there to the prior commands several times the real force. On the
     /// twin's realistic suite (35 % plastic demonstrations; apparent Z− stiffness down to 1/8 of
-    /// the prior) 4 put online C_V-K_PSM at 0.140, 12 at 0.127 with ground-truth contact, no
+    /// the prior) 4 put online C_V-K_PSM at 0.140, 12 at 0.126 with ground-truth contact, no
     /// change on the silicone suites (`haptics eval --contact ground-truth`).
     pub plausible_ratio_soft: f64,
 }
