@@ -23,11 +23,12 @@ pub(crate) fn pos_at(t_ns: u64) -> [f64; 3] {
     [0.004 * (std::f64::consts::TAU * 0.5 * t).sin(), 0.003 * (std::f64::consts::TAU * 0.7 * t).sin(), z]
 }
 
-/// Vision probability: linear in time, crossing 0.6 exactly at the true onset and 0.5 exactly
-/// at the true release.
+/// Vision probability: linear in time, crossing the default vision onset threshold exactly at
+/// the true onset and 0.5 exactly at the true release.
 pub(crate) fn probability_at(t_ns: u64) -> f64 {
     let t = t_ns as f64 * 1e-9;
-    (0.6 + 3.0 * (t - 0.5)).min(0.5 + 3.0 * (2.5 - t)).clamp(0.0, 1.0)
+    let on = haptics_runtime::estimation::ContactParams::vision_default().on_threshold;
+    (on + 3.0 * (t - 0.5)).min(0.5 + 3.0 * (2.5 - t)).clamp(0.0, 1.0)
 }
 
 pub(crate) fn sim_demo(seed: u64, psm_noise_n: f64) -> DemoSeries {
@@ -340,8 +341,12 @@ fn onset_without_interpolation_is_the_capture_time_not_arrival() {
     params.vision_contact.interpolate_onset = false;
     params.onset.refine_from_kinematics = false;
     let demo = sim_demo(1, 0.0);
-    let first_frame_in =
-        demo.frames.iter().find(|f| f.contact_probability.is_some_and(|p| p > 0.6)).unwrap().capture_ns;
+    let first_frame_in = demo
+        .frames
+        .iter()
+        .find(|f| f.contact_probability.is_some_and(|p| p > params.vision_contact.on_threshold))
+        .unwrap()
+        .capture_ns;
     let mut onset = None;
     run(
         &params,

@@ -300,9 +300,9 @@ fn online_ordering_and_onset_dating_on_a_check_scenario() {
 
 /// The same ordering with vision contact through the shipped models, on a scenario with tissue and
 /// cameras no model was trained on (the first two test demonstrations at 10 Hz, a fixed 35 ms so the
-/// run is deterministic). Measured: C_V-K_PSM 0.084, F_PSM 0.091, PosDiff 0.094; C_V-K_FS 0.072 vs
-/// C_FS-K_FS 0.066; contact F1 0.963; triangulated position RMSE 0.075 (before the contact
-/// model's dense-label fine-tune: C_V-K_PSM 0.142).
+/// run is deterministic). Measured: C_V-K_PSM 0.052, F_PSM 0.091, PosDiff 0.094; C_V-K_FS 0.025 vs
+/// C_FS-K_FS 0.066; contact F1 0.963; triangulated position RMSE 0.075 (C_V-K_PSM 0.084 with the
+/// vision onset threshold at 0.6, 0.142 before the contact model's dense-label fine-tune).
 #[test]
 fn online_ordering_with_vision_contact_on_a_check_scenario() {
     if !trained_models_present() {
@@ -325,9 +325,9 @@ fn online_ordering_with_vision_contact_on_a_check_scenario() {
 
 /// The ordering with vision contact on the second scenario of its own: softer, realistic-looking
 /// tissue and other cameras (config/suites/check-soft-tissue.toml with config/realistic.toml's
-/// models; 2 test demonstrations at 10 Hz, a fixed 35 ms). Measured: C_V-K_PSM 0.165, F_PSM 0.311,
-/// PosDiff 0.255; contact F1 0.938; position RMSE 0.087. Not asserted: online within 2× of
-/// offline on every demonstration (demo 4: 2.15×, issue 14).
+/// models; 2 test demonstrations at 10 Hz, a fixed 35 ms). Measured: C_V-K_PSM 0.142, F_PSM 0.311,
+/// PosDiff 0.255; worst online / offline 1.70× (demo 4; 2.15× with the vision onset threshold at
+/// 0.6); contact F1 0.938; position RMSE 0.087.
 #[test]
 fn online_ordering_with_vision_contact_on_the_soft_tissue_check_scenario() {
     if !trained_models_present() {
@@ -338,7 +338,7 @@ fn online_ordering_with_vision_contact_on_the_soft_tissue_check_scenario() {
         ["--config", config.to_str().unwrap(), "--demos", "2", "--frame-stride", "3", "--vision-latency-ms", "35"];
     let json = eval_scenario_file("check-soft-tissue.toml", "eval-ordering-soft", &args);
     assert_eq!(json["contact_mode"], "vision");
-    assert_online_below_the_baselines(&json);
+    assert_online_ordering(&json);
     let position = finite(&json["position"]["rmse"]["overall"], "position.rmse.overall");
     assert!(position <= 0.15, "normalised position RMSE {position}");
 }

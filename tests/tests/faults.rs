@@ -376,7 +376,9 @@ fn a_bad_scenario_fails_before_any_service_starts() {
 /// one core, camera and vision below them on the other), so other work on the machine cannot
 /// starve the 1 kHz path. This test found the twin camera drawing a viewpoint's tissue
 /// background on its first frame after a demonstration change (~8 frame periods, one
-/// VISION_STALE fade); the backgrounds are now drawn before the run.
+/// VISION_STALE fade); the backgrounds are now drawn before the run. It also found the twin's
+/// rasteriser (tiny-skia) 3x slower in the test build than in release, starving vision on the
+/// camera's core (frames aged to 1.2 s); Cargo.toml now builds it as in release.
 #[test]
 fn fault_free_60_s_run_with_vision_has_no_spurious_fades() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());

@@ -35,11 +35,17 @@ pub struct ContactParams {
 }
 
 impl ContactParams {
-    /// Vision defaults: a 0.6 / 0.4 band around the classifier's 0.5, a 50 ms dwell (longer than
-    /// one 33 ms frame, so a single-frame dropout is ignored) and a 100 ms release ramp.
+    /// Vision defaults: onset above 0.45, release at or below 0.4, a 50 ms dwell (longer than
+    /// one 33 ms frame, so a single-frame dropout is ignored) and a 100 ms release ramp. The
+    /// onset threshold sits just below the classifier's calibrated 0.5, not above it: a vision
+    /// onset commands no force until the robot's effort confirms it (`onset.confirm_from_effort`),
+    /// so a weak onset costs nothing, while a camera pose on which the classifier is unsure
+    /// (p 0.5–0.6 through a whole press) lost every press at 0.6. Measured (`haptics eval`, 35 ms):
+    /// online C_V-K_PSM on check-stiff-silicone 0.085 → 0.072, on 8 realistic demonstrations
+    /// 0.185 → 0.163, the first 8 silicone test demonstrations 0.071 → 0.069.
     pub fn vision_default() -> Self {
         Self {
-            on_threshold: 0.6,
+            on_threshold: 0.45,
             off_threshold: 0.4,
             min_dwell_ms: 50.0,
             release_ramp_ms: 100.0,
@@ -256,9 +262,15 @@ mod tests {
 
     const FRAME_NS: u64 = 33_333_333;
 
+    /// The vision defaults with a 0.6 / 0.4 band, so the band tests do not depend on the shipped
+    /// threshold.
+    fn band() -> ContactParams {
+        ContactParams { on_threshold: 0.6, off_threshold: 0.4, ..ContactParams::vision_default() }
+    }
+
     #[test]
     fn hysteresis_band_keeps_contact() {
-        let mut c = ContactTracker::new(&ContactParams { min_dwell_ms: 0.0, ..ContactParams::vision_default() });
+        let mut c = ContactTracker::new(&ContactParams { min_dwell_ms: 0.0, ..band() });
         assert_eq!(c.observe(0, 0.5, 0), ContactEvent::None);
         assert!(matches!(c.observe(FRAME_NS, 0.7, FRAME_NS), ContactEvent::Onset { .. }));
         // 0.45 is inside the band: stays in contact.
@@ -270,7 +282,7 @@ mod tests {
 
     #[test]
     fn onset_at_linear_crossing_between_frames() {
-        let mut c = ContactTracker::new(&ContactParams::vision_default());
+        let mut c = ContactTracker::new(&band());
         c.observe(1_000_000_000, 0.2, 0);
         // 0.2 → 1.0 crosses 0.6 half way.
         let ContactEvent::Onset { onset_ns } = c.observe(1_000_000_000 + FRAME_NS, 1.0, 0) else {
