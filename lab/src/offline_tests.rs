@@ -294,8 +294,47 @@ fn a_contact_whose_effort_has_unloaded_is_released_though_vision_still_says_cont
     assert_eq!(force, 0.0, "force {force} N 400 ms after the effort unloaded");
     let mut off = EstimatorParams::default();
     off.onset.release_unloaded_ms = 0.0;
+    // The per-axis force guard would cut most of it too; off here, to see this rule alone.
+    off.force_guard.axis_margin_n = 100.0;
     let (force, _) = observe(&off);
     assert!(force > 0.5, "without the rule the model keeps {force} N");
+}
+
+#[test]
+fn a_tool_that_lifted_off_while_vision_still_says_contact_commands_no_pull_the_robot_does_not_feel() {
+    // After the true release the tool keeps rising (5 to 12 mm above the onset point) and the
+    // classifier keeps saying contact: the Z tension stiffness would pull with several newtons
+    // while F_PSM is back at its onset level. The per-axis guard holds every axis within
+    // axis_margin_n of F_PSM's rise; with it widened away, the model pulls.
+    let demo = sim_demo(7, 0.02);
+    let observe = |params: &EstimatorParams| {
+        let mut late = [0.0f64; 3];
+        run(
+            params,
+            &demo,
+            40 * MS,
+            |i, p| if demo.frames[i].capture_ns >= RELEASE_NS { 1.0 } else { p },
+            u64::MAX,
+            |o| {
+                if o.now_ns >= RELEASE_NS + 50 * MS {
+                    let f = o.force_of(Method::CvKpsm);
+                    for (m, x) in late.iter_mut().zip(f) {
+                        *m = m.max(x.abs());
+                    }
+                }
+            },
+        );
+        late
+    };
+    let mut params = EstimatorParams::default();
+    params.onset.release_unloaded_ms = 0.0;
+    let margin = params.force_guard.axis_margin_n;
+    let late = observe(&params);
+    // F_PSM's noise (0.02 N per sample, against the onset's) moves the bound by up to ~0.3 N.
+    assert!(late.iter().all(|&x| x <= margin + 0.3), "after lift-off {late:?} N (margin {margin} N)");
+    params.force_guard.axis_margin_n = 100.0;
+    let late = observe(&params);
+    assert!(late[2] > 1.0, "without the per-axis guard the model pulls only {late:?} N");
 }
 
 #[test]

@@ -220,6 +220,13 @@ impl FullVisionParams {
 /// the onset, free of its bias) the stiffness model is wrong (a misdated onset, a diverged fit,
 /// plastic tissue that does not push back), and the force is limited to that bound, flagged
 /// `STIFFNESS_FALLBACK`.
+///
+/// The same check per axis and now, not against the contact's peak: on each axis the force
+/// stays within `[min(r, 0)·(1 + axis_ratio) − axis_margin_n, max(r, 0)·(1 + axis_ratio) +
+/// axis_margin_n]`, r = the axis's F_PSM rise since the onset. The interval always holds zero,
+/// so the check only ever shrinks a force, never creates one. It catches what the peak bound
+/// cannot: a contact the classifier still reports after the tool has lifted off (the model
+/// then pulls, the robot feels nothing), or a press-in onset dated inside an unloading.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ForceGuardParams {
@@ -227,11 +234,15 @@ pub struct ForceGuardParams {
     pub ratio: f64,
     /// Allowance above it (F_PSM noise and bias).
     pub margin_n: f64,
+    /// Per axis: allowed excess over the axis's current F_PSM rise, as a fraction of it.
+    pub axis_ratio: f64,
+    /// Per axis: allowance beyond that (F_PSM noise, friction, gain error at small loads).
+    pub axis_margin_n: f64,
 }
 
 impl Default for ForceGuardParams {
     fn default() -> Self {
-        Self { ratio: 2.0, margin_n: 0.2 }
+        Self { ratio: 2.0, margin_n: 0.2, axis_ratio: 0.5, axis_margin_n: 0.2 }
     }
 }
 
@@ -240,6 +251,21 @@ impl ForceGuardParams {
     pub fn validate(&self, key_prefix: &str, problems: &mut Problems) {
         problems.range(&key(key_prefix, "ratio"), self.ratio, 1.0, 1e3);
         problems.range(&key(key_prefix, "margin_n"), self.margin_n, 0.0, 100.0);
+        problems.range(&key(key_prefix, "axis_ratio"), self.axis_ratio, 0.0, 1e3);
+        problems.range(&key(key_prefix, "axis_margin_n"), self.axis_margin_n, 0.0, 100.0);
+    }
+
+    /// `f` limited per axis by the F_PSM rise `rise_n` (see the type's doc); whether it was.
+    pub fn limit_per_axis(&self, f: &mut [f64; 3], rise_n: &[f64; 3]) -> bool {
+        let mut limited = false;
+        for (x, r) in f.iter_mut().zip(rise_n) {
+            let upper = r.max(0.0) * (1.0 + self.axis_ratio) + self.axis_margin_n;
+            let lower = r.min(0.0) * (1.0 + self.axis_ratio) - self.axis_margin_n;
+            let clamped = x.clamp(lower, upper);
+            limited |= clamped != *x;
+            *x = clamped;
+        }
+        limited
     }
 }
 
@@ -931,15 +957,19 @@ impl Estimator {
         let f_psm = if latest.is_some() { k.f_psm_n } else { [0.0; 3] };
         // Fitted from F_PSM: a force far beyond F_PSM's own rise means the model is wrong.
         let bound_n = self.guard.ratio * self.psm_peak_n + self.guard.margin_n;
+        let rise_n = self.psm_tau_n.filter(|_| latest.is_some()).map(|tau| std::array::from_fn(|a| f_psm[a] - tau[a]));
+        let guard = &self.guard;
         let fallback = &mut self.fallback;
-        let mut guarded = |m: Method, f: [f64; 3]| {
+        let mut guarded = |m: Method, mut f: [f64; 3]| {
             let magnitude = norm3(&f);
             if magnitude > bound_n {
                 fallback[m.index()] = true;
-                f.map(|x| x * bound_n / magnitude)
-            } else {
-                f
+                f = f.map(|x| x * bound_n / magnitude);
             }
+            if let Some(rise_n) = &rise_n {
+                fallback[m.index()] |= guard.limit_per_axis(&mut f, rise_n);
+            }
+            f
         };
         let forces = [
             f_psm,
