@@ -263,6 +263,23 @@ fn a_loaded_contact_is_held_over_invalid_frames_and_an_unloaded_one_is_released(
     assert!(held == 0 && stale > 0, "held {held} ticks, stale {stale}");
 }
 
+/// [`run`] at 40 ms vision latency, with every frame from the true release on saying contact
+/// (p = 1: the tissue still looks touched).
+fn run_seeing_contact_after_release(
+    params: &EstimatorParams,
+    demo: &DemoSeries,
+    each_tick: impl FnMut(&haptics_runtime::estimation::TickOutput),
+) -> Estimator {
+    run(
+        params,
+        demo,
+        40 * MS,
+        |i, p| if demo.frames[i].capture_ns >= RELEASE_NS { 1.0 } else { p },
+        u64::MAX,
+        each_tick,
+    )
+}
+
 #[test]
 fn a_contact_whose_effort_has_unloaded_is_released_though_vision_still_says_contact() {
     // Vision keeps saying contact for the last 500 ms, after the true release (the tissue still
@@ -271,22 +288,15 @@ fn a_contact_whose_effort_has_unloaded_is_released_though_vision_still_says_cont
     let demo = sim_demo(6, 0.02);
     let observe = |params: &EstimatorParams| {
         let (mut force_late, mut contacts, mut was_in) = (0.0f64, 0, false);
-        run(
-            params,
-            &demo,
-            40 * MS,
-            |i, p| if demo.frames[i].capture_ns >= RELEASE_NS { 1.0 } else { p },
-            u64::MAX,
-            |o| {
-                let now_in = o.vision_contact == ContactCode::InContact;
-                contacts += usize::from(now_in && !was_in && o.now_ns < RELEASE_NS);
-                was_in = now_in;
-                if o.now_ns >= RELEASE_NS + 400 * MS {
-                    let f = o.force_of(Method::CvKpsm);
-                    force_late = force_late.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
-                }
-            },
-        );
+        run_seeing_contact_after_release(params, &demo, |o| {
+            let now_in = o.vision_contact == ContactCode::InContact;
+            contacts += usize::from(now_in && !was_in && o.now_ns < RELEASE_NS);
+            was_in = now_in;
+            if o.now_ns >= RELEASE_NS + 400 * MS {
+                let f = o.force_of(Method::CvKpsm);
+                force_late = force_late.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+            }
+        });
         (force_late, contacts)
     };
     let (force, contacts) = observe(&EstimatorParams::default());
@@ -309,21 +319,14 @@ fn a_tool_that_lifted_off_while_vision_still_says_contact_commands_no_pull_the_r
     let demo = sim_demo(7, 0.02);
     let observe = |params: &EstimatorParams| {
         let mut late = [0.0f64; 3];
-        run(
-            params,
-            &demo,
-            40 * MS,
-            |i, p| if demo.frames[i].capture_ns >= RELEASE_NS { 1.0 } else { p },
-            u64::MAX,
-            |o| {
-                if o.now_ns >= RELEASE_NS + 50 * MS {
-                    let f = o.force_of(Method::CvKpsm);
-                    for (m, x) in late.iter_mut().zip(f) {
-                        *m = m.max(x.abs());
-                    }
+        run_seeing_contact_after_release(params, &demo, |o| {
+            if o.now_ns >= RELEASE_NS + 50 * MS {
+                let f = o.force_of(Method::CvKpsm);
+                for (m, x) in late.iter_mut().zip(f) {
+                    *m = m.max(x.abs());
                 }
-            },
-        );
+            }
+        });
         late
     };
     let mut params = EstimatorParams::default();

@@ -326,8 +326,9 @@ fn online_ordering_with_vision_contact_on_a_check_scenario() {
 /// The ordering with vision contact on the second scenario of its own: softer, realistic-looking
 /// tissue and other cameras (config/suites/check-soft-tissue.toml with config/realistic.toml's
 /// models; 2 test demonstrations at 10 Hz, a fixed 35 ms). Measured: C_V-K_PSM 0.142, F_PSM 0.311,
-/// PosDiff 0.255; worst online / offline 1.70× (demo 4; 2.15× with the vision onset threshold at
-/// 0.6); contact F1 0.938; position RMSE 0.087.
+/// PosDiff 0.255; worst online / offline 1.73× (demo 5, with the per-axis force guard; 1.70× on
+/// demo 4 before it, 2.15× with the vision onset threshold at 0.6); contact F1 0.938; position
+/// RMSE 0.087.
 #[test]
 fn online_ordering_with_vision_contact_on_the_soft_tissue_check_scenario() {
     if !trained_models_present() {
