@@ -910,6 +910,9 @@ impl Estimator {
         let gain_sensor = self.sensor.tracker.gain(now_ns);
 
         let k = latest.unwrap_or_default();
+        // F_PSM's rise since the vision onset, free of its bias (the force guard and its peak).
+        let psm_rise_n: Option<[f64; 3]> =
+            self.psm_tau_n.filter(|_| latest.is_some()).map(|tau| std::array::from_fn(|a| k.f_psm_n[a] - tau[a]));
         let s_vision = self.vision.displacement(&k.tip_pos_m).filter(|_| gain_vision > 0.0);
         let s_sensor = self.sensor.displacement(&k.tip_pos_m).filter(|_| gain_sensor > 0.0);
 
@@ -918,8 +921,7 @@ impl Estimator {
         if kinematics_fresh && std::mem::take(&mut self.new_kinematics) {
             let effort = k.flags & kinematic_flags::EFFORT_VALID != 0;
             let confident = self.latest_frame.is_some_and(|f| f.probability > self.vision_on_threshold);
-            if let Some(tau) = self.psm_tau_n.filter(|_| self.vision.tracker.in_contact() && effort) {
-                let rise = [k.f_psm_n[0] - tau[0], k.f_psm_n[1] - tau[1], k.f_psm_n[2] - tau[2]];
+            if let Some(rise) = psm_rise_n.filter(|_| self.vision.tracker.in_contact() && effort) {
                 self.psm_peak_n = self.psm_peak_n.max(norm3(&rise));
                 self.release_if_unloaded(k.sample_ns, norm3(&rise));
             }
@@ -957,7 +959,6 @@ impl Estimator {
         let f_psm = if latest.is_some() { k.f_psm_n } else { [0.0; 3] };
         // Fitted from F_PSM: a force far beyond F_PSM's own rise means the model is wrong.
         let bound_n = self.guard.ratio * self.psm_peak_n + self.guard.margin_n;
-        let rise_n = self.psm_tau_n.filter(|_| latest.is_some()).map(|tau| std::array::from_fn(|a| f_psm[a] - tau[a]));
         let guard = &self.guard;
         let fallback = &mut self.fallback;
         let mut guarded = |m: Method, mut f: [f64; 3]| {
@@ -966,7 +967,7 @@ impl Estimator {
                 fallback[m.index()] = true;
                 f = f.map(|x| x * bound_n / magnitude);
             }
-            if let Some(rise_n) = &rise_n {
+            if let Some(rise_n) = &psm_rise_n {
                 fallback[m.index()] |= guard.limit_per_axis(&mut f, rise_n);
             }
             f
