@@ -11,7 +11,12 @@
   median of each demonstration's first 5 tips;
 - [vision.contact_geometry] free_height_m: the measured tip height above the tissue at true
   contact onsets (the first 5 frames of each contact), 99th percentile + 1 mm: a veto above it
-  would delay almost no onset.
+  would delay almost no onset;
+- [vision.contact_geometry] height_evidence: the classifier's logit corrected by the measured
+  height h (mm), `logit + min(0, sum_k (w_k + v_k*logit) * max(min(h, 20) - above_k, 0))` with the
+  hinges at 2, 4 and 8 mm: (w, v) by logistic regression of the true state with the classifier's
+  logit as a fixed offset (so a frame at or below 2 mm keeps the classifier's probability), the
+  same arithmetic as runtime/src/vision/height_evidence.rs.
 
 Input: vision_frames.csv written by
   haptics eval --suite S --contact vision --split validation --report DIR
@@ -31,6 +36,10 @@ START_FRAMES = 5
 # A contact onset's frames: the first 5 of each true contact.
 ONSET_FRAMES = 5
 HEIGHT_MARGIN_M = 0.001
+# The height-evidence hinges (mm above the tissue) and the height they stop growing at
+# (runtime/src/vision/height_evidence.rs: HEIGHT_CAP_MM).
+HEIGHT_HINGES_MM = (2.0, 4.0, 8.0)
+HEIGHT_CAP_MM = 20.0
 # Frame strides the contact filter is scored at (30, 15 and 10 Hz).
 STRIDES = (1, 2, 3)
 
@@ -83,6 +92,36 @@ def logistic_fit(x, y, iters=50):
     return float(w[0]), float(w[1])
 
 
+def height_basis(logit_p, height_m):
+    """Per frame, per hinge k: max(min(h, cap) - above_k, 0) and logit * the same (h in mm)."""
+    h = np.minimum(height_m * 1000.0, HEIGHT_CAP_MM)
+    hinge = np.stack([np.maximum(h - a, 0.0) for a in HEIGHT_HINGES_MM], axis=1)
+    return np.concatenate([hinge, hinge * logit_p[:, None]], axis=1)
+
+
+def height_corrected_logit(logit_p, height_m, w):
+    """The runtime's corrected log-odds; a frame without a height keeps its logit."""
+    out = logit_p.copy()
+    m = np.isfinite(height_m)
+    out[m] = logit_p[m] + np.minimum(height_basis(logit_p[m], height_m[m]) @ w, 0.0)
+    return out
+
+
+def fit_height_evidence(logit_p, height_m, truth, iters=60, ridge=1e-3):
+    """Logistic regression of the true state on the hinge basis with the logit as a fixed offset."""
+    m = np.isfinite(height_m)
+    X = height_basis(logit_p[m], height_m[m])
+    y = truth[m].astype(float)
+    off = logit_p[m]
+    w = np.zeros(X.shape[1])
+    for _ in range(iters):
+        q = 1 / (1 + np.exp(-(X @ w + off)))
+        g = X.T @ (q - y) / len(y) + ridge * w
+        H = (X * (q * (1 - q))[:, None]).T @ X / len(y) + ridge * np.eye(len(w))
+        w -= np.linalg.solve(H, g)
+    return w
+
+
 def f1(pred, truth):
     tp = np.sum(pred & truth)
     fp = np.sum(pred & ~truth)
@@ -94,6 +133,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("frames_csv")
     ap.add_argument("--out")
+    ap.add_argument(
+        "--height-evidence-frames",
+        nargs="+",
+        help="vision_frames.csv files (training/validation) the height evidence is fitted on "
+        "(default: FRAMES_CSV); more demonstrations hold more releases a tool hovers after",
+    )
     args = ap.parse_args()
     r = load(args.frames_csv)
     demos = np.unique(r["demo"])
@@ -203,6 +248,28 @@ def main():
             "free_frames_above_limit": float(np.mean(free_h > limit)) if len(free_h) else None,
         }
 
+    height_evidence = None
+    if "tip_height_m" in r.dtype.names:
+        sources = args.height_evidence_frames or [args.frames_csv]
+        fr = [load(f) for f in sources]
+        hp = np.concatenate([x["p_raw"].astype(float) for x in fr])
+        hm = np.concatenate([x["tip_height_m"].astype(float) for x in fr])
+        ht = np.concatenate([x["truth_contact"].astype(bool) for x in fr])
+        hv = np.isfinite(hp)
+        lv = logit(np.where(hv, hp, 0.5))
+        w = fit_height_evidence(lv[hv], hm[hv], ht[hv])
+        corrected = height_corrected_logit(lv, hm, w)
+        n = len(HEIGHT_HINGES_MM)
+        height_evidence = {
+            "height_evidence": [[a, float(w[k]), float(w[n + k])] for k, a in enumerate(HEIGHT_HINGES_MM)],
+            "height_evidence_frames": sources,
+            "height_evidence_frame_count": int(len(ht)),
+            "f1_classifier_alone": f1(hv & (hp > 0.5), ht),
+            "f1_with_height_evidence": f1(hv & (corrected > 0), ht),
+        }
+        if geometry:
+            geometry.update(height_evidence)
+
     result = {
         "source": args.frames_csv,
         "demos": [int(d) for d in demos],
@@ -231,6 +298,13 @@ def main():
     print("box_max_m = [" + ", ".join(f"{v:.5f}" for v in rel_max) + "]")
     if geometry:
         print(f"\n[vision.contact_geometry]\nenabled = true\nfree_height_m = {geometry['free_height_m']:.4f}")
+        if height_evidence:
+            print(
+                f"# F1 on these frames: classifier alone {height_evidence['f1_classifier_alone']:.4f}, "
+                f"with the height evidence {height_evidence['f1_with_height_evidence']:.4f}"
+            )
+            rows = ", ".join(f"[{a:.1f}, {w_:.4f}, {v:.4f}]" for a, w_, v in height_evidence["height_evidence"])
+            print(f"height_evidence = [{rows}]")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)

@@ -5,6 +5,7 @@
 
 use crate::validate::Problems;
 use crate::vision::contact_filter::ContactFilterParams;
+use crate::vision::height_evidence::{HEIGHT_CAP_MM, HeightEvidence, HeightHinge, MAX_HINGES};
 use crate::vision::stereo::{PinholeView, PositionBox, StereoCalibration};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -289,19 +290,23 @@ pub struct PositionConfig {
 }
 
 /// `[vision.contact_geometry]`: the tip's height above the tissue from stereo
-/// ([`crate::vision::clearance`]) vetoes contact onsets.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+/// ([`crate::vision::clearance`]) vetoes contact onsets and, with `height_evidence`, corrects the
+/// classifier's probability ([`crate::vision::height_evidence`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ContactGeometryConfig {
     pub enabled: bool,
     /// While no contact is held, a frame whose tip is higher than this above the tissue (m) is
     /// published as no contact.
     pub free_height_m: f64,
+    /// `[above_mm, weight_per_mm, logit_weight_per_mm]` per hinge; absent: no correction.
+    #[serde(deserialize_with = "crate::validate::exact_list")]
+    pub height_evidence: Option<Vec<[f64; 3]>>,
 }
 
 impl Default for ContactGeometryConfig {
     fn default() -> Self {
-        Self { enabled: false, free_height_m: 0.004 }
+        Self { enabled: false, free_height_m: 0.004, height_evidence: None }
     }
 }
 
@@ -311,8 +316,39 @@ impl ContactGeometryConfig {
         self.enabled.then_some(self.free_height_m)
     }
 
+    /// The height correction; None when disabled or not configured.
+    pub fn height_evidence(&self) -> Option<HeightEvidence> {
+        let hinges: Vec<HeightHinge> = self
+            .height_evidence
+            .iter()
+            .flatten()
+            .map(|&[above_mm, weight_per_mm, logit_weight_per_mm]| HeightHinge {
+                above_mm,
+                weight_per_mm,
+                logit_weight_per_mm,
+            })
+            .collect();
+        self.enabled.then(|| HeightEvidence::new(&hinges)).flatten()
+    }
+
     pub fn validate(&self, p: &mut Problems) {
-        p.range("vision.contact_geometry.free_height_m", self.free_height_m, 0.0, 0.1);
+        let key = "vision.contact_geometry";
+        p.range(&format!("{key}.free_height_m"), self.free_height_m, 0.0, 0.1);
+        let hinges = self.height_evidence.as_deref().unwrap_or_default();
+        if self.height_evidence.is_some() && (hinges.is_empty() || hinges.len() > MAX_HINGES) {
+            p.push(
+                format!("{key}.height_evidence"),
+                format!(
+                    "needs 1 to {MAX_HINGES} hinges [above_mm, weight_per_mm, logit_weight_per_mm], got {}",
+                    hinges.len()
+                ),
+            );
+        }
+        for (i, [above_mm, weight, logit_weight]) in hinges.iter().enumerate() {
+            p.range(&format!("{key}.height_evidence[{i}][0] (above_mm)"), *above_mm, 0.0, HEIGHT_CAP_MM);
+            p.range(&format!("{key}.height_evidence[{i}][1] (weight_per_mm)"), *weight, -100.0, 100.0);
+            p.range(&format!("{key}.height_evidence[{i}][2] (logit_weight_per_mm)"), *logit_weight, -100.0, 100.0);
+        }
     }
 }
 
@@ -419,6 +455,13 @@ mod tests {
         assert!(p.iter().any(|m| m.contains("box_min_m[1]")), "{p:?}");
         let p = problems("[vision.contact_geometry]\nfree_height_m = nan\n");
         assert!(p.iter().any(|m| m.contains("vision.contact_geometry.free_height_m")), "{p:?}");
+        let p = problems("[vision.contact_geometry]\nheight_evidence = [[2.0, nan, 0.5], [-1.0, 0.0, 0.0]]\n");
+        assert!(p.iter().any(|m| m.contains("height_evidence[0][1] (weight_per_mm)")), "{p:?}");
+        assert!(p.iter().any(|m| m.contains("height_evidence[1][0] (above_mm)")), "{p:?}");
+        let p = problems("[vision.contact_geometry]\nheight_evidence = []\n");
+        assert!(p.iter().any(|m| m.contains("vision.contact_geometry.height_evidence")), "{p:?}");
+        let p = problems("[vision.contact_geometry]\nheight_evidence = [[2.0, 1.0]]\n");
+        assert!(p.iter().any(|m| m.contains("exactly 3")), "{p:?}");
         let p = problems("[vision.position]\nsession_median_frames = 0\n");
         assert!(p.iter().any(|m| m.contains("vision.position.session_median_frames")), "{p:?}");
         let p = problems("[vision.position.matching]\nhalf_window_px = 0\nmin_correlation = 2.0\n");

@@ -16,6 +16,7 @@
 pub mod clearance;
 pub mod contact_filter;
 pub mod decode;
+pub mod height_evidence;
 pub mod model;
 pub mod pipeline;
 pub mod postprocess;
@@ -157,5 +158,6 @@ pub fn postprocess(v: &VisionConfig) -> PostProcess {
         position,
         v.min_keypoint_score as f32,
         v.contact_geometry.free_height_m(),
+        v.contact_geometry.height_evidence(),
     )
 }

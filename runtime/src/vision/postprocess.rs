@@ -3,9 +3,11 @@
 //! "triangulation"`, the triangulated tip (its keypoints' right-view points refined by window
 //! matching, [`super::stereo_match`]), normalised by the session's range ([`SessionRange`]), in
 //! place of the learned position; and, with `[vision.contact_geometry]`, the tip's height above
-//! the tissue vetoing contact onsets. Pure; no allocation per frame.
+//! the tissue correcting the contact probability ([`super::height_evidence`]) and vetoing
+//! contact onsets. Pure; no allocation per frame.
 
 use super::contact_filter::{ContactFilter, ContactFilterParams};
+use super::height_evidence::HeightEvidence;
 use super::preprocess::View;
 use super::stereo::{PositionBox, SessionRange, StereoCalibration};
 use super::stereo_match::{MatchParams, StereoMatcher, match_tip_keypoints};
@@ -68,17 +70,20 @@ pub struct PostProcess {
     min_keypoint_score: f32,
     /// `[vision.contact_geometry] free_height_m`.
     free_height_m: Option<f64>,
+    /// `[vision.contact_geometry] height_evidence`.
+    height_evidence: Option<HeightEvidence>,
     /// The last published valid contact said contact (the veto acts only on onsets).
     in_contact: bool,
 }
 
 impl PostProcess {
-    /// `free_height_m`: `[vision.contact_geometry]` (None: off).
+    /// `free_height_m`, `height_evidence`: `[vision.contact_geometry]` (None: off).
     pub fn new(
         filter: Option<ContactFilterParams>,
         position: PositionSettings,
         min_keypoint_score: f32,
         free_height_m: Option<f64>,
+        height_evidence: Option<HeightEvidence>,
     ) -> Self {
         Self {
             filter: filter.map(ContactFilter::new),
@@ -91,6 +96,7 @@ impl PostProcess {
             matcher: position.matching.map(StereoMatcher::new),
             min_keypoint_score,
             free_height_m,
+            height_evidence,
             in_contact: false,
         }
     }
@@ -137,12 +143,17 @@ impl PostProcess {
             raw.tip_m = c.tip_m(&keypoints, self.min_keypoint_score);
             let pivot = keypoints[PIVOT_KEYPOINT];
             if let (Some(tip), Some(matcher), Some(v)) = (raw.tip_m, self.matcher.as_mut(), views)
-                && self.free_height_m.is_some()
+                && (self.free_height_m.is_some() || self.height_evidence.is_some())
                 && pivot.score >= self.min_keypoint_score
             {
                 let pivot_px = [f64::from(pivot.u_px), f64::from(pivot.v_px)];
                 raw.tip_height_m = super::clearance::tip_height_m(matcher, c, &v.left, &v.right, tip, pivot_px);
             }
+        }
+        if let (Some(model), Some(h)) = (self.height_evidence.as_ref(), raw.tip_height_m)
+            && est.has(vision_flags::CONTACT_VALID)
+        {
+            est.contact_probability = model.probability(f64::from(est.contact_probability), h) as f32;
         }
         // The veto: a tool clearly above the tissue cannot start touching it, whatever the crop
         // looks like (the classifier's errors on some camera poses). Only onsets: in a pull the
@@ -203,7 +214,7 @@ mod tests {
 
     #[test]
     fn the_filter_restarts_at_a_new_demonstration() {
-        let mut post = PostProcess::new(Some(params()), settings(false), 0.5, None);
+        let mut post = PostProcess::new(Some(params()), settings(false), 0.5, None, None);
         for i in 0..30 {
             let mut e = estimate(1, i * 33_333_333, 0.99);
             post.apply(&mut e, None, None);
@@ -235,7 +246,7 @@ mod tests {
             e.keypoints[k] = Keypoint { u_px: 498.0, v_px: 270.0, score: 0.9 };
             e.keypoints[8 + k] = Keypoint { u_px: 462.0, v_px: 270.0, score: 0.9 };
         }
-        let mut post = PostProcess::new(None, settings(true), 0.5, None);
+        let mut post = PostProcess::new(None, settings(true), 0.5, None, None);
         let mut with_cal = e;
         let raw = post.apply(&mut with_cal, Some(&cal), None);
         assert_eq!(raw.model_position, Some([0.3f32 as f64; 3]));

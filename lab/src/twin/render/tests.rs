@@ -339,46 +339,95 @@ fn window_matching_and_the_tip_height_hold_on_rendered_frames() {
     }
 }
 
+/// What `[vision.contact_geometry]` publishes for rendered frames of the tool, in sequence.
+struct GeometryRig {
+    renderer: StereoRenderer,
+    calibration: haptics_runtime::vision::stereo::StereoCalibration,
+    post: haptics_runtime::vision::PostProcess,
+    t_ns: u64,
+}
+
+impl GeometryRig {
+    fn new(
+        free_height_m: Option<f64>,
+        evidence: Option<haptics_runtime::vision::height_evidence::HeightEvidence>,
+    ) -> Self {
+        use haptics_runtime::vision::postprocess::PositionSettings;
+        use haptics_runtime::vision::stereo::PositionBox;
+        use haptics_runtime::vision::stereo_match::MatchParams;
+        let mut renderer = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
+        renderer.prepare(SURFACE_Z_M).expect("background");
+        let calibration = renderer.camera().calibration();
+        let settings = PositionSettings {
+            triangulate: true,
+            position_box: PositionBox { min_m: [-0.01, -0.01, -0.14], max_m: [0.01, 0.01, -0.11] },
+            session_median_frames: Some(5),
+            box_relative_to_start: false,
+            matching: Some(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 }),
+        };
+        let post = haptics_runtime::vision::PostProcess::new(None, settings, 0.5, free_height_m, evidence);
+        Self { renderer, calibration, post, t_ns: 0 }
+    }
+
+    /// The next frame (33 ms on) of scene `s` with the classifier saying `p`: the published
+    /// probability, whether it was vetoed, the measured height.
+    fn publish(&mut self, s: &SceneState, p: f32) -> (f32, bool, Option<f64>) {
+        use haptics_runtime::contract::{VisionEstimate, vision_flags};
+        use haptics_runtime::vision::{StereoViews, View};
+        let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+        let frame = render(&mut self.renderer, s);
+        let (lp, rp) = frame.split_at(VIEW_BYTES);
+        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let mut est = VisionEstimate {
+            frame_capture_ns: self.t_ns,
+            contact_probability: p,
+            flags: vision_flags::CONTACT_VALID,
+            keypoints: self.renderer.project(s),
+            ..Default::default()
+        };
+        self.t_ns += 33_000_000;
+        let views = StereoViews { left: view(lp), right: view(rp) };
+        let raw = self.post.apply(&mut est, Some(&self.calibration), Some(views));
+        (est.contact_probability, raw.contact_vetoed, raw.tip_height_m)
+    }
+}
+
 /// `[vision.contact_geometry]` on rendered frames: a confident contact estimate with the tool
 /// 12 mm above the tissue is published as no contact; at the surface it passes, and once in
 /// contact the tool lifted (a pull) keeps it.
 #[test]
 fn a_contact_onset_above_the_tissue_is_vetoed_but_a_held_contact_is_not() {
-    use haptics_runtime::contract::{VisionEstimate, vision_flags};
-    use haptics_runtime::vision::postprocess::PositionSettings;
-    use haptics_runtime::vision::stereo::PositionBox;
-    use haptics_runtime::vision::stereo_match::MatchParams;
-    use haptics_runtime::vision::{PostProcess, StereoViews, View};
-    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
-    r.prepare(SURFACE_Z_M).expect("background");
-    let cal = r.camera().calibration();
-    let settings = PositionSettings {
-        triangulate: true,
-        position_box: PositionBox { min_m: [-0.01, -0.01, -0.14], max_m: [0.01, 0.01, -0.11] },
-        session_median_frames: Some(5),
-        box_relative_to_start: false,
-        matching: Some(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 }),
-    };
-    let mut post = PostProcess::new(None, settings, 0.5, Some(0.004));
-    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
-    let mut published = |s: &SceneState, t: u64| {
-        let frame = render(&mut r, s);
-        let (lp, rp) = frame.split_at(VIEW_BYTES);
-        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
-        let mut est = VisionEstimate {
-            frame_capture_ns: t,
-            contact_probability: 0.9,
-            flags: vision_flags::CONTACT_VALID,
-            keypoints: r.project(s),
-            ..Default::default()
-        };
-        let raw = post.apply(&mut est, Some(&cal), Some(StereoViews { left: view(lp), right: view(rp) }));
-        (est.contact_probability, raw.contact_vetoed, raw.tip_height_m)
-    };
-    let (p, vetoed, height) = published(&scene(0.012, 0.0, 0.2), 0);
+    let mut rig = GeometryRig::new(Some(0.004), None);
+    let (p, vetoed, height) = rig.publish(&scene(0.012, 0.0, 0.2), 0.9);
     assert!(vetoed && p == 0.0, "12 mm above: {p} {vetoed} {height:?}");
-    let (p, vetoed, _) = published(&scene(0.0, 0.002, 0.2), 33_000_000);
+    let (p, vetoed, _) = rig.publish(&scene(0.0, 0.002, 0.2), 0.9);
     assert!(!vetoed && p == 0.9, "pressing: {p}");
-    let (p, vetoed, height) = published(&scene(0.008, -0.003, 0.2), 66_000_000);
+    let (p, vetoed, height) = rig.publish(&scene(0.008, -0.003, 0.2), 0.9);
     assert!(!vetoed && p == 0.9 && height.is_some_and(|h| h > 0.004), "pulled up, held: {p} {height:?}");
+}
+
+/// `height_evidence` on rendered frames: a contact the classifier still half-holds while the
+/// tool hovers above the tissue after a release ends there (the onset veto alone keeps it),
+/// a confident one at the same height (a pull) and one at the surface keep their probability.
+#[test]
+fn a_doubtful_contact_held_while_the_tool_hovers_above_the_tissue_is_ended_by_its_height() {
+    use haptics_runtime::vision::height_evidence::{HeightEvidence, HeightHinge};
+    // The shape of models/results/vision_calibration_silicone.json's fit.
+    let evidence = HeightEvidence::new(&[
+        HeightHinge { above_mm: 2.0, weight_per_mm: -1.26, logit_weight_per_mm: 0.55 },
+        HeightHinge { above_mm: 4.0, weight_per_mm: 0.02, logit_weight_per_mm: 0.11 },
+    ]);
+    let press = scene(0.0, 0.002, 0.2);
+    let hover = scene(0.008, 0.0, 0.2);
+    let pull = scene(0.008, -0.003, 0.2);
+    for (evidence, hover_ends) in [(None, false), (evidence, true)] {
+        let mut rig = GeometryRig::new(Some(0.0065), evidence);
+        assert_eq!(rig.publish(&press, 0.9).0, 0.9, "pressing");
+        let (p, vetoed, height) = rig.publish(&hover, 0.7);
+        assert!(!vetoed && height.is_some_and(|h| (h - 0.008).abs() < 0.0015), "hover height {height:?}");
+        assert_eq!(p < 0.5, hover_ends, "hovering 8 mm up at 0.7 after a press: published {p}");
+        assert_eq!(rig.publish(&press, 0.9).0, 0.9, "pressing again");
+        let (p, _, height) = rig.publish(&pull, 0.995);
+        assert!(p == 0.995 && height.is_some_and(|h| h > 0.004), "pulled up, confident: {p} {height:?}");
+    }
 }
