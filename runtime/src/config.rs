@@ -314,6 +314,8 @@ pub struct VisionConfig {
     /// Keypoint scores below this make the contact (crop keypoint) or position (mean score)
     /// estimate invalid for that frame.
     pub min_keypoint_score: f64,
+    /// The crop keypoint's own floor for the contact estimate (absent: `min_keypoint_score`).
+    pub min_crop_keypoint_score: Option<f64>,
     /// `[vision.onnxruntime]`: the session options of every model.
     pub onnxruntime: crate::vision_config::OnnxRuntimeConfig,
     /// `[vision.models.*]`: the ONNX models; each is optional.
@@ -337,6 +339,7 @@ impl Default for VisionConfig {
             nice: None,
             onnxruntime_library: None,
             min_keypoint_score: 0.5,
+            min_crop_keypoint_score: None,
             onnxruntime: Default::default(),
             models: VisionModels::default(),
             roi: None,
@@ -579,6 +582,9 @@ impl VisionConfig {
     pub fn validate(&self, p: &mut Problems) {
         use crate::contract::{FRAME_HEIGHT_PX, FRAME_WIDTH_PX};
         p.range("vision.min_keypoint_score", self.min_keypoint_score, 0.0, 1.0);
+        if let Some(s) = self.min_crop_keypoint_score {
+            p.range("vision.min_crop_keypoint_score", s, 0.0, 1.0);
+        }
         if let Some(lib) = &self.onnxruntime_library
             && !lib.is_file()
         {

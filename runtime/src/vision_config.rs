@@ -458,6 +458,8 @@ mod tests {
         let p = problems("[vision.contact_geometry]\nheight_evidence = [[2.0, nan, 0.5], [-1.0, 0.0, 0.0]]\n");
         assert!(p.iter().any(|m| m.contains("height_evidence[0][1] (weight_per_mm)")), "{p:?}");
         assert!(p.iter().any(|m| m.contains("height_evidence[1][0] (above_mm)")), "{p:?}");
+        let p = problems("[vision]\nmin_crop_keypoint_score = nan\n");
+        assert!(p.iter().any(|m| m.contains("vision.min_crop_keypoint_score")), "{p:?}");
         let p = problems("[vision.contact_geometry]\nheight_evidence = []\n");
         assert!(p.iter().any(|m| m.contains("vision.contact_geometry.height_evidence")), "{p:?}");
         let p = problems("[vision.contact_geometry]\nheight_evidence = [[2.0, 1.0]]\n");

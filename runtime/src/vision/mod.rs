@@ -123,6 +123,7 @@ pub fn setup(v: &VisionConfig) -> Option<VisionSetup> {
         }),
         position: position.is_some(),
         min_keypoint_score: v.min_keypoint_score as f32,
+        min_crop_keypoint_score: v.min_crop_keypoint_score.unwrap_or(v.min_keypoint_score) as f32,
     };
     let roi = v.roi.as_ref().map(|r| {
         let [rh, rw] = r.size;

@@ -47,6 +47,8 @@ pub struct PipelineParams {
     /// Whether a position model runs (input `[1, 32]`, output `[1, 3]`).
     pub position: bool,
     pub min_keypoint_score: f32,
+    /// The crop keypoint's floor for the contact estimate.
+    pub min_crop_keypoint_score: f32,
 }
 
 /// A frame could not be processed (the estimate carries no valid value then).
@@ -255,7 +257,7 @@ impl<M: Model> Pipeline<M> {
         let mut t = t2;
         if let (Some(c), Some(model)) = (self.params.contact, self.contact_model.as_mut()) {
             let anchor = est.keypoints[CROP_KEYPOINT];
-            if anchor.score >= floor {
+            if anchor.score >= self.params.min_crop_keypoint_score {
                 let rect =
                     preprocess::crop_rect(anchor.u_px, anchor.v_px, c.size[1], c.size[0], left.width, left.height);
                 preprocess::crop_into(left, rect, &c.normalisation, &mut self.crop_input)?;
@@ -379,6 +381,7 @@ mod tests {
             contact: Some(ContactStage { size: [2, 2], normalisation: Normalisation::UNIT, two_class: true }),
             position: true,
             min_keypoint_score: min,
+            min_crop_keypoint_score: min,
         }
     }
 
@@ -473,6 +476,18 @@ mod tests {
         assert!(!est.has(vision_flags::CONTACT_VALID) && est.has(vision_flags::POSITION_VALID));
         assert_eq!(est.contact_probability, 0.0);
         assert_eq!(p.contact_model.as_ref().unwrap().runs, 0, "the contact model does not run");
+        // Its own floor below the crop keypoint's score (sigmoid(-3) = 0.047): contact runs, the
+        // position keeps the common floor.
+        let mut p = Pipeline::new(
+            PipelineParams { min_crop_keypoint_score: 0.04, ..params(0.5) },
+            keypoint_model(4.0, -3.0),
+            Some(scripted(&[1, 2], &[0.0, 1.0])),
+            Some(scripted(&[1, 3], &[0.1, 0.2, 0.3])),
+        )
+        .unwrap();
+        let (est, outcome) = run(&mut p);
+        assert!(!outcome.contact_low_confidence && est.has(vision_flags::CONTACT_VALID));
+        assert_eq!(p.contact_model.as_ref().unwrap().runs, 1);
     }
 
     #[test]
