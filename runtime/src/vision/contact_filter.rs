@@ -41,7 +41,9 @@ pub struct ContactFilter {
     last_capture_ns: Option<u64>,
 }
 
-fn logit(p: f64) -> f64 {
+/// The log-odds of `p`, clamped so that a saturated probability stays finite (also the height
+/// evidence's, [`super::height_evidence`]).
+pub(crate) fn logit(p: f64) -> f64 {
     let p = p.clamp(P_FLOOR, 1.0 - P_FLOOR);
     (p / (1.0 - p)).ln()
 }

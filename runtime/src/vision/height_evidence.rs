@@ -17,15 +17,14 @@
 //!
 //! Pure: no I/O, no clock, no allocation.
 
+use super::contact_filter::logit;
+
 /// The height the hinges stop growing at (mm): a measured height beyond it (a plane fitted on
 /// the wrong surface) adds no more evidence than a tool this far above the tissue.
 pub const HEIGHT_CAP_MM: f64 = 20.0;
 
 /// The most hinges a model holds.
 pub const MAX_HINGES: usize = 8;
-
-/// Probabilities are clamped into [P_FLOOR, 1 − P_FLOOR] before the logit (as the contact filter).
-const P_FLOOR: f64 = 1e-6;
 
 /// One hinge of the correction.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -43,11 +42,6 @@ pub struct HeightHinge {
 pub struct HeightEvidence {
     hinges: [HeightHinge; MAX_HINGES],
     len: usize,
-}
-
-fn logit(p: f64) -> f64 {
-    let p = p.clamp(P_FLOOR, 1.0 - P_FLOOR);
-    (p / (1.0 - p)).ln()
 }
 
 impl HeightEvidence {
