@@ -358,8 +358,12 @@ fn a_stiffness_model_the_robot_effort_does_not_support_is_bounded_and_flagged() 
             u64::MAX,
             |o| {
                 let f = o.force_of(Method::CvKpsm);
-                peak = peak.max((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
-                flagged |= o.faults & fault_flags::STIFFNESS_FALLBACK != 0;
+                let magnitude = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+                peak = peak.max(magnitude);
+                let flag = o.faults & fault_flags::STIFFNESS_FALLBACK != 0;
+                // The flag describes the force commanded now: none between contacts.
+                assert!(!flag || magnitude > 0.0, "STIFFNESS_FALLBACK on a zero force at {} ns", o.now_ns);
+                flagged |= flag;
                 confirmed |= o.vision_contact == ContactCode::InContact;
             },
         );

@@ -265,9 +265,10 @@ pub mod fault_flags {
     /// than `kinematics_stale_ms`; the estimator holds the last sample (bounded by
     /// `kinematics_bridge_ms`) instead of fading.
     pub const KINEMATICS_BRIDGED: u32 = 1 << 11;
-    /// Information, not a fault: the selected method's live stiffness fit diverged in this
-    /// contact (it left its plausible range: back to the prior stiffness; or its force exceeded
-    /// the bound set by F_PSM's rise since the onset: limited to it).
+    /// Information, not a fault: the force commanded this tick comes from a fallback: the
+    /// selected method's live stiffness fit diverged in this contact (it left its plausible
+    /// range: back to the prior stiffness), or its force exceeds the bound set by F_PSM's rise
+    /// since the onset this tick (limited to it). Never on a zero force.
     pub const STIFFNESS_FALLBACK: u32 = 1 << 12;
     /// Information, not a fault: vision frames arrive but their contact estimates are invalid
     /// (the classifier cannot judge them), and the robot's effort still shows the load, so the

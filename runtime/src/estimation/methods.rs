@@ -370,8 +370,10 @@ pub struct TickOutput {
     pub vision_onset_ns: u64,
     /// The same onset as dated from the frames alone.
     pub vision_frame_onset_ns: u64,
-    /// Per method ([`Method::index`]): its live fit fell back (prior stiffness or F_PSM) in the
-    /// current contact.
+    /// Per method ([`Method::index`]): the force it commands this tick comes from a fallback:
+    /// its live fit left the plausible range in the current contact (back to the prior), or the
+    /// force guard limits this tick's force to F_PSM's rise. Never set on a zero force: between
+    /// contacts nothing is commanded, so nothing falls back.
     pub method_fallback: [bool; Method::COUNT],
     /// Vision-contact displacement `p_t − p_τ` (zero when free).
     pub displacement_m: [f64; 3],
@@ -516,7 +518,7 @@ pub struct Estimator {
     psm_tau_n: Option<[f64; 3]>,
     /// Peak ‖F_PSM − F_PSM(τ)‖ since the vision onset (the force guard's reference).
     psm_peak_n: f64,
-    /// Per method: fell back in the current vision contact.
+    /// Per method: its live fit fell back to the prior in the current vision contact.
     fallback: [bool; Method::COUNT],
     /// The current vision contact is confirmed by an F_PSM change point (or needs none):
     /// until then it commands no force and teaches no fit (`OnsetParams::confirm_from_effort`).
@@ -960,15 +962,16 @@ impl Estimator {
         // Fitted from F_PSM: a force far beyond F_PSM's own rise means the model is wrong.
         let bound_n = self.guard.ratio * self.psm_peak_n + self.guard.margin_n;
         let guard = &self.guard;
-        let fallback = &mut self.fallback;
+        // This tick's guard limits: a per-tick flag, unlike a fit's fallback (held for the contact).
+        let mut limited = [false; Method::COUNT];
         let mut guarded = |m: Method, mut f: [f64; 3]| {
             let magnitude = norm3(&f);
             if magnitude > bound_n {
-                fallback[m.index()] = true;
+                limited[m.index()] = true;
                 f = f.map(|x| x * bound_n / magnitude);
             }
             if let Some(rise_n) = &psm_rise_n {
-                fallback[m.index()] |= guard.limit_per_axis(&mut f, rise_n);
+                limited[m.index()] |= guard.limit_per_axis(&mut f, rise_n);
             }
             f
         };
@@ -995,11 +998,12 @@ impl Estimator {
         out.contact = if self.method == Method::CfsKfs { out.sensor_contact } else { out.vision_contact };
         out.vision_onset_ns = self.vision.tracker.onset_ns();
         out.vision_frame_onset_ns = self.vision_frame_onset_ns;
-        out.method_fallback = self.fallback;
+        out.method_fallback =
+            std::array::from_fn(|m| (self.fallback[m] || limited[m]) && forces[m].iter().any(|&f| f != 0.0));
         out.displacement_m = s_vision.unwrap_or_default();
         out.all_faults = faults;
         out.faults = faults & self.method.fault_mask();
-        if self.fallback[self.method.index()] {
+        if out.method_fallback[self.method.index()] {
             out.faults |= fault_flags::STIFFNESS_FALLBACK;
         }
         out.frame_capture_ns = self.latest_frame.map_or(0, |f| f.capture_ns);

@@ -15,7 +15,33 @@
 use super::preprocess::View;
 use super::stereo::StereoCalibration;
 use super::stereo_match::StereoMatcher;
+use crate::contract::{Keypoint, STEREO_KEYPOINTS};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+
+/// The wrist pivot (left view): with the tip, the tool's image axis.
+const PIVOT_KEYPOINT: usize = 3;
+/// The jaw middles and the jaw tips (left view).
+const JAW_MIDDLES: [usize; 2] = [4, 5];
+const JAW_TIPS: [usize; 2] = [6, 7];
+
+/// The wrist pivot's left-view pixel: the detected keypoint when it scores `min_score`, else
+/// extrapolated from the jaws, whose middles lie halfway from the pivot to the tips (the
+/// relation [`StereoCalibration::tip_m`] uses the other way round): pivot = m1 + m2 − (t1 + t2) / 2.
+/// Why: on some camera poses the wrist is half hidden behind the jaws and scores 0.1–0.4 on
+/// every frame while the jaws score 0.6–0.9; without a pivot there is no axis and no height.
+/// None when neither is confident.
+pub fn pivot_left_px(keypoints: &[Keypoint; STEREO_KEYPOINTS], min_score: f32) -> Option<[f64; 2]> {
+    let px = |k: usize| {
+        let kp = keypoints[k];
+        (kp.score >= min_score).then_some([f64::from(kp.u_px), f64::from(kp.v_px)])
+    };
+    if let Some(p) = px(PIVOT_KEYPOINT) {
+        return Some(p);
+    }
+    let ([m1, m2], [t1, t2]) = (JAW_MIDDLES.map(px), JAW_TIPS.map(px));
+    let (m1, m2, t1, t2) = (m1?, m2?, t1?, t2?);
+    Some(std::array::from_fn(|i| m1[i] + m2[i] - 0.5 * (t1[i] + t2[i])))
+}
 
 /// Where the tissue windows are, as (along the axis, across it) in pivot–tip image lengths
 /// from the tip.
@@ -122,6 +148,29 @@ pub fn tip_height_m(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_pivot_is_the_detected_one_when_confident_else_extrapolated_from_the_jaws() {
+        let mut kp = [Keypoint::default(); STEREO_KEYPOINTS];
+        let at = |u: f32, v: f32, score: f32| Keypoint { u_px: u, v_px: v, score };
+        kp[PIVOT_KEYPOINT] = at(100.0, 200.0, 0.9);
+        // Jaws from a pivot at (110, 190): middles 10 px either side of the axis halfway to
+        // tips at (150, 150) ± 20 px.
+        kp[4] = at(130.0 - 10.0, 170.0, 0.8);
+        kp[5] = at(130.0 + 10.0, 170.0, 0.8);
+        kp[6] = at(150.0 - 20.0, 150.0, 0.8);
+        kp[7] = at(150.0 + 20.0, 150.0, 0.8);
+        assert_eq!(pivot_left_px(&kp, 0.5), Some([100.0, 200.0]));
+        kp[PIVOT_KEYPOINT].score = 0.2;
+        assert_eq!(pivot_left_px(&kp, 0.5), Some([110.0, 190.0]));
+        // A weak jaw keypoint: no pivot at all (a guess from three points would be a guess).
+        kp[7].score = 0.4;
+        assert_eq!(pivot_left_px(&kp, 0.5), None);
+        // The right view's keypoints are not the left one's.
+        let mut right_only = [Keypoint::default(); STEREO_KEYPOINTS];
+        right_only[8 + PIVOT_KEYPOINT] = at(100.0, 200.0, 0.9);
+        assert_eq!(pivot_left_px(&right_only, 0.5), None);
+    }
 
     #[test]
     fn a_plane_fit_recovers_the_plane_and_signs_the_height_towards_the_camera() {

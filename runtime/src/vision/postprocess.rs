@@ -17,9 +17,6 @@ use crate::contract::{VisionEstimate, vision_flags};
 /// band 0.4–0.6 is around it).
 const CONTACT_CUT: f32 = 0.5;
 
-/// The wrist pivot: with the tip, the tool's image axis.
-const PIVOT_KEYPOINT: usize = 3;
-
 /// What the configured sources replaced (for the eval's side-by-side scores).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RawValues {
@@ -141,12 +138,10 @@ impl PostProcess {
                 _ => est.keypoints,
             };
             raw.tip_m = c.tip_m(&keypoints, self.min_keypoint_score);
-            let pivot = keypoints[PIVOT_KEYPOINT];
             if let (Some(tip), Some(matcher), Some(v)) = (raw.tip_m, self.matcher.as_mut(), views)
                 && (self.free_height_m.is_some() || self.height_evidence.is_some())
-                && pivot.score >= self.min_keypoint_score
+                && let Some(pivot_px) = super::clearance::pivot_left_px(&keypoints, self.min_keypoint_score)
             {
-                let pivot_px = [f64::from(pivot.u_px), f64::from(pivot.v_px)];
                 raw.tip_height_m = super::clearance::tip_height_m(matcher, c, &v.left, &v.right, tip, pivot_px);
             }
         }

@@ -339,6 +339,40 @@ fn window_matching_and_the_tip_height_hold_on_rendered_frames() {
     }
 }
 
+/// A wrist pivot the keypoint model scores weak (half hidden behind the jaws on some camera
+/// poses) still gives the tool's image axis: extrapolated from the jaw middles and tips of the
+/// rendered tool, it lands near the true pivot, and the tip's height comes out as with it.
+#[test]
+fn a_weak_pivot_is_extrapolated_from_the_jaws_and_the_tip_height_still_holds() {
+    use haptics_runtime::vision::View;
+    use haptics_runtime::vision::clearance::{pivot_left_px, tip_height_m};
+    use haptics_runtime::vision::stereo_match::{MatchParams, StereoMatcher};
+    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
+    r.prepare(SURFACE_Z_M).expect("background");
+    let cal = r.camera().calibration();
+    let mut matcher = StereoMatcher::new(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 });
+    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    for (height_m, jaw_rad) in [(0.008, 0.05), (0.003, 0.2), (0.006, 0.7)] {
+        let s = scene(height_m, 0.0, jaw_rad);
+        let frame = render(&mut r, &s);
+        let (lp, rp) = frame.split_at(VIEW_BYTES);
+        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let (left, right) = (view(lp), view(rp));
+        let mut kp = r.project(&s);
+        let exact = [f64::from(kp[3].u_px), f64::from(kp[3].v_px)];
+        kp[3].score = 0.2;
+        let pivot = pivot_left_px(&kp, 0.5).expect("a pivot from the jaws");
+        let axis_px = (f64::from(kp[6].u_px + kp[7].u_px) / 2.0 - exact[0])
+            .hypot(f64::from(kp[6].v_px + kp[7].v_px) / 2.0 - exact[1]);
+        let off_px = (pivot[0] - exact[0]).hypot(pivot[1] - exact[1]);
+        eprintln!("jaw {jaw_rad}: extrapolated pivot {off_px:.2} px off, axis {axis_px:.1} px");
+        assert!(off_px < 0.05 * axis_px, "jaw {jaw_rad}: extrapolated pivot {off_px:.1} px off, axis {axis_px:.1} px");
+        let got = tip_height_m(&mut matcher, &cal, &left, &right, s.tip_pos_m, pivot).expect("a tissue plane");
+        let truth = s.tip_pos_m[2] - SURFACE_Z_M;
+        assert!((got - truth).abs() < 0.0015, "jaw {jaw_rad}, height {truth:.4}: measured {got:.4}");
+    }
+}
+
 /// What `[vision.contact_geometry]` publishes for rendered frames of the tool, in sequence.
 struct GeometryRig {
     renderer: StereoRenderer,
