@@ -298,25 +298,39 @@ fn region_rendering_is_bit_identical_to_whole_frames() {
     }
 }
 
+/// The runtime's window matching as the shipped configs set it (`[vision.position.matching]`).
+const MATCHING: haptics_runtime::vision::stereo_match::MatchParams =
+    haptics_runtime::vision::stereo_match::MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 };
+
+/// A renderer prepared over the tissue and its stereo calibration.
+fn stereo_rig() -> (StereoRenderer, haptics_runtime::vision::stereo::StereoCalibration) {
+    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
+    r.prepare(SURFACE_Z_M).expect("background");
+    let calibration = r.camera().calibration();
+    (r, calibration)
+}
+
+/// The left and right views of a rendered stereo frame.
+fn stereo_views(frame: &[u8]) -> (haptics_runtime::vision::View<'_>, haptics_runtime::vision::View<'_>) {
+    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    let (lp, rp) = frame.split_at(VIEW_BYTES);
+    let view = |pixels| haptics_runtime::vision::View { pixels, width: w, height: h, row_stride: 3 * w };
+    (view(lp), view(rp))
+}
+
 /// The runtime's stereo steps on rendered frames: window matching places the triangulated tip
 /// within 2 mm (9–11 mm without it) from right-view detections 3 px off,
 /// and the tip's height above the tissue comes out of the tissue windows around it.
 #[test]
 fn window_matching_and_the_tip_height_hold_on_rendered_frames() {
-    use haptics_runtime::vision::View;
     use haptics_runtime::vision::clearance::tip_height_m;
-    use haptics_runtime::vision::stereo_match::{MatchParams, StereoMatcher, match_tip_keypoints};
-    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
-    r.prepare(SURFACE_Z_M).expect("background");
-    let cal = r.camera().calibration();
-    let mut matcher = StereoMatcher::new(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 });
-    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    use haptics_runtime::vision::stereo_match::{StereoMatcher, match_tip_keypoints};
+    let (mut r, cal) = stereo_rig();
+    let mut matcher = StereoMatcher::new(MATCHING);
     for (height_m, dent_m) in [(0.012, 0.0), (0.006, 0.0), (0.003, 0.0), (0.0, 0.002), (0.0, 0.004)] {
         let s = scene(height_m, dent_m, 0.2);
         let frame = render(&mut r, &s);
-        let (lp, rp) = frame.split_at(VIEW_BYTES);
-        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
-        let (left, right) = (view(lp), view(rp));
+        let (left, right) = stereo_views(&frame);
         let exact = r.project(&s);
         let mut detected = exact;
         for k in &mut detected[KEYPOINTS_PER_VIEW..] {
@@ -344,20 +358,14 @@ fn window_matching_and_the_tip_height_hold_on_rendered_frames() {
 /// rendered tool, it lands near the true pivot, and the tip's height comes out as with it.
 #[test]
 fn a_weak_pivot_is_extrapolated_from_the_jaws_and_the_tip_height_still_holds() {
-    use haptics_runtime::vision::View;
     use haptics_runtime::vision::clearance::{pivot_left_px, tip_height_m};
-    use haptics_runtime::vision::stereo_match::{MatchParams, StereoMatcher};
-    let mut r = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
-    r.prepare(SURFACE_Z_M).expect("background");
-    let cal = r.camera().calibration();
-    let mut matcher = StereoMatcher::new(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 });
-    let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+    use haptics_runtime::vision::stereo_match::StereoMatcher;
+    let (mut r, cal) = stereo_rig();
+    let mut matcher = StereoMatcher::new(MATCHING);
     for (height_m, jaw_rad) in [(0.008, 0.05), (0.003, 0.2), (0.006, 0.7)] {
         let s = scene(height_m, 0.0, jaw_rad);
         let frame = render(&mut r, &s);
-        let (lp, rp) = frame.split_at(VIEW_BYTES);
-        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
-        let (left, right) = (view(lp), view(rp));
+        let (left, right) = stereo_views(&frame);
         let mut kp = r.project(&s);
         let exact = [f64::from(kp[3].u_px), f64::from(kp[3].v_px)];
         kp[3].score = 0.2;
@@ -388,16 +396,13 @@ impl GeometryRig {
     ) -> Self {
         use haptics_runtime::vision::postprocess::PositionSettings;
         use haptics_runtime::vision::stereo::PositionBox;
-        use haptics_runtime::vision::stereo_match::MatchParams;
-        let mut renderer = StereoRenderer::new(&viewpoint(), TissueLook::Silicone, 7).expect("renderer");
-        renderer.prepare(SURFACE_Z_M).expect("background");
-        let calibration = renderer.camera().calibration();
+        let (renderer, calibration) = stereo_rig();
         let settings = PositionSettings {
             triangulate: true,
             position_box: PositionBox { min_m: [-0.01, -0.01, -0.14], max_m: [0.01, 0.01, -0.11] },
             session_median_frames: Some(5),
             box_relative_to_start: false,
-            matching: Some(MatchParams { half_window_px: 12, search_px: 8, min_correlation: 0.8 }),
+            matching: Some(MATCHING),
         };
         let post = haptics_runtime::vision::PostProcess::new(None, settings, 0.5, free_height_m, evidence);
         Self { renderer, calibration, post, t_ns: 0 }
@@ -407,11 +412,9 @@ impl GeometryRig {
     /// probability, whether it was vetoed, the measured height.
     fn publish(&mut self, s: &SceneState, p: f32) -> (f32, bool, Option<f64>) {
         use haptics_runtime::contract::{VisionEstimate, vision_flags};
-        use haptics_runtime::vision::{StereoViews, View};
-        let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
+        use haptics_runtime::vision::StereoViews;
         let frame = render(&mut self.renderer, s);
-        let (lp, rp) = frame.split_at(VIEW_BYTES);
-        let view = |pixels| View { pixels, width: w, height: h, row_stride: 3 * w };
+        let (left, right) = stereo_views(&frame);
         let mut est = VisionEstimate {
             frame_capture_ns: self.t_ns,
             contact_probability: p,
@@ -420,7 +423,7 @@ impl GeometryRig {
             ..Default::default()
         };
         self.t_ns += 33_000_000;
-        let views = StereoViews { left: view(lp), right: view(rp) };
+        let views = StereoViews { left, right };
         let raw = self.post.apply(&mut est, Some(&self.calibration), Some(views));
         (est.contact_probability, raw.contact_vetoed, raw.tip_height_m)
     }
