@@ -25,6 +25,12 @@ pub const STEREO_KEYPOINTS: usize = 2 * KEYPOINTS_PER_VIEW;
 /// Index (within a view) of the jaw-middle keypoint (jaw 1) that the contact crop centres on:
 /// the models are trained on crops around it, so it is part of the contract, not of a model.
 pub const CROP_KEYPOINT: usize = 4;
+/// Index (within a view) of the wrist pivot the jaws hinge on.
+pub const PIVOT_KEYPOINT: usize = 3;
+/// Indexes (within a view) of the jaw middles, halfway from the pivot to the jaw tips.
+pub const JAW_MIDDLE_KEYPOINTS: [usize; 2] = [4, 5];
+/// Indexes (within a view) of the jaw tips.
+pub const JAW_TIP_KEYPOINTS: [usize; 2] = [6, 7];
 /// Keypoint names by index within a view: the order every keypoint model emits (edges 0-1, 0-2, 1-3, 2-3, 3-4, 3-5, 4-6, 5-7).
 pub const KEYPOINT_NAMES: [&str; KEYPOINTS_PER_VIEW] = [
     "shaft",

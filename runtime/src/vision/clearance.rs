@@ -15,14 +15,8 @@
 use super::preprocess::View;
 use super::stereo::StereoCalibration;
 use super::stereo_match::StereoMatcher;
-use crate::contract::{Keypoint, STEREO_KEYPOINTS};
+use crate::contract::{JAW_MIDDLE_KEYPOINTS, JAW_TIP_KEYPOINTS, Keypoint, PIVOT_KEYPOINT, STEREO_KEYPOINTS};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
-
-/// The wrist pivot (left view): with the tip, the tool's image axis.
-const PIVOT_KEYPOINT: usize = 3;
-/// The jaw middles and the jaw tips (left view).
-const JAW_MIDDLES: [usize; 2] = [4, 5];
-const JAW_TIPS: [usize; 2] = [6, 7];
 
 /// The wrist pivot's left-view pixel: the detected keypoint when it scores `min_score`, else
 /// extrapolated from the jaws, whose middles lie halfway from the pivot to the tips (the
@@ -38,7 +32,7 @@ pub fn pivot_left_px(keypoints: &[Keypoint; STEREO_KEYPOINTS], min_score: f32) -
     if let Some(p) = px(PIVOT_KEYPOINT) {
         return Some(p);
     }
-    let ([m1, m2], [t1, t2]) = (JAW_MIDDLES.map(px), JAW_TIPS.map(px));
+    let ([m1, m2], [t1, t2]) = (JAW_MIDDLE_KEYPOINTS.map(px), JAW_TIP_KEYPOINTS.map(px));
     let (m1, m2, t1, t2) = (m1?, m2?, t1?, t2?);
     Some(std::array::from_fn(|i| m1[i] + m2[i] - 0.5 * (t1[i] + t2[i])))
 }

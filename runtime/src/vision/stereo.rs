@@ -15,7 +15,9 @@
 //!
 //! Pure: no I/O, no clock.
 
-use crate::contract::{KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
+use crate::contract::{
+    JAW_MIDDLE_KEYPOINTS, JAW_TIP_KEYPOINTS, KEYPOINTS_PER_VIEW, Keypoint, PIVOT_KEYPOINT, STEREO_KEYPOINTS,
+};
 use nalgebra::{Matrix3, Point3, Vector3};
 
 /// One calibrated pinhole view.
@@ -233,10 +235,11 @@ impl StereoCalibration {
     /// The tool tip in the base frame (module doc: jaw tips, else jaw middles and pivot).
     pub fn tip_m(&self, kp: &[Keypoint; STEREO_KEYPOINTS], min_score: f32) -> Option<[f64; 3]> {
         let point = |k| self.keypoint(kp, k, min_score);
-        let tip = match (point(6), point(7)) {
+        let ([t1, t2], [m1, m2]) = (JAW_TIP_KEYPOINTS, JAW_MIDDLE_KEYPOINTS);
+        let tip = match (point(t1), point(t2)) {
             (Some(a), Some(b)) => (a + b) * 0.5,
             _ => {
-                let (m1, m2, pivot) = (point(4)?, point(5)?, point(3)?);
+                let (m1, m2, pivot) = (point(m1)?, point(m2)?, point(PIVOT_KEYPOINT)?);
                 (m1 + m2) - pivot
             }
         };

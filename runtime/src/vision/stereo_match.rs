@@ -12,10 +12,10 @@
 
 use super::preprocess::View;
 use super::stereo::StereoCalibration;
-use crate::contract::{KEYPOINTS_PER_VIEW, Keypoint, STEREO_KEYPOINTS};
+use crate::contract::{JAW_TIP_KEYPOINTS, KEYPOINTS_PER_VIEW, Keypoint, PIVOT_KEYPOINT, STEREO_KEYPOINTS};
 
 /// The keypoints the tip is triangulated from (pivot, jaw middles, jaw tips).
-pub const TIP_KEYPOINTS: std::ops::Range<usize> = 3..KEYPOINTS_PER_VIEW;
+pub const TIP_KEYPOINTS: std::ops::Range<usize> = PIVOT_KEYPOINT..KEYPOINTS_PER_VIEW;
 
 /// The jaw tips (6, 7) lie within a few millimetres of each other in depth: when their matched
 /// disparities differ by more than this (px), the worse-correlated one is a mismatch.
@@ -54,8 +54,8 @@ pub fn match_tip_keypoints(
         match matcher.refine(calibration, left, right, left_px, right_px) {
             Some(m) => {
                 set_pair(&mut out.keypoints, k, m.left_px, m.right_px);
-                if k >= 6 {
-                    jaw_tips[k - 6] = Some(m);
+                if let Some(j) = JAW_TIP_KEYPOINTS.iter().position(|&t| t == k) {
+                    jaw_tips[j] = Some(m);
                 }
                 out.matched += 1;
             }
@@ -69,7 +69,8 @@ pub fn match_tip_keypoints(
         let offset = |m: &StereoMatch| [m.right_px[0] - m.left_px[0], m.right_px[1] - m.left_px[1]];
         let (oa, ob) = (offset(&a), offset(&b));
         if (oa[0] - ob[0]).hypot(oa[1] - ob[1]) > MAX_JAW_DISPARITY_GAP_PX {
-            let (k, worse, better) = if a.correlation < b.correlation { (6, a, ob) } else { (7, b, oa) };
+            let [t1, t2] = JAW_TIP_KEYPOINTS;
+            let (k, worse, better) = if a.correlation < b.correlation { (t1, a, ob) } else { (t2, b, oa) };
             let right = [worse.left_px[0] + better[0], worse.left_px[1] + better[1]];
             set_pair(&mut out.keypoints, k, worse.left_px, right);
         }
