@@ -226,7 +226,16 @@ mod tests {
                 }
             }
             assert_eq!(got.as_deref(), Some(&b"hello"[..]), "{mode:?}");
-            let reply = b.query("haptics/t/q", b"ping".to_vec(), Duration::from_secs(2));
+            // The queryable's declaration can reach `b` after the subscriber's: a query before
+            // then finds no queryable and returns at once, so query until one answers.
+            let mut reply = None;
+            for _ in 0..100 {
+                reply = b.query("haptics/t/q", b"ping".to_vec(), Duration::from_secs(2));
+                if reply.is_some() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
             assert_eq!(reply.as_deref(), Some(&b"ping!"[..]), "{mode:?}");
         }
     }
