@@ -12,6 +12,12 @@ this costs minutes, not the full training run.
   TORCH_THREADS=1 python3 models/finetune_contact.py --data sil-dense --init models/onnx/contact_small_cnn.onnx \
       --out /tmp/contact_small_cnn.onnx --calibrate-split validation --minutes 12
 
+Scale (`--scale-range LO HI`, default 1 1: off): each training crop is cut from a window of side
+CROP / s around its (jittered) centre and resized to CROP, s drawn log-uniformly in [LO, HI], so the
+tool appears s times its size in the training views. Why: the training demonstrations come from four
+camera poses at nearly one depth, and the classifier misses bites seen from farther cameras (a smaller
+tool in the same 234 px crop); the runtime's crop stays the fixed one of the I/O contract.
+
 Hard examples: frames whose label the initial model gets wrong (|p - label| > 0.35) are drawn
 `--hard-weight` times as often. Labels (`--labels`): the averaged crowd votes (soft targets, default; no force
 sensor is read, contact_gt is only reported) or contact_gt (the _gt variants), as in train_contact.py. The
@@ -70,15 +76,15 @@ def load_onnx(model, path):
             m.weight.copy_(torch.from_numpy(w)); m.bias.copy_(torch.from_numpy(b))
 
 
-def windows(data, split, jitter):
-    """Per labelled frame of `split`: a (234 + 2*jitter)^2 window of the LEFT image around keypoint 4 (uint8),
+def windows(data, split, margin):
+    """Per labelled frame of `split`: a (234 + 2*margin)^2 window of the LEFT image around keypoint 4 (uint8),
     its origin, the crop centre, the crowd label, contact_gt, demo and frame. Cached."""
-    path = os.path.join(C.CACHE_DIR, f"contact_win{jitter}_{os.path.basename(data)}_{split}.npz")
+    path = os.path.join(C.CACHE_DIR, f"contact_win{margin}_{os.path.basename(data)}_{split}.npz")
     if os.path.exists(path):
         z = np.load(path)
         return {k: z[k] for k in z.files}
     fs = [f for f in C.load_suite(data) if f["split"] == split and f["left"] and np.isfinite(f["crowd"])]
-    ws = C.CROP + 2 * jitter
+    ws = C.CROP + 2 * margin
     win, origin, centre = [], [], []
     for f in fs:
         im = C.load_rgb(f["left"])
@@ -106,6 +112,23 @@ def crops_at(z, idx, offsets):
     return np.stack(out)
 
 
+def crops_scaled(z, idx, offsets, scales):
+    """Like `crops_at`, but each crop is a (CROP / s)^2 square around centre + offset (clamped to the image,
+    then to the window) resized to CROP with antialiasing: the tool looks s times its size."""
+    ws = z["win"].shape[1]
+    out = []
+    for i, (du, dv), s in zip(idx, offsets, scales):
+        side = min(int(round(C.CROP / s)), ws)
+        x0, y0 = C.crop_origin(z["centre"][i, 0] + du, z["centre"][i, 1] + dv, size=side)
+        x0 = min(max(x0 - z["origin"][i, 0], 0), ws - side)
+        y0 = min(max(y0 - z["origin"][i, 1], 0), ws - side)
+        patch = torch.from_numpy(np.ascontiguousarray(z["win"][i, y0:y0 + side, x0:x0 + side])).permute(2, 0, 1)[None].float()
+        if side != C.CROP:
+            patch = F.interpolate(patch, size=(C.CROP, C.CROP), mode="bilinear", antialias=True, align_corners=False)
+        out.append(patch[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy())
+    return np.stack(out)
+
+
 def exact(z):
     return crops_at(z, range(len(z["win"])), np.zeros((len(z["win"]), 2)))
 
@@ -121,15 +144,22 @@ def main():
     ap.add_argument("--wd", type=float, default=1e-4)
     ap.add_argument("--bs", type=int, default=32)
     ap.add_argument("--jitter-px", type=int, default=JITTER)
+    ap.add_argument("--scale-range", type=float, nargs=2, default=[1.0, 1.0], metavar=("LO", "HI"),
+                    help="apparent tool size factor drawn log-uniformly per training crop (1 1: off)")
     ap.add_argument("--hard-weight", type=float, default=4.0)
     ap.add_argument("--labels", default="crowd", choices=["crowd", "gt"],
                     help="training and calibration targets: the averaged crowd votes, or contact_gt (the _gt variants)")
     ap.add_argument("--result", default=None, help="JSON file for the run's numbers")
     args = ap.parse_args()
     C.seed_all()
+    lo, hi = args.scale_range
+    if not (0.5 <= lo <= hi <= 2.0):
+        ap.error(f"--scale-range {lo} {hi}: need 0.5 <= LO <= HI <= 2")
+    # The window must hold the largest (smallest-s) crop at the largest jitter.
+    margin = args.jitter_px + max(0, int(np.ceil((C.CROP / lo - C.CROP) / 2)))
     t = C.Timer()
-    tr = windows(args.data, "train", args.jitter_px)
-    ca = tr if args.calibrate_split == "train" else windows(args.data, args.calibrate_split, args.jitter_px)
+    tr = windows(args.data, "train", margin)
+    ca = tr if args.calibrate_split == "train" else windows(args.data, args.calibrate_split, margin)
     print(f"[ft] {len(tr['win'])} train frames (crowd mean {tr['crowd'].mean():.2f}), {len(ca['win'])} "
           f"{args.calibrate_split} frames; loaded in {t():.0f} s", flush=True)
     target = tr["crowd"] if args.labels == "crowd" else tr["gt"].astype(np.float32)
@@ -156,7 +186,11 @@ def main():
     while t() < args.minutes * 60:
         idx = rng.choice(len(w), args.bs, p=w)
         off = rng.uniform(-args.jitter_px, args.jitter_px, (args.bs, 2))
-        x = augment_crops(crops_at(tr, idx, off), rng, geometric=False)
+        if lo == hi == 1.0:
+            raw = crops_at(tr, idx, off)
+        else:
+            raw = crops_scaled(tr, idx, off, np.exp(rng.uniform(np.log(lo), np.log(hi), args.bs)))
+        x = augment_crops(raw, rng, geometric=False)
         y = torch.from_numpy(target[idx])
         loss = F.cross_entropy(model(x), torch.stack([1 - y, y], 1))
         opt.zero_grad(); loss.backward(); opt.step()
@@ -167,6 +201,7 @@ def main():
     th = calibrate(model, ca_exact, calib_target)
     pc = predict(model, ca_exact)
     res.update(steps=steps, minutes=args.minutes, lr=args.lr, hard_weight=args.hard_weight, jitter_px=args.jitter_px,
+               scale_range=[lo, hi],
                threshold_on_top=th, loss_last=float(np.mean(losses[-50:])) if losses else None, after=dict(
                    calib_vs_crowd=metrics(pc, (ca["crowd"] >= 0.5).astype(np.int64))["pooled"],
                    calib_vs_gt=metrics(pc, ca["gt"])["pooled"]))

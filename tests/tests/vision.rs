@@ -628,8 +628,10 @@ fn trained_models_on_freshly_rendered_test_demonstrations() {
 // keypoints; the training pipeline's own figure: 0.232); contact F1 0.936 (0.939 with the crop at
 // the true keypoint 4), mean p 0.870 in contact vs 0.211 out. The contact model fine-tuned on dense
 // labels (models/README.md) scores F1 0.917 here (0.921 at the true keypoint 4), mean p 0.932 in
-// contact vs 0.164 out: fewer late onsets, more early positives, better forces (eval). Thresholds
-// leave a margin for float and scheduling differences, not for a worse model.
+// contact vs 0.164 out: fewer late onsets, more early positives, better forces (eval). The shipped
+// model (session 13: fine-tuned with scale augmentation, its threshold chosen on every validation
+// frame) scores F1 0.930 here (0.928 at the true keypoint 4), mean p 0.914 in contact vs 0.111 out.
+// Thresholds leave a margin for float and scheduling differences, not for a worse model.
 const KEYPOINT_MEDIAN_PX_MAX: f32 = 5.0;
 const POSITION_RMSE_MAX: f64 = 0.27;
 const CONTACT_SEPARATION_MIN: f64 = 0.5;
