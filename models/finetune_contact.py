@@ -100,32 +100,23 @@ def windows(data, split, margin):
     return z
 
 
-def crops_at(z, idx, offsets):
-    """234x234 crops (uint8 NHWC) with the runtime's crop rule at centre + offset, clamped to the window."""
+def crops_at(z, idx, offsets, scales=None):
+    """234x234 crops (uint8 NHWC) with the runtime's crop rule at centre + offset, clamped to the image, then to
+    the window. With `scales`, each crop is a (CROP / s)^2 square resized to CROP with antialiasing: the tool
+    looks s times its size."""
     ws = z["win"].shape[1]
     out = []
-    for i, (du, dv) in zip(idx, offsets):
-        x0, y0 = C.crop_origin(z["centre"][i, 0] + du, z["centre"][i, 1] + dv)
-        x0 = min(max(x0 - z["origin"][i, 0], 0), ws - C.CROP)
-        y0 = min(max(y0 - z["origin"][i, 1], 0), ws - C.CROP)
-        out.append(z["win"][i, y0:y0 + C.CROP, x0:x0 + C.CROP])
-    return np.stack(out)
-
-
-def crops_scaled(z, idx, offsets, scales):
-    """Like `crops_at`, but each crop is a (CROP / s)^2 square around centre + offset (clamped to the image,
-    then to the window) resized to CROP with antialiasing: the tool looks s times its size."""
-    ws = z["win"].shape[1]
-    out = []
-    for i, (du, dv), s in zip(idx, offsets, scales):
-        side = min(int(round(C.CROP / s)), ws)
+    for j, (i, (du, dv)) in enumerate(zip(idx, offsets)):
+        side = C.CROP if scales is None else min(int(round(C.CROP / scales[j])), ws)
         x0, y0 = C.crop_origin(z["centre"][i, 0] + du, z["centre"][i, 1] + dv, size=side)
         x0 = min(max(x0 - z["origin"][i, 0], 0), ws - side)
         y0 = min(max(y0 - z["origin"][i, 1], 0), ws - side)
-        patch = torch.from_numpy(np.ascontiguousarray(z["win"][i, y0:y0 + side, x0:x0 + side])).permute(2, 0, 1)[None].float()
+        patch = z["win"][i, y0:y0 + side, x0:x0 + side]
         if side != C.CROP:
-            patch = F.interpolate(patch, size=(C.CROP, C.CROP), mode="bilinear", antialias=True, align_corners=False)
-        out.append(patch[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy())
+            t = torch.from_numpy(np.ascontiguousarray(patch)).permute(2, 0, 1)[None].float()
+            t = F.interpolate(t, size=(C.CROP, C.CROP), mode="bilinear", antialias=True, align_corners=False)
+            patch = t[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+        out.append(patch)
     return np.stack(out)
 
 
@@ -186,11 +177,8 @@ def main():
     while t() < args.minutes * 60:
         idx = rng.choice(len(w), args.bs, p=w)
         off = rng.uniform(-args.jitter_px, args.jitter_px, (args.bs, 2))
-        if lo == hi == 1.0:
-            raw = crops_at(tr, idx, off)
-        else:
-            raw = crops_scaled(tr, idx, off, np.exp(rng.uniform(np.log(lo), np.log(hi), args.bs)))
-        x = augment_crops(raw, rng, geometric=False)
+        scales = None if lo == hi == 1.0 else np.exp(rng.uniform(np.log(lo), np.log(hi), args.bs))
+        x = augment_crops(crops_at(tr, idx, off, scales), rng, geometric=False)
         y = torch.from_numpy(target[idx])
         loss = F.cross_entropy(model(x), torch.stack([1 - y, y], 1))
         opt.zero_grad(); loss.backward(); opt.step()
