@@ -495,14 +495,35 @@ fn table4_row(demos: &[DemoEval], m: Method, online: bool) -> [Option<MeanStd>; 
     }
 }
 
+/// The demonstration whose online C_V-K_PSM is furthest above its offline value.
+struct WorstOnlineRatio {
+    id: u32,
+    /// Online / offline norm NRMSE of C_V-K_PSM (the contact source of the run).
+    ratio: f64,
+    /// With `--contact vision`: the same demonstration's online value with ground-truth contact
+    /// over the same (vision-contact) offline value. Above the bound too, the online value is
+    /// not held back by contact but by what F_PSM teaches the fit on that demonstration.
+    ground_truth_contact_online_ratio: Option<f64>,
+}
+
+/// Online over offline norm NRMSE of C_V-K_PSM on one demonstration; `online` is the run's
+/// online row or its ground-truth-contact one.
+fn online_over_offline(d: &DemoEval, online: &[Option<ForceNrmse>; Method::COUNT]) -> Option<f64> {
+    let i = Method::CvKpsm.index();
+    match (online[i], d.nrmse_offline[i]) {
+        (Some(on), Some(off)) if off.norm > 0.0 => Some(on.norm / off.norm),
+        _ => None,
+    }
+}
+
 struct Summary {
     offline: [[Option<MeanStd>; 4]; Method::COUNT],
     online: [[Option<MeanStd>; 4]; Method::COUNT],
     /// With `--contact vision`: the same with ground-truth contact (offline, online).
     ground_truth: Option<[[[Option<MeanStd>; 4]; Method::COUNT]; 2]>,
     onsets: onset::OnsetSummary,
-    /// Worst demonstration: (id, online / offline norm NRMSE) of C_V-K_PSM.
-    worst_online_ratio: Option<(u32, f64)>,
+    /// Worst demonstration by online / offline norm NRMSE of C_V-K_PSM.
+    worst_online_ratio: Option<WorstOnlineRatio>,
     /// Worst demonstration: (id, peak commanded / sensor peak) of C_V-K_PSM, online.
     worst_peak_ratio: Option<(u32, f64)>,
     /// Measured frame latency (ms): p50, p95, p99 (vision mode).
@@ -537,12 +558,10 @@ fn summarise(demos: &[DemoEval]) -> Summary {
             .any(|d| d.ground_truth.is_some())
             .then(|| [0, 1].map(|proto| Method::ALL.map(|m| gt_row(m, proto)))),
         onsets: onset::summarise(demos.iter().map(|d| &d.onsets)),
-        worst_online_ratio: worst(&|d| {
-            let i = Method::CvKpsm.index();
-            match (d.nrmse_online[i], d.nrmse_offline[i]) {
-                (Some(on), Some(off)) if off.norm > 0.0 => Some(on.norm / off.norm),
-                _ => None,
-            }
+        worst_online_ratio: worst(&|d| online_over_offline(d, &d.nrmse_online)).map(|(id, ratio)| {
+            let d = demos.iter().find(|d| d.spec.id == id);
+            let gt_online = d.and_then(|d| d.ground_truth.as_ref().and_then(|g| online_over_offline(d, &g[1])));
+            WorstOnlineRatio { id, ratio, ground_truth_contact_online_ratio: gt_online }
         }),
         worst_peak_ratio: worst(&|d| Some(d.peak_ratio[Method::CvKpsm.index()])),
         latency_ms: (!latencies.is_empty())
@@ -646,8 +665,14 @@ fn checks(s: &Summary) -> Checks {
             x <= 1.15 * y,
         ));
     }
-    if let Some((id, r)) = s.worst_online_ratio {
-        ordering.push((format!("every demo: online C_V-K_PSM ≤ 2 × offline (worst: demo {id}, {r:.2}×)"), r <= 2.0));
+    if let Some(w) = &s.worst_online_ratio {
+        let gt = w.ground_truth_contact_online_ratio.map_or(String::new(), |g| {
+            format!("; with ground-truth contact its online value is {g:.2}× the same offline value")
+        });
+        ordering.push((
+            format!("every demo: online C_V-K_PSM ≤ 2 × offline (worst: demo {}, {:.2}×{gt})", w.id, w.ratio),
+            w.ratio <= 2.0,
+        ));
     }
     if let Some((id, r)) = s.worst_peak_ratio {
         ordering.push((
@@ -785,7 +810,11 @@ fn report_json(
             }
             Value::Object(m)
         }),
-        "worst_online_over_offline_C_V-K_PSM": s.worst_online_ratio.map(|(id, r)| json!({"demo": id, "ratio": r})),
+        "worst_online_over_offline_C_V-K_PSM": s.worst_online_ratio.as_ref().map(|w| json!({
+            "demo": w.id,
+            "ratio": w.ratio,
+            "ground_truth_contact_online_ratio": w.ground_truth_contact_online_ratio,
+        })),
         "worst_peak_force_over_sensor_peak_C_V-K_PSM": s.worst_peak_ratio.map(|(id, r)| json!({"demo": id, "ratio": r})),
         "contact_threshold": CONTACT_THRESHOLD,
         "online_stiffness_prior_n_per_m": params.stiffness.prior_k(),

@@ -289,6 +289,7 @@ fn assert_online_below_the_baselines(json: &Value) {
 fn online_ordering_and_onset_dating_on_a_check_scenario() {
     let json = eval_check_scenario("eval-ordering", &["--contact", "ground-truth", "--demos", "3"]);
     assert_online_ordering(&json);
+    assert!(json["worst_online_over_offline_C_V-K_PSM"]["ground_truth_contact_online_ratio"].is_null());
     let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
     assert!(peak <= 3.0, "peak force / sensor peak {peak}");
     let onset = &json["onset"];
@@ -312,6 +313,9 @@ fn online_ordering_with_vision_contact_on_a_check_scenario() {
     let json = eval_check_scenario("eval-ordering-vision", &args);
     assert_eq!(json["contact_mode"], "vision");
     assert_online_ordering(&json);
+    // The worst demonstration also says how its ground-truth-contact online value compares.
+    let worst = &json["worst_online_over_offline_C_V-K_PSM"];
+    assert!(finite(&worst["ground_truth_contact_online_ratio"], "ground-truth ratio") > 0.0, "{worst}");
     let online = |m: &str| finite(&json["methods"][m]["online"]["nrmse"]["norm"]["mean"], m);
     assert!(
         online("C_V-K_FS") <= 1.1 * online("C_FS-K_FS"),
