@@ -279,24 +279,28 @@ fn assert_online_below_the_baselines(json: &Value) {
     assert!(online("C_V-K_PSM") < online("PosDiff"), "{} ≥ PosDiff {}", online("C_V-K_PSM"), online("PosDiff"));
 }
 
-/// The method ordering at a small scale on a scenario of its own (config/suites/
-/// check-stiff-silicone.toml: stiffer tissue and other cameras than the shipped suites), with
+/// The method ordering at a small scale on two scenarios of its own (config/suites/
+/// check-stiff-silicone.toml: stiffer tissue and other cameras than the shipped suites;
+/// check-fast-deep.toml: faster, deeper presses and a robot whose effort is further off), with
 /// ground-truth contact so it does not depend on today's vision models: the causal C_V-K_PSM beats
 /// the robot's own F_PSM and PosDiff, stays within 2× of the paper protocol on every
 /// demonstration and under 3× the sensor's peak; the onsets re-dated from F_PSM are several times
 /// closer to the truth than the frame-dated ones.
 #[test]
-fn online_ordering_and_onset_dating_on_a_check_scenario() {
-    let json = eval_check_scenario("eval-ordering", &["--contact", "ground-truth", "--demos", "3"]);
-    assert_online_ordering(&json);
-    assert!(json["worst_online_over_offline_C_V-K_PSM"]["ground_truth_contact_online_ratio"].is_null());
-    let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
-    assert!(peak <= 3.0, "peak force / sensor peak {peak}");
-    let onset = &json["onset"];
-    assert!(onset["matched"].as_u64().is_some_and(|n| n >= 5), "{onset}");
-    let redated = finite(&onset["redated_from_kinematics"]["abs_error_ms"]["p90"], "re-dated p90");
-    let frame = finite(&onset["frame_dated"]["abs_error_ms"]["p90"], "frame-dated p90");
-    assert!(redated * 3.0 < frame, "re-dated p90 {redated} ms vs frame-dated {frame} ms");
+fn online_ordering_and_onset_dating_on_check_scenarios() {
+    for (file, name) in [("check-stiff-silicone.toml", "eval-ordering"), ("check-fast-deep.toml", "eval-ordering-fast")]
+    {
+        let json = eval_scenario_file(file, name, &["--contact", "ground-truth", "--demos", "3"]);
+        assert_online_ordering(&json);
+        assert!(json["worst_online_over_offline_C_V-K_PSM"]["ground_truth_contact_online_ratio"].is_null());
+        let peak = finite(&json["worst_peak_force_over_sensor_peak_C_V-K_PSM"]["ratio"], "peak ratio");
+        assert!(peak <= 3.0, "{file}: peak force / sensor peak {peak}");
+        let onset = &json["onset"];
+        assert!(onset["matched"].as_u64().is_some_and(|n| n >= 5), "{file}: {onset}");
+        let redated = finite(&onset["redated_from_kinematics"]["abs_error_ms"]["p90"], "re-dated p90");
+        let frame = finite(&onset["frame_dated"]["abs_error_ms"]["p90"], "frame-dated p90");
+        assert!(redated * 3.0 < frame, "{file}: re-dated p90 {redated} ms vs frame-dated {frame} ms");
+    }
 }
 
 /// The same ordering with vision contact through the shipped models, on a scenario with tissue and
