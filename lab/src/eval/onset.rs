@@ -150,11 +150,14 @@ pub fn print(s: &OnsetSummary) {
         "{:<36} {:>8} {:>8} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8}",
         "onset dating", "|ms| p50", "p90", "p99", "max", "mean ms", "mm p50", "p90", "p99"
     );
+    // No matched onset (e.g. demonstrations without contact): "—", not NaN.
+    let cell = |v: f64, width: usize, digits: usize| {
+        if v.is_finite() { format!("{v:>width$.digits$}") } else { format!("{:>width$}", "—") }
+    };
     for (name, st) in [("re-dated from F_PSM (1 kHz)", &s.redated), ("frame-dated (30 Hz vision)", &s.frame_dated)] {
-        println!(
-            "{:<36} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>8.2} {:>8.2} {:>8.2}",
-            name, st.abs_ms[0], st.abs_ms[1], st.abs_ms[2], st.abs_ms[3], st.mean_ms, st.mm[0], st.mm[1], st.mm[2]
-        );
+        let ms = st.abs_ms.iter().map(|&v| cell(v, 8, 1)).collect::<Vec<_>>().join(" ");
+        let mm = st.mm.iter().take(3).map(|&v| cell(v, 8, 2)).collect::<Vec<_>>().join(" ");
+        println!("{name:<36} {ms} {} {mm}", cell(st.mean_ms, 9, 1));
     }
     let labels = bin_labels();
     println!("  histogram of the signed error (ms; + = late):");

@@ -222,14 +222,16 @@ pub struct OnlineStiffnessParams {
     /// RLS forgetting factor per update (1 kHz, in contact only): 0.9999 remembers about 10 s of
     /// contact. Shorter memories (0.9995, 2 s ≈ one press) turn offset drift within a press (F_PSM
     /// bias drift, plastic creep) into slope: on the twin's realistic suite 0.9995 drove k_y to the
-    /// 5000 N/m clamp on a plastic retraction and put the causal C_V-K_PSM 30 % above the paper
+    /// then 5000 N/m clamp on a plastic retraction and put the causal C_V-K_PSM 30 % above the paper
     /// protocol; 0.9999 brings it within 14 % (`haptics eval --suite realistic`).
     pub forgetting_factor: f64,
     /// Updates only when |s| on that axis exceeds this (encoder / F_PSM noise dominates below).
     pub displacement_floor_m: f64,
     /// Lower clamp of k.
     pub k_min_n_per_m: f64,
-    /// Upper clamp of k.
+    /// Upper clamp of k, and of the prior. The working bound is the plausible range around the
+    /// prior; this only has to admit every real tissue's prior: the twin's scenario format allows
+    /// tissue up to 1e5 N/m, and at 5000 a stiff phantom's own prior (e.g. 8000 N/m) was refused.
     pub k_max_n_per_m: f64,
     /// Prior standard deviation of k (how fast data overrides the preset).
     pub prior_k_std_n_per_m: f64,
@@ -259,7 +261,7 @@ impl Default for OnlineStiffnessParams {
             forgetting_factor: 0.9999,
             displacement_floor_m: 0.5e-3,
             k_min_n_per_m: 10.0,
-            k_max_n_per_m: 5000.0,
+            k_max_n_per_m: 1e5,
             prior_k_std_n_per_m: 100.0,
             prior_offset_std_n: 1.0,
             plausible_ratio: 4.0,
@@ -451,6 +453,21 @@ mod tests {
         assert!(fit_line(&[1.0, 1.0, 1.0], &[2.0, 3.0, 4.0]).is_none());
         let fit = fit_directional(&[[0.0, 0.0, 0.01]; 3], &[[0.0; 3]; 3], &[true; 3]);
         assert!(fit.fits[3].is_none());
+    }
+
+    #[test]
+    fn a_stiff_phantoms_prior_is_admitted_and_a_nan_one_is_not() {
+        let stiff =
+            OnlineStiffnessParams { prior_k_n_per_m: Some([3000.0, 320.0, 80.0, 8000.0]), ..Default::default() };
+        let mut problems = Problems::new();
+        stiff.validate("stiffness", &mut problems);
+        assert!(problems.is_empty(), "{:?}", problems.into_result());
+        let nan =
+            OnlineStiffnessParams { prior_k_n_per_m: Some([3000.0, f64::NAN, 80.0, 8000.0]), ..Default::default() };
+        let mut problems = Problems::new();
+        nan.validate("stiffness", &mut problems);
+        let text = format!("{:?}", problems.into_result().unwrap_err());
+        assert!(text.contains("stiffness.prior_k_n_per_m[y]"), "{text}");
     }
 
     #[test]
