@@ -13,7 +13,9 @@ use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::{Cycle, Tick};
 use haptics_runtime::kinematics::psm::Psm;
 use haptics_runtime::latency::StageSet;
-use haptics_runtime::robot_io::crtk_udp::{DatagramCounters, Filled, PollReport, RESYNC_AFTER, Topic, UdpStateSource};
+use haptics_runtime::robot_io::crtk_udp::{
+    DatagramCounters, Filled, PollReport, REASON_COUNT, RESYNC_AFTER, StreamerState, Topic, UdpStateSource,
+};
 use haptics_runtime::robot_io::upsample::StaleRule;
 use haptics_runtime::{clock, lifecycle};
 
@@ -57,7 +59,7 @@ pub struct UdpSource {
     /// The stale state was published and nothing fresh came since: publish nothing more.
     stopped_at_ns: Option<u64>,
     first_input_warned: bool,
-    reason_logged: [bool; 9],
+    reason_logged: [bool; REASON_COUNT],
     summary_at_ns: u64,
     rejected_at_summary: u64,
     period_logged_s: Option<f64>,
@@ -73,7 +75,9 @@ impl UdpSource {
     pub fn open(config: &Config) -> anyhow::Result<Self> {
         let udp = &config.kinematics.udp;
         let rule = StaleRule::from_config_ms(udp.stale_after_ms);
-        let inner = UdpStateSource::bind(&udp.bind, rule).context("kinematics.udp.bind")?;
+        // Joint positions far outside the configured arm's limits are a corrupt or foreign stream.
+        let state = StreamerState::new(rule).with_joint_limits(psm_of(config)?.joint_limits());
+        let inner = UdpStateSource::bind_with(&udp.bind, state).context("kinematics.udp.bind")?;
         Ok(UdpSource {
             inner,
             bind: udp.bind.clone(),
@@ -81,7 +85,7 @@ impl UdpSource {
             stream_stops: 0,
             stopped_at_ns: None,
             first_input_warned: false,
-            reason_logged: [false; 9],
+            reason_logged: [false; REASON_COUNT],
             summary_at_ns: 0,
             rejected_at_summary: 0,
             period_logged_s: None,
@@ -93,6 +97,12 @@ impl UdpSource {
     /// changes.
     fn log_input(&mut self, report: &PollReport, now_ns: u64) {
         let counters = *self.inner.state().counters();
+        if let Some(from) = report.sender_adopted {
+            eprintln!(
+                "[{SERVICE}] reading the streamer at {from} on {}; datagrams from any other sender are rejected while its measured_js is fresh",
+                self.bind
+            );
+        }
         if let Some(e) = &report.first_error {
             for (k, (reason, n)) in counters.reasons().iter().enumerate() {
                 if *n > 0 && !self.reason_logged[k] {
@@ -231,7 +241,7 @@ impl StateSource for UdpSource {
 }
 
 /// Report counter names of the rejection reasons, in [`DatagramCounters::reasons`] order.
-const REJECTED_COUNTER_NAMES: [&str; 9] = [
+const REJECTED_COUNTER_NAMES: [&str; REASON_COUNT] = [
     "udp_rejected_malformed",
     "udp_rejected_truncated",
     "udp_rejected_missing_field",
@@ -241,6 +251,8 @@ const REJECTED_COUNTER_NAMES: [&str; 9] = [
     "udp_rejected_timestamp_jump",
     "udp_rejected_invalid",
     "udp_rejected_unknown_topic",
+    "udp_rejected_out_of_range",
+    "udp_rejected_other_sender",
 ];
 
 fn reason_index(reason: &str) -> usize {

@@ -185,6 +185,27 @@ pub const RESYNC_AFTER: u32 = 3;
 /// delayed in the kernel or behind a stalled process arrive bunched, never early by seconds.
 pub const MAX_TIMESTAMP_LEAD_S: f64 = 1.0;
 
+/// How far past the configured arm's joint limits (rad; insertion in m) a joint position may
+/// read and still be a robot state. Generous: the check is for what no arm can do (a corrupt
+/// or foreign stream: 1e300 rad, 5 m of insertion), not a limit monitor, and a measured joint
+/// can overshoot a soft limit.
+pub const JOINT_LIMIT_MARGIN: [f64; 6] = [0.5, 0.5, 0.05, 0.5, 0.5, 0.5];
+
+/// Largest joint effort (N·m, insertion N) or Cartesian force (N) taken as measured: far above
+/// what a PSM's motors produce (well under 10), far below the values that saturate the force
+/// path on every tick.
+pub const MAX_PLAUSIBLE_EFFORT: f64 = 100.0;
+
+/// Largest tip position component (m) taken as measured: a PSM's workspace lies well within
+/// half a metre of its base.
+pub const MAX_PLAUSIBLE_POS_M: f64 = 1.0;
+
+/// A number for a message: plain when it is of ordinary size, else in exponent form (a
+/// corrupt 1e300 is not printed with 300 digits).
+fn short(v: f64) -> String {
+    if v == 0.0 || (1e-4..1e7).contains(&v.abs()) { format!("{v}") } else { format!("{v:e}") }
+}
+
 /// Why a datagram, or one message of it, was rejected.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DatagramError {
@@ -255,6 +276,29 @@ pub enum DatagramError {
         /// The topic.
         topic: &'static str,
     },
+    /// A value no arm produces: a joint far outside the configured arm's limits
+    /// ([`JOINT_LIMIT_MARGIN`]), an effort or force above [`MAX_PLAUSIBLE_EFFORT`], a position
+    /// above [`MAX_PLAUSIBLE_POS_M`].
+    #[error("{field}: {} is outside the plausible {} … {}", short(*value), short(*lo), short(*hi))]
+    OutOfRange {
+        /// `topic.Field[index]`.
+        field: String,
+        /// The value received.
+        value: f64,
+        /// Lowest plausible value.
+        lo: f64,
+        /// Highest plausible value.
+        hi: f64,
+    },
+    /// A datagram from another sender while the stream from the first is live: two streamers
+    /// (e.g. PSM1 and PSM2) sending to one port would otherwise be blended into one arm.
+    #[error("datagram from {from} while the stream from {locked} is live (one streamer per port)")]
+    OtherSender {
+        /// Where it came from.
+        from: SocketAddr,
+        /// The sender whose stream is being read.
+        locked: SocketAddr,
+    },
     /// A key we do not know.
     #[error("unknown topic `{name}`")]
     UnknownTopic {
@@ -264,7 +308,10 @@ pub enum DatagramError {
 }
 
 /// Reasons a message is rejected, in report order: `(counter suffix, count)`.
-pub type ReasonCounts = [(&'static str, u64); 9];
+pub type ReasonCounts = [(&'static str, u64); REASON_COUNT];
+
+/// Number of rejection reasons ([`DatagramCounters::reasons`]).
+pub const REASON_COUNT: usize = 11;
 
 /// Counts: datagrams, and messages (keys) per outcome; a datagram rejected as a whole (not JSON,
 /// truncated, not an object) counts as one rejected message.
@@ -294,6 +341,10 @@ pub struct DatagramCounters {
     pub invalid: u64,
     /// [`DatagramError::UnknownTopic`].
     pub unknown_topic: u64,
+    /// [`DatagramError::OutOfRange`].
+    pub out_of_range: u64,
+    /// [`DatagramError::OtherSender`].
+    pub other_sender: u64,
     /// Streams resynchronised to a new timeline.
     pub resyncs: u64,
 }
@@ -311,6 +362,8 @@ impl DatagramCounters {
             ("timestamp_jump", self.timestamp_jump),
             ("invalid", self.invalid),
             ("unknown_topic", self.unknown_topic),
+            ("out_of_range", self.out_of_range),
+            ("other_sender", self.other_sender),
         ]
     }
 
@@ -350,6 +403,8 @@ impl DatagramCounters {
             DatagramError::TimestampJump { .. } => &mut self.timestamp_jump,
             DatagramError::Invalid { .. } => &mut self.invalid,
             DatagramError::UnknownTopic { .. } => &mut self.unknown_topic,
+            DatagramError::OutOfRange { .. } => &mut self.out_of_range,
+            DatagramError::OtherSender { .. } => &mut self.other_sender,
         };
         *slot += 1;
     }
@@ -526,9 +581,17 @@ pub struct StreamerState {
     /// Last good `measured_cs`.
     pub measured_cs: Option<CartesianStateSample>,
     timelines: [Timeline; TOPIC_COUNT],
+    /// `measured_js` period on the robot's clock.
     period: PeriodEstimator,
+    /// …and between arrivals here: a streamer clock running fast must not stretch staleness.
+    arrival_period: PeriodEstimator,
     measured_js_count: u64,
     counters: DatagramCounters,
+    /// The sender being read ([`StreamerState::apply_from`]).
+    sender: Option<SocketAddr>,
+    /// Plausible range of each chain joint (the configured arm's limits with
+    /// [`JOINT_LIMIT_MARGIN`]); `None`: any finite value.
+    joint_range: Option<[(f64, f64); 6]>,
 }
 
 /// What [`StreamerState::fill_kinematic_state`] produced.
@@ -559,9 +622,46 @@ impl StreamerState {
             measured_cs: None,
             timelines: [Timeline::default(); TOPIC_COUNT],
             period: PeriodEstimator::default(),
+            arrival_period: PeriodEstimator::default(),
             measured_js_count: 0,
             counters: DatagramCounters::default(),
+            sender: None,
+            joint_range: None,
         }
+    }
+
+    /// Rejects joint positions far outside `limits` (the configured arm's, [`Psm::joint_limits`];
+    /// [`JOINT_LIMIT_MARGIN`] beyond them) as [`DatagramError::OutOfRange`].
+    pub fn with_joint_limits(mut self, limits: [(f64, f64); 6]) -> Self {
+        self.joint_range =
+            Some(std::array::from_fn(|j| (limits[j].0 - JOINT_LIMIT_MARGIN[j], limits[j].1 + JOINT_LIMIT_MARGIN[j])));
+        self
+    }
+
+    /// The sender whose datagrams are read, once one has sent.
+    pub fn sender(&self) -> Option<SocketAddr> {
+        self.sender
+    }
+
+    /// [`StreamerState::apply`] for a datagram from `from`. The first sender is read; another
+    /// one is rejected ([`DatagramError::OtherSender`]) while the first one's `measured_js` is
+    /// fresh, and read instead once it is stale (a restarted streamer binds a new port).
+    /// Returns whether `from` became the sender with this datagram, and what it did.
+    pub fn apply_from(&mut self, datagram: &[u8], from: SocketAddr, recv_ns: u64) -> (bool, Applied) {
+        let adopted = match self.sender {
+            Some(locked) if locked == from => false,
+            Some(locked) if !self.is_stale(Topic::MeasuredJs, recv_ns) => {
+                self.counters.datagrams += 1;
+                let mut out = Applied::default();
+                self.reject(&mut out, DatagramError::OtherSender { from, locked });
+                return (false, out);
+            }
+            _ => {
+                self.sender = Some(from);
+                true
+            }
+        };
+        (adopted, self.apply(datagram, recv_ns))
     }
 
     /// Counts per outcome so far.
@@ -574,9 +674,14 @@ impl StreamerState {
         self.period.period_s()
     }
 
-    /// The staleness bound in force now (ns).
+    /// The staleness bound in force now (ns): from the shorter of the robot-clock and arrival
+    /// periods, so neither a stamp clock that runs fast nor bunched arrivals lengthen it.
     pub fn stale_bound_ns(&self) -> u64 {
-        self.stale_rule.bound_ns(self.period.period_s())
+        let period_s = match (self.period.period_s(), self.arrival_period.period_s()) {
+            (Some(robot), Some(arrival)) => Some(robot.min(arrival)),
+            (robot, arrival) => robot.or(arrival),
+        };
+        self.stale_rule.bound_ns(period_s)
     }
 
     /// Parses one datagram received at `recv_ns` and applies each good message to its stream.
@@ -671,8 +776,11 @@ impl StreamerState {
         let Value::Object(body) = body else {
             return Err(malformed(&format!("{name}: body is not an object")));
         };
-        if body.get("Valid").and_then(Value::as_bool) == Some(false) {
-            return Err(DatagramError::Invalid { topic: name });
+        match body.get("Valid") {
+            None | Some(Value::Bool(true)) => {}
+            Some(Value::Bool(false)) => return Err(DatagramError::Invalid { topic: name }),
+            // jsoncpp writes a bool; "false", 0 or null is not a robot saying "valid".
+            Some(_) => return Err(DatagramError::MissingField { topic: name, field: "Valid" }),
         }
         let timestamp_s = match body.get("Timestamp") {
             Some(Value::Number(n)) => n
@@ -689,6 +797,7 @@ impl StreamerState {
 
         // Parse first (a bad body neither updates nor votes for a new timeline), then order.
         let parsed = parse_body(topic, body, timestamp_s, recv_ns)?;
+        check_plausible(name, &parsed, self.joint_range.as_ref())?;
         let stamp = Stamp { t_s: timestamp_s, recv_ns };
         let timeline = &mut self.timelines[topic.index()];
         let resynced = match timeline.judge(stamp) {
@@ -722,8 +831,10 @@ impl StreamerState {
                     self.measured_js_count += 1;
                     if resynced {
                         self.period.reset();
+                        self.arrival_period.reset();
                     } else if let Some(p) = previous {
                         self.period.push(timestamp_s - p.t_s);
+                        self.arrival_period.push(recv_ns.saturating_sub(p.recv_ns) as f64 / 1e9);
                     }
                 }
             }
@@ -858,6 +969,37 @@ fn parse_body(
     })
 }
 
+/// A parsed message's values within what an arm produces (`joint_range`: the chain joints'
+/// plausible positions, when known).
+fn check_plausible(topic: &str, parsed: &Parsed, joint_range: Option<&[(f64, f64); 6]>) -> Result<(), DatagramError> {
+    let within = |field: &str, values: &[f64], range: &dyn Fn(usize) -> (f64, f64)| {
+        values.iter().enumerate().try_for_each(|(i, &value)| {
+            let (lo, hi) = range(i);
+            if (lo..=hi).contains(&value) {
+                Ok(())
+            } else {
+                Err(DatagramError::OutOfRange { field: format!("{topic}.{field}[{i}]"), value, lo, hi })
+            }
+        })
+    };
+    let effort = |_| (-MAX_PLAUSIBLE_EFFORT, MAX_PLAUSIBLE_EFFORT);
+    let position = |_| (-MAX_PLAUSIBLE_POS_M, MAX_PLAUSIBLE_POS_M);
+    match parsed {
+        Parsed::Joints6(j) => {
+            if let Some(range) = joint_range {
+                within("Position", &j.position, &|i| range[i])?;
+            }
+            j.effort.map_or(Ok(()), |e| within("Effort", &e, &effort))
+        }
+        Parsed::Joints1(j) => j.effort.map_or(Ok(()), |e| within("Effort", &e, &effort)),
+        Parsed::Pose(p) => within("Position.Translation", &p.pos_m, &position),
+        Parsed::CartesianState(cs) => {
+            within("Position.Translation", &cs.pose.pos_m, &position)?;
+            cs.force_n.map_or(Ok(()), |f| within("Force", &f, &effort))
+        }
+    }
+}
+
 fn with_jaw(chain: &[f64; 6], jaw: f64) -> [f64; PSM_JOINTS] {
     [chain[0], chain[1], chain[2], chain[3], chain[4], chain[5], jaw]
 }
@@ -974,6 +1116,9 @@ pub struct PollReport {
     pub first_error: Option<DatagramError>,
     /// Socket errors other than "would block" (counted, not fatal).
     pub io_errors: usize,
+    /// The sender read from now on, when it changed in this poll (the first, or a new one after
+    /// the previous one's stream went stale).
+    pub sender_adopted: Option<SocketAddr>,
 }
 
 /// Largest datagram we read (the UDP maximum): a longer one would be cut and count as truncated.
@@ -992,16 +1137,17 @@ pub struct UdpStateSource {
 impl UdpStateSource {
     /// Binds `bind_addr` (e.g. `"127.0.0.1:48051"`, port 0 for an ephemeral port) non-blocking.
     pub fn bind(bind_addr: &str, stale_rule: StaleRule) -> Result<Self, UdpSourceError> {
+        Self::bind_with(bind_addr, StreamerState::new(stale_rule))
+    }
+
+    /// [`UdpStateSource::bind`] feeding `state` (e.g. one [`StreamerState::with_joint_limits`]).
+    pub fn bind_with(bind_addr: &str, state: StreamerState) -> Result<Self, UdpSourceError> {
         let addr: SocketAddr =
             bind_addr.parse().map_err(|source| UdpSourceError::BadAddress { addr: bind_addr.to_owned(), source })?;
         let socket = UdpSocket::bind(addr)
             .and_then(|s| s.set_nonblocking(true).map(|()| s))
             .map_err(|source| UdpSourceError::Bind { addr, source })?;
-        Ok(UdpStateSource {
-            socket,
-            state: StreamerState::new(stale_rule),
-            buffer: vec![0; RECV_BUFFER_BYTES].into_boxed_slice(),
-        })
+        Ok(UdpStateSource { socket, state, buffer: vec![0; RECV_BUFFER_BYTES].into_boxed_slice() })
     }
 
     /// The bound address (useful with port 0).
@@ -1014,10 +1160,13 @@ impl UdpStateSource {
     pub fn poll(&mut self, now_ns: u64) -> PollReport {
         let mut report = PollReport::default();
         while report.received < MAX_DATAGRAMS_PER_POLL {
-            match self.socket.recv(&mut self.buffer) {
-                Ok(len) => {
+            match self.socket.recv_from(&mut self.buffer) {
+                Ok((len, from)) => {
                     report.received += 1;
-                    let applied = self.state.apply(&self.buffer[..len], now_ns);
+                    let (adopted, applied) = self.state.apply_from(&self.buffer[..len], from, now_ns);
+                    if adopted {
+                        report.sender_adopted = Some(from);
+                    }
                     report.rejected += applied.rejected as usize;
                     report.resynced |= applied.resynced;
                     if report.first_error.is_none() {

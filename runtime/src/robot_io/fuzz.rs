@@ -100,9 +100,10 @@ fn names_its_subject(e: &DatagramError) -> bool {
     match e {
         DatagramError::Malformed { .. } | DatagramError::Truncated => text.contains("datagram"),
         DatagramError::MissingField { topic, field } => text.contains(topic) && text.contains(field),
-        DatagramError::WrongJointCount { field, .. } | DatagramError::NonFinite { field } => {
-            field.contains('.') && text.contains(field.as_str())
-        }
+        DatagramError::WrongJointCount { field, .. }
+        | DatagramError::NonFinite { field }
+        | DatagramError::OutOfRange { field, .. } => field.contains('.') && text.contains(field.as_str()),
+        DatagramError::OtherSender { from, .. } => text.contains(&from.to_string()),
         DatagramError::OutOfOrder { topic, .. }
         | DatagramError::TimestampJump { topic, .. }
         | DatagramError::Invalid { topic } => text.contains(topic),

@@ -25,6 +25,11 @@ pub const STALE_PERIODS: f64 = 3.0;
 /// `kinematics_stale_ms`.
 pub const MIN_STALE_S: f64 = 0.005;
 
+/// …and never above this: a stream slower than about 30 Hz cannot carry a force, and a streamer
+/// whose clock runs fast (stamps far apart, arriving every millisecond) must not stretch the time
+/// a stopped stream's last force is held for.
+pub const MAX_STALE_S: f64 = 0.1;
+
 /// Extrapolation reaches at most this many measured periods past the newest sample.
 pub const MAX_EXTRAPOLATION_PERIODS: f64 = 1.0;
 
@@ -81,8 +86,8 @@ pub enum StaleRule {
         /// Silence allowed (ns).
         ns: u64,
     },
-    /// [`STALE_PERIODS`] measured periods, at least [`MIN_STALE_S`]; [`ASSUMED_PERIOD_S`] until
-    /// a period is measured.
+    /// [`STALE_PERIODS`] measured periods, within [`MIN_STALE_S`] … [`MAX_STALE_S`];
+    /// [`ASSUMED_PERIOD_S`] until a period is measured.
     MeasuredPeriods,
 }
 
@@ -101,7 +106,7 @@ impl StaleRule {
             StaleRule::After { ns } => ns,
             StaleRule::MeasuredPeriods => {
                 let period_s = period_s.unwrap_or(ASSUMED_PERIOD_S);
-                ((STALE_PERIODS * period_s).max(MIN_STALE_S) * 1e9) as u64
+                ((STALE_PERIODS * period_s).clamp(MIN_STALE_S, MAX_STALE_S) * 1e9) as u64
             }
         }
     }
@@ -176,6 +181,7 @@ mod tests {
         assert_eq!(rule.bound_ns(None), 30 * MS, "3 × the shipped 10 ms before a period is measured");
         assert_eq!(rule.bound_ns(Some(0.02)), 60 * MS);
         assert_eq!(rule.bound_ns(Some(0.001)), 5 * MS, "floored at 5 ms");
+        assert_eq!(rule.bound_ns(Some(0.3)), 100 * MS, "capped at 100 ms: a 300 ms period holds no force for 900 ms");
     }
 
     #[test]

@@ -149,8 +149,10 @@ fn fixture_motion(t_s: f64) -> ([f64; 6], [f64; 6]) {
 fn every_upstream_streamer_layout_is_read() {
     // (file, messages applied, ignored, rejected as invalid, datagrams)
     let expected = [(12, 0, 0, 6), (24, 12, 0, 6), (11, 0, 1, 6), (24, 1, 0, 25)];
+    // With the default arm's joint limits, as the kinematics service reads them.
+    let limits = Psm::new(Arm::Psm, Tool::LargeNeedleDriver).joint_limits();
     for ((name, text), (applied, ignored, invalid, count)) in FIXTURES.iter().zip(expected) {
-        let mut s = StreamerState::new(StaleRule::MeasuredPeriods);
+        let mut s = StreamerState::new(StaleRule::MeasuredPeriods).with_joint_limits(limits);
         let mut t = 0;
         for d in datagrams(text) {
             assert!(d.ends_with('\n') && !d.contains(": ") && !d.contains(", "), "{name}: not FastWriter bytes");
@@ -359,4 +361,80 @@ fn loopback_datagrams_become_a_kinematic_state() {
     source.fill_kinematic_state(&psm, now_ns + 200 * MS, &mut out);
     assert!(out.has(STALE | MEASURED_VALID));
     assert_eq!(out.joint_pos[..6], q);
+}
+
+#[test]
+fn a_second_sender_is_rejected_while_the_first_is_live_and_read_once_it_is_stale() {
+    let mut s = fixed(20.0);
+    let (psm1, psm2): (SocketAddr, SocketAddr) = ("127.0.0.1:5001".parse().unwrap(), "127.0.0.1:5002".parse().unwrap());
+    let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
+    let (adopted, applied) = s.apply_from(js("measured_js", &q, &[0.0; 6], 1.0).as_bytes(), psm1, 10 * MS);
+    assert!(adopted && applied.updated(Topic::MeasuredJs));
+    // PSM2's streamer pointed at the same port, on the same clock: not blended into PSM1.
+    let other = [0.777, 0.0, 0.12, 0.0, 0.0, 0.0];
+    let (adopted, applied) = s.apply_from(js("measured_js", &other, &[0.0; 6], 1.001).as_bytes(), psm2, 11 * MS);
+    assert!(!adopted);
+    assert_eq!(applied.into_result().unwrap_err(), DatagramError::OtherSender { from: psm2, locked: psm1 });
+    assert_eq!(s.measured_js.newest.map(|m| m.position), Some(q));
+    assert_eq!((s.counters().other_sender, s.counters().datagrams), (1, 2));
+    assert!(s.counters().summary().contains("other_sender=1"), "{}", s.counters().summary());
+    // PSM1 falls silent past the bound (a restarted streamer comes back from a new port).
+    let (adopted, _) = s.apply_from(js("measured_js", &other, &[0.0; 6], 1.05).as_bytes(), psm2, 31 * MS);
+    assert!(adopted);
+    assert_eq!((s.sender(), s.measured_js.newest.map(|m| m.position)), (Some(psm2), Some(other)));
+}
+
+#[test]
+fn values_no_arm_produces_are_rejected_naming_the_field() {
+    let limits = Psm::new(Arm::Psm, Tool::LargeNeedleDriver).joint_limits();
+    let mut s = fixed(50.0).with_joint_limits(limits);
+    let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
+    s.apply(js("measured_js", &q, &[0.0; 6], 1.0).as_bytes(), MS).into_result().expect("a real state");
+    let insertion_5m = [0.1, 0.0, 5.0, 0.0, 0.0, 0.0];
+    let err = s.apply(js("measured_js", &insertion_5m, &[0.0; 6], 1.001).as_bytes(), 2 * MS).into_result().unwrap_err();
+    let DatagramError::OutOfRange { field, value, hi, .. } = &err else { panic!("{err:?}") };
+    assert_eq!((field.as_str(), *value), ("measured_js.Position[2]", 5.0));
+    assert!((hi - (limits[2].1 + JOINT_LIMIT_MARGIN[2])).abs() < 1e-12);
+    let err = s.apply(js("measured_js", &q, &[0.0, 0.0, 1e30, 0.0, 0.0, 0.0], 1.002).as_bytes(), 3 * MS);
+    let err = err.into_result().unwrap_err();
+    assert!(matches!(&err, DatagramError::OutOfRange { field, .. } if field == "measured_js.Effort[2]"), "{err:?}");
+    assert_eq!(err.to_string(), "measured_js.Effort[2]: 1e30 is outside the plausible -100 … 100");
+    let far = cp("measured_cp", [0.0, 0.0, -1e300], 1.003);
+    assert!(matches!(s.apply(far.as_bytes(), 4 * MS).into_result(), Err(DatagramError::OutOfRange { .. })));
+    // None of them moved the state; a bad body does not vote for a new timeline either.
+    assert_eq!(s.measured_js.newest.map(|m| m.position), Some(q));
+    assert_eq!((s.counters().out_of_range, s.counters().resyncs), (3, 0));
+    // A measured joint a little past a soft limit is still a robot state.
+    let overshoot = [limits[0].1 + 0.05, 0.0, 0.12, 0.0, 0.0, 0.0];
+    s.apply(js("measured_js", &overshoot, &[0.0; 6], 1.004).as_bytes(), 5 * MS).into_result().expect("overshoot");
+}
+
+#[test]
+fn valid_must_be_a_boolean() {
+    let mut s = fixed(50.0);
+    let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
+    for (k, not_bool) in ["\"false\"", "0", "null", "\"yes\""].iter().enumerate() {
+        let d = js("measured_js", &q, &[0.0; 6], 1.0 + k as f64 * 0.01)
+            .replace("\"Valid\":true", &format!("\"Valid\":{not_bool}"));
+        let err = s.apply(d.as_bytes(), MS).into_result().unwrap_err();
+        assert_eq!(err, DatagramError::MissingField { topic: "measured_js", field: "Valid" }, "{not_bool}");
+    }
+    // Without the key (a streamer that does not write it) the message is read.
+    let d = js("measured_js", &q, &[0.0; 6], 2.0).replace(",\"Valid\":true", "");
+    s.apply(d.as_bytes(), MS).into_result().expect("no Valid key");
+}
+
+#[test]
+fn a_streamer_clock_running_fast_does_not_stretch_staleness() {
+    // Datagrams every 1 ms here, stamps 300 ms apart: the robot-clock period says 300 ms.
+    let mut s = StreamerState::new(StaleRule::MeasuredPeriods);
+    let q = [0.1, 0.0, 0.12, 0.0, 0.0, 0.0];
+    for k in 0..20u64 {
+        s.apply(js("measured_js", &q, &[0.0; 6], 1.0 + 0.3 * k as f64).as_bytes(), (100 + k) * MS)
+            .into_result()
+            .unwrap();
+    }
+    assert!((s.measured_period_s().unwrap() - 0.3).abs() < 1e-9);
+    assert_eq!(s.stale_bound_ns(), 5 * MS, "3 arrival periods, floored at 5 ms — not 900 ms");
+    assert!(s.is_stale(Topic::MeasuredJs, 125 * MS));
 }
