@@ -810,7 +810,8 @@ impl Default for ForceConfig {
 impl Config {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigLoadError> {
-        let bytes = std::fs::read(path).map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
+        let bytes = crate::file_input::read_bounded(path, crate::file_input::MAX_TEXT_FILE_BYTES)
+            .map_err(|source| ConfigLoadError::Read { path: path.to_owned(), source })?;
         let text = crate::validate::utf8_text(bytes)
             .map_err(|source| ConfigLoadError::NotUtf8 { path: path.to_owned(), source })?;
         Self::from_toml_str(&text, path)

@@ -20,6 +20,7 @@ pub mod contract;
 pub mod cycle;
 pub mod display;
 pub mod estimation;
+pub mod file_input;
 pub mod frame_codec;
 pub mod inference;
 pub mod kinematics;

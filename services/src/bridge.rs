@@ -391,7 +391,7 @@ fn start_clock_sync(link: &Arc<Link>, remotes: &[Arc<Remote>], period_ms: f64) -
 /// A warning for the first rejected payload of a service and every 1000th after.
 fn warn_rejected(service: BridgedService, n: u64, e: &anyhow::Error) {
     if n == 1 || n.is_multiple_of(1000) {
-        common::warn(SERVICE, format!("rejected {} payload(s) of {}: {e:#}", n, service.name()));
+        common::warn(SERVICE, format!("rejected {} payload(s) of {}: {}", n, service.name(), common::error_chain(e)));
     }
 }
 

@@ -142,8 +142,10 @@ impl ImageSequence {
     /// without images are skipped). Frame times are mapped to the run's clock as
     /// `(time_s − origin_s) / speed`, so a replayed recording and its video stay aligned.
     pub fn open_timed(table: &Path, origin_s: f64, speed: f64) -> anyhow::Result<Self> {
+        let bytes = haptics_runtime::file_input::read_bounded(table, haptics_runtime::file_input::MAX_DATA_FILE_BYTES)
+            .with_context(|| format!("cannot read frame table {}", table.display()))?;
         let text =
-            std::fs::read_to_string(table).with_context(|| format!("cannot read frame table {}", table.display()))?;
+            haptics_runtime::validate::utf8_text(bytes).with_context(|| format!("frame table {}", table.display()))?;
         let base = table.parent().unwrap_or(Path::new("."));
         let mut lines = text.lines().enumerate();
         let (_, header) = lines.next().with_context(|| format!("frame table {} is empty", table.display()))?;
@@ -193,7 +195,8 @@ impl ImageSequence {
 
     fn decode_into(&mut self, path: &Path, out: &mut [u8]) -> Result<(), ProduceError> {
         let err = |message: String| ProduceError::Image { path: path.to_owned(), message };
-        let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        let bytes = haptics_runtime::file_input::read_bounded(path, haptics_runtime::file_input::MAX_DATA_FILE_BYTES)
+            .map_err(|e| err(format!("cannot read: {e}")))?;
         let lower = path.to_string_lossy().to_ascii_lowercase();
         let (w, h) = (FRAME_WIDTH_PX as usize, FRAME_HEIGHT_PX as usize);
         if lower.ends_with(".png") {

@@ -101,6 +101,24 @@ pub fn finish(
     Ok(())
 }
 
+/// An error and its causes joined by `: ` as `{:#}` prints them, leaving out a cause whose text
+/// is already in the message before it (an error message that embeds its source would
+/// otherwise be printed twice).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 /// Prints a warning once on stderr, prefixed with the service name.
 pub fn warn(service: &str, message: impl std::fmt::Display) {
     eprintln!("[{service}] warning: {message}");

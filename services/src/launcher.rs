@@ -215,7 +215,9 @@ fn run_pipeline(args: &RunArgs) -> anyhow::Result<i32> {
     let view = match args.view {
         Some(addr) => {
             crate::view::ViewProcess::spawn(&plan.bins, &plan.config_path, &plan.instance, &plan.report_dir, addr)
-                .map_err(|e| eprintln!("[haptics] warning: running without the view: {e:#}"))
+                .map_err(|e| {
+                    eprintln!("[haptics] warning: running without the view: {}", crate::common::error_chain(&e))
+                })
                 .ok()
         }
         None => None,
@@ -290,7 +292,7 @@ fn plan(args: &RunArgs) -> anyhow::Result<Plan> {
     if let Some(addr) = args.view {
         crate::view::check_address(addr).map_err(|e| early(2, e))?;
     }
-    crate::supervise::check_scenario(&config).map_err(|e| early(2, format!("{e:#}")))?;
+    crate::supervise::check_scenario(&config).map_err(|e| early(2, crate::common::error_chain(&e)))?;
     let instance = args.instance.clone().unwrap_or_else(|| config.run.instance.clone());
     if !transport::is_valid_instance(&instance) {
         return Err(early(

@@ -67,7 +67,7 @@ fn service_main_then(service: &str, run: fn(&common::ServiceArgs) -> anyhow::Res
             match exit(3) {}
         }
         Err(e) => {
-            eprintln!("[{service}] error: {e:#}");
+            eprintln!("[{service}] error: {}", common::error_chain(&e));
             match exit(1) {}
         }
     }

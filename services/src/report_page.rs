@@ -7,7 +7,9 @@
 
 use crate::view::stage_row;
 use anyhow::Context;
+use haptics_runtime::file_input::{MAX_DATA_FILE_BYTES, MAX_TEXT_FILE_BYTES, read_bounded};
 use haptics_runtime::latency::read_hlog_intervals;
+use haptics_runtime::robot_io::replay::numbered_lines;
 use hdrhistogram::Histogram;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -38,7 +40,8 @@ pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
     let mut stages = Vec::new();
     for path in entries.iter().filter(|p| is_final_hlog(p)) {
         let service = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let bytes =
+            read_bounded(path, MAX_DATA_FILE_BYTES).with_context(|| format!("cannot read {}", path.display()))?;
         let log = read_hlog_intervals(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let mut merged: BTreeMap<String, (Histogram<u64>, Vec<[f64; 2]>)> = BTreeMap::new();
         for i in log.intervals {
@@ -63,7 +66,7 @@ pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
         }
     }
     stages.sort_by(|a, b| a["name"].as_str().cmp(&b["name"].as_str()));
-    let counters = match std::fs::read(dir.join("summary.json")) {
+    let counters = match read_bounded(&dir.join("summary.json"), MAX_TEXT_FILE_BYTES) {
         Ok(bytes) => {
             let summary: Value = serde_json::from_slice(&bytes)
                 .with_context(|| format!("{} does not parse", dir.join("summary.json").display()))?;
@@ -99,7 +102,7 @@ pub fn write(args: &ReportViewArgs) -> anyhow::Result<PathBuf> {
 /// The array under `key` of `DIR/file`, or an empty one when the file does not exist.
 fn read_json_list(dir: &Path, file: &str, key: &str) -> anyhow::Result<Value> {
     let path = dir.join(file);
-    let bytes = match std::fs::read(&path) {
+    let bytes = match read_bounded(&path, MAX_TEXT_FILE_BYTES) {
         Ok(bytes) => bytes,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(json!([])),
         Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
@@ -117,11 +120,19 @@ fn is_final_hlog(path: &Path) -> bool {
     name.ends_with(".hlog") && !name.ends_with(".live.hlog")
 }
 
-/// |F| of the command, the sensor and every method over time from a recording, decimated.
+fn open_recording(path: &Path) -> anyhow::Result<std::io::BufReader<std::fs::File>> {
+    let file = std::fs::File::open(path).with_context(|| format!("cannot read recording {}", path.display()))?;
+    Ok(std::io::BufReader::new(file))
+}
+
+/// |F| of the command, the sensor and every method over time from a recording, decimated. Read
+/// twice, a line at a time (count, then sample), so its size is bounded by the disk, not memory.
 fn read_ticks(path: &Path) -> anyhow::Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read recording {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    // Line by line with the replay reader's bounds (line length, UTF-8), numbered for errors.
+    let name = path.display().to_string();
+    let mut lines = numbered_lines(open_recording(path)?, &name);
+    let (_, header_line) = lines.next().transpose()?.unwrap_or_default();
+    let header: Vec<&str> = header_line.split(',').collect();
     let col = |name: &str| {
         header
             .iter()
@@ -137,16 +148,22 @@ fn read_ticks(path: &Path) -> anyhow::Result<Value> {
         let n = m.name();
         series.push((n.into(), [col(&format!("{n}_x_n"))?, col(&format!("{n}_y_n"))?, col(&format!("{n}_z_n"))?]));
     }
-    let rows: Vec<&str> = lines.filter(|l| !l.is_empty()).collect();
-    let every = rows.len().div_ceil(MAX_TICK_POINTS).max(1);
+    let mut row_count: usize = 0;
+    for line in lines {
+        line?;
+        row_count += 1;
+    }
+    let rows = numbered_lines(open_recording(path)?, &name).skip(1);
+    let every = row_count.div_ceil(MAX_TICK_POINTS).max(1);
     let mut t_s = Vec::new();
     let mut values: Vec<Vec<Option<f64>>> = vec![Vec::new(); series.len()];
     let mut t0 = None;
-    for (n, row) in rows.iter().enumerate().step_by(every) {
+    for line in rows.step_by(every) {
+        let (number, row) = line?;
         let cells: Vec<&str> = row.split(',').collect();
         let cell = |i: usize| cells.get(i).and_then(|c| c.parse::<f64>().ok());
         let Some(ns) = cell(deadline) else {
-            anyhow::bail!("recording {}: row {} has no deadline_ns", path.display(), n + 2);
+            anyhow::bail!("recording {}: line {number} has no deadline_ns", path.display());
         };
         let t0 = *t0.get_or_insert(ns);
         t_s.push((ns - t0) / 1e9);
@@ -162,7 +179,7 @@ fn read_ticks(path: &Path) -> anyhow::Result<Value> {
     }
     Ok(json!({
         "file": path.display().to_string(),
-        "rows": rows.len(),
+        "rows": row_count,
         "every": every,
         "series": series.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>(),
         "t_s": t_s,

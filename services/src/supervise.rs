@@ -93,7 +93,7 @@ pub(crate) fn watch(
                     );
                     phase[i] = Phase::Up;
                 }
-                Err(e) => return (Some(format!("{e:#}")), made(&restarts)),
+                Err(e) => return (Some(crate::common::error_chain(&e)), made(&restarts)),
             }
         }
         for i in 0..running.len() {
@@ -118,7 +118,12 @@ pub(crate) fn watch(
                             running[i] = r;
                             phase[i] = Phase::Starting { since: Instant::now() };
                         }
-                        Err(e) => return (Some(format!("restarting {}: {e:#}", sup.local[i])), made(&restarts)),
+                        Err(e) => {
+                            return (
+                                Some(format!("restarting {}: {}", sup.local[i], crate::common::error_chain(&e))),
+                                made(&restarts),
+                            );
+                        }
                     }
                 }
                 Phase::Starting { since } if since.elapsed() > sup.ready_timeout => {

@@ -60,7 +60,8 @@ struct Stage {
 /// Reads [`LIVE_STAGE`] from `dir/summary.json` (or from `dir` itself when it is a file).
 pub fn read_run_report(dir: &Path) -> Result<LiveLatency, RunReportError> {
     let path = if dir.is_dir() { dir.join("summary.json") } else { dir.to_path_buf() };
-    let bytes = std::fs::read(&path).map_err(|source| RunReportError::Read { path: path.clone(), source })?;
+    let bytes = haptics_runtime::file_input::read_bounded(&path, haptics_runtime::file_input::MAX_TEXT_FILE_BYTES)
+        .map_err(|source| RunReportError::Read { path: path.clone(), source })?;
     let summary: Summary =
         serde_json::from_slice(&bytes).map_err(|source| RunReportError::Parse { path: path.clone(), source })?;
     let Some(stage) = summary.stages.get(LIVE_STAGE) else {

@@ -530,8 +530,8 @@ impl Scenario {
 
     /// Reads, parses and validates a scenario file.
     pub fn from_file(path: &Path) -> Result<Self, ScenarioError> {
-        let bytes =
-            std::fs::read(path).map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
+        let bytes = haptics_runtime::file_input::read_bounded(path, haptics_runtime::file_input::MAX_TEXT_FILE_BYTES)
+            .map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })?;
         let text = haptics_runtime::validate::utf8_text(bytes)
             .map_err(|source| ScenarioError::NotUtf8 { path: path.display().to_string(), source })?;
         Self::from_toml_str(&text, &path.display().to_string())

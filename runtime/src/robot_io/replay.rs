@@ -588,8 +588,9 @@ fn open(path: &Path, file: &str) -> Result<BufReader<File>, ReplayError> {
 }
 
 /// Non-blank lines with their 1-based line numbers, each read with a bound
-/// ([`MAX_LINE_BYTES`]) and checked to be UTF-8; errors name the file and line.
-fn numbered_lines<'a, R: BufRead + 'a>(
+/// ([`MAX_LINE_BYTES`]) and checked to be UTF-8, a UTF-8 byte-order mark at the start of the
+/// file dropped (spreadsheet exports write one); errors name the file and line.
+pub fn numbered_lines<'a, R: BufRead + 'a>(
     reader: R,
     file: &'a str,
 ) -> impl Iterator<Item = Result<(usize, String), ReplayError>> + 'a {
@@ -624,6 +625,7 @@ fn numbered_lines<'a, R: BufRead + 'a>(
                 done = true;
                 return Some(Err(ReplayError::Encoding { file: file.to_owned(), line }));
             };
+            let text = if line == 1 { text.trim_start_matches('\u{feff}') } else { text };
             if !text.trim().is_empty() {
                 return Some(Ok((line, text.to_owned())));
             }
@@ -736,6 +738,14 @@ mod tests {
         assert_eq!(s.joint_effort[6], 21.5);
         assert_eq!(s.setpoint_pos_m[2], 27.5);
         assert_eq!((s.sensor_force_n, s.contact, s.demo_id), (None, None, None));
+    }
+
+    #[test]
+    fn a_spreadsheet_export_with_a_byte_order_mark_and_crlf_lines_is_read() {
+        let samples = [sample(0), sample(1), sample(2)];
+        let text = format!("\u{feff}{}", written(&samples).replace('\n', "\r\n"));
+        let rec = parse_kinematics_csv(text.as_bytes(), "excel.csv").expect("BOM + CRLF");
+        assert_eq!(rec.samples(), &samples[..]);
     }
 
     #[test]

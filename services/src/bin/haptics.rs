@@ -5,7 +5,7 @@ fn main() {
     match haptics_services::cli::run(cli) {
         Ok(code) => std::process::exit(code),
         Err(e) => {
-            eprintln!("[haptics] error: {e:#}");
+            eprintln!("[haptics] error: {}", haptics_services::common::error_chain(&e));
             std::process::exit(1);
         }
     }
