@@ -42,6 +42,7 @@
 #define HXFC_FAULT_KINEMATICS_BRIDGED (1u << 11) /* information: last robot sample held, no fade */
 #define HXFC_FAULT_STIFFNESS_FALLBACK (1u << 12) /* information: live stiffness fit fell back, no fade */
 #define HXFC_FAULT_CONTACT_HELD (1u << 13) /* information: contact held by the robot's effort over invalid frames, no fade */
+#define HXFC_FAULT_EFFORT_MISSING (1u << 14) /* the method needs the robot's joint effort and the robot state has none; fading to zero */
 #define HXFC_FAULT_WATCHDOG_ZEROED (1u << 16)
 #define HXFC_FAULT_SATURATED (1u << 17)
 #define HXFC_FAULT_NON_FINITE_FORCE (1u << 18)

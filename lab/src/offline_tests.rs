@@ -497,6 +497,24 @@ fn stale_kinematics_and_no_input_faults() {
 }
 
 #[test]
+fn a_robot_state_without_effort_faults_the_methods_that_need_it() {
+    let mut est = Estimator::new(&EstimatorParams { method: Method::FPsm, ..Default::default() }).unwrap();
+    est.push_kinematics(&kin(MS, [0.0; 3], [0.0; 3], [1.0, 0.0, 0.0]));
+    assert_eq!(est.tick(MS).all_faults & fault_flags::EFFORT_MISSING, 0);
+    let mut no_effort = kin(2 * MS, [0.0; 3], [0.0; 3], [0.0; 3]);
+    no_effort.flags &= !kinematic_flags::EFFORT_VALID;
+    est.push_kinematics(&no_effort);
+    let o = est.tick(2 * MS);
+    assert_ne!(o.faults & fault_flags::EFFORT_MISSING, 0, "F_PSM without effort is a fault, not a silent zero");
+    for m in [Method::FPsm, Method::CvKpsm, Method::PosDiff, Method::FullVision] {
+        assert_ne!(m.fault_mask() & fault_flags::EFFORT_MISSING, 0, "{m}");
+    }
+    for m in [Method::CfsKfs, Method::CvKfs] {
+        assert_eq!(m.fault_mask() & fault_flags::EFFORT_MISSING, 0, "{m} needs no effort");
+    }
+}
+
+#[test]
 fn live_k_psm_converges_and_separates_z_directions() {
     let demo = sim_demo(4, 0.05);
     let est = run(&EstimatorParams::default(), &demo, 60 * MS, |_, p| p, u64::MAX, |_| {});

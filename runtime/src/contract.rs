@@ -280,12 +280,17 @@ pub mod fault_flags {
     /// (the classifier cannot judge them), and the robot's effort still shows the load, so the
     /// current contact is held (bounded by `onset.hold_invalid_ms`) instead of released.
     pub const CONTACT_HELD: u32 = 1 << 13;
+    /// The commanded method needs the robot's joint effort (F_PSM, C_V-K_PSM, PosDiff,
+    /// FullVision) and the newest robot state has none (a streamer whose `measured_js` carries no
+    /// `Effort`, a recording without effort columns): force fading to zero, instead of a silent
+    /// zero that reads as "no contact".
+    pub const EFFORT_MISSING: u32 = 1 << 14;
     /// Liveness faults: a producer is gone, never merely late; these take the fast fault fade.
     pub const PRODUCER_DEAD: u32 = KINEMATICS_DEAD | CAMERA_DEAD | VISION_DEAD;
     /// Bits that describe the output or the inputs but are no reason to fade.
     pub const INFORMATIONAL: u32 = CLAMPED | RATE_LIMITED | KINEMATICS_BRIDGED | STIFFNESS_FALLBACK | CONTACT_HELD;
     /// Every bit with its name (the constant's), for recordings' schema and status lines.
-    pub const NAMES: [(u32, &str); 14] = [
+    pub const NAMES: [(u32, &str); 15] = [
         (VISION_STALE, "VISION_STALE"),
         (KINEMATICS_STALE, "KINEMATICS_STALE"),
         (NON_FINITE_INPUT, "NON_FINITE_INPUT"),
@@ -300,6 +305,7 @@ pub mod fault_flags {
         (KINEMATICS_BRIDGED, "KINEMATICS_BRIDGED"),
         (STIFFNESS_FALLBACK, "STIFFNESS_FALLBACK"),
         (CONTACT_HELD, "CONTACT_HELD"),
+        (EFFORT_MISSING, "EFFORT_MISSING"),
     ];
 
     /// The names of the set bits, `|`-separated (`-` when none).

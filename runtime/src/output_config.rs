@@ -309,9 +309,23 @@ pub fn serial_every_nth(rate_hz: f64, command_rate_hz: f64) -> u32 {
     if n.is_finite() && n >= 1.0 { n.min(1e6) as u32 } else { 1 }
 }
 
+/// At most this many `[[output]]` tables: display-output sends to every one on every command,
+/// from one thread. On a 2-core machine under load, the command → send latency p50 was 0.28 ms
+/// with 64 UDP outputs, 0.8 ms with 128 and 39 ms with 192, unflagged; 32 leaves a wide margin.
+pub const MAX_OUTPUTS: usize = 32;
+
 /// Checks every output table (and `[display]`), appending problems to `p`.
 pub fn validate_outputs(display: &DisplayConfig, outputs: &[OutputConfig], command_period_us: u64, p: &mut Problems) {
     display.validate(p);
+    if outputs.len() > MAX_OUTPUTS {
+        p.push(
+            "output",
+            format!(
+                "{} [[output]] tables: at most {MAX_OUTPUTS} (each is sent every command from one thread; fan out downstream, e.g. to a UDP multicast group, for more receivers)",
+                outputs.len()
+            ),
+        );
+    }
     for (i, output) in outputs.iter().enumerate() {
         if let Err(problems) = output.resolve(i, command_period_us) {
             p.0.extend(problems);
@@ -374,6 +388,13 @@ mod tests {
             ),
             ["output[0].mapping.saturation_n"]
         );
+    }
+
+    #[test]
+    fn more_outputs_than_one_thread_can_serve_are_refused() {
+        let one = "[[output]]\nkind = \"udp\"\naddress = \"127.0.0.1:9000\"\n";
+        assert!(keys(&one.repeat(MAX_OUTPUTS)).is_empty());
+        assert_eq!(keys(&one.repeat(MAX_OUTPUTS + 1)), ["output"]);
     }
 
     #[test]

@@ -390,6 +390,7 @@ fn display_example_c_header_mirrors_the_contract() {
         ("KINEMATICS_BRIDGED", fault_flags::KINEMATICS_BRIDGED),
         ("STIFFNESS_FALLBACK", fault_flags::STIFFNESS_FALLBACK),
         ("CONTACT_HELD", fault_flags::CONTACT_HELD),
+        ("EFFORT_MISSING", fault_flags::EFFORT_MISSING),
         ("WATCHDOG_ZEROED", display_faults::WATCHDOG_ZEROED),
         ("SATURATED", display_faults::SATURATED),
         ("NON_FINITE_FORCE", display_faults::NON_FINITE_FORCE),

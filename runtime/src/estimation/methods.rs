@@ -81,9 +81,11 @@ impl Method {
         let kin = KINEMATICS_STALE | NO_KINEMATICS_YET | NON_FINITE_INPUT | KINEMATICS_DEAD | KINEMATICS_BRIDGED;
         let vision = VISION_STALE | NO_VISION_YET | NON_FINITE_INPUT | CAMERA_DEAD | VISION_DEAD | CONTACT_HELD;
         match self {
-            Method::FPsm | Method::PosDiff | Method::CfsKfs => kin,
-            Method::CvKfs | Method::CvKpsm => kin | vision,
-            Method::FullVision => vision,
+            Method::FPsm | Method::PosDiff => kin | EFFORT_MISSING,
+            Method::CfsKfs => kin,
+            Method::CvKfs => kin | vision,
+            Method::CvKpsm => kin | vision | EFFORT_MISSING,
+            Method::FullVision => vision | EFFORT_MISSING,
         }
     }
 
@@ -892,6 +894,9 @@ impl Estimator {
         };
         if self.non_finite_kinematics || self.non_finite_vision || self.non_finite_ground_truth {
             faults |= fault_flags::NON_FINITE_INPUT;
+        }
+        if latest.is_some_and(|k| k.flags & kinematic_flags::EFFORT_VALID == 0) {
+            faults |= fault_flags::EFFORT_MISSING;
         }
 
         if self.new_ground_truth {
