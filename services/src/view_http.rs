@@ -14,6 +14,12 @@ use std::time::Duration;
 
 /// Connections served at once; more are answered 503.
 const MAX_CONNECTIONS: usize = 16;
+/// …of which at most this many event streams (pages that stay connected), so streams that are
+/// held open without being read cannot lock the page itself out.
+const MAX_EVENT_STREAMS: usize = 8;
+/// The whole request head must arrive within this (a client trickling a byte at a time would
+/// otherwise hold a connection for as long as it likes).
+const REQUEST_HEAD_DEADLINE: Duration = Duration::from_secs(5);
 /// Events a page may be behind before newer ones are dropped for it.
 const CLIENT_QUEUE: usize = 256;
 /// Longest request head accepted.
@@ -69,6 +75,7 @@ pub struct Hub {
     /// Events dropped because a page's queue was full.
     pub dropped: AtomicU64,
     connections: AtomicUsize,
+    event_streams: AtomicUsize,
 }
 
 fn sse(kind: &str, data: &str) -> Arc<str> {
@@ -163,11 +170,18 @@ fn respond(mut stream: &TcpStream, status: &str, content_type: &str, body: &[u8]
     stream.flush()
 }
 
-/// Reads the request head; returns the method and the path without its query.
+/// Reads the request head, within [`REQUEST_HEAD_DEADLINE`] of the call; returns the method and
+/// the path without its query.
 fn read_request(stream: &mut TcpStream) -> std::io::Result<Option<(String, String)>> {
+    let deadline = std::time::Instant::now() + REQUEST_HEAD_DEADLINE;
     let mut head = Vec::with_capacity(1024);
     let mut buf = [0u8; 1024];
     while !head.windows(4).any(|w| w == b"\r\n\r\n") {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        if left.is_zero() {
+            return Ok(None);
+        }
+        stream.set_read_timeout(Some(left))?;
         let n = stream.read(&mut buf)?;
         if n == 0 || head.len() + n > MAX_REQUEST_BYTES {
             return Ok(None);
@@ -182,7 +196,6 @@ fn read_request(stream: &mut TcpStream) -> std::io::Result<Option<(String, Strin
 }
 
 fn handle(mut stream: TcpStream, hub: &Hub) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(Duration::from_secs(5)))?;
     stream.set_write_timeout(Some(Duration::from_secs(5)))?;
     let Some((method, path)) = read_request(&mut stream)? else {
         return respond(&stream, "400 Bad Request", "text/plain", b"bad request\n");
@@ -191,7 +204,13 @@ fn handle(mut stream: TcpStream, hub: &Hub) -> std::io::Result<()> {
         return respond(&stream, "405 Method Not Allowed", "text/plain", b"only GET\n");
     }
     if path == "/events" {
-        return stream_events(stream, hub);
+        if hub.event_streams.fetch_add(1, Ordering::AcqRel) >= MAX_EVENT_STREAMS {
+            hub.event_streams.fetch_sub(1, Ordering::AcqRel);
+            return respond(&stream, "503 Service Unavailable", "text/plain", b"too many event streams\n");
+        }
+        let streamed = stream_events(stream, hub);
+        hub.event_streams.fetch_sub(1, Ordering::AcqRel);
+        return streamed;
     }
     if path == "/thumbnail.png" {
         let thumbnail = hub.thumbnail.lock().unwrap_or_else(PoisonError::into_inner).clone();
@@ -270,5 +289,28 @@ mod tests {
         assert!(got.contains("text/event-stream"), "{got}");
         let meta = got.find("event: meta\ndata: {\"a\":1}").unwrap();
         assert!(meta < got.find("event: tick\ndata: {\"b\":2}").unwrap(), "{got}");
+    }
+
+    #[test]
+    fn event_streams_held_open_do_not_lock_the_page_out() {
+        let hub = Arc::new(Hub::default());
+        let (listener, addr) = bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        serve(listener, hub.clone()).unwrap();
+        // Streams that are never read, as many as are allowed.
+        let held: Vec<TcpStream> = (0..MAX_EVENT_STREAMS)
+            .map(|_| {
+                let mut s = TcpStream::connect(addr).unwrap();
+                write!(s, "GET /events HTTP/1.1\r\n\r\n").unwrap();
+                s
+            })
+            .collect();
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while hub.clients() < MAX_EVENT_STREAMS {
+            assert!(std::time::Instant::now() < deadline, "{} of {MAX_EVENT_STREAMS} subscribed", hub.clients());
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        assert!(get(addr, "/events").starts_with("HTTP/1.1 503"), "one stream too many");
+        assert!(get(addr, "/").starts_with("HTTP/1.1 200 OK"), "the page still loads");
+        drop(held);
     }
 }
