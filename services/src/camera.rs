@@ -334,6 +334,8 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
         next_due_index(source.as_ref(), 0, clock::now_ns().saturating_sub(epoch_ns), period_ns)
     };
     let mut finished = false;
+    // The first frame that could not be produced, for the error when none could.
+    let mut first_bad: Option<String> = None;
     while !lifecycle::stop_requested() {
         let capture_ns = if source.self_paced() {
             match source.await_frame(SELF_PACED_POLL_NS) {
@@ -347,6 +349,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
                 Err(e) => {
                     bad_frames += 1;
                     eprintln!("[{SERVICE}] frame skipped: {e}");
+                    first_bad.get_or_insert_with(|| e.to_string());
                     continue;
                 }
             }
@@ -382,6 +385,7 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             Err(e) => {
                 bad_frames += 1;
                 eprintln!("[{SERVICE}] frame {index} skipped: {e}");
+                first_bad.get_or_insert_with(|| e.to_string());
             }
         }
         index += 1;
@@ -404,7 +408,13 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let mut counters =
         vec![("frames_published", published), ("frames_bad", bad_frames), ("frames_not_produced_in_time", late_frames)];
     counters.extend(source.counters());
-    common::finish(args, &mut stages, SERVICE, &counters)
+    common::finish(args, &mut stages, SERVICE, &counters)?;
+    // Like a kinematics source that produced nothing: a camera none of whose frames could be
+    // produced is a failed run, not a quiet one.
+    if let (0, Some(first)) = (published, first_bad) {
+        bail!("no frame could be produced ({bad_frames} bad); the first: {first}");
+    }
+    Ok(())
 }
 
 /// The first frame at or after `index` whose period has not ended `since_epoch_ns` into the run.
