@@ -257,6 +257,23 @@ fn a_config_that_is_not_utf8_names_the_file_and_the_position() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn an_endless_file_named_as_config_scenario_or_recording_is_refused_not_read_into_memory() {
+    // /dev/zero never ends: read whole it would grow until the OOM killer came.
+    let (code, output) = haptics(&["run", "--config", "/dev/zero"]);
+    assert_clean_failure(code, &output, 2);
+    assert!(output.contains("/dev/zero") && output.contains("more than 16 MiB"), "{output}");
+    let (code, output) = haptics(&["eval", "--scenario", "/dev/zero", "--contact", "ground-truth"]);
+    assert_clean_failure(code, &output, 1);
+    assert!(output.contains("cannot read scenario /dev/zero: more than 16 MiB"), "{output}");
+    assert_eq!(output.matches("more than 16 MiB").count(), 1, "the cause printed once:\n{output}");
+    let dir = scratch_dir("endless-recording");
+    let (code, output) = haptics(&["report", "view", dir.to_str().unwrap(), "--record", "/dev/zero"]);
+    assert_clean_failure(code, &output, 1);
+    assert!(output.contains("/dev/zero:1: line longer than"), "{output}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The shipped silicone suite with `edit` applied, as `twin.scenario` of a run config.
 fn scenario_run(tag: &str, edit: impl Fn(&str) -> String) -> (i32, String) {
     let dir = scratch_dir(tag);
