@@ -8,6 +8,7 @@ use haptics_runtime::contract::{GroundTruth, KinematicState};
 use haptics_runtime::cycle::Tick;
 use haptics_runtime::estimation::contact::sensor_in_contact;
 use haptics_runtime::kinematics::psm::Psm;
+use haptics_runtime::robot_io::plausible_joint_range;
 use haptics_runtime::robot_io::replay::{self, Recording};
 
 /// A recording played back on the shared clock.
@@ -24,6 +25,9 @@ impl ReplaySource {
     pub fn open(config: &Config) -> anyhow::Result<Self> {
         let r = &config.kinematics.replay;
         let (file, recording) = replay::open_replay(r)?;
+        // What the live UDP input rejects is refused here too: values no arm produces.
+        let joint_range = plausible_joint_range(&crate::kinematics::psm_of(config)?.joint_limits());
+        replay::check_plausible(&recording, &joint_range, &file.display().to_string())?;
         eprintln!(
             "[kinematics] replaying {} ({} samples, {:.1} s) at {}×",
             file.display(),

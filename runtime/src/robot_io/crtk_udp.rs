@@ -24,6 +24,7 @@
 //! is resynchronised to their timeline (a restarted streamer, or one absurd stamp accepted first).
 
 use super::upsample::{self, PeriodEstimator, StaleRule, TimedJoints};
+use super::{MAX_PLAUSIBLE_EFFORT, MAX_PLAUSIBLE_POS_M, first_implausible, plausible_joint_range, short};
 use crate::contract::{KinematicState, PSM_JOINTS, kinematic_flags};
 use crate::kinematics::psm::Psm;
 use serde_json::{Map, Value};
@@ -185,27 +186,6 @@ pub const RESYNC_AFTER: u32 = 3;
 /// delayed in the kernel or behind a stalled process arrive bunched, never early by seconds.
 pub const MAX_TIMESTAMP_LEAD_S: f64 = 1.0;
 
-/// How far past the configured arm's joint limits (rad; insertion in m) a joint position may
-/// read and still be a robot state. Generous: the check is for what no arm can do (a corrupt
-/// or foreign stream: 1e300 rad, 5 m of insertion), not a limit monitor, and a measured joint
-/// can overshoot a soft limit.
-pub const JOINT_LIMIT_MARGIN: [f64; 6] = [0.5, 0.5, 0.05, 0.5, 0.5, 0.5];
-
-/// Largest joint effort (N·m, insertion N) or Cartesian force (N) taken as measured: far above
-/// what a PSM's motors produce (well under 10), far below the values that saturate the force
-/// path on every tick.
-pub const MAX_PLAUSIBLE_EFFORT: f64 = 100.0;
-
-/// Largest tip position component (m) taken as measured: a PSM's workspace lies well within
-/// half a metre of its base.
-pub const MAX_PLAUSIBLE_POS_M: f64 = 1.0;
-
-/// A number for a message: plain when it is of ordinary size, else in exponent form (a
-/// corrupt 1e300 is not printed with 300 digits).
-fn short(v: f64) -> String {
-    if v == 0.0 || (1e-4..1e7).contains(&v.abs()) { format!("{v}") } else { format!("{v:e}") }
-}
-
 /// Why a datagram, or one message of it, was rejected.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DatagramError {
@@ -277,7 +257,7 @@ pub enum DatagramError {
         topic: &'static str,
     },
     /// A value no arm produces: a joint far outside the configured arm's limits
-    /// ([`JOINT_LIMIT_MARGIN`]), an effort or force above [`MAX_PLAUSIBLE_EFFORT`], a position
+    /// ([`super::JOINT_LIMIT_MARGIN`]), an effort or force above [`MAX_PLAUSIBLE_EFFORT`], a position
     /// above [`MAX_PLAUSIBLE_POS_M`].
     #[error("{field}: {} is outside the plausible {} … {}", short(*value), short(*lo), short(*hi))]
     OutOfRange {
@@ -590,7 +570,7 @@ pub struct StreamerState {
     /// The sender being read ([`StreamerState::apply_from`]).
     sender: Option<SocketAddr>,
     /// Plausible range of each chain joint (the configured arm's limits with
-    /// [`JOINT_LIMIT_MARGIN`]); `None`: any finite value.
+    /// [`super::JOINT_LIMIT_MARGIN`]); `None`: any finite value.
     joint_range: Option<[(f64, f64); 6]>,
 }
 
@@ -631,10 +611,9 @@ impl StreamerState {
     }
 
     /// Rejects joint positions far outside `limits` (the configured arm's, [`Psm::joint_limits`];
-    /// [`JOINT_LIMIT_MARGIN`] beyond them) as [`DatagramError::OutOfRange`].
+    /// [`super::JOINT_LIMIT_MARGIN`] beyond them) as [`DatagramError::OutOfRange`].
     pub fn with_joint_limits(mut self, limits: [(f64, f64); 6]) -> Self {
-        self.joint_range =
-            Some(std::array::from_fn(|j| (limits[j].0 - JOINT_LIMIT_MARGIN[j], limits[j].1 + JOINT_LIMIT_MARGIN[j])));
+        self.joint_range = Some(plausible_joint_range(&limits));
         self
     }
 
@@ -972,16 +951,13 @@ fn parse_body(
 /// A parsed message's values within what an arm produces (`joint_range`: the chain joints'
 /// plausible positions, when known).
 fn check_plausible(topic: &str, parsed: &Parsed, joint_range: Option<&[(f64, f64); 6]>) -> Result<(), DatagramError> {
-    let within = |field: &str, values: &[f64], range: &dyn Fn(usize) -> (f64, f64)| {
-        values.iter().enumerate().try_for_each(|(i, &value)| {
-            let (lo, hi) = range(i);
-            if (lo..=hi).contains(&value) {
-                Ok(())
-            } else {
+    let within =
+        |field: &str, values: &[f64], range: &dyn Fn(usize) -> (f64, f64)| match first_implausible(values, range) {
+            None => Ok(()),
+            Some((i, value, (lo, hi))) => {
                 Err(DatagramError::OutOfRange { field: format!("{topic}.{field}[{i}]"), value, lo, hi })
             }
-        })
-    };
+        };
     let effort = |_| (-MAX_PLAUSIBLE_EFFORT, MAX_PLAUSIBLE_EFFORT);
     let position = |_| (-MAX_PLAUSIBLE_POS_M, MAX_PLAUSIBLE_POS_M);
     match parsed {

@@ -271,6 +271,25 @@ pub enum ReplayError {
         /// The bound (samples).
         max_samples: usize,
     },
+    /// A value no arm produces (see [`check_plausible`]).
+    #[error(
+        "{file}: the sample at {time_s} s: column `{column}` = {} is outside the plausible {} … {}",
+        super::short(*value), super::short(*lo), super::short(*hi)
+    )]
+    Implausible {
+        /// The recording.
+        file: String,
+        /// The sample's time on the recording's clock (s).
+        time_s: f64,
+        /// The column (a [`KINEMATICS_CSV_COLUMNS`] name).
+        column: &'static str,
+        /// The value.
+        value: f64,
+        /// Lowest plausible value.
+        lo: f64,
+        /// Highest plausible value.
+        hi: f64,
+    },
     /// No recording is configured.
     #[error("{key} is required for a replay")]
     NotConfigured {
@@ -575,6 +594,45 @@ pub fn read_recording(path: &Path, format: ReplayFormat) -> Result<Recording, Re
     }
 }
 
+/// The plausible range of a group's value at an index.
+type PlausibleRange<'a> = &'a dyn Fn(usize) -> (f64, f64);
+
+/// Every sample's values within what an arm produces, as the live UDP input requires: chain joints
+/// (measured and setpoint) within `joint_range` ([`super::plausible_joint_range`] of the
+/// configured arm), efforts within [`super::MAX_PLAUSIBLE_EFFORT`], tip positions and sensor
+/// forces within [`super::MAX_PLAUSIBLE_POS_M`] and [`super::MAX_PLAUSIBLE_EFFORT`]. The first
+/// value outside is the error.
+pub fn check_plausible(recording: &Recording, joint_range: &[(f64, f64); 6], file: &str) -> Result<(), ReplayError> {
+    use super::{MAX_PLAUSIBLE_EFFORT, MAX_PLAUSIBLE_POS_M, first_implausible};
+    let effort = |_| (-MAX_PLAUSIBLE_EFFORT, MAX_PLAUSIBLE_EFFORT);
+    let position = |_| (-MAX_PLAUSIBLE_POS_M, MAX_PLAUSIBLE_POS_M);
+    for s in recording.samples() {
+        // (first column of the group in KINEMATICS_CSV_COLUMNS, values, range)
+        let groups: [(usize, &[f64], PlausibleRange); 6] = [
+            (1, &s.joint_pos[..6], &|j| joint_range[j]),
+            (8, &s.joint_pos_desired[..6], &|j| joint_range[j]),
+            (15, &s.joint_effort, &effort),
+            (22, &s.measured_pos_m, &position),
+            (25, &s.setpoint_pos_m, &position),
+            (28, s.sensor_force_n.as_ref().map_or(&[][..], |f| &f[..]), &effort),
+        ];
+        for (first, values, range) in groups {
+            if let Some((i, value, (lo, hi))) = first_implausible(values, range) {
+                let column = KINEMATICS_CSV_COLUMNS[first + i];
+                return Err(ReplayError::Implausible {
+                    file: file.to_owned(),
+                    time_s: s.time_s,
+                    column,
+                    value,
+                    lo,
+                    hi,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Reads the recording `[kinematics.replay]` names: what the kinematics replay plays and what
 /// camera-ingest aligns a frame table to. Returns the file with it.
 pub fn open_replay(replay: &ReplayConfig) -> Result<(PathBuf, Recording), ReplayError> {
@@ -738,6 +796,27 @@ mod tests {
         assert_eq!(s.joint_effort[6], 21.5);
         assert_eq!(s.setpoint_pos_m[2], 27.5);
         assert_eq!((s.sensor_force_n, s.contact, s.demo_id), (None, None, None));
+    }
+
+    #[test]
+    fn values_no_arm_produces_are_refused_by_time_and_column() {
+        use crate::kinematics::psm::{Arm, Psm, Tool};
+        let range = crate::robot_io::plausible_joint_range(&Psm::new(Arm::Psm, Tool::LargeNeedleDriver).joint_limits());
+        let good = parse_kinematics_csv(written(&[sample(0), sample(1)]).as_bytes(), "g.csv").expect("parse");
+        check_plausible(&good, &range, "g.csv").expect("a recorded robot state");
+        let mut five_metres = sample(1);
+        five_metres.joint_pos[2] = 5.0;
+        let mut huge_effort = sample(1);
+        huge_effort.joint_effort[0] = 1e300;
+        for (bad, column) in [(five_metres, "measured_js.position.2"), (huge_effort, "measured_js.effort.0")] {
+            let rec = parse_kinematics_csv(written(&[sample(0), bad]).as_bytes(), "b.csv").expect("parse");
+            match check_plausible(&rec, &range, "b.csv") {
+                Err(ReplayError::Implausible { file, column: c, time_s, .. }) => {
+                    assert_eq!((file.as_str(), c, time_s), ("b.csv", column, bad.time_s));
+                }
+                other => panic!("{column}: {other:?}"),
+            }
+        }
     }
 
     #[test]

@@ -1,5 +1,6 @@
 use super::*;
 use crate::kinematics::psm::{Arm, Tool, WrenchFrame};
+use crate::robot_io::JOINT_LIMIT_MARGIN;
 use nalgebra::Vector3;
 use std::time::{Duration, Instant};
 
